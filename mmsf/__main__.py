@@ -1,0 +1,5 @@
+import sys
+
+from mmsf.cli import main
+
+sys.exit(main())

@@ -1,0 +1,121 @@
+"""Archive manifests: which archives a stage needs, where they come from, and what they must hash to.
+
+Format (tab-separated, UTF-8, one header line)::
+
+    name<TAB>url<TAB>size<TAB>sha256
+    2011_09_26_calib.zip<TAB>https://.../2011_09_26_calib.zip<TAB>4068<TAB>
+    2011_09_26_drive_0001_sync.zip<TAB>2011_09_26_drive_0001/2011_09_26_drive_0001_sync.zip<TAB><TAB>
+
+``url`` is absolute (``http://``, ``https://``, ``file://``) or relative to a base URL given at run
+time (``--base-url``: http(s)://, file:// or a plain local directory, e.g. a mirror on a shared disk).
+``size`` (bytes) and ``sha256`` (64 hex digits) may be empty when unknown: KITTI publishes no
+checksums (ecosystem facts §1.4), so the download stage records them on the first good download.
+Blank lines and lines starting with ``#`` are ignored.
+"""
+
+from __future__ import annotations
+
+import re
+import urllib.parse
+import urllib.request
+from dataclasses import dataclass
+from pathlib import Path
+
+HEADER = ("name", "url", "size", "sha256")
+SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
+# Archive names become file names in the download folder: no separators, no hidden/relative names.
+NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
+ABSOLUTE_SCHEMES = ("http", "https", "file")
+
+
+@dataclass(frozen=True)
+class ArchiveEntry:
+    """One manifest row. ``size``/``sha256`` are None when the manifest leaves them empty."""
+
+    name: str
+    url: str
+    size: int | None
+    sha256: str | None
+    source: str  # "<manifest path>:<line>", for error messages
+
+
+def _parse_row(fields: list[str], where: str) -> ArchiveEntry:
+    if len(fields) != len(HEADER):
+        raise ValueError(f"{where}: expected {len(HEADER)} tab-separated fields {HEADER}, got {len(fields)}")
+    name, url, size_text, sha = (f.strip() for f in fields)
+    if not NAME_RE.match(name):
+        raise ValueError(f"{where}: bad archive name {name!r} (a plain file name is required)")
+    if not url:
+        raise ValueError(f"{where}: empty url for archive {name!r}")
+    scheme = urllib.parse.urlsplit(url).scheme.lower()
+    if scheme and scheme not in ABSOLUTE_SCHEMES:
+        raise ValueError(f"{where}: url scheme {scheme!r} not supported (use http, https, file or a relative path)")
+    size = None
+    if size_text:
+        if not size_text.isdigit():
+            raise ValueError(f"{where}: size {size_text!r} of {name!r} is not a non-negative integer")
+        size = int(size_text)
+    sha = sha.lower()
+    if sha and not SHA256_RE.match(sha):
+        raise ValueError(f"{where}: sha256 {sha!r} of {name!r} is not 64 hex digits")
+    return ArchiveEntry(name=name, url=url, size=size, sha256=sha or None, source=where)
+
+
+def read_manifest(path: str | Path) -> list[ArchiveEntry]:
+    """Read and check an archive manifest TSV; errors name the file and line."""
+    path = Path(path)
+    try:
+        lines = path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: archive manifest not found") from None
+    rows = [(n, line) for n, line in enumerate(lines, 1) if line.strip() and not line.lstrip().startswith("#")]
+    if not rows:
+        raise ValueError(f"{path}: empty archive manifest (expected header {'<TAB>'.join(HEADER)})")
+    header_line, header = rows[0]
+    if tuple(f.strip() for f in header.split("\t")) != HEADER:
+        raise ValueError(f"{path}:{header_line}: header must be {'<TAB>'.join(HEADER)}, got {header!r}")
+    entries: list[ArchiveEntry] = []
+    seen: dict[str, str] = {}
+    for n, line in rows[1:]:
+        entry = _parse_row(line.split("\t"), f"{path}:{n}")
+        if entry.name in seen:
+            raise ValueError(f"{path}:{n}: duplicate archive name {entry.name!r} (first at {seen[entry.name]})")
+        seen[entry.name] = entry.source
+        entries.append(entry)
+    return entries
+
+
+def select_entries(entries: list[ArchiveEntry], only: list[str] | None) -> list[ArchiveEntry]:
+    """Entries named in ``only`` (all when None); an unknown name is an error."""
+    if not only:
+        return list(entries)
+    by_name = {e.name: e for e in entries}
+    unknown = [n for n in only if n not in by_name]
+    if unknown:
+        raise ValueError(f"--only names not in the manifest: {', '.join(unknown)}")
+    return [by_name[n] for n in dict.fromkeys(only)]
+
+
+def resolve_url(entry: ArchiveEntry, base_url: str | None) -> str:
+    """Absolute URL of ``entry``: its own when absolute, else joined onto ``base_url``.
+
+    ``base_url`` may be http(s)://, file:// or a plain directory path (turned into a file:// URL).
+    """
+    if urllib.parse.urlsplit(entry.url).scheme:
+        return entry.url
+    if not base_url:
+        raise ValueError(f"{entry.source}: url {entry.url!r} of {entry.name!r} is relative and no --base-url was given")
+    if not urllib.parse.urlsplit(base_url).scheme:
+        base_url = Path(base_url).resolve().as_uri()
+    if not base_url.endswith("/"):
+        base_url += "/"
+    # Each path component is quoted so names with spaces or '+' survive; '/' separates folders.
+    return urllib.parse.urljoin(base_url, urllib.parse.quote(entry.url))
+
+
+def local_path(url: str) -> Path | None:
+    """The file a file:// URL points at (None for other schemes)."""
+    parts = urllib.parse.urlsplit(url)
+    if parts.scheme.lower() != "file":
+        return None
+    return Path(urllib.request.url2pathname(parts.path))
