@@ -49,7 +49,8 @@ def _parse_row(fields: list[str], where: str) -> ArchiveEntry:
         raise ValueError(f"{where}: empty url for archive {name!r}")
     scheme = urllib.parse.urlsplit(url).scheme.lower()
     if scheme and scheme not in ABSOLUTE_SCHEMES:
-        raise ValueError(f"{where}: url scheme {scheme!r} not supported (use http, https, file or a relative path)")
+        raise ValueError(f"{where}: url scheme {scheme!r} not supported "
+                         "(use http, https, file or a path relative to --base-url)")
     size = None
     if size_text:
         if not size_text.isdigit():
@@ -68,7 +69,8 @@ def read_manifest(path: str | Path) -> list[ArchiveEntry]:
         lines = path.read_text(encoding="utf-8").splitlines()
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: archive manifest not found") from None
-    rows = [(n, line) for n, line in enumerate(lines, 1) if line.strip() and not line.lstrip().startswith("#")]
+    rows = [(n, line) for n, line in enumerate(lines, 1)
+            if line.strip() and not line.lstrip().startswith("#")]
     if not rows:
         raise ValueError(f"{path}: empty archive manifest (expected header {'<TAB>'.join(HEADER)})")
     header_line, header = rows[0]
@@ -79,7 +81,8 @@ def read_manifest(path: str | Path) -> list[ArchiveEntry]:
     for n, line in rows[1:]:
         entry = _parse_row(line.split("\t"), f"{path}:{n}")
         if entry.name in seen:
-            raise ValueError(f"{path}:{n}: duplicate archive name {entry.name!r} (first at {seen[entry.name]})")
+            raise ValueError(f"{path}:{n}: duplicate archive name {entry.name!r} "
+                             f"(first at {seen[entry.name]})")
         seen[entry.name] = entry.source
         entries.append(entry)
     return entries
@@ -104,7 +107,8 @@ def resolve_url(entry: ArchiveEntry, base_url: str | None) -> str:
     if urllib.parse.urlsplit(entry.url).scheme:
         return entry.url
     if not base_url:
-        raise ValueError(f"{entry.source}: url {entry.url!r} of {entry.name!r} is relative and no --base-url was given")
+        raise ValueError(f"{entry.source}: url {entry.url!r} of {entry.name!r} is relative "
+                         "and no --base-url was given")
     if not urllib.parse.urlsplit(base_url).scheme:
         base_url = Path(base_url).resolve().as_uri()
     if not base_url.endswith("/"):

@@ -1,0 +1,15 @@
+"""Losses of mmsf: pure functions of tensors (paper §3.3 and supplementary; facts §3).
+
+* ``census``: occlusion-aware and standard ternary census photometric losses;
+* ``photometric``: brightness + SSIM (ablation);
+* ``smoothness``: edge-aware second-order smoothness;
+* ``occlusion``: disocclusion (splatting) and forward-backward consistency masks;
+* ``warp``: backward-warping helpers;
+* ``selfsup``: the self-supervised loss and its config;
+* ``finetune``: the semi-supervised fine-tuning loss.
+"""
+
+from mmsf.losses.finetune import FinetuneLossConfig, finetune_loss
+from mmsf.losses.selfsup import SelfSupLossConfig, max_balance, selfsup_loss
+
+__all__ = ["FinetuneLossConfig", "SelfSupLossConfig", "finetune_loss", "max_balance", "selfsup_loss"]

@@ -1,0 +1,41 @@
+# mmsf: data preparation, self-supervised training, fine-tuning and evaluation of Multi-Mono-SF.
+#
+#   snakemake --cores 4                                   # the synthetic world, end to end
+#   snakemake --cores 4 data                              # data stages only (shards + validation)
+#   snakemake --profile workflow/profiles/slurm \
+#       --configfile configs/pipeline_kitti.yaml --config data_dir=/big/disk/kitti
+#
+# Every stage is one `python -m mmsf <stage>` call; see workflow/rules/*.smk.
+
+from snakemake.utils import min_version
+
+min_version("9.0")
+
+
+configfile: "configs/pipeline.yaml"
+
+
+include: "workflow/rules/common.smk"
+include: "workflow/rules/synth.smk"
+include: "workflow/rules/download.smk"
+include: "workflow/rules/validate.smk"
+include: "workflow/rules/split.smk"
+include: "workflow/rules/shard.smk"
+include: "workflow/rules/train.smk"
+include: "workflow/rules/evaluate.smk"
+
+
+localrules:
+    all,
+    data,
+
+
+rule all:
+    default_target: True
+    input:
+        all_targets(),
+
+
+rule data:
+    input:
+        data_targets(),

@@ -1,0 +1,100 @@
+# Multi-Mono-SF semi-supervised fine-tuning, stage 1 (paper Sec. 4 and supplementary; facts 3.3, 4.6;
+# released scripts/ft_1st_stage.sh with the loss bug fixed).
+# Stage 1: KITTI 2015 train-160, validated on the 40 held-out ids (SF-all, best = min),
+# alternating with raw clips of all 32 KITTI split drives. Loaded strictly by `mmsf finetune --config`
+# (mmsf.training.config.FinetuneConfig); the model comes from --init.
+
+# KITTI 2015 clips (frames 07..11 + GT): crop 370x1224, then a random crop of scale [0.94, 1] resized to
+# 256x832; GT maps are cropped, not resized; no flip.
+kitti_data:
+  frames: 5
+  height: 256
+  width: 832
+  crop_hw: [370, 1224]
+  augment: true
+  photometric_p: 0.5
+  scale_range: [0.94, 1.0]
+  max_translation: 0.07
+  flip_p: 0.0
+  shuffle_buffer: 1000
+  batch_size: 1
+  num_workers: 4
+  resampled: true
+  epoch_samples: 160
+  strict: false
+  seed: 4
+
+# KITTI raw clips (all 32 drives), with flips.
+raw_data:
+  frames: 5
+  height: 256
+  width: 832
+  crop_hw: [370, 1224]
+  augment: true
+  photometric_p: 0.5
+  scale_range: [0.94, 1.0]
+  max_translation: 0.07
+  flip_p: 0.5
+  shuffle_buffer: 1000
+  batch_size: 1
+  num_workers: 4
+  resampled: true
+  epoch_samples: 7495
+  strict: false
+  seed: 3
+
+val_data:                 # the 40 held-out KITTI 2015 ids: resize only
+  frames: 5
+  height: 256
+  width: 832
+  crop_hw: null
+  augment: false
+  photometric_p: 0.0
+  scale_range: [1.0, 1.0]
+  max_translation: 0.0
+  flip_p: 0.0
+  shuffle_buffer: 0
+  batch_size: 1
+  num_workers: 4
+  resampled: false
+  epoch_samples: null
+  strict: true
+  seed: 0
+
+loss:                     # mmsf.losses.SelfSupLossConfig (facts 3.1)
+  photometric: occ_census
+  occlusion: disocclusion
+  scale_weights: [4.0, 2.0, 1.0, 1.0]
+  disp_smooth_weight: 0.1
+  point_weight: 0.2
+  sf_smooth_weight: 1000.0
+  smooth_beta: 150.0
+  census_border: 3
+  official_border_propagation: false
+
+finetune_loss:            # mmsf.losses.FinetuneLossConfig (facts 3.3)
+  scale_weights: [4.0, 2.0, 1.0, 1.0]
+  baseline: 0.54
+
+optimizer:
+  lr: 4.0e-5
+  betas: [0.9, 0.999]
+  eps: 1.0e-8
+  weight_decay: 0.0
+
+schedule:                 # 45k iterations, halved at 10k, 20k, 30k, 35k, 40k (supplementary)
+  total_steps: 45000
+  milestones: [10000, 20000, 30000, 35000, 40000]
+  gamma: 0.5
+
+detach_steps: 0           # the released fine-tuning runs at epochs > 2: no detaching
+
+run:
+  seed: 1
+  log_interval: 100
+  ckpt_interval: 1000
+  val_interval: 320             # once per released fine-tuning epoch (2 x 160 iterations)
+  val_clips: null
+  image_every: 2000
+  amp: null
+  channels_last: null

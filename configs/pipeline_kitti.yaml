@@ -1,0 +1,91 @@
+# mmsf pipeline on the real KITTI data (Multi-Mono-SF recipe: self-supervised on KITTI raw,
+# fine-tuned on KITTI 2015 160/40, then on all 200). Validated against
+# workflow/schemas/pipeline.schema.yaml. Only the data directory is yours to choose:
+#
+#   snakemake --configfile configs/pipeline_kitti.yaml --config data_dir=/big/disk/kitti --cores 16
+#
+# The archive list holds the 61 drives of the split (~175 GB of zips, the 29 excluded ones included).
+# Archives you already have: put them in one folder and set data.kitti.local_archives to it.
+
+# Name of this run: everything it produces goes to <results_dir>/<run_name>/.
+run_name: kitti
+# Folder holding all runs.
+results_dir: results
+# Where downloaded archives and extracted trees live (~350 GB: zips + trees).
+data_dir: data/kitti
+
+data:
+  # Which world feeds the pipeline.
+  source: kitti
+  # Unused with source kitti (the schema wants every section).
+  synthetic:
+    seed: 0
+    drives: 8
+    frames: 40
+    kitti2015: 40
+    height: 128
+    width: 416
+  kitti:
+    # Archive manifests (name, url, size, sha256) of the raw drives and of KITTI Scene Flow 2015.
+    raw_manifest: data_manifests/kitti_raw_archives.tsv
+    kitti2015_manifest: data_manifests/kitti2015_archives.tsv
+    # Scene-level split of Multi-Mono-SF: 25 train, 7 val, 29 KITTI 2015-overlap drives excluded.
+    train_scenes: data_manifests/kitti_train_scenes.txt
+    val_scenes: data_manifests/kitti_val_scenes.txt
+    excluded_scenes: data_manifests/kitti_excluded_scenes.txt
+    # Base URL for relative manifest URLs (null = the manifest URLs as they are).
+    base_url: null
+    # A folder that already holds the archives; used instead of the internet (null = download).
+    local_archives: null
+
+download:
+  # Archives downloaded at once.
+  jobs: 4
+  # Retries per archive on transient failures (with backoff; partial files are resumed).
+  retries: 5
+
+shard:
+  # Shard counts: at least GPUs x loader workers (the released code used 16 workers).
+  train_shards: 256
+  val_shards: 32
+  kitti2015_shards: 16
+  # png keeps the shipped bytes; jpg (~5x smaller) follows the released code's PNG->JPG conversion.
+  image_format: png
+  # Seed of the permutation that spreads samples over shards.
+  seed: 0
+  # CPU threads per shard job.
+  threads: 4
+
+train:
+  # Self-supervised training on the 25 train drives, validated on the 7 val drives.
+  experiment: configs/experiments/kitti_selfsup.yaml
+  # GPUs per train / finetune job (>1 = torchrun --standalone inside the job).
+  gpus: 1
+  # CPU threads per train / finetune job (loader workers).
+  threads: 16
+
+finetune:
+  # The released recipe: stage 1 on the 160 ids validated on the 40, stage 2 on all 200.
+  stages:
+    - name: stage1
+      experiment: configs/experiments/kitti_finetune_stage1.yaml
+      train_ids: train
+      val_ids: val
+    - name: stage2
+      experiment: configs/experiments/kitti_finetune_stage2.yaml
+      train_ids: all
+      val_ids: val
+
+evaluate:
+  # The self-supervised model is evaluated on all 200 training scenes (the paper's tables).
+  selfsup_ids: all
+  # The last stage trained on all 200, so only the benchmark server judges it fairly; val is a check.
+  finetune_ids: val
+  # Also evaluate the untrained network and the constant baseline, for reference.
+  baselines: true
+  # Write error pictures next to each metrics.json.
+  pictures: true
+  # Export the last fine-tuned model's estimates in the KITTI submission format.
+  export: true
+  # CPU threads per evaluate / export job.
+  threads: 4

@@ -1,0 +1,22 @@
+# Tiny synthetic run used by tests/test_workflow_*.py (seconds per stage on one core).
+run_name: test
+results_dir: results
+data_dir: null
+data:
+  source: synthetic
+  synthetic: {seed: 0, drives: 3, frames: 6, kitti2015: 3, height: 32, width: 96}
+  kitti:
+    raw_manifest: data_manifests/kitti_raw_archives.tsv
+    kitti2015_manifest: data_manifests/kitti2015_archives.tsv
+    train_scenes: data_manifests/kitti_train_scenes.txt
+    val_scenes: data_manifests/kitti_val_scenes.txt
+    excluded_scenes: data_manifests/kitti_excluded_scenes.txt
+    base_url: null
+    local_archives: null
+download: {jobs: 2, retries: 1}
+shard: {train_shards: 2, val_shards: 1, kitti2015_shards: 1, image_format: png, seed: 0, threads: 1}
+train: {experiment: configs/experiments/synthetic_selfsup.yaml, gpus: 0, threads: 1}
+finetune:
+  stages:
+    - {name: synthetic, experiment: configs/experiments/synthetic_finetune.yaml, train_ids: all, val_ids: null}
+evaluate: {selfsup_ids: all, finetune_ids: all, baselines: true, pictures: false, export: true, threads: 1}

@@ -1,0 +1,33 @@
+"""``mmsf extract``: unpack verified archives into a KITTI raw tree (zip-slip safe, idempotent)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    parser.add_argument("--archives", required=True, type=Path, help="folder holding the downloaded zips")
+    parser.add_argument("--out", required=True, type=Path, help="root of the extracted KITTI raw tree")
+    parser.add_argument("--manifest", type=Path, default=None,
+                        help="archive manifest TSV: extract exactly its archives (and check their sha256 "
+                             "where it has one); default: every *.zip in --archives")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+
+
+def run(args: argparse.Namespace) -> int:
+    from mmsf.data.extract import MARKER_DIR, REPORT_NAME, extract_archives
+    from mmsf.data.manifest import read_manifest
+
+    names, expected = None, None
+    if args.manifest is not None:
+        entries = read_manifest(args.manifest)
+        names = [e.name for e in entries]
+        expected = {e.name: e.sha256 for e in entries if e.sha256}
+    report = extract_archives(archives_dir=args.archives, out_root=args.out, names=names,
+                              expected_sha256=expected, progress=not args.no_progress)
+    rows = report["archives"].values()
+    done = sum(1 for r in rows if not r["skipped"])
+    print(f"extract: {len(rows)} archives in {args.out} ({done} extracted, {len(rows) - done} "
+          f"already there); report {args.out / MARKER_DIR / REPORT_NAME}")
+    return 0

@@ -1,0 +1,61 @@
+"""``mmsf finetune``: semi-supervised fine-tuning on KITTI 2015 + raw clips (resumable; torchrun-ready)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from mmsf.commands.train import add_run_arguments, check_max_steps
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_run_arguments(parser)
+    parser.add_argument(
+        "--init",
+        required=True,
+        type=Path,
+        help="checkpoint to fine-tune (self-supervised final.ckpt or a previous stage)",
+    )
+    parser.add_argument(
+        "--kitti-shards",
+        required=True,
+        type=Path,
+        help="KITTI 2015 shard set with ground truth (stage 1: the 160 train ids; stage 2: all 200)",
+    )
+    parser.add_argument(
+        "--raw-shards", required=True, type=Path, help="raw clip shard set (KITTI: all 32 drives)"
+    )
+    parser.add_argument(
+        "--val-shards",
+        type=Path,
+        default=None,
+        help="KITTI 2015 shard set for validation (stage 1: the 40 held-out ids); omit for none",
+    )
+
+
+def run(args: argparse.Namespace) -> int:
+    from mmsf.config import load_config
+    from mmsf.training.config import FinetuneConfig
+    from mmsf.training.distributed import init_distributed, shutdown_distributed
+    from mmsf.training.finetune import finetune
+
+    check_max_steps(args.max_steps)
+    config = load_config(args.config, FinetuneConfig)
+    info = init_distributed(device_choice=args.device)
+    try:
+        final = finetune(
+            config=config,
+            init=args.init,
+            out_dir=args.out,
+            kitti_shards=args.kitti_shards,
+            raw_shards=args.raw_shards,
+            val_shards=args.val_shards,
+            info=info,
+            resume=args.resume,
+            max_steps=args.max_steps,
+        )
+    finally:
+        shutdown_distributed()
+    if info.is_main:
+        print(f"finetune: {final}")
+    return 0

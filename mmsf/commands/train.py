@@ -1,0 +1,83 @@
+"""``mmsf train``: self-supervised training (resumable; runs as one process or under torchrun)."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_run_arguments(parser: argparse.ArgumentParser) -> None:
+    """Flags shared by ``train`` and ``finetune``."""
+    parser.add_argument("--config", required=True, type=Path, help="experiment YAML (configs/experiments/)")
+    parser.add_argument(
+        "--out",
+        required=True,
+        type=Path,
+        help="run directory: final.ckpt, checkpoints/, config.yaml, train_log.jsonl, tensorboard/",
+    )
+    parser.add_argument(
+        "--resume",
+        action="store_true",
+        help="continue from OUT/checkpoints/latest.ckpt (start at step 0 if OUT has none yet)",
+    )
+    parser.add_argument(
+        "--device",
+        choices=("auto", "cpu", "cuda"),
+        default="auto",
+        help="auto = CUDA when available (under torchrun: the GPU of LOCAL_RANK)",
+    )
+    parser.add_argument(
+        "--max-steps",
+        type=int,
+        default=None,
+        help="stop after this many steps (the schedule keeps its configured length)",
+    )
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    add_run_arguments(parser)
+    parser.add_argument("--train-shards", required=True, type=Path, help="shard set of the training clips")
+    parser.add_argument(
+        "--val-shards",
+        type=Path,
+        default=None,
+        help="shard set of the validation clips (omit: no validation, no best.ckpt)",
+    )
+    parser.add_argument(
+        "--init",
+        type=Path,
+        default=None,
+        help="initialise the weights from this checkpoint (not a resume: the schedule starts at 0)",
+    )
+
+
+def check_max_steps(value: int | None) -> None:
+    if value is not None and value <= 0:
+        raise ValueError(f"--max-steps must be positive, got {value}")
+
+
+def run(args: argparse.Namespace) -> int:
+    from mmsf.config import load_config
+    from mmsf.training.config import ExperimentConfig
+    from mmsf.training.distributed import init_distributed, shutdown_distributed
+    from mmsf.training.loop import train
+
+    check_max_steps(args.max_steps)
+    config = load_config(args.config, ExperimentConfig)
+    info = init_distributed(device_choice=args.device)
+    try:
+        final = train(
+            config=config,
+            out_dir=args.out,
+            train_shards=args.train_shards,
+            val_shards=args.val_shards,
+            info=info,
+            resume=args.resume,
+            init=args.init,
+            max_steps=args.max_steps,
+        )
+    finally:
+        shutdown_distributed()
+    if info.is_main:
+        print(f"train: {final}")
+    return 0

@@ -1,0 +1,241 @@
+"""The synthetic KITTI world: render drives into exactly what KITTI ships (``mmsf synth``).
+
+``render_world(cfg, out_dir)`` writes::
+
+    out_dir/
+      raw/2000_01_01_drive_NNNN_sync.zip   -> 2000_01_01/2000_01_01_drive_NNNN_sync/image_0{2,3}/
+                                               data/%010d.png + timestamps.txt
+      raw/2000_01_01_calib.zip             -> 2000_01_01/calib_cam_to_cam.txt
+      raw_manifest.tsv                     name, url (relative to out_dir), size, sha256
+      scenes/train_scenes.txt, val_scenes.txt, excluded_scenes.txt
+      kitti2015/data_scene_flow/training/{image_2,image_3 (_10, _11), disp_occ_0, disp_occ_1,
+                disp_noc_0, disp_noc_1, flow_occ, flow_noc, obj_map (_10)}/%06d_XX.png
+      kitti2015/data_scene_flow_calib/training/calib_cam_to_cam/%06d.txt
+      kitti2015/data_scene_flow_multiview/training/image_{2,3}/%06d_%02d.png   (frames 00..20)
+      kitti2015/{data_scene_flow, data_scene_flow_multiview, data_scene_flow_calib}.zip  (training/...)
+      kitti2015/train_mapping.txt          devkit format: "<date> <drive> <frame:010d>" per scene
+      kitti2015_manifest.tsv
+
+The date 2000_01_01 is fake on purpose. Drives are split ~70 % train / >= 1 val, and the KITTI
+2015-style scenes are drawn from "excluded" drives only (the real 25/7/29 logic). Multiview frames
+are the raw drive's PNG bytes (frame 10 of scene i = raw frame ``train_mapping[i]``). Bytes are a
+function of the config only: zip members sorted with fixed timestamps, fixed PNG level, seeded RNG.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import math
+import os
+import tempfile
+import zipfile
+from collections.abc import Iterable
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+
+from mmsf.data.synthetic_render import render_image, scene_flow_ground_truth
+from mmsf.data.synthetic_scene import MIN_KITTI_FRAMES, SYNTH_DATE, DriveScene, SynthConfig, make_drive_scene
+from mmsf.utils.io import atomic_path, atomic_write_bytes, atomic_write_text
+
+__all__ = ["SynthConfig", "WorldPlan", "plan_world", "render_world", "drive_name"]
+
+ZIP_TIME = (1980, 1, 1, 0, 0, 0)
+KITTI_TREES = ("data_scene_flow", "data_scene_flow_multiview", "data_scene_flow_calib")
+MANIFEST_HEADER = "name\turl\tsize\tsha256\n"
+
+
+def drive_name(number: int) -> str:
+    return f"{SYNTH_DATE}_drive_{number:04d}_sync"
+
+
+@dataclass(frozen=True)
+class WorldPlan:
+    """Which drives exist, their roles and lengths, and where each KITTI 2015 scene comes from."""
+
+    drives: tuple[str, ...]  # by drive number 1..N
+    frames: tuple[int, ...]  # frames per drive (excluded drives are long enough for 21-frame scenes)
+    train: tuple[str, ...]
+    val: tuple[str, ...]
+    excluded: tuple[str, ...]
+    kitti_scenes: tuple[tuple[str, int], ...]  # scene i -> (drive, raw frame of its frame 10)
+
+
+def plan_world(cfg: SynthConfig) -> WorldPlan:
+    """Seeded split (~70 % train, >= 1 val, ~15 % excluded when KITTI 2015 scenes are asked for)."""
+    rng = np.random.default_rng([cfg.seed, 0])
+    names = [drive_name(i) for i in range(1, cfg.drives + 1)]
+    n_val = max(1, round(0.15 * cfg.drives))
+    n_excluded = max(1, round(0.15 * cfg.drives)) if cfg.kitti2015 else 0
+    order = [names[i] for i in rng.permutation(cfg.drives)]
+    excluded = sorted(order[:n_excluded])
+    val = sorted(order[n_excluded : n_excluded + n_val])
+    train = sorted(order[n_excluded + n_val :])
+    per_drive = math.ceil(cfg.kitti2015 / n_excluded) if n_excluded else 0
+    # Excluded drives must hold 21-frame windows (frames 00..20 around each scene's frame 10).
+    long_frames = max(cfg.frames, MIN_KITTI_FRAMES - 1 + per_drive)
+    frames = tuple(long_frames if n in excluded else cfg.frames for n in names)
+    scenes = []
+    for j, name in enumerate(excluded):
+        count = min(per_drive, cfg.kitti2015 - j * per_drive)
+        if count <= 0:
+            break
+        centres = np.linspace(10, long_frames - 11, count).round().astype(int)
+        scenes += [(name, int(c)) for c in centres]
+    # KITTI's ids are not ordered by drive: shuffle so every id range mixes drives and frames.
+    scenes = [scenes[i] for i in rng.permutation(len(scenes))]
+    return WorldPlan(tuple(names), frames, tuple(train), tuple(val), tuple(excluded), tuple(scenes))
+
+
+def _zip_add(zf: zipfile.ZipFile, name: str, data: bytes) -> None:
+    """Add a member with fixed metadata; PNGs are stored (already compressed), text deflated."""
+    info = zipfile.ZipInfo(name, date_time=ZIP_TIME)
+    info.create_system = 3
+    info.external_attr = 0o644 << 16
+    info.compress_type = zipfile.ZIP_STORED if name.endswith(".png") else zipfile.ZIP_DEFLATED
+    zf.writestr(info, data, compresslevel=6)
+
+
+def _encode_image(image: np.ndarray, level: int) -> bytes:
+    import cv2
+
+    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, level])
+    if not ok:
+        raise RuntimeError("PNG encoding of a rendered image failed")
+    return buf.tobytes()
+
+
+def _timestamps(drive_number: int, num_frames: int) -> str:
+    """KITTI-style ``YYYY-MM-DD HH:MM:SS.nnnnnnnnn`` lines at 10 Hz; drives start 5 minutes apart."""
+    import datetime
+
+    start = datetime.datetime(2000, 1, 1) + datetime.timedelta(minutes=5 * (drive_number - 1))
+    lines = []
+    for f in range(num_frames):
+        stamp = start + datetime.timedelta(milliseconds=100 * f)
+        lines.append(f"{stamp:%Y-%m-%d %H:%M:%S}.{stamp.microsecond * 1000:09d}")
+    return "\n".join(lines) + "\n"
+
+
+def _write_drive_zip(path: Path, *, scene: DriveScene, name: str, number: int, level: int, bar) -> None:
+    """Render every frame (left then right, so members come out sorted) into the drive archive."""
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w") as zf:
+        for camera, right in (("image_02", False), ("image_03", True)):
+            prefix = f"{SYNTH_DATE}/{name}/{camera}"
+            for f in range(scene.num_frames):
+                _zip_add(zf, f"{prefix}/data/{f:010d}.png", _encode_image(render_image(scene, f, right=right), level))
+                bar.update(1)
+            _zip_add(zf, f"{prefix}/timestamps.txt", _timestamps(number, scene.num_frames).encode())
+
+
+def _write_zip_from_tree(path: Path, root: Path, members: Iterable[str]) -> None:
+    with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w") as zf:
+        for member in sorted(set(members)):
+            _zip_add(zf, member, (root / member).read_bytes())
+
+
+def _calib_bytes(scene: DriveScene) -> bytes:
+    from mmsf.data.kitti_raw import write_calib_cam_to_cam
+
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "calib_cam_to_cam.txt"
+        write_calib_cam_to_cam(path, k=scene.k, baseline=scene.baseline, image_size=(scene.width, scene.height))
+        return path.read_bytes()
+
+
+def _write_kitti_scene(kitti: Path, idx: int, *, scene: DriveScene, drive_zip: Path, name: str, centre: int,
+                       calib: bytes, members: dict[str, list[str]]) -> None:
+    """Scene ``idx``: multiview frames 00..20 (raw bytes), the _10/_11 pair, exact GT, calib."""
+    from mmsf.data.kitti2015 import encode_disp_png, encode_flow_png, encode_obj_map
+
+    def put(tree: str, member: str, data: bytes) -> None:
+        atomic_write_bytes(kitti / tree / member, data)
+        members[tree].append(member)
+
+    with zipfile.ZipFile(drive_zip) as zf:
+        for view, camera in ((2, "image_02"), (3, "image_03")):
+            for k in range(MIN_KITTI_FRAMES):
+                data = zf.read(f"{SYNTH_DATE}/{name}/{camera}/data/{centre - 10 + k:010d}.png")
+                put("data_scene_flow_multiview", f"training/image_{view}/{idx:06d}_{k:02d}.png", data)
+                if k in (10, 11):
+                    put("data_scene_flow", f"training/image_{view}/{idx:06d}_{k}.png", data)
+    gt = scene_flow_ground_truth(scene, centre)
+    encoded = {
+        "disp_occ_0": encode_disp_png(gt.disp_0, gt.disp_occ_0),
+        "disp_noc_0": encode_disp_png(gt.disp_0, gt.disp_noc_0),
+        "disp_occ_1": encode_disp_png(gt.disp_1, gt.disp_occ_1),
+        "disp_noc_1": encode_disp_png(gt.disp_1, gt.disp_noc_1),
+        "flow_occ": encode_flow_png(gt.flow, gt.flow_occ),
+        "flow_noc": encode_flow_png(gt.flow, gt.flow_noc),
+        "obj_map": encode_obj_map(gt.obj_map),
+    }
+    for folder, data in encoded.items():
+        put("data_scene_flow", f"training/{folder}/{idx:06d}_10.png", data)
+    put("data_scene_flow_calib", f"training/calib_cam_to_cam/{idx:06d}.txt", calib)
+
+
+def _sha256(path: Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def _write_manifest(path: Path, out_dir: Path, archives: list[Path]) -> None:
+    rows = [
+        f"{a.name}\t{a.relative_to(out_dir).as_posix()}\t{a.stat().st_size}\t{_sha256(a)}\n"
+        for a in sorted(archives, key=lambda p: p.name)
+    ]
+    atomic_write_text(path, MANIFEST_HEADER + "".join(rows))
+
+
+def _write_list(path: Path, names: Iterable[str]) -> None:
+    atomic_write_text(path, "".join(f"{n}\n" for n in names))
+
+
+def render_world(cfg: SynthConfig, out_dir: str | os.PathLike, *, progress: bool = True) -> WorldPlan:
+    """Render the whole synthetic world described by ``cfg`` into ``out_dir`` (layout: module docstring)."""
+    from tqdm import tqdm
+
+    out_dir = Path(out_dir)
+    plan = plan_world(cfg)
+    raw, kitti = out_dir / "raw", out_dir / "kitti2015"
+    raw.mkdir(parents=True, exist_ok=True)
+    scenes_by_drive: dict[str, list[tuple[int, int]]] = {}
+    for idx, (name, centre) in enumerate(plan.kitti_scenes):
+        scenes_by_drive.setdefault(name, []).append((idx, centre))
+    members: dict[str, list[str]] = {tree: [] for tree in KITTI_TREES}
+    archives = []
+    calib = b""
+    total = 2 * sum(plan.frames) + len(plan.kitti_scenes)
+    with tqdm(total=total, unit="img", desc="mmsf synth", disable=not progress) as bar:
+        for number, (name, num_frames) in enumerate(zip(plan.drives, plan.frames), start=1):
+            anchors = tuple(c for _, c in scenes_by_drive.get(name, []))
+            scene = make_drive_scene(seed=cfg.seed, drive_index=number, num_frames=num_frames,
+                                     anchor_frames=anchors, height=cfg.height, width=cfg.width)
+            calib = calib or _calib_bytes(scene)  # one date, one rig: every drive has the same calib
+            bar.set_postfix_str(name)
+            archives.append(raw / f"{name}.zip")
+            _write_drive_zip(archives[-1], scene=scene, name=name, number=number, level=cfg.png_compression,
+                             bar=bar)
+            for idx, centre in scenes_by_drive.get(name, []):
+                _write_kitti_scene(kitti, idx, scene=scene, drive_zip=archives[-1], name=name, centre=centre,
+                                   calib=calib, members=members)
+                bar.update(1)
+    archives.append(raw / f"{SYNTH_DATE}_calib.zip")
+    with atomic_path(archives[-1]) as tmp, zipfile.ZipFile(tmp, "w") as zf:
+        _zip_add(zf, f"{SYNTH_DATE}/calib_cam_to_cam.txt", calib)
+    _write_manifest(out_dir / "raw_manifest.tsv", out_dir, archives)
+    for split, names in (("train", plan.train), ("val", plan.val), ("excluded", plan.excluded)):
+        _write_list(out_dir / "scenes" / f"{split}_scenes.txt", names)
+    if plan.kitti_scenes:
+        zips = []
+        for tree in KITTI_TREES:
+            zips.append(kitti / f"{tree}.zip")
+            _write_zip_from_tree(zips[-1], kitti / tree, members[tree])
+        mapping = [f"{SYNTH_DATE} {name} {centre:010d}" for name, centre in plan.kitti_scenes]
+        _write_list(kitti / "train_mapping.txt", mapping)
+        _write_manifest(out_dir / "kitti2015_manifest.tsv", out_dir, zips)
+    return plan

@@ -1,0 +1,125 @@
+"""KITTI 2015 scene flow submission format: write a method's results, read them back and score them.
+
+Submission layout (the benchmark's zip root, also what ``mmsf kitti-eval --pred`` reads)::
+
+    <pred>/disp_0/%06d_10.png   uint16, 1 channel, d * 256, >= 1 where valid, 0 = missing
+    <pred>/disp_1/%06d_10.png   same; disparity at t+1 warped into frame 10 (frame-10 coordinates)
+    <pred>/flow/%06d_10.png     uint16, 3 channels, RGB = (64 u + 2^15, 64 v + 2^15, valid)
+
+Ground truth (``--gt``, a KITTI 2015 ``training`` folder)::
+
+    <gt>/{disp_occ_0,disp_occ_1,disp_noc_0,disp_noc_1,flow_occ,flow_noc,obj_map}/%06d_10.png
+
+Values are clipped before the uint16 cast (the released exporter cast first and wrapped negative or
+overflowing values around; see ``mmsf.data.kitti2015``'s encoders).
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+
+import numpy as np
+
+from mmsf.data import kitti2015
+from mmsf.evaluation.metrics import DevkitAccumulator, FrameEstimate, FrameGT, frame_counts
+
+SUBMISSION_DIRS = ("disp_0", "disp_1", "flow")
+_NAME = re.compile(r"^(\d{6})_10\.png$")
+
+
+def resolve_gt_dir(gt_dir: str | Path) -> Path:
+    """Accept a ``training`` folder or a folder holding ``training/`` (e.g. ``data_scene_flow``)."""
+    gt_dir = Path(gt_dir)
+    if not (gt_dir / "disp_occ_0").is_dir() and (gt_dir / "training" / "disp_occ_0").is_dir():
+        gt_dir = gt_dir / "training"
+    missing = [name for name in kitti2015.GT_NAMES if not (gt_dir / name).is_dir()]
+    if missing:
+        raise FileNotFoundError(f"{gt_dir}: not a KITTI 2015 training folder (missing {', '.join(missing)})")
+    return gt_dir
+
+
+def gt_ids(gt_dir: Path) -> list[int]:
+    """Ids of every ``%06d_10.png`` in ``disp_occ_0``; every other GT folder must hold them too."""
+    ids = sorted(int(m.group(1)) for p in (gt_dir / "disp_occ_0").iterdir() if (m := _NAME.match(p.name)))
+    if not ids:
+        raise FileNotFoundError(f"{gt_dir / 'disp_occ_0'}: no %06d_10.png ground truth files")
+    for name in kitti2015.GT_NAMES:
+        for idx in ids:
+            path = gt_dir / name / f"{idx:06d}_10.png"
+            if not path.is_file():
+                raise FileNotFoundError(f"{path}: ground truth file missing")
+    return ids
+
+
+def read_frame_gt(gt_dir: Path, idx: int) -> FrameGT:
+    """All seven GT maps of image ``idx``; sizes must agree (error names the file)."""
+    name = f"{idx:06d}_10.png"
+    maps: dict[str, np.ndarray] = {}
+    for key in ("disp_occ_0", "disp_occ_1", "disp_noc_0", "disp_noc_1"):
+        maps[key], maps[f"{key}_valid"] = kitti2015.read_disp_png(gt_dir / key / name)
+    for key in ("flow_occ", "flow_noc"):
+        flow, valid = kitti2015.read_flow_png(gt_dir / key / name)
+        # the devkit stores (0, 0) for invalid GT flow; keep the same so stray values cannot leak in
+        maps[key], maps[f"{key}_valid"] = np.where(valid[..., None], flow, 0.0).astype(np.float32), valid
+    maps["obj_map"] = kitti2015.read_obj_map(gt_dir / "obj_map" / name)
+    shape = maps["disp_occ_0"].shape
+    for key in kitti2015.GT_NAMES:
+        if maps[key].shape[:2] != shape:
+            raise ValueError(f"{gt_dir / key / name}: size {maps[key].shape[:2]} differs from disp_occ_0 {shape}")
+    return FrameGT(**maps)
+
+
+def _check_size(path: Path, got: tuple[int, ...], shape: tuple[int, int], kind: str) -> None:
+    if tuple(got[:2]) != tuple(shape):
+        raise ValueError(
+            f"{path}: wrong size {got[1]}x{got[0]} px; input must be png, {kind}, 16 bit, {shape[1]}x{shape[0]} px"
+        )
+
+
+def read_frame_estimate(pred_dir: str | Path, idx: int, *, shape: tuple[int, int]) -> FrameEstimate:
+    """Read one image's submission files with the devkit's format check (size, 16 bit, channels)."""
+    pred_dir = Path(pred_dir)
+    name = f"{idx:06d}_10.png"
+    paths = {d: pred_dir / d / name for d in SUBMISSION_DIRS}
+    for path in paths.values():
+        if not path.is_file():
+            raise FileNotFoundError(f"{path}: prediction file missing")
+    disp_0, disp_0_valid = kitti2015.read_disp_png(paths["disp_0"])
+    _check_size(paths["disp_0"], disp_0.shape, shape, "1 channel")
+    disp_1, disp_1_valid = kitti2015.read_disp_png(paths["disp_1"])
+    _check_size(paths["disp_1"], disp_1.shape, shape, "1 channel")
+    flow, flow_valid = kitti2015.read_flow_png(paths["flow"])
+    _check_size(paths["flow"], flow.shape, shape, "3 channel")
+    return FrameEstimate(
+        disp_0=disp_0, disp_0_valid=disp_0_valid, disp_1=disp_1, disp_1_valid=disp_1_valid,
+        flow=flow, flow_valid=flow_valid,
+    )
+
+
+def write_frame_estimate(out_dir: str | Path, idx: int, estimate: FrameEstimate) -> None:
+    """Write one image's submission PNGs (atomic each). Non-finite values are written as missing."""
+    out_dir = Path(out_dir)
+    name = f"{idx:06d}_10.png"
+    for key in ("disp_0", "disp_1"):
+        disp = getattr(estimate, key)
+        valid = getattr(estimate, f"{key}_valid") & np.isfinite(disp)
+        kitti2015.write_disp_png(out_dir / key / name, disp, valid)
+    flow_valid = estimate.flow_valid & np.isfinite(estimate.flow).all(axis=-1)
+    kitti2015.write_flow_png(out_dir / "flow" / name, estimate.flow, flow_valid)
+
+
+def evaluate_folders(gt_dir: str | Path, pred_dir: str | Path, *, progress: bool = True) -> dict:
+    """Score a submission folder against every image of a GT folder; returns the pooled summary."""
+    from tqdm import tqdm
+
+    gt_dir = resolve_gt_dir(gt_dir)
+    pred_dir = Path(pred_dir)
+    for d in SUBMISSION_DIRS:
+        if not (pred_dir / d).is_dir():
+            raise FileNotFoundError(f"{pred_dir / d}: prediction folder missing (need {', '.join(SUBMISSION_DIRS)})")
+    acc = DevkitAccumulator()
+    for idx in tqdm(gt_ids(gt_dir), desc="kitti-eval", unit="img", disable=not progress):
+        gt = read_frame_gt(gt_dir, idx)
+        acc.add(frame_counts(gt=gt, estimate=read_frame_estimate(pred_dir, idx, shape=gt.shape)))
+    return acc.summary()

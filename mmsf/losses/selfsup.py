@@ -1,0 +1,323 @@
+"""Self-supervised loss of Multi-Mono-SF (paper §3.3 eq. 3, supp. eq. 7-14; facts §3.1-3.2).
+
+total = L_dp * (m / L_dp) + L_sf * (m / L_sf), m = max(L_dp, L_sf), factors detached (the paper's
+per-iteration lambda_sf), with, at every output scale s (weights w_s = 4, 2, 1, 1):
+
+* L_dp(s) = photo(I_L, warp(I_R, d_L); O_stereo) + 0.1 * smooth(d_L; I_L) / 2^s, over all centre frames;
+* L_sf(s) = photo(src, tgt@coord_f; O_f) + photo(tgt, src@coord_b; O_b)
+            + 0.2 * [point(O_f) + point(O_b)]
+            + 1000 * [smooth(sf_f; src; |P_src|) + smooth(sf_b; tgt; |P_tgt|)] / 2^s
+  over consecutive centre-frame pairs (src, tgt), using sf_f of src and sf_b of tgt.
+
+Each per-scale term is one masked mean pooled over the batch x frames (or pairs), as released.
+
+Frame layout (``_layout``), following ``SceneFlowOutput``:
+* multi-frame presets: T >= 4 input frames, S = T-2 time steps (centre frames 1..T-2). Disparity loss
+  on all of them; scene-flow loss on pairs (k, k+1) of time steps with sf_f[k] and sf_b[k+1].
+* two-frame baseline (``output.disparity_next`` set): S = T-1 frame pairs (k, k+1) with disparity
+  (frame k), disparity_next (frame k+1), sf_f (k -> k+1) and sf_b (k+1 -> k) all from step k. The
+  disparity loss covers both disparities of every pair (as Self-Mono-SF, but pooled into one mean
+  instead of summed); the scene-flow loss uses sf_f[k] and sf_b[k] of the same step. The right
+  view's ``disparity_next`` must then be passed as ``disparity_right_next``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any, Literal
+
+import torch
+import torch.nn.functional as F
+
+from mmsf.geometry import backproject, disp_to_depth, pixel_grid, project, scale_intrinsics
+from mmsf.losses.census import census_loss, masked_mean, occlusion_aware_census_loss, zero_border
+from mmsf.losses.occlusion import OCCLUSION_MASKS, stereo_disocclusion_mask
+from mmsf.losses.photometric import brightness_ssim_loss
+from mmsf.losses.smoothness import edge_aware_smoothness
+from mmsf.losses.warp import reconstruct, warp_right_to_left
+
+PHOTOMETRIC_LOSSES: dict[str, Callable[..., torch.Tensor]] = {
+    "occ_census": occlusion_aware_census_loss,
+    "census": census_loss,
+    "brightness_ssim": brightness_ssim_loss,
+}
+COORD_CLAMP = 1.5  # projected coordinates clamped to [-1.5 W, 1.5 W] (released pts2pixel)
+POINT_NORM_EPS = 1e-8
+
+
+@dataclass(frozen=True)
+class SelfSupLossConfig:
+    """Weights and variants of the self-supervised loss (defaults: the paper / released code).
+
+    photometric: per-pixel photometric measure of every image term.
+    occlusion: how the scene-flow masks O_f / O_b are found (the stereo mask of the disparity loss is
+    always the disocclusion of the right disparity, see ``disparity_terms``).
+    official_border_propagation: the released census zeroes the 3-px border of the mask *in place*;
+    because the stereo mask is already boolean this leaks into the stereo mask reused by the
+    scene-flow terms and into O_f / O_b reused by the 3D point term. True reproduces that: the 3D point
+    term ignores the border, and the occlusion-aware census of the scene-flow image terms treats border
+    neighbours as occluded. False (our default) lets each photometric call ignore the border of its
+    own copy only: the point term covers the whole image and border neighbours count in the census.
+    """
+
+    photometric: Literal["occ_census", "census", "brightness_ssim"] = "occ_census"
+    occlusion: Literal["disocclusion", "fb_check"] = "disocclusion"
+    scale_weights: tuple[float, ...] = (4.0, 2.0, 1.0, 1.0)
+    disp_smooth_weight: float = 0.1
+    point_weight: float = 0.2
+    sf_smooth_weight: float = 1000.0
+    smooth_beta: float = 150.0
+    census_border: int = 3
+    official_border_propagation: bool = False
+
+
+def max_balance(terms: Sequence[torch.Tensor]) -> torch.Tensor:
+    """sum_i t_i * (m / t_i), m = max_i t_i, factors detached: every term scaled to the largest.
+
+    A term that is exactly 0 keeps factor 1 (it has no gradient to scale and would give 0/0).
+    """
+    values = torch.stack([t.detach() for t in terms])
+    peak = values.max()
+    total = terms[0].new_zeros(())
+    for term, value in zip(terms, values):
+        factor = torch.where(value > 0, peak / torch.where(value > 0, value, 1.0), 1.0)
+        total = total + term * factor
+    return total
+
+
+@dataclass(frozen=True)
+class _Layout:
+    frames: list[int]  # input frame of each disparity time step (after stacking disparity_next)
+    src: list[int]  # per pair: disparity time step of the source (its image, mask, disparity)
+    tgt: list[int]  # per pair: disparity time step of the target
+    sf_forward: list[int]  # per pair: time step holding sf_f (src -> tgt)
+    sf_backward: list[int]  # per pair: time step holding sf_b (tgt -> src)
+
+
+def _layout(num_frames: int, num_steps: int, two_frame: bool) -> _Layout:
+    if two_frame and num_steps == num_frames - 1 >= 1:
+        pairs = list(range(num_steps))
+        return _Layout(pairs + [k + 1 for k in pairs], pairs, [num_steps + k for k in pairs], pairs, pairs)
+    if not two_frame and num_frames >= 4 and num_steps == num_frames - 2:
+        pairs = list(range(num_steps - 1))
+        return _Layout(list(range(1, num_frames - 1)), pairs, [k + 1 for k in pairs], pairs,
+                       [k + 1 for k in pairs])
+    raise ValueError(
+        f"selfsup_loss: cannot pair {num_frames} input frames with {num_steps} output time steps "
+        f"({'two-frame' if two_frame else 'multi-frame'} output); expected T-2 >= 2 steps for the "
+        "multi-frame presets (T >= 4) or T-1 steps for the two-frame baseline"
+    )
+
+
+def _flat(x: torch.Tensor) -> torch.Tensor:
+    """(B, N, C, H, W) -> (B*N, C, H, W)."""
+    return x.reshape(-1, *x.shape[2:])
+
+
+def _steps(x: torch.Tensor, index: list[int]) -> torch.Tensor:
+    """Flattened ``(B*len(index), C, H, W)`` of the time steps ``index`` of ``(B, N, C, H, W)``."""
+    return _flat(x[:, index])
+
+
+def _resize(images: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    if tuple(images.shape[-2:]) == tuple(hw):
+        return images
+    return F.interpolate(images, size=hw, mode="bilinear", align_corners=True)
+
+
+def _keep_mask(mask: torch.Tensor, border: int) -> torch.Tensor:
+    del border
+    return mask
+
+
+def disparity_terms(
+    *,
+    left: torch.Tensor,
+    right: torch.Tensor,
+    disparity: torch.Tensor,
+    disparity_right: torch.Tensor,
+    photometric: Callable[..., torch.Tensor],
+    beta: float,
+    border: int,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Photometric and smoothness terms of the disparity loss at one scale.
+
+    left, right ``(N, 3, H, W)``; disparity, disparity_right ``(N, 1, H, W)`` (fraction of width).
+    Returns (photo, smooth, stereo visibility ``(N, 1, H, W)`` bool); smooth is not yet divided by 2^s.
+    The stereo mask is always the disocclusion of the right disparity (paper supp.: O^disp from forward
+    warping the right disparity), whatever ``occlusion`` the scene-flow terms use: a mask that depends
+    on the estimate being trained (a left-right check on d_L) lets a wrong disparity hide itself by
+    marking everything occluded.
+    """
+    visible = stereo_disocclusion_mask(disparity_right=disparity_right)
+    photo = photometric(image=left, reconstructed=warp_right_to_left(right, disparity), mask=visible,
+                        border=border)
+    smooth = edge_aware_smoothness(field=disparity, image=left, beta=beta)
+    return photo, smooth, visible
+
+
+def sceneflow_terms(
+    *,
+    image_src: torch.Tensor,
+    image_tgt: torch.Tensor,
+    disparity_src: torch.Tensor,
+    disparity_tgt: torch.Tensor,
+    sf_forward: torch.Tensor,
+    sf_backward: torch.Tensor,
+    visible_src: torch.Tensor,
+    visible_tgt: torch.Tensor,
+    k: torch.Tensor,
+    baseline: torch.Tensor,
+    photometric: Callable[..., torch.Tensor],
+    occlusion: Callable[..., torch.Tensor],
+    beta: float,
+    border: int,
+    propagate_border: Callable[[torch.Tensor, int], torch.Tensor],
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Photometric, 3D point and 3D smoothness terms of the scene-flow loss at one scale.
+
+    images ``(P, 3, H, W)``; disparities ``(P, 1, H, W)`` (fraction of width); sf ``(P, 3, H, W)`` metres;
+    visible_* stereo visibility ``(P, 1, H, W)`` bool; k ``(P, 3, 3)`` valid at (H, W); baseline ``(P,)``.
+    Returns (photo, point, smooth), each summed over both directions; smooth not yet divided by 2^s.
+    """
+    h, w = image_src.shape[-2:]
+    fx = k[:, 0, 0]
+    points_src = backproject(disp_to_depth(disparity_src * w, fx, baseline), k)
+    points_tgt = backproject(disp_to_depth(disparity_tgt * w, fx, baseline), k)
+    moved_src, moved_tgt = points_src + sf_forward, points_tgt + sf_backward
+    coord_f = project(moved_src, k).clamp(-COORD_CLAMP * w, COORD_CLAMP * w)
+    coord_b = project(moved_tgt, k).clamp(-COORD_CLAMP * w, COORD_CLAMP * w)
+    grid = pixel_grid(h, w, device=image_src.device, dtype=image_src.dtype)
+    flow_f, flow_b = coord_f - grid, coord_b - grid
+    visible_f = occlusion(flow_ab=flow_f, flow_ba=flow_b) & visible_src.bool()
+    visible_b = occlusion(flow_ab=flow_b, flow_ba=flow_f) & visible_tgt.bool()
+
+    photo = photometric(image=image_src, reconstructed=reconstruct(image_tgt, coord_f), mask=visible_f,
+                        border=border) + photometric(
+        image=image_tgt, reconstructed=reconstruct(image_src, coord_b), mask=visible_b, border=border)
+
+    visible_f, visible_b = propagate_border(visible_f, border), propagate_border(visible_b, border)
+    norm_src = points_src.norm(dim=1, keepdim=True)
+    norm_tgt = points_tgt.norm(dim=1, keepdim=True)
+    dist_f = (moved_src - reconstruct(points_tgt, coord_f)).norm(dim=1, keepdim=True)
+    dist_b = (moved_tgt - reconstruct(points_src, coord_b)).norm(dim=1, keepdim=True)
+    point = masked_mean(dist_f / (norm_src + POINT_NORM_EPS), visible_f) + masked_mean(
+        dist_b / (norm_tgt + POINT_NORM_EPS), visible_b)
+
+    smooth = edge_aware_smoothness(field=sf_forward, image=image_src, beta=beta, norm=norm_src) + (
+        edge_aware_smoothness(field=sf_backward, image=image_tgt, beta=beta, norm=norm_tgt))
+    return photo, point, smooth
+
+
+def _stack_views(
+    output: Any, disparity_right: Sequence[torch.Tensor], disparity_right_next: Sequence[torch.Tensor] | None
+) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
+    """Per-scale left and right disparities ``(B, N, 1, h, w)``, disparity_next appended (two-frame)."""
+    if output.disparity_next is None:
+        return list(output.disparity), list(disparity_right)
+    if disparity_right_next is None or len(disparity_right_next) != len(disparity_right):
+        raise ValueError("selfsup_loss: a two-frame output (disparity_next set) needs disparity_right_next, "
+                         "the right view's disparity_next, one entry per scale")
+    left = [torch.cat([d, n], dim=1) for d, n in zip(output.disparity, output.disparity_next)]
+    right = [torch.cat([d, n], dim=1) for d, n in zip(disparity_right, disparity_right_next)]
+    return left, right
+
+
+def _check_inputs(left, right, k_left, baseline, disps, disps_r, output, config) -> None:
+    if left.ndim != 5 or left.shape[2] != 3 or right.shape != left.shape:
+        raise ValueError(f"selfsup_loss: left/right must be (B, T, 3, H, W), got {tuple(left.shape)} "
+                         f"and {tuple(right.shape)}")
+    b = left.shape[0]
+    if tuple(k_left.shape) != (b, 3, 3):
+        raise ValueError(f"selfsup_loss: k_left must be {(b, 3, 3)}, got {tuple(k_left.shape)}")
+    if tuple(baseline.shape) != (b,):
+        raise ValueError(f"selfsup_loss: baseline must be ({b},), got {tuple(baseline.shape)}")
+    n = len(disps)
+    counts = [n] + [len(x) for x in (disps_r, output.sceneflow_forward, output.sceneflow_backward)]
+    if len(set(counts)) != 1:
+        raise ValueError(f"selfsup_loss: disparity, disparity_right, sceneflow_forward/backward must have "
+                         f"one entry per scale, got {counts}")
+    if len(config.scale_weights) != n:
+        raise ValueError(f"selfsup_loss: {len(config.scale_weights)} scale_weights for {n} output scales")
+    for s in range(n):
+        d, dr = disps[s], disps_r[s]
+        f, bw = output.sceneflow_forward[s], output.sceneflow_backward[s]
+        if (d.ndim != 5 or d.shape[0] != b or d.shape[2] != 1 or dr.shape != d.shape or f.shape != bw.shape
+                or f.ndim != 5 or f.shape[0] != b or f.shape[2] != 3 or f.shape[-2:] != d.shape[-2:]):
+            raise ValueError(
+                f"selfsup_loss: scale {s}: expected disparity (B, N, 1, h, w), disparity_right alike and "
+                f"sceneflow (B, S, 3, h, w); got {tuple(d.shape)}, {tuple(dr.shape)}, {tuple(f.shape)}, "
+                f"{tuple(bw.shape)}")
+
+
+def selfsup_loss(
+    *,
+    left: torch.Tensor,
+    right: torch.Tensor,
+    k_left: torch.Tensor,
+    output: Any,
+    disparity_right: Sequence[torch.Tensor],
+    baseline: torch.Tensor,
+    detach_disparity: bool,
+    config: SelfSupLossConfig,
+    disparity_right_next: Sequence[torch.Tensor] | None = None,
+) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+    """Self-supervised loss of one batch of clips.
+
+    left, right: ``(B, T, 3, H, W)`` in [0, 1]; k_left ``(B, 3, 3)`` valid at (H, W); baseline ``(B,)`` m.
+    output: a ``SceneFlowOutput`` (lists finest first): disparity ``(B, S, 1, h_s, w_s)`` as a fraction of
+    width, sceneflow_forward/backward ``(B, S, 3, h_s, w_s)`` metres (module docstring: frame layout).
+    disparity_right: right-view disparities, same shapes as ``output.disparity``, flipped back, detached;
+    disparity_right_next: the right view's ``disparity_next`` (two-frame baseline only).
+    detach_disparity: detach the disparity inside the scene-flow loss only (released: first 2 epochs).
+    Returns (total scalar, parts) with parts "dp", "sf", "dp_photo", "dp_smooth", "sf_photo", "sf_point",
+    "sf_smooth", "total" (detached; each part is the scale-weighted sum of its raw term, so that
+    dp = dp_photo + 0.1 dp_smooth and sf = sf_photo + 0.2 sf_point + 1000 sf_smooth).
+    """
+    disps, disps_r = _stack_views(output, disparity_right, disparity_right_next)
+    _check_inputs(left, right, k_left, baseline, disps, disps_r, output, config)
+    b, t, _, h, w = left.shape
+    layout = _layout(t, output.sceneflow_forward[0].shape[1], output.disparity_next is not None)
+    num_pairs = len(layout.src)
+    photometric = PHOTOMETRIC_LOSSES[config.photometric]
+    occlusion = OCCLUSION_MASKS[config.occlusion]
+    propagate = zero_border if config.official_border_propagation else _keep_mask
+    border, beta = config.census_border, config.smooth_beta
+    left_c, right_c = _flat(left[:, layout.frames]), _flat(right[:, layout.frames])
+    baseline_pairs = baseline.to(left.dtype).repeat_interleave(num_pairs)
+
+    acc = {key: left.new_zeros(()) for key in ("dp_photo", "dp_smooth", "sf_photo", "sf_point", "sf_smooth")}
+    dp_total, sf_total = left.new_zeros(()), left.new_zeros(())
+    for s, weight in enumerate(config.scale_weights):
+        disp = disps[s]
+        hs, ws = disp.shape[-2:]
+        images_l, images_r = _resize(left_c, (hs, ws)), _resize(right_c, (hs, ws))
+        photo_d, smooth_d, visible = disparity_terms(
+            left=images_l, right=images_r, disparity=_flat(disp), disparity_right=_flat(disps_r[s]),
+            photometric=photometric, beta=beta, border=border)
+        smooth_d = smooth_d / 2**s
+        dp_total = dp_total + weight * (photo_d + config.disp_smooth_weight * smooth_d)
+
+        disp_sf = disp.detach() if detach_disparity else disp
+        images_l = images_l.reshape(b, -1, 3, hs, ws)
+        visible = propagate(visible, border).reshape(b, -1, 1, hs, ws)
+        k_s = scale_intrinsics(k_left.to(left.dtype), ws / w, hs / h).repeat_interleave(num_pairs, dim=0)
+        photo_f, point_f, smooth_f = sceneflow_terms(
+            image_src=_steps(images_l, layout.src), image_tgt=_steps(images_l, layout.tgt),
+            disparity_src=_steps(disp_sf, layout.src), disparity_tgt=_steps(disp_sf, layout.tgt),
+            sf_forward=_steps(output.sceneflow_forward[s], layout.sf_forward),
+            sf_backward=_steps(output.sceneflow_backward[s], layout.sf_backward),
+            visible_src=_steps(visible, layout.src), visible_tgt=_steps(visible, layout.tgt),
+            k=k_s, baseline=baseline_pairs, photometric=photometric, occlusion=occlusion, beta=beta,
+            border=border, propagate_border=propagate)
+        smooth_f = smooth_f / 2**s
+        sf_total = sf_total + weight * (photo_f + config.point_weight * point_f
+                                        + config.sf_smooth_weight * smooth_f)
+        for key, value in (("dp_photo", photo_d), ("dp_smooth", smooth_d), ("sf_photo", photo_f),
+                           ("sf_point", point_f), ("sf_smooth", smooth_f)):
+            acc[key] = acc[key] + weight * value.detach()
+
+    total = max_balance([sf_total, dp_total])
+    parts = {"dp": dp_total.detach(), "sf": sf_total.detach(), **acc, "total": total.detach()}
+    return total, parts

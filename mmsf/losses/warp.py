@@ -1,0 +1,59 @@
+"""Backward-warping helpers of the self-supervised loss (facts §1.9, §3.1).
+
+All sampling is bilinear with zero padding and ``align_corners=True`` (pixel u maps to
+-1 + 2u/(W-1)), as in the released code.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+from mmsf.geometry import pixel_grid
+
+# Released code keeps a reconstructed pixel only if the bilinearly sampled ones-map is >= 1.0. In
+# floating point the four bilinear weights of an in-bounds fractional position can sum to 1 - 1ulp,
+# which drops arbitrary interior pixels; we accept anything within this tolerance instead.
+VALID_SAMPLE_TOL = 1e-4
+
+
+def _normalized_grid(coords_px: torch.Tensor) -> torch.Tensor:
+    """Pixel coordinates ``(B, 2, H, W)`` -> grid_sample grid ``(B, H, W, 2)`` in [-1, 1]."""
+    h, w = coords_px.shape[-2:]
+    gx = coords_px[:, 0] / max(w - 1, 1) * 2.0 - 1.0
+    gy = coords_px[:, 1] / max(h - 1, 1) * 2.0 - 1.0
+    return torch.stack([gx, gy], dim=-1)
+
+
+def sample(values: torch.Tensor, coords_px: torch.Tensor) -> torch.Tensor:
+    """Bilinear samples of ``values`` ``(B, C, H, W)`` at pixel coordinates ``(B, 2, H, W)``; 0 outside."""
+    if coords_px.shape[0] != values.shape[0] or coords_px.shape[1] != 2:
+        raise ValueError(f"sample: coords must be (B, 2, H, W), got {tuple(coords_px.shape)}")
+    return F.grid_sample(values, _normalized_grid(coords_px), mode="bilinear", padding_mode="zeros",
+                         align_corners=True)
+
+
+def reconstruct(values: torch.Tensor, coords_px: torch.Tensor) -> torch.Tensor:
+    """Samples of ``values`` at ``coords_px``, zeroed where the bilinear footprint leaves the image.
+
+    values ``(B, C, H, W)``, coords_px ``(B, 2, H, W)`` -> ``(B, C, H, W)`` (released reconstructImg/Pts).
+    """
+    warped = sample(values, coords_px)
+    with torch.no_grad():
+        ones = torch.ones_like(values[:, :1])
+        inside = sample(ones, coords_px) >= 1.0 - VALID_SAMPLE_TOL
+    return warped * inside.to(warped.dtype)
+
+
+def warp_right_to_left(right: torch.Tensor, disparity: torch.Tensor) -> torch.Tensor:
+    """Left view synthesised from the right image: I_R sampled at (u - d * W, v).
+
+    right ``(B, 3, H, W)``; disparity ``(B, 1, H, W)`` as a fraction of the width W. Out-of-image
+    samples are 0 (zero padding, no zeroing mask, as released).
+    Deviation: the released code shifts by d * (W - 1) pixels (a normalised shift under
+    align_corners=True); we shift by d * W, the pixel disparity its depth conversion uses.
+    """
+    b, _, h, w = right.shape
+    grid = pixel_grid(h, w, device=right.device, dtype=right.dtype).expand(b, -1, -1, -1)
+    shift = torch.cat([disparity * w, torch.zeros_like(disparity)], dim=1)
+    return sample(right, grid - shift)

@@ -1,0 +1,129 @@
+"""One builder for every model variant; the presets hold the paper's numbers (paper §3, facts §1).
+
+``build_model(preset, **overrides)`` turns a preset (a dict of keyword values) into modules. Presets:
+
+* ``mmsf`` (default) — Multi-Mono-SF with the released code's quirks fixed:
+  the splat flow is rescaled to each level's pixel units; one cell state per direction; the hidden-state
+  validity is a fixed cosine-similarity threshold (0.5) instead of the released 1x1 conv, which never
+  trains (its hard threshold blocks all gradients) and so keeps or drops pixels by the sign of a random
+  weight; the disocclusion reset counts per sample instead of over the batch; the never-used level-0
+  LSTM / cell-init / validity weights are not created.
+* ``official`` — every quirk of the released code, weight-compatible with its checkpoints
+  (``mmsf import-official``); 7,536,920 parameters.
+* ablations of paper Table 5: ``baseline_2frame`` (2 frames, no LSTM, one cost volume per direction),
+  ``three_frame_no_lstm``, ``lstm_no_warp``, ``lstm_backward_warp`` (previous states backward-warped with
+  the current step's backward scene flow of the previous level); all built on ``mmsf``'s fixes.
+"""
+
+from __future__ import annotations
+
+import copy
+from typing import Any
+
+from torch import nn
+
+from mmsf.geometry import KITTI_BASELINE
+from mmsf.models.convlstm import ConvLSTMCell
+from mmsf.models.decoder import SceneFlowDecoder
+from mmsf.models.encoder import FeaturePyramidEncoder
+from mmsf.models.layers import UpConv, initialize_msra
+from mmsf.models.network import MultiFrameSceneFlow, TwoFrameSceneFlow
+from mmsf.models.warping import StatePropagation
+
+_PAPER = {
+    "frames_per_step": 3,  # 3: triplets (t-1, t, t+1); 2: the two-frame baseline
+    "encoder_channels": (32, 64, 96, 128, 192),  # 5 levels, 1/2 .. 1/32
+    "num_levels": 4,  # decoded levels 1/32 .. 1/4 (output_level 3)
+    "max_displacement": 4,  # 9x9 = 81 correlation channels at every level
+    "trunk_channels": (128, 128, 96),  # shared decoder trunk
+    "head_channels": (64, 32),  # per-head layers before the 3/1-channel output
+    "disparity_scale": 0.3,  # disparity = sigmoid(logit) * 0.3 (fraction of width)
+    "baseline": KITTI_BASELINE,  # metres; as released, the KITTI value is hard-wired in the geometry
+    "lstm": True,  # ConvLSTM at levels 1..L-1 (never at the coarsest level)
+    "propagation": "forward",  # previous-state alignment: forward (splatting) | backward | none
+    "validity": "cosine",  # hidden-state validity: cosine | learned (released 1x1 conv) | none
+    "validity_threshold": 0.5,
+    "scale_splat_flow": True,  # rescale the splat flow to the level (released: False)
+    "shared_cell_state": False,  # one cell for both directions (released: True)
+    "reset_scope": "sample",  # disocclusion reset counted per sample (released: batch)
+    "splat_metric_scale": 20.0,  # softmax-splat metric = 20 * (disparity - 0.4)
+    "splat_metric_offset": 0.4,
+    "keep_unused_lstm": False,  # create the never-used level-0 LSTM (released: True)
+}
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "mmsf": dict(_PAPER),
+    "official": dict(_PAPER, validity="learned", scale_splat_flow=False, shared_cell_state=True,
+                     reset_scope="batch", keep_unused_lstm=True),
+    "baseline_2frame": dict(_PAPER, frames_per_step=2, lstm=False),
+    "three_frame_no_lstm": dict(_PAPER, lstm=False),
+    "lstm_no_warp": dict(_PAPER, propagation="none", validity="none"),
+    "lstm_backward_warp": dict(_PAPER, propagation="backward", validity="none"),
+}
+
+
+def resolve_preset(preset: str, overrides: dict[str, Any]) -> dict[str, Any]:
+    """The preset's values with ``overrides`` applied; unknown presets or keys raise ValueError."""
+    if preset not in PRESETS:
+        raise ValueError(f"unknown model preset {preset!r}; choose one of {sorted(PRESETS)}")
+    values = copy.deepcopy(PRESETS[preset])
+    unknown = sorted(set(overrides) - set(values))
+    if unknown:
+        raise ValueError(f"unknown model option(s) {unknown} for preset {preset!r}; valid: {sorted(values)}")
+    for key, value in overrides.items():
+        values[key] = tuple(value) if isinstance(values[key], tuple) else value
+    if values["frames_per_step"] not in (2, 3):
+        raise ValueError(f"frames_per_step must be 2 or 3, got {values['frames_per_step']}")
+    if values["frames_per_step"] == 2 and values["lstm"]:
+        raise ValueError("the two-frame model has no LSTM (set lstm=False)")
+    if not 2 <= values["num_levels"] < len(values["encoder_channels"]):
+        raise ValueError(f"num_levels must be in [2, {len(values['encoder_channels'])}), got {values['num_levels']}")
+    return values
+
+
+def _decoder_in_channels(v: dict[str, Any], level_channels: int, level: int) -> int:
+    corr = (2 * v["max_displacement"] + 1) ** 2
+    num_volumes = 2 if v["frames_per_step"] == 3 else 1
+    if level == 0:
+        return level_channels + num_volumes * corr
+    # + upsampled feature, own scene flow, (three-frame: the other direction's flow), disparity
+    return level_channels + v["trunk_channels"][-1] + num_volumes * corr + 3 * num_volumes + 1
+
+
+def _decoder(v: dict[str, Any], level_channels: int, level: int) -> SceneFlowDecoder:
+    feature = v["trunk_channels"][-1]
+    recurrent = v["lstm"] and level > 0
+    lstm = propagation = None
+    if recurrent or (v["lstm"] and v["keep_unused_lstm"]):
+        lstm = ConvLSTMCell(input_channels=feature, hidden_channels=feature)
+        propagation = StatePropagation(
+            mode=v["propagation"], validity=v["validity"], validity_threshold=v["validity_threshold"],
+            scale_flow=v["scale_splat_flow"], reset_scope=v["reset_scope"],
+            metric_scale=v["splat_metric_scale"], metric_offset=v["splat_metric_offset"])
+    return SceneFlowDecoder(
+        in_channels=_decoder_in_channels(v, level_channels, level), trunk_channels=v["trunk_channels"],
+        head_channels=v["head_channels"], lstm=lstm, propagation=propagation, recurrent=recurrent)
+
+
+def build_model(preset: str = "mmsf", **overrides: Any) -> nn.Module:
+    """Build a network from ``preset`` with keyword ``overrides`` of its values (see ``PRESETS``).
+
+    The result carries ``model.spec = {"preset": preset, "overrides": overrides}``, from which
+    ``mmsf.models.checkpoint.load_checkpoint`` rebuilds it.
+    """
+    v = resolve_preset(preset, overrides)
+    encoder = FeaturePyramidEncoder(channels=v["encoder_channels"])
+    level_channels = v["encoder_channels"][::-1][: v["num_levels"]]
+    decoders = nn.ModuleList(_decoder(v, c, level) for level, c in enumerate(level_channels))
+    feature = v["trunk_channels"][-1]
+    upconvs = nn.ModuleList(UpConv(feature, feature) for _ in range(v["num_levels"] - 1))
+    common = dict(encoder=encoder, decoders=decoders, upconvs=upconvs, max_displacement=v["max_displacement"],
+                  disparity_scale=v["disparity_scale"], baseline=v["baseline"])
+    if v["frames_per_step"] == 2:
+        model = TwoFrameSceneFlow(**common)
+    else:
+        model = MultiFrameSceneFlow(shared_cell_state=v["shared_cell_state"], **common)
+    initialize_msra(model)
+    model.spec = {"preset": preset, "overrides": {k: list(x) if isinstance(x, tuple) else x
+                                                  for k, x in overrides.items()}}
+    return model

@@ -1,0 +1,66 @@
+"""Convolution building blocks shared by the encoder, the decoders and the ConvLSTM (facts §1.1).
+
+``ConvAct`` is the released code's ``conv(a, b)``: a 3x3 (by default) stride-1 convolution with bias and
+"same" padding, followed by LeakyReLU(0.1); with ``negative_slope=None`` it is the activation-free
+``conv-noact`` used for the output layers and the LSTM gates. Each block keeps its convolution in the
+attribute ``conv`` so that checkpoint keys read ``<block>.conv.weight`` (see ``official.py``).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+LEAKY_SLOPE = 0.1
+
+
+class ConvAct(nn.Module):
+    """Conv2d (+ LeakyReLU): ``(B, in_channels, H, W) -> (B, out_channels, H/stride, W/stride)``."""
+
+    def __init__(
+        self,
+        in_channels: int,
+        out_channels: int,
+        *,
+        kernel_size: int = 3,
+        stride: int = 1,
+        negative_slope: float | None = LEAKY_SLOPE,
+    ) -> None:
+        super().__init__()
+        self.conv = nn.Conv2d(
+            in_channels, out_channels, kernel_size, stride=stride, padding=(kernel_size - 1) // 2, bias=True
+        )
+        self.negative_slope = negative_slope
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        x = self.conv(x)
+        if self.negative_slope is not None:
+            x = F.leaky_relu(x, self.negative_slope)
+        return x
+
+
+class UpConv(ConvAct):
+    """Learned x2 upsampling of decoder features: nearest x2, then ``ConvAct`` (facts §1.4)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return super().forward(F.interpolate(x, scale_factor=2, mode="nearest"))
+
+
+def initialize_msra(module: nn.Module) -> None:
+    """Kaiming-normal weights, zero biases for every Conv2d / ConvTranspose2d, as released (facts §1.1)."""
+    for layer in module.modules():
+        if isinstance(layer, nn.Conv2d | nn.ConvTranspose2d):
+            nn.init.kaiming_normal_(layer.weight)
+            if layer.bias is not None:
+                nn.init.zeros_(layer.bias)
+
+
+def resize_as(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    """Bilinear resize ``(B, C, h, w) -> (B, C, *size)`` with align_corners=True and no value scaling.
+
+    This is the released ``interpolate2d_as``; resizing to the same size is the identity, so it is skipped.
+    """
+    if tuple(x.shape[-2:]) == tuple(size):
+        return x
+    return F.interpolate(x, size=size, mode="bilinear", align_corners=True)

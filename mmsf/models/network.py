@@ -1,0 +1,264 @@
+"""Multi-Mono-SF networks (paper §3, Fig. 2 and 4; facts §1.4, §1.8, §2).
+
+``MultiFrameSceneFlow`` runs overlapping triplets (t-1, t, t+1) of a clip in order. Per triplet and pyramid
+level (coarse to fine) it backward-warps the features of t+1 and t-1 with the upsampled forward/backward
+scene flow, correlates both with frame t, and decodes both directions with the level's shared decoder;
+the two disparity logits are averaged. A ConvLSTM at the finer levels carries states across triplets.
+``TwoFrameSceneFlow`` is the paper's advanced two-frame baseline (Table 3/5, first row).
+
+Directions are batched along the batch axis wherever they are independent (warping, normalization,
+correlation, decoding): identical results, half the kernel launches.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from mmsf import geometry
+from mmsf.models.correlation import cost_volume, normalize_features
+from mmsf.models.decoder import SceneFlowDecoder
+from mmsf.models.encoder import FeaturePyramidEncoder
+from mmsf.models.layers import LEAKY_SLOPE, resize_as
+from mmsf.models.outputs import SceneFlowOutput
+from mmsf.models.warping import sceneflow_to_optical_flow, warp_by_sceneflow
+
+MIN_SIZE = 32  # the 1/32 level must keep at least one pixel
+
+
+@dataclass
+class _LevelState:
+    hidden_forward: torch.Tensor
+    hidden_backward: torch.Tensor
+    cell_forward: torch.Tensor | None
+    cell_backward: torch.Tensor | None
+
+
+@dataclass
+class _StepState:
+    levels: list[_LevelState | None]
+    sceneflow: torch.Tensor  # previous centre's forward scene flow at network resolution (B, 3, H, W)
+    disparity: torch.Tensor  # previous centre's disparity at network resolution (B, 1, H, W)
+
+
+def _cat(*xs: torch.Tensor) -> torch.Tensor:
+    return torch.cat(xs, dim=0)
+
+
+class _SceneFlowBase(nn.Module):
+    min_frames = 3
+
+    def __init__(
+        self,
+        *,
+        encoder: FeaturePyramidEncoder,
+        decoders: nn.ModuleList,
+        upconvs: nn.ModuleList,
+        max_displacement: int = 4,
+        disparity_scale: float = 0.3,
+        baseline: float = geometry.KITTI_BASELINE,
+    ) -> None:
+        super().__init__()
+        if len(upconvs) != len(decoders) - 1:
+            raise ValueError(f"need one upconv per level transition: {len(decoders)} decoders, "
+                             f"{len(upconvs)} upconvs")
+        if len(decoders) >= len(encoder.channels):
+            raise ValueError(f"{len(decoders)} decoding levels need a deeper encoder than {encoder.channels}")
+        self.encoder = encoder
+        self.decoders = decoders
+        self.upconvs = upconvs
+        self.max_displacement = max_displacement
+        self.disparity_scale = disparity_scale
+        self.baseline = baseline
+
+    def _check_inputs(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> None:
+        if not isinstance(frames, torch.Tensor) or frames.ndim != 5 or frames.shape[2] != 3:
+            shape = tuple(frames.shape) if isinstance(frames, torch.Tensor) else type(frames).__name__
+            raise ValueError(f"frames must be (B, T, 3, H, W), got {shape}")
+        b, t, _, h, w = frames.shape
+        if t < self.min_frames:
+            raise ValueError(f"{type(self).__name__} needs T >= {self.min_frames} frames, got {tuple(frames.shape)}")
+        if h < MIN_SIZE or w < MIN_SIZE:
+            raise ValueError(f"frames must be at least {MIN_SIZE}x{MIN_SIZE}, got {tuple(frames.shape)}")
+        if not frames.is_floating_point():
+            raise ValueError(f"frames must be floating point in [0, 1], got dtype {frames.dtype}")
+        if not isinstance(intrinsics, torch.Tensor) or tuple(intrinsics.shape) != (b, 3, 3):
+            shape = tuple(intrinsics.shape) if isinstance(intrinsics, torch.Tensor) else type(intrinsics).__name__
+            raise ValueError(f"intrinsics must be (B, 3, 3) = ({b}, 3, 3) for frames {tuple(frames.shape)}, got {shape}")
+
+    def _encode(self, frames: torch.Tensor, intrinsics: torch.Tensor):
+        """Encode every frame once. Returns per decoding level (coarsest first) the features
+        ``(B, T, C, h, w)`` and intrinsics at that level, and the output sizes (finest first)."""
+        b, t, _, h, w = frames.shape
+        pyramid = self.encoder(frames.reshape(b * t, *frames.shape[2:]))
+        num_levels = len(self.decoders)
+        feats = [f.reshape(b, t, *f.shape[1:]) for f in pyramid[:num_levels]]
+        # Released intrinsics scaling per level: fx, cx by w_l / W and fy, cy by h_l / H (facts §1.9).
+        ks = [geometry.scale_intrinsics(intrinsics.float(), f.shape[-1] / w, f.shape[-2] / h) for f in feats]
+        # Each level's output is upsampled x4 to the size of the pyramid level two steps finer (facts §1.8).
+        finer = [tuple(f.shape[-2:]) for f in pyramid[::-1]]
+        out_sizes = [(h, w), *finer[: num_levels - 1]]
+        return feats, ks, out_sizes
+
+    def _upsample(self, per_level: list[torch.Tensor], out_sizes) -> list[torch.Tensor]:
+        """Per-level maps (coarsest first) -> finest-first list at the output sizes."""
+        return [resize_as(x, size) for x, size in zip(per_level[::-1], out_sizes)]
+
+    def _correlate(self, feat1: torch.Tensor, feat2: torch.Tensor) -> torch.Tensor:
+        return F.leaky_relu(cost_volume(feat1, feat2, max_displacement=self.max_displacement), LEAKY_SLOPE)
+
+    def _disparity(self, logit: torch.Tensor) -> torch.Tensor:
+        return torch.sigmoid(logit) * self.disparity_scale
+
+
+def _stack(steps: list[list[torch.Tensor]]) -> list[torch.Tensor]:
+    """time-major list of finest-first lists -> finest-first list of (B, S, C, H, W)."""
+    return [torch.stack(scale, dim=1) for scale in zip(*steps)]
+
+
+class MultiFrameSceneFlow(_SceneFlowBase):
+    """Three-frame estimation with (optional) recurrence over triplets.
+
+    ``shared_cell_state=True`` reproduces the released quirk (facts §1.6): one cell state per level shared
+    by both directions, so the forward call of step t uses the backward cell of t-1 and the backward call
+    uses the forward cell just produced. Decoders with ``recurrent=False`` make triplets independent.
+    """
+
+    def __init__(self, *, shared_cell_state: bool = False, **kwargs) -> None:
+        super().__init__(**kwargs)
+        self.shared_cell_state = shared_cell_state
+        self.recurrent = any(d.recurrent for d in self.decoders)
+        if self.recurrent and self.decoders[0].recurrent:
+            raise ValueError("the coarsest level has no previous-level flow and is never recurrent (facts §1.6)")
+
+    def forward(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> SceneFlowOutput:
+        """``frames (B, T, 3, H, W)`` in [0, 1], ``intrinsics (B, 3, 3)`` at (H, W) -> T-2 steps."""
+        self._check_inputs(frames, intrinsics)
+        feats, ks, out_sizes = self._encode(frames, intrinsics)
+        k_full = intrinsics.float()
+        state = None
+        steps_f, steps_b, steps_d = [], [], []
+        for t in range(frames.shape[1] - 2):
+            triplet = [(f[:, t], f[:, t + 1], f[:, t + 2]) for f in feats]
+            sf_f, sf_b, disp, levels = self._triplet(triplet, ks, k_full, state)
+            sf_f, sf_b, disp = (self._upsample(x, out_sizes) for x in (sf_f, sf_b, disp))
+            steps_f.append(sf_f)
+            steps_b.append(sf_b)
+            steps_d.append(disp)
+            if self.recurrent:
+                state = _StepState(levels=levels, sceneflow=sf_f[0], disparity=disp[0])
+        return SceneFlowOutput(disparity=_stack(steps_d), sceneflow_forward=_stack(steps_f),
+                               sceneflow_backward=_stack(steps_b))
+
+    def _triplet(self, triplet, ks, k_full, state: _StepState | None):
+        flow_full = None
+        if state is not None and any(d.recurrent and d.propagation.mode == "forward" for d in self.decoders):
+            # The splatting flow is detached (released); the splat metric keeps its gradient.
+            flow_full = sceneflow_to_optical_flow(state.sceneflow.detach(), state.disparity.detach(), k_full,
+                                                  baseline=self.baseline)
+        out_f, out_b, out_d, levels = [], [], [], []
+        for lvl, (x0, x1, x2) in enumerate(triplet):
+            b, size = x1.shape[0], tuple(x1.shape[-2:])
+            if lvl == 0:
+                x0_warp, x2_warp = x0, x2
+            else:
+                sf_f, sf_b, disp = resize_as(sf_f, size), resize_as(sf_b, size), resize_as(disp, size)
+                up = resize_as(self.upconvs[lvl - 1](_cat(feat_f, feat_b)), size)
+                feat_f, feat_b = up[:b], up[b:]
+                warped = warp_by_sceneflow(_cat(x2, x0), _cat(sf_f, sf_b), _cat(disp, disp),
+                                           _cat(ks[lvl], ks[lvl]), baseline=self.baseline)
+                x2_warp, x0_warp = warped[:b], warped[b:]
+            x0n, x0_warp_n, x1n, x2_warp_n = normalize_features([_cat(x0, x0_warp, x1, x2_warp)])[0].split(b)
+            corr = self._correlate(_cat(x1n, x1n), _cat(x2_warp_n, x0_warp_n))
+            corr_f, corr_b = corr[:b], corr[b:]
+            if lvl == 0:
+                in_f, in_b = torch.cat([x1, corr_f, corr_b], 1), torch.cat([x1, corr_b, corr_f], 1)
+            else:
+                in_f = torch.cat([x1, feat_f, corr_f, corr_b, sf_f, -sf_b, disp], 1)
+                in_b = torch.cat([x1, feat_b, corr_b, corr_f, sf_b, -sf_f, disp], 1)
+            decoder = self.decoders[lvl]
+            align = None
+            if decoder.recurrent and state is not None:
+                align = decoder.propagation.prepare(
+                    flow_full=flow_full, disparity_prev_full=state.disparity, feature_prev=x0n, feature_curr=x1n,
+                    sceneflow_backward=sf_b, disparity=disp, intrinsics=ks[lvl], baseline=self.baseline)
+            prev = state.levels[lvl] if state is not None else None
+            (feat_f, res_f, logit_f, cell_f), (feat_b, res_b, logit_b, cell_b) = self._decode_pair(
+                decoder, in_f, in_b, align, prev)
+            sf_f, sf_b = (res_f, res_b) if lvl == 0 else (sf_f + res_f, sf_b + res_b)
+            disp = self._disparity((logit_f + logit_b) / 2)
+            out_f.append(sf_f)
+            out_b.append(sf_b)
+            out_d.append(disp)
+            levels.append(_LevelState(feat_f, feat_b, cell_f, cell_b) if decoder.recurrent else None)
+        return out_f, out_b, out_d, levels
+
+    def _decode_pair(self, decoder: SceneFlowDecoder, in_f, in_b, align, prev: _LevelState | None):
+        """Run the level's decoder for both directions; returns two (feature, sf, logit, cell) tuples."""
+        b = in_f.shape[0]
+        if align is not None and self.shared_cell_state:
+            # Released order: forward first (with the backward cell of t-1), then backward (with the new
+            # forward cell). Sequential by construction.
+            h, c = align(torch.cat([prev.hidden_forward, prev.cell_backward], 1)).chunk(2, dim=1)
+            out_f = decoder(in_f, (h, c))
+            h, c = align(torch.cat([prev.hidden_backward, out_f[3]], 1)).chunk(2, dim=1)
+            return out_f, decoder(in_b, (h, c))
+        state = None
+        if align is not None:
+            h_f, c_f, h_b, c_b = align(torch.cat(
+                [prev.hidden_forward, prev.cell_forward, prev.hidden_backward, prev.cell_backward], 1)).chunk(4, 1)
+            state = (_cat(h_f, h_b), _cat(c_f, c_b))
+        outs = decoder(_cat(in_f, in_b), state)
+        out_f = tuple(None if o is None else o[:b] for o in outs)
+        out_b = tuple(None if o is None else o[b:] for o in outs)
+        return out_f, out_b
+
+
+class TwoFrameSceneFlow(_SceneFlowBase):
+    """The advanced two-frame baseline: Self-Mono-SF without context network, with cost-volume
+    normalization, one pyramid level less and the split decoder (paper §3.1, Table 3 last row).
+
+    For every pair (t, t+1) of a clip (T-1 pairs): the forward pass (reference t) correlates t with the
+    warped t+1 and predicts sf t->t+1 and frame t's disparity; the backward pass (reference t+1, same
+    decoder) predicts sf t+1->t and frame t+1's disparity. One cost volume per direction; no LSTM.
+    """
+
+    min_frames = 2
+
+    def forward(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> SceneFlowOutput:
+        """``frames (B, T, 3, H, W)`` in [0, 1], ``intrinsics (B, 3, 3)`` -> T-1 pair steps."""
+        self._check_inputs(frames, intrinsics)
+        feats, ks, out_sizes = self._encode(frames, intrinsics)
+        steps = [[], [], [], []]
+        for t in range(frames.shape[1] - 1):
+            per_level = self._pair([(f[:, t], f[:, t + 1]) for f in feats], ks)
+            for acc, maps in zip(steps, per_level):
+                acc.append(self._upsample(maps, out_sizes))
+        sf_f, sf_b, disp, disp_next = (_stack(s) for s in steps)
+        return SceneFlowOutput(disparity=disp, sceneflow_forward=sf_f, sceneflow_backward=sf_b,
+                               disparity_next=disp_next)
+
+    def _pair(self, pair, ks):
+        """Decode one pair; both directions travel batched as (2B, ...) = (forward, backward)."""
+        out = [[], [], [], []]
+        for lvl, (xa, xb) in enumerate(pair):
+            b, size = xa.shape[0], tuple(xa.shape[-2:])
+            ref, target = _cat(xa, xb), _cat(xb, xa)
+            if lvl == 0:
+                warped = target
+            else:
+                sf, disp = resize_as(sf, size), resize_as(disp, size)
+                feat = resize_as(self.upconvs[lvl - 1](feat), size)
+                warped = warp_by_sceneflow(target, sf, disp, _cat(ks[lvl], ks[lvl]), baseline=self.baseline)
+            ref_n, warped_n = normalize_features([_cat(ref, warped)])[0].split(2 * b)
+            corr = self._correlate(ref_n, warped_n)
+            inputs = [ref, corr] if lvl == 0 else [ref, feat, corr, sf, disp]
+            feat, res, logit, _ = self.decoders[lvl](torch.cat(inputs, 1))
+            sf = res if lvl == 0 else sf + res
+            disp = self._disparity(logit)
+            for acc, x in zip(out, (sf[:b], sf[b:], disp[:b], disp[b:])):
+                acc.append(x)
+        return out

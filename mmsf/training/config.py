@@ -1,0 +1,99 @@
+"""Experiment configs for self-supervised training and semi-supervised fine-tuning.
+
+Frozen dataclasses loaded strictly from ``configs/experiments/*.yaml`` by ``mmsf.config.load_config``.
+Hyperparameters live here; run-level values (shard directories, output directory, device,
+``--max-steps``) come from the command line and are not part of the experiment.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any
+
+from mmsf.data.loader import LoaderConfig
+from mmsf.losses import FinetuneLossConfig, SelfSupLossConfig
+from mmsf.training.schedule import check_milestones
+
+
+@dataclass(frozen=True)
+class ModelConfig:
+    """``build_model(preset, **overrides)``."""
+
+    preset: str = "mmsf"
+    overrides: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass(frozen=True)
+class OptimizerConfig:
+    """Adam; the paper uses torch's defaults and no weight decay ("we found that it harms the accuracy")."""
+
+    lr: float = 2e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    eps: float = 1e-8
+    weight_decay: float = 0.0
+
+
+@dataclass(frozen=True)
+class ScheduleConfig:
+    """Iteration-based MultiStep schedule: lr * gamma ** (number of milestones <= step)."""
+
+    total_steps: int
+    milestones: tuple[int, ...]
+    gamma: float = 0.5
+
+    def __post_init__(self) -> None:
+        check_milestones(milestones=self.milestones, total_steps=self.total_steps)
+
+
+@dataclass(frozen=True)
+class RunConfig:
+    """Intervals (in optimizer steps) and runtime switches."""
+
+    seed: int = 1  # model initialisation (the data seeds are in the loader configs)
+    log_interval: int = 50  # scalars to TensorBoard / train_log.jsonl
+    ckpt_interval: int = 1000  # checkpoints/latest.ckpt; a kill loses at most this many steps
+    val_interval: int = 5000  # validation, best.ckpt (0 = validate only at the end)
+    val_clips: int | None = None  # validate on at most this many clips per rank (None = all)
+    image_every: int = 1000  # disparity / flow pictures to TensorBoard (0 = never)
+    amp: bool | None = None  # bf16 autocast; None = on with CUDA, off on CPU
+    channels_last: bool | None = None  # None = on with CUDA, off on CPU
+
+    def __post_init__(self) -> None:
+        for name in ("log_interval", "ckpt_interval"):
+            if getattr(self, name) <= 0:
+                raise ValueError(f"run.{name} must be positive, got {getattr(self, name)}")
+        for name in ("val_interval", "image_every"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"run.{name} must be >= 0, got {getattr(self, name)}")
+
+
+@dataclass(frozen=True)
+class ExperimentConfig:
+    """Self-supervised training (``mmsf train``)."""
+
+    model: ModelConfig
+    train_data: LoaderConfig  # augmented, resampled raw clips
+    val_data: LoaderConfig  # no augmentation, one pass over the validation drives
+    loss: SelfSupLossConfig
+    optimizer: OptimizerConfig
+    schedule: ScheduleConfig
+    detach_steps: int  # the sf loss sees a detached disparity for steps < detach_steps (paper: 2 epochs)
+    run: RunConfig
+
+
+@dataclass(frozen=True)
+class FinetuneConfig:
+    """Semi-supervised fine-tuning (``mmsf finetune``); the model comes from ``--init``.
+
+    Iterations alternate: even steps draw a KITTI 2015 clip (with GT), odd steps a raw clip (facts 4.6).
+    """
+
+    kitti_data: LoaderConfig  # KITTI 2015 clips with GT (no flip)
+    raw_data: LoaderConfig  # raw clips (flip allowed)
+    val_data: LoaderConfig | None  # KITTI 2015 validation ids with GT (stage 1); None = no validation
+    loss: SelfSupLossConfig
+    finetune_loss: FinetuneLossConfig
+    optimizer: OptimizerConfig
+    schedule: ScheduleConfig
+    detach_steps: int  # 0 in the recipe: fine-tuning starts from a trained disparity decoder
+    run: RunConfig

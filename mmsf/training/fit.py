@@ -1,0 +1,330 @@
+"""The optimisation loop shared by self-supervised training and fine-tuning.
+
+``start`` makes the optimizer and the per-iteration schedule and restores ``latest`` when resuming;
+``fit`` runs ``train_step`` until the stop step, logging, validating, checkpointing on the way, and
+writes ``final.ckpt`` last. What differs between training and fine-tuning (the step module, the
+data streams, the validation) is passed in.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import hashlib
+import logging
+import math
+from collections.abc import Callable, Sequence
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from mmsf.config import save_config, to_dict
+from mmsf.models.checkpoint import read_checkpoint
+from mmsf.training import state as ckpt
+from mmsf.training.config import OptimizerConfig, RunConfig, ScheduleConfig
+from mmsf.training.distributed import DistInfo, all_gather_strings, all_reduce_mean, barrier
+from mmsf.training.logging import RunLogger, prediction_pictures
+from mmsf.training.schedule import build_scheduler, detach_disparity_at
+from mmsf.training.streams import DataStream
+from mmsf.utils.io import atomic_write_json
+
+log = logging.getLogger(__name__)
+
+MAX_CONSECUTIVE_SKIPS = 10  # non-finite gradients this many steps in a row: the run has diverged
+
+
+def autocast(device: torch.device, enabled: bool):
+    """bf16 autocast (no GradScaler needed for bf16) or nothing."""
+    return (
+        torch.autocast(device_type=device.type, dtype=torch.bfloat16) if enabled else contextlib.nullcontext()
+    )
+
+
+def as_float32(output):
+    """A SceneFlowOutput with every tensor in float32: the losses run outside autocast."""
+    return output.map(lambda disparity: disparity.float(), lambda sceneflow: sceneflow.float())
+
+
+def resolve_flags(run: RunConfig, device: torch.device) -> tuple[bool, bool]:
+    """(amp, channels_last): the config value, or on with CUDA / off on CPU when unset."""
+    on_cuda = device.type == "cuda"
+    return (
+        on_cuda if run.amp is None else run.amp,
+        on_cuda if run.channels_last is None else run.channels_last,
+    )
+
+
+def state_hash(model: nn.Module) -> str:
+    """sha256 over the state dict (sorted keys, raw bytes): equal iff two replicas hold identical weights."""
+    digest = hashlib.sha256()
+    for key, tensor in sorted(model.state_dict().items()):
+        digest.update(key.encode())
+        digest.update(tensor.detach().cpu().contiguous().reshape(-1).view(torch.uint8).numpy().tobytes())
+    return digest.hexdigest()
+
+
+def prepare_out_dir(out_dir: Path, *, resume: bool, config, info: DistInfo) -> None:
+    """Refuse to overwrite an existing run unless resuming; write the resolved config."""
+    existing = [p for p in (out_dir / "checkpoints" / ckpt.LATEST, out_dir / ckpt.FINAL) if p.exists()]
+    if existing and not resume:
+        raise ValueError(
+            f"{out_dir}: already holds a run ({existing[0].name}); pass --resume to continue it "
+            "or choose another --out"
+        )
+    if info.is_main:
+        out_dir.mkdir(parents=True, exist_ok=True)
+        save_config(config, out_dir / "config.yaml")
+    barrier(info)
+
+
+def init_weights(model: nn.Module, init: Path) -> None:
+    """Copy the weights of ``init`` (a checkpoint of the same architecture) into ``model``."""
+    payload = read_checkpoint(init, map_location="cpu")
+    try:
+        model.load_state_dict(payload["state_dict"])
+    except RuntimeError as exc:
+        raise ValueError(f"{init}: weights do not fit the configured model: {exc}") from None
+
+
+@dataclasses.dataclass
+class Run:
+    """Everything ``fit`` needs."""
+
+    out_dir: Path
+    info: DistInfo
+    model: nn.Module  # the bare model: checkpoints hold its weights
+    step_module: (
+        nn.Module
+    )  # forward(batch, detach_disparity) -> (total, parts, output); DDP-wrapped if distributed
+    optimizer: torch.optim.Optimizer
+    scheduler: torch.optim.lr_scheduler.LRScheduler
+    streams: Sequence[DataStream]  # step s draws its clip from streams[s % len(streams)]
+    validate: Callable[[], dict[str, float]] | None  # -> metrics; metrics[val_key] is minimised for best.ckpt
+    val_key: str
+    run_config: RunConfig
+    detach_steps: int
+    total_steps: int  # the schedule's length
+    stop_step: int  # min(total_steps, --max-steps)
+    config: dict  # the resolved experiment config
+    state: ckpt.TrainingState
+
+
+def start(
+    *,
+    out_dir: Path,
+    info: DistInfo,
+    model: nn.Module,
+    step_module: nn.Module,
+    optimizer_config: OptimizerConfig,
+    schedule: ScheduleConfig,
+    streams: Sequence[DataStream],
+    validate,
+    val_key: str,
+    run_config: RunConfig,
+    detach_steps: int,
+    config,
+    resume: bool,
+    max_steps: int | None,
+) -> Run:
+    """Make optimizer and scheduler; restore everything from ``latest`` when resuming."""
+    optimizer = torch.optim.Adam(
+        model.parameters(),
+        lr=optimizer_config.lr,
+        betas=optimizer_config.betas,
+        eps=optimizer_config.eps,
+        weight_decay=optimizer_config.weight_decay,
+    )
+    scheduler = build_scheduler(optimizer, milestones=schedule.milestones, gamma=schedule.gamma)
+    config_dict = to_dict(config)
+    state = ckpt.TrainingState()
+    found = ckpt.find_resume_checkpoint(out_dir / "checkpoints") if resume else None
+    if found is not None:
+        path, payload = found
+        state = ckpt.restore_training(
+            payload,
+            path,
+            model=model,
+            optimizer=optimizer,
+            scheduler=scheduler,
+            config=config_dict,
+            device=info.device,
+        )
+        for stream in streams:
+            stream.load_state_dict(state.data[stream.name])
+        log.info("resumed from %s at step %d", path, state.step)
+    elif resume:
+        log.info("%s: no checkpoint yet; starting at step 0", out_dir / "checkpoints")
+    if info.distributed:
+        # find_unused_parameters: the `official` preset's level-0 LSTM weights never get a gradient (facts 1.11).
+        step_module = nn.parallel.DistributedDataParallel(step_module, find_unused_parameters=True)
+    stop = schedule.total_steps if max_steps is None else min(schedule.total_steps, max_steps)
+    return Run(
+        out_dir=out_dir,
+        info=info,
+        model=model,
+        step_module=step_module,
+        optimizer=optimizer,
+        scheduler=scheduler,
+        streams=streams,
+        validate=validate,
+        val_key=val_key,
+        run_config=run_config,
+        detach_steps=detach_steps,
+        total_steps=schedule.total_steps,
+        stop_step=stop,
+        config=config_dict,
+        state=state,
+    )
+
+
+def train_step(run: Run, batch) -> tuple[dict[str, float], object, bool]:
+    """One Adam update on one clip. -> (loss parts as floats, output, whether the update was applied)."""
+    run.step_module.train()
+    detach = detach_disparity_at(step=run.state.step, detach_steps=run.detach_steps)
+    run.optimizer.zero_grad(set_to_none=True)
+    total, parts, output = run.step_module(batch, detach)
+    total.backward()
+    # Gradients are identical on all ranks after DDP's all-reduce, so every rank takes the same decision.
+    grads = [p.grad for p in run.model.parameters() if p.grad is not None]
+    finite = bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()) if grads else True
+    if finite:
+        run.optimizer.step()
+    run.scheduler.step()
+    values = {"total": float(total.detach()), **{k: float(v.detach()) for k, v in parts.items()}}
+    return values, output, finite
+
+
+def _due(step: int, interval: int) -> bool:
+    return interval > 0 and step % interval == 0
+
+
+def _validate(run: Run, logger: RunLogger) -> None:
+    run.model.eval()
+    metrics = run.validate()
+    value = metrics[run.val_key]
+    logger.scalars(run.state.step, metrics, group="val")
+    if math.isfinite(value) and (run.state.best_value is None or value < run.state.best_value):
+        run.state.best_value, run.state.best_step = value, run.state.step
+        if run.info.is_main:
+            ckpt.save_weights(
+                run.out_dir / "checkpoints" / ckpt.BEST,
+                model=run.model,
+                kind="best",
+                step=run.state.step,
+                config=run.config,
+                extra={"val_key": run.val_key, "val_value": value, "val_metrics": metrics},
+            )
+    run.model.train()
+
+
+def _save_latest(run: Run, logger: RunLogger) -> None:
+    run.state.data = {stream.name: stream.state_dict() for stream in run.streams}
+    logger.flush()
+    if run.info.is_main:
+        ckpt.save_latest(
+            run.out_dir / "checkpoints",
+            model=run.model,
+            optimizer=run.optimizer,
+            scheduler=run.scheduler,
+            state=run.state,
+            config=run.config,
+            device=run.info.device,
+        )
+    barrier(run.info)
+
+
+def fit(run: Run) -> Path:
+    """Train from ``run.state.step`` to ``run.stop_step``; returns the path of ``final.ckpt``."""
+    info, cfg = run.info, run.run_config
+    resumed = run.state.step > 0
+    logger = RunLogger(
+        run.out_dir, rank=info.rank, total_steps=run.stop_step, start_step=run.state.step, resumed=resumed
+    )
+    logger.event(
+        "resume" if resumed else "start",
+        run.state.step,
+        world_size=info.world_size,
+        device=str(info.device),
+        code_version=ckpt.code_version(),
+        stop_step=run.stop_step,
+    )
+    skips = 0
+    interval: dict[str, tuple[float, int]] = {}  # name -> (sum, count) since the last log line
+    try:
+        while run.state.step < run.stop_step:
+            batch = next(run.streams[run.state.step % len(run.streams)]).to(info.device)
+            values, output, applied = train_step(run, batch)
+            skips = 0 if applied else skips + 1
+            if skips:
+                log.warning(
+                    "step %d: non-finite gradients (clips %s); update skipped", run.state.step, batch.keys
+                )
+            if skips >= MAX_CONSECUTIVE_SKIPS:
+                raise RuntimeError(
+                    f"{skips} consecutive steps with non-finite gradients up to step "
+                    f"{run.state.step}: training diverged"
+                )
+            run.state.step += 1
+            step = run.state.step
+            last = step == run.stop_step
+            logger.sample_keys(step, batch.keys)
+            logger.advance(1, loss=values["total"])
+            for name, value in {**values, "skipped": float(not applied)}.items():
+                previous_sum, previous_count = interval.get(name, (0.0, 0))
+                interval[name] = (previous_sum + value, previous_count + 1)
+            if _due(step, cfg.log_interval) or last:
+                means = {name: total / count for name, (total, count) in interval.items()}
+                means = all_reduce_mean(means, info=info) if info.distributed else means
+                means["lr"] = run.optimizer.param_groups[0]["lr"]
+                means["clips_per_s"] = logger.throughput(
+                    step, clips_per_step=info.world_size * batch.left.shape[0]
+                )
+                logger.scalars(step, means, group="train")
+                interval = {}
+            if info.is_main and _due(step, cfg.image_every):
+                logger.images(
+                    step,
+                    prediction_pictures(
+                        image=batch.left[0, -2],
+                        disparity=output.disparity[0][0, -1],
+                        sceneflow=output.sceneflow_forward[0][0, -1],
+                        intrinsics=batch.k_left[0],
+                    ),
+                )
+            if run.validate is not None and (_due(step, cfg.val_interval) or last):
+                _validate(run, logger)
+            if _due(step, cfg.ckpt_interval) or last:
+                _save_latest(run, logger)
+        return _finish(run, logger)
+    finally:
+        logger.close()
+
+
+def _finish(run: Run, logger: RunLogger) -> Path:
+    """Check that all replicas agree, then write final.ckpt (the stage's output) last."""
+    digest = state_hash(run.model)
+    atomic_write_json(
+        run.out_dir / "ranks" / f"rank-{run.info.rank:03d}.json",
+        {"rank": run.info.rank, "step": run.state.step, "state_sha256": digest},
+    )
+    digests = all_gather_strings(digest, info=run.info)
+    if len(set(digests)) != 1:
+        raise RuntimeError(f"replicas hold different weights at step {run.state.step}: {digests}")
+    final = run.out_dir / ckpt.FINAL
+    if run.info.is_main:
+        ckpt.save_weights(
+            final,
+            model=run.model,
+            kind="final",
+            step=run.state.step,
+            config=run.config,
+            extra={
+                "best_value": run.state.best_value,
+                "best_step": run.state.best_step,
+                "total_steps": run.total_steps,
+            },
+        )
+    logger.event("end", run.state.step, final=str(final), best_value=run.state.best_value)
+    barrier(run.info)
+    return final

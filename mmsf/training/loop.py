@@ -1,0 +1,145 @@
+"""Self-supervised training (``mmsf train``): build data, model, optimizer, then ``fit()``.
+
+One step (facts 2.3, 3.1): the model runs on the left clip; the right clip runs horizontally flipped
+through the same network under no_grad and gives the right-view disparity (used only for the stereo
+occlusion mask); ``selfsup_loss``; backward; Adam; the per-iteration MultiStep schedule.
+Validation: the mean self-supervised loss over the validation drives; ``best`` = min.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from mmsf.data.loader import ClipBatch, LoaderConfig, make_loader
+from mmsf.data.shards import shard_urls
+from mmsf.losses import SelfSupLossConfig, selfsup_loss
+from mmsf.models import build_model
+from mmsf.models.postprocess import flipped_forward
+from mmsf.training.config import ExperimentConfig
+from mmsf.training.distributed import DistInfo, all_reduce_sum
+from mmsf.training.fit import as_float32, autocast, fit, init_weights, prepare_out_dir, resolve_flags, start
+from mmsf.training.streams import DataStream
+
+log = logging.getLogger(__name__)
+
+
+class SelfSupStep(nn.Module):
+    """The network passes and the loss of one clip, in one module so that DDP sees one forward per step."""
+
+    def __init__(self, model: nn.Module, *, loss_config: SelfSupLossConfig, amp: bool):
+        super().__init__()
+        self.model, self.loss_config, self.amp = model, loss_config, amp
+
+    def selfsup(self, batch: ClipBatch, *, detach_disparity: bool):
+        """-> (total, parts, SceneFlowOutput of the left clip in float32)."""
+        with autocast(batch.left.device, self.amp):
+            output = self.model(batch.left, batch.k_left)
+            with torch.no_grad():
+                right = flipped_forward(self.model, batch.right, batch.k_right)
+        output = as_float32(output)
+        total, parts = selfsup_loss(
+            left=batch.left,
+            right=batch.right,
+            k_left=batch.k_left,
+            output=output,
+            disparity_right=[d.float() for d in right.disparity],
+            baseline=batch.baseline,
+            detach_disparity=detach_disparity,
+            config=self.loss_config,
+        )
+        return total, parts, output
+
+    def forward(self, batch: ClipBatch, detach_disparity: bool = False):
+        return self.selfsup(batch, detach_disparity=detach_disparity)
+
+
+def mean_over_clips(
+    urls: list[str],
+    loader_config: LoaderConfig,
+    clip_sums: Callable[[ClipBatch], dict],
+    *,
+    max_clips: int | None,
+    info: DistInfo,
+) -> dict[str, float]:
+    """Sum ``clip_sums(batch)`` (name -> (sum, count)) over this rank's validation clips and all ranks."""
+    sums: dict[str, float] = {}
+    clips = 0
+    with torch.no_grad():
+        for batch in make_loader(urls, loader_config):
+            if max_clips is not None and clips >= max_clips:
+                break
+            for name, (value, count) in clip_sums(batch.to(info.device)).items():
+                sums[name] = sums.get(name, 0.0) + float(value)
+                sums[f"{name}/count"] = sums.get(f"{name}/count", 0.0) + float(count)
+            clips += 1
+    if info.distributed:
+        sums = all_reduce_sum(sums, info=info)
+    names = [k for k in sums if not k.endswith("/count")]
+    if not names:
+        raise RuntimeError(f"validation yielded no clips (shards: {urls[0]} ...)")
+    return {name: sums[name] / max(sums[f"{name}/count"], 1.0) for name in names}
+
+
+def train(
+    *,
+    config: ExperimentConfig,
+    out_dir: Path,
+    train_shards: Path,
+    val_shards: Path | None,
+    info: DistInfo,
+    resume: bool = False,
+    init: Path | None = None,
+    max_steps: int | None = None,
+) -> Path:
+    """Self-supervised training into ``out_dir``; returns the path of ``final.ckpt``."""
+    prepare_out_dir(out_dir, resume=resume, config=config, info=info)
+    amp, channels_last = resolve_flags(config.run, info.device)
+    torch.manual_seed(config.run.seed)  # identical initial weights on every rank (DDP also broadcasts them)
+
+    stream = DataStream(
+        name="train", urls=shard_urls(train_shards), config=config.train_data, show_progress=info.is_main
+    )
+
+    model = build_model(config.model.preset, **config.model.overrides)
+    if init is not None:
+        init_weights(model, init)  # initialising is not resuming: the schedule starts at step 0
+    model = model.to(
+        info.device, memory_format=torch.channels_last if channels_last else torch.preserve_format
+    )
+    step_module = SelfSupStep(model, loss_config=config.loss, amp=amp)
+
+    validate = None
+    if val_shards is not None:
+        val_urls = shard_urls(val_shards)
+
+        def clip_sums(batch: ClipBatch) -> dict:
+            total, parts, _ = step_module.selfsup(batch, detach_disparity=False)
+            return {name: (float(v), 1) for name, v in {"total": total, **parts}.items()}
+
+        def validate() -> dict[str, float]:
+            return mean_over_clips(
+                val_urls, config.val_data, clip_sums, max_clips=config.run.val_clips, info=info
+            )
+
+    run = start(
+        out_dir=out_dir,
+        info=info,
+        model=model,
+        step_module=step_module,
+        optimizer_config=config.optimizer,
+        schedule=config.schedule,
+        streams=[stream],
+        validate=validate,
+        val_key="total",
+        run_config=config.run,
+        detach_steps=config.detach_steps,
+        config=config,
+        resume=resume,
+        max_steps=max_steps,
+    )
+    return fit(run)

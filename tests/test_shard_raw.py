@@ -1,0 +1,135 @@
+"""`mmsf shard`: deterministic tars readable by plain webdataset, every window reachable."""
+
+from __future__ import annotations
+
+import collections
+import hashlib
+import json
+import tarfile
+
+import cv2
+import numpy as np
+import pytest
+import webdataset as wds
+from test_shard_fixtures import make_raw_tree, run_command, write_scene_list
+
+from mmsf.commands import shard as shard_command
+from mmsf.commands import split as split_command
+from mmsf.data.shards import clip_runs, png_size, read_index, shard_urls, verify_shards
+
+A, B, C, D = (f"2011_09_26_drive_000{i}_sync" for i in (1, 2, 3, 4))
+FRAMES = {A: 13, B: 5, C: 9}
+
+
+@pytest.fixture(scope="module")
+def data(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("shard")
+    root = make_raw_tree(tmp / "raw", {**FRAMES, D: 6})
+    split = tmp / "split.json"
+    run_command(split_command, ["--train", str(write_scene_list(tmp / "t.txt", [A, B, C])),
+                                "--val", str(write_scene_list(tmp / "v.txt", [D])), "--root", str(root),
+                                "--out", str(split)])
+    return tmp, root, split
+
+
+def shard(data, out, *extra):
+    tmp, root, split = data
+    args = ["--split", str(split), "--subset", "train", "--root", str(root), "--out", str(out),
+            "--shards", "3", "--no-progress", *extra]
+    assert run_command(shard_command, args) == 0
+    return out
+
+
+def test_clip_runs_cover_every_window_once_and_frames_at_most_twice():
+    for n in range(5, 40):
+        runs = clip_runs(n, 5)
+        windows = [first + s for first, _, starts in runs for s in starts]
+        assert windows == list(range(n - 4)), n
+        stored = collections.Counter(f for first, end, _ in runs for f in range(first, end))
+        assert max(stored.values()) <= 2 and set(stored) == set(range(n))
+        for first, end, starts in runs:  # each owned window lies inside its run
+            assert first + starts[-1] + 5 <= end
+    assert clip_runs(4, 5) == []
+    assert clip_runs(13, 5) == [(0, 8, (0, 1, 2, 3)), (4, 12, (0, 1, 2, 3)), (8, 13, (0,))]
+
+
+def test_same_inputs_give_byte_identical_tars(data):
+    tmp = data[0]
+    first = read_index(shard(data, tmp / "s1"))
+    second = read_index(shard(data, tmp / "s2"))
+    assert [s["sha256"] for s in first["shards"]] == [s["sha256"] for s in second["shards"]]
+    for entry in first["shards"]:
+        digest = hashlib.sha256((tmp / "s1" / entry["name"]).read_bytes()).hexdigest()
+        assert digest == entry["sha256"] and (tmp / "s1" / entry["name"]).stat().st_size == entry["bytes"]
+    assert verify_shards(tmp / "s1") == []
+    other = read_index(shard(data, tmp / "s3", "--seed", "1"))
+    assert [s["samples"] for s in other["shards"]] != [s["samples"] for s in first["shards"]]
+    with tarfile.open(tmp / "s1" / "shard-000000.tar") as tar:
+        members = tar.getmembers()
+    assert {(m.mtime, m.uid, m.gid, m.uname, m.gname) for m in members} == {(946684800, 0, 0, "mmsf", "mmsf")}
+    keys = [m.name.split(".", 1)[0] for m in members]
+    assert keys == sorted(keys, key=keys.index)  # the members of a sample are contiguous
+    for key in set(keys):
+        fields = [m.name.split(".", 1)[1] for m in members if m.name.split(".", 1)[0] == key]
+        assert fields == sorted(fields)
+
+def test_plain_webdataset_reads_every_window_and_original_bytes(data):
+    tmp, root, _ = data
+    out = shard(data, tmp / "plain")
+    index = json.loads((out / "index.json").read_text())
+    assert index["num_samples"] == 3 + 1 + 2 and index["num_windows"] == 9 + 1 + 5
+    assert index["num_shards"] == 3 and sorted(len(s["samples"]) for s in index["shards"]) == [2, 2, 2]
+    windows, stored = set(), collections.Counter()
+    for sample in wds.WebDataset(shard_urls(out), shardshuffle=False, empty_check=False):
+        meta = json.loads(sample["meta.json"])
+        calib = json.loads(sample["calib.json"])
+        drive = meta["drive"]
+        assert sample["__key__"] == f"{drive}-{meta['frames'][0]:010d}"
+        assert calib["image_size"] == [96, 32] and calib["date"] == "2011_09_26"
+        assert abs(calib["baseline"] - 0.54) < 1e-9 and calib["k_left"][0][0] == 70.0
+        for t, frame in enumerate(meta["frames"]):
+            for view, camera in (("l", 2), ("r", 3)):
+                src = root / "2011_09_26" / drive / f"image_0{camera}" / "data" / f"{frame:010d}.png"
+                assert sample[f"{view}{t}.png"] == src.read_bytes()  # never re-encoded
+            stored[(drive, frame)] += 1
+        assert f"l{len(meta['frames'])}.png" not in sample
+        windows |= {(drive, meta["frames"][s]) for s in meta["window_starts"]}
+        assert all(s + 5 <= len(meta["frames"]) for s in meta["window_starts"])
+    assert windows == {(d, s) for d, n in FRAMES.items() for s in range(n - 4)}
+    assert max(stored.values()) <= 2
+    assert set(stored) == {(d, f) for d, n in FRAMES.items() for f in range(n)}
+
+
+def test_jpeg_transcode(data):
+    tmp, root, _ = data
+    out = shard(data, tmp / "jpg", "--image-format", "jpg", "--workers", "1")
+    sample = next(iter(wds.WebDataset(shard_urls(out), shardshuffle=False)))
+    assert "l0.jpg" in sample and "l0.png" not in sample
+    meta = json.loads(sample["meta.json"])
+    src = cv2.imread(str(root / "2011_09_26" / meta["drive"] / "image_02" / "data"
+                         / f"{meta['frames'][0]:010d}.png"))
+    params = [cv2.IMWRITE_JPEG_QUALITY, 92,
+              cv2.IMWRITE_JPEG_SAMPLING_FACTOR, cv2.IMWRITE_JPEG_SAMPLING_FACTOR_420]
+    assert sample["l0.jpg"] == cv2.imencode(".jpg", src, params)[1].tobytes()
+    img = cv2.imdecode(np.frombuffer(sample["l0.jpg"], np.uint8), cv2.IMREAD_COLOR)
+    assert img.shape == src.shape
+    assert read_index(out)["image_format"] == "jpg"
+
+
+def test_corrupt_and_missing_frames_are_named(data, tmp_path):
+    _, root, split = data
+    broken = make_raw_tree(tmp_path / "raw", {**FRAMES, D: 6})
+    target = broken / "2011_09_26" / C / "image_03" / "data" / "0000000006.png"
+    target.write_bytes(target.read_bytes()[:-30])
+    args = ["--split", str(split), "--subset", "train", "--root", str(broken), "--out", str(tmp_path / "o"),
+            "--shards", "2", "--no-progress"]
+    with pytest.raises(ValueError, match="0000000006.png: truncated PNG"):
+        run_command(shard_command, args)
+    assert not (tmp_path / "o").exists() and not list(tmp_path.glob(".o.*"))
+    data_bytes = bytearray(target.read_bytes())
+    with pytest.raises(ValueError, match="CRC mismatch"):
+        data_bytes[40] ^= 0xFF
+        png_size(bytes(data_bytes) + b"\0" * 30, "x.png")
+    target.unlink()
+    with pytest.raises(ValueError, match="image_03 has 9 frames but image_03|image_02 has 9 frames"):
+        run_command(shard_command, args)

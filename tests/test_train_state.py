@@ -1,0 +1,128 @@
+"""Training checkpoints: latest/prev rotation, corrupt-file fallback, RNG round trip, config checks."""
+
+from __future__ import annotations
+
+import random
+
+import numpy as np
+import pytest
+import torch
+
+from mmsf.training import state as ckpt
+
+TINY_MODEL = dict(encoder_channels=(8, 16, 24, 32, 48), trunk_channels=(32, 32, 24), head_channels=(16, 8))
+
+
+def _tiny_model():
+    from mmsf.models import build_model
+
+    return build_model("mmsf", **TINY_MODEL)
+
+
+def _parts():
+    model = _tiny_model()
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-3)
+    scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=[2], gamma=0.5)
+    return model, optimizer, scheduler
+
+
+def _save(ckpt_dir, model, optimizer, scheduler, step, config=None):
+    state = ckpt.TrainingState(
+        step=step, best_value=1.5, best_step=step, data={"train": {"epoch": 0, "consumed": step}}
+    )
+    return ckpt.save_latest(
+        ckpt_dir,
+        model=model,
+        optimizer=optimizer,
+        scheduler=scheduler,
+        state=state,
+        config=config or {"a": 1},
+        device=torch.device("cpu"),
+    )
+
+
+def test_rng_round_trip():
+    states = ckpt.capture_rng(torch.device("cpu"))
+    expected = (random.random(), np.random.rand(), torch.rand(1).item())
+    random.random(), np.random.rand(), torch.rand(1)
+    ckpt.restore_rng(states, torch.device("cpu"))
+    assert (random.random(), np.random.rand(), torch.rand(1).item()) == expected
+
+
+def test_latest_rotation_and_restore(tmp_path):
+    model, optimizer, scheduler = _parts()
+    _save(tmp_path, model, optimizer, scheduler, step=3)
+    assert not (tmp_path / ckpt.LATEST_PREV).exists()
+    _save(tmp_path, model, optimizer, scheduler, step=6)
+    assert (tmp_path / ckpt.LATEST_PREV).exists()
+    path, payload = ckpt.find_resume_checkpoint(tmp_path)
+    assert path.name == ckpt.LATEST
+    fresh, fresh_opt, fresh_sched = _parts()
+    restored = ckpt.restore_training(
+        payload,
+        path,
+        model=fresh,
+        optimizer=fresh_opt,
+        scheduler=fresh_sched,
+        config={"a": 1},
+        device=torch.device("cpu"),
+    )
+    assert restored.step == 6 and restored.best_value == 1.5 and restored.data["train"]["consumed"] == 6
+    for a, b in zip(model.state_dict().values(), fresh.state_dict().values()):
+        assert torch.equal(a, b)
+    assert "code_version" in ckpt.checkpoint_extra(payload, path)
+
+
+@pytest.mark.parametrize("damage", ["truncate", "garbage", "empty"])
+def test_corrupt_latest_falls_back_to_prev(tmp_path, damage, caplog):
+    model, optimizer, scheduler = _parts()
+    _save(tmp_path, model, optimizer, scheduler, step=3)
+    _save(tmp_path, model, optimizer, scheduler, step=6)
+    latest = tmp_path / ckpt.LATEST
+    data = latest.read_bytes()
+    latest.write_bytes({"truncate": data[: len(data) // 2], "garbage": b"x" * 1000, "empty": b""}[damage])
+    path, payload = ckpt.find_resume_checkpoint(tmp_path)
+    assert path.name == ckpt.LATEST_PREV
+    assert ckpt.checkpoint_extra(payload, path)["step"] == 3
+    assert "cannot resume" in caplog.text
+
+
+def test_all_corrupt_fails_clearly(tmp_path):
+    (tmp_path / ckpt.LATEST).write_bytes(b"not a checkpoint")
+    with pytest.raises(RuntimeError, match="refusing to restart from scratch"):
+        ckpt.find_resume_checkpoint(tmp_path)
+
+
+def test_no_checkpoint_means_fresh_start(tmp_path):
+    assert ckpt.find_resume_checkpoint(tmp_path) is None
+
+
+def test_weights_only_checkpoint_is_not_resumable(tmp_path):
+    model = _tiny_model()
+    ckpt.save_weights(tmp_path / ckpt.LATEST, model=model, kind="final", step=5, config={})
+    with pytest.raises(RuntimeError, match="not a resumable"):
+        ckpt.find_resume_checkpoint(tmp_path)
+
+
+def test_resume_refuses_a_changed_config(tmp_path):
+    model, optimizer, scheduler = _parts()
+    _save(
+        tmp_path, model, optimizer, scheduler, step=3, config={"schedule": {"total_steps": 10, "m": [1, 2]}}
+    )
+    path, payload = ckpt.find_resume_checkpoint(tmp_path)
+    with pytest.raises(ValueError, match="schedule.total_steps: 10 -> 20"):
+        ckpt.restore_training(
+            payload,
+            path,
+            model=model,
+            optimizer=optimizer,
+            scheduler=scheduler,
+            config={"schedule": {"total_steps": 20, "m": (1, 2)}},
+            device=torch.device("cpu"),
+        )
+
+
+def test_code_version_names_the_package():
+    import mmsf
+
+    assert ckpt.code_version().startswith(mmsf.__version__)

@@ -1,0 +1,90 @@
+"""Tiny shard sets for the training tests (imported by them; holds no tests).
+
+Clips follow the COMMON.md shard schema: ``l0..l4.png``, ``r0..r4.png``, ``calib.json``, ``meta.json``
+(KITTI 2015 clips add the seven GT PNGs), written with the shard helper's ``write_shard_set``.
+Frames are a smooth random texture that moves a pixel per frame; the right view is shifted by a few
+pixels, so the photometric losses have real signal.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from mmsf.data.kitti2015 import encode_disp_png, encode_flow_png, encode_obj_map
+from mmsf.data.shards import json_bytes, write_shard_set
+
+HEIGHT, WIDTH = 32, 96
+K = [[70.0, 0.0, 47.5], [0.0, 70.0, 15.5], [0.0, 0.0, 1.0]]
+
+
+def _png(rgb: np.ndarray) -> bytes:
+    ok, buf = cv2.imencode(".png", cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+    assert ok
+    return buf.tobytes()
+
+
+def _texture(rng: np.random.Generator, height: int, width: int) -> np.ndarray:
+    coarse = rng.uniform(0, 255, size=(height // 4 + 2, width // 4 + 8, 3)).astype(np.float32)
+    fine = cv2.resize(coarse, (coarse.shape[1] * 4, coarse.shape[0] * 4), interpolation=cv2.INTER_CUBIC)
+    return np.clip(fine, 0, 255)
+
+
+def clip_sample(key: str, index: int, *, frames: int = 5, kitti_id: int | None = None) -> dict:
+    rng = np.random.default_rng(index)
+    texture = _texture(rng, HEIGHT, WIDTH)
+    sample = {"__key__": key}
+    for t in range(frames):
+        left = texture[:HEIGHT, 8 + t : 8 + t + WIDTH]
+        right = texture[:HEIGHT, 5 + t : 5 + t + WIDTH]  # 3 px disparity
+        sample[f"l{t}.png"] = _png(left.astype(np.uint8))
+        sample[f"r{t}.png"] = _png(right.astype(np.uint8))
+    sample["calib.json"] = json_bytes(
+        {"k_left": K, "k_right": K, "baseline": 0.54, "image_size": [WIDTH, HEIGHT], "date": "2011_09_26"}
+    )
+    meta = {"drive": key.rsplit("-", 1)[0], "frames": list(range(index, index + frames)), "source": "test"}
+    if kitti_id is not None:
+        meta["kitti_id"] = kitti_id
+        valid = rng.random((HEIGHT, WIDTH)) > 0.3
+        disp = np.full((HEIGHT, WIDTH), 3.0, dtype=np.float32)
+        for name in ("disp_occ_0", "disp_occ_1", "disp_noc_0", "disp_noc_1"):
+            sample[f"{name}.png"] = encode_disp_png(disp, valid)
+        flow = np.zeros((HEIGHT, WIDTH, 2), dtype=np.float32)
+        flow[..., 0] = -1.0
+        for name in ("flow_occ", "flow_noc"):
+            sample[f"{name}.png"] = encode_flow_png(flow, valid)
+        sample["obj_map.png"] = encode_obj_map((rng.random((HEIGHT, WIDTH)) > 0.8).astype(np.uint8))
+    sample["meta.json"] = json_bytes(meta)
+    return sample
+
+
+def write_raw_shards(out_dir: Path, *, num_clips: int, num_shards: int, offset: int = 0) -> Path:
+    keys = [
+        f"2011_09_26_drive_{(offset + i) // 4:04d}_sync-{(offset + i) % 4 * 5:010d}" for i in range(num_clips)
+    ]
+    write_shard_set(
+        out_dir=out_dir,
+        keys=keys,
+        make_sample=lambda i: clip_sample(keys[i], offset + i),
+        num_shards=num_shards,
+        seed=0,
+        extra={"kind": "test-raw"},
+        progress=False,
+    )
+    return out_dir
+
+
+def write_kitti_shards(out_dir: Path, *, ids: list[int], num_shards: int) -> Path:
+    keys = [f"kitti2015-{idx:06d}" for idx in ids]
+    write_shard_set(
+        out_dir=out_dir,
+        keys=keys,
+        make_sample=lambda i: clip_sample(keys[i], 1000 + ids[i], kitti_id=ids[i]),
+        num_shards=num_shards,
+        seed=0,
+        extra={"kind": "test-kitti2015"},
+        progress=False,
+    )
+    return out_dir

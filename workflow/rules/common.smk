@@ -1,0 +1,184 @@
+# Config validation, path helpers and input functions shared by every rule file.
+#
+# Layout (R = <results_dir>/<run_name>, D = data_dir or R/data):
+#   R/synth/                      synthetic world (source: synthetic)
+#   D/archives/{raw,kitti2015}/   verified zips + download_report.json
+#   D/{raw,kitti2015}/            extracted trees + extract_report.json
+#   R/split.json, R/reports/      split manifest, validation report
+#   R/shards/{train,val}/         raw clips;  R/shards/kitti2015_{all,train,val}/  KITTI 2015 sets
+#   R/models/selfsup/, R/models/finetune_<stage>/      final.ckpt (+ checkpoints/ kept for resume)
+#   R/eval/<model>/<ids>/metrics.json, R/export/<model>/<ids>/
+#   R/logs/                       one log per job
+
+import os
+import shlex
+from pathlib import Path
+
+from snakemake.utils import validate
+
+
+validate(config, schema="../schemas/pipeline.schema.yaml")
+
+SOURCE = config["data"]["source"]
+RESULTS = os.path.join(config["results_dir"], config["run_name"])
+DATA = config["data_dir"] or os.path.join(RESULTS, "data")
+SYNTH = os.path.join(RESULTS, "synth")
+ARCHIVE_KINDS = ("raw", "kitti2015")
+FINETUNE_STAGES = [stage["name"] for stage in config["finetune"]["stages"]]
+
+# Every rule runs `python -m mmsf` from this checkout (installed editable or not, in the current
+# environment or the rule's conda env); Snakemake's default prefix is kept. Braces are doubled
+# because Snakemake formats the prefix like a shell command.
+shell.prefix(f"set -euo pipefail; export PYTHONPATH={shlex.quote(workflow.basedir)}${{{{PYTHONPATH:+:$PYTHONPATH}}}}; ")
+MMSF_ENV = "../envs/mmsf.yaml"
+
+if len(set(FINETUNE_STAGES)) != len(FINETUNE_STAGES):
+    raise ValueError(f"finetune.stages: stage names must be unique, got {FINETUNE_STAGES}")
+
+
+wildcard_constraints:
+    kind="raw|kitti2015",
+    subset="train|val",
+    ids="all|train|val",
+    stage="[A-Za-z0-9]+",
+    baseline="untrained|constant",
+    model="selfsup|finetune_[A-Za-z0-9]+",
+
+
+def results(*parts):
+    return os.path.join(RESULTS, *parts)
+
+
+def data_path(*parts):
+    return os.path.join(DATA, *parts)
+
+
+def log_file(*parts):
+    return os.path.join(RESULTS, "logs", *parts)
+
+
+def repo_path(path):
+    """Repository files (experiments, manifests, scene lists) resolve against the repository, so the
+    workflow runs from any working directory (--directory)."""
+    return path if os.path.isabs(path) else os.path.join(workflow.basedir, path)
+
+
+def dir_of(name):
+    """params helper: the folder of a named input/output file (stage CLIs take folders, rules
+    declare the done file inside them)."""
+
+    def folder(wildcards, input, output):
+        files = {**dict(input.items()), **dict(output.items())}
+        return os.path.dirname(files[name])
+
+    return folder
+
+
+# ---- data ---------------------------------------------------------------------------------------
+
+
+def get_manifest(wildcards):
+    if SOURCE == "synthetic":
+        return os.path.join(SYNTH, f"{wildcards.kind}_manifest.tsv")
+    return repo_path(config["data"]["kitti"][f"{wildcards.kind}_manifest"])
+
+
+def get_base_url(wildcards):
+    """`--base-url ...` for the download stage: the synthetic folder (file://), a local archive folder,
+    or the configured mirror; empty when the manifest URLs are used as they are."""
+    if SOURCE == "synthetic":
+        url = f"{Path(SYNTH).absolute().as_uri()}/"
+    elif config["data"]["kitti"]["local_archives"]:
+        url = f"{Path(config['data']['kitti']['local_archives']).absolute().as_uri()}/"
+    else:
+        url = config["data"]["kitti"]["base_url"]
+    return f"--base-url {shlex.quote(url)}" if url else ""
+
+
+def get_scene_list(name):
+    """One of the scene lists (train, val, excluded) for the split stage."""
+    if SOURCE == "synthetic":
+        return os.path.join(SYNTH, "scenes", f"{name}_scenes.txt")
+    return repo_path(config["data"]["kitti"][f"{name}_scenes"])
+
+
+def shard_index(name):
+    return results("shards", name, "index.json")
+
+
+def kitti2015_index(ids):
+    return shard_index(f"kitti2015_{ids}")
+
+
+# ---- models -------------------------------------------------------------------------------------
+
+
+def launcher(wildcards, resources):
+    """Several GPUs: torchrun inside the allocation (the SLURM plugin already wraps the job in srun)."""
+    if resources.gpu > 1:
+        return f"torchrun --standalone --nproc-per-node {resources.gpu} -m mmsf"
+    return "python -m mmsf"
+
+
+def get_stage(wildcards):
+    return config["finetune"]["stages"][FINETUNE_STAGES.index(wildcards.stage)]
+
+
+def model_checkpoint(model):
+    return results("models", model, "final.ckpt")
+
+
+def get_finetune_input(wildcards):
+    """Stage k starts from stage k-1, the first stage from the self-supervised model."""
+    stage = get_stage(wildcards)
+    position = FINETUNE_STAGES.index(wildcards.stage)
+    init = model_checkpoint(f"finetune_{FINETUNE_STAGES[position - 1]}" if position else "selfsup")
+    inputs = {
+        "experiment": repo_path(stage["experiment"]),
+        "init": init,
+        "kitti": kitti2015_index(stage["train_ids"]),
+        "raw": shard_index("train"),
+    }
+    if stage["val_ids"]:
+        inputs["val"] = kitti2015_index(stage["val_ids"])
+    return inputs
+
+
+def val_flag(wildcards, input):
+    return f"--val-shards {shlex.quote(os.path.dirname(input.val))}" if "val" in input.keys() else ""
+
+
+def pictures_flag(wildcards, output):
+    if not config["evaluate"]["pictures"]:
+        return ""
+    # Error pictures are for people to look at, not inputs of any rule: not declared as outputs.
+    return f"--pictures {shlex.quote(os.path.join(os.path.dirname(output.metrics), 'pictures'))}"
+
+
+def final_model():
+    return f"finetune_{FINETUNE_STAGES[-1]}" if FINETUNE_STAGES else "selfsup"
+
+
+def all_targets():
+    ev = config["evaluate"]
+    targets = [
+        results("reports", "validate_raw.json"),
+        results("eval", "selfsup", ev["selfsup_ids"], "metrics.json"),
+    ]
+    if FINETUNE_STAGES:
+        targets.append(results("eval", final_model(), ev["finetune_ids"], "metrics.json"))
+    if ev["baselines"]:
+        targets += [results("eval", f"baseline_{b}", ev["selfsup_ids"], "metrics.json")
+                    for b in ("untrained", "constant")]
+    if ev["export"]:
+        targets.append(results("export", final_model(), ev["finetune_ids"], "export_report.json"))
+    return targets
+
+
+def data_targets():
+    return [
+        results("reports", "validate_raw.json"),
+        shard_index("train"),
+        shard_index("val"),
+        *[kitti2015_index(ids) for ids in ("all", "train", "val")],
+    ]

@@ -1,0 +1,45 @@
+# WebDataset shards: 5-frame raw clips per subset, and KITTI 2015 frames 07..11 with all GT maps.
+
+
+rule shard:
+    input:
+        split=results("split.json"),
+        # Shards are written only from drives the validation report passed.
+        validated=results("reports", "validate_raw.json"),
+        extracted=data_path("raw", "extract_report.json"),
+    output:
+        index=shard_index("{subset}"),
+    params:
+        root=dir_of("extracted"),
+        out=dir_of("index"),
+        shards=lambda wildcards: config["shard"][f"{wildcards.subset}_shards"],
+        image_format=config["shard"]["image_format"],
+        seed=config["shard"]["seed"],
+    log:
+        log_file("shard_{subset}.log"),
+    conda:
+        MMSF_ENV
+    threads: config["shard"]["threads"]
+    shell:
+        "python -m mmsf shard --split {input.split:q} --subset {wildcards.subset} --root {params.root:q}"
+        " --out {params.out:q} --shards {params.shards} --image-format {params.image_format}"
+        " --seed {params.seed} --workers {threads} --no-progress > {log:q} 2>&1"
+
+
+rule shard_kitti2015:
+    input:
+        extracted=data_path("kitti2015", "extract_report.json"),
+    output:
+        index=kitti2015_index("{ids}"),
+    params:
+        root=dir_of("extracted"),
+        out=dir_of("index"),
+        shards=config["shard"]["kitti2015_shards"],
+    log:
+        log_file("shard_kitti2015_{ids}.log"),
+    conda:
+        MMSF_ENV
+    threads: config["shard"]["threads"]
+    shell:
+        "python -m mmsf shard-kitti2015 --root {params.root:q} --ids {wildcards.ids} --out {params.out:q}"
+        " --shards {params.shards} > {log:q} 2>&1"

@@ -1,0 +1,51 @@
+# Self-supervised training and the semi-supervised fine-tuning stages.
+#
+# Both commands always get --resume: a retried or rerun job continues from its latest checkpoint
+# (DIR/checkpoints/, deliberately not an output, so Snakemake never deletes it) instead of restarting.
+
+
+rule train:
+    input:
+        experiment=repo_path(config["train"]["experiment"]),
+        train=shard_index("train"),
+        val=shard_index("val"),
+    output:
+        checkpoint=model_checkpoint("selfsup"),
+    params:
+        launch=launcher,
+        out=dir_of("checkpoint"),
+        train=dir_of("train"),
+        val=dir_of("val"),
+    log:
+        log_file("train_selfsup.log"),
+    conda:
+        MMSF_ENV
+    threads: config["train"]["threads"]
+    resources:
+        gpu=config["train"]["gpus"],
+    shell:
+        "{params.launch} train --config {input.experiment:q} --out {params.out:q}"
+        " --train-shards {params.train:q} --val-shards {params.val:q} --resume > {log:q} 2>&1"
+
+
+rule finetune:
+    input:
+        unpack(get_finetune_input),
+    output:
+        checkpoint=model_checkpoint("finetune_{stage}"),
+    params:
+        launch=launcher,
+        out=dir_of("checkpoint"),
+        kitti=dir_of("kitti"),
+        raw=dir_of("raw"),
+        val=val_flag,
+    log:
+        log_file("finetune_{stage}.log"),
+    conda:
+        MMSF_ENV
+    threads: config["train"]["threads"]
+    resources:
+        gpu=config["train"]["gpus"],
+    shell:
+        "{params.launch} finetune --config {input.experiment:q} --init {input.init:q} --out {params.out:q}"
+        " --kitti-shards {params.kitti:q} --raw-shards {params.raw:q} {params.val} --resume > {log:q} 2>&1"

@@ -1,0 +1,143 @@
+$schema: "https://json-schema.org/draft/2020-12/schema"
+description: >
+  mmsf pipeline configuration (configs/pipeline*.yaml). It says which data feed which experiments;
+  hyperparameters live in the experiment YAMLs under configs/experiments/. Every object is closed
+  (additionalProperties: false) so that a misspelt key is an error naming the key.
+type: object
+additionalProperties: false
+required: [run_name, results_dir, data_dir, data, download, shard, train, finetune, evaluate]
+
+$defs:
+  path:
+    type: string
+    minLength: 1
+  name:
+    type: string
+    pattern: "^[A-Za-z0-9][A-Za-z0-9_.-]*$"
+  ids:
+    description: KITTI 2015 training-set ids (all = 200, train = 160, val = the 40 held-out ids)
+    type: string
+    enum: [all, train, val]
+  threads:
+    type: integer
+    minimum: 1
+
+properties:
+  run_name:
+    description: name of the run; every result goes to <results_dir>/<run_name>/
+    $ref: "#/$defs/name"
+  results_dir:
+    description: folder holding all runs (relative paths are relative to the Snakemake working directory)
+    $ref: "#/$defs/path"
+  data_dir:
+    description: >
+      where archives and extracted trees live (archives/raw, archives/kitti2015, raw/, kitti2015/);
+      null = <results_dir>/<run_name>/data
+    type: [string, "null"]
+    minLength: 1
+
+  data:
+    type: object
+    additionalProperties: false
+    required: [source, synthetic, kitti]
+    properties:
+      source:
+        description: which world feeds the pipeline
+        type: string
+        enum: [synthetic, kitti]
+      synthetic:
+        description: arguments of `mmsf synth` (used when source is synthetic)
+        type: object
+        additionalProperties: false
+        required: [seed, drives, frames, kitti2015, height, width]
+        properties:
+          seed: {type: integer, minimum: 0}
+          drives: {type: integer, minimum: 3}
+          frames: {type: integer, minimum: 5}
+          kitti2015: {type: integer, minimum: 2}
+          height: {type: integer, minimum: 16}
+          width: {type: integer, minimum: 16}
+      kitti:
+        description: the real KITTI data (used when source is kitti); paths relative to the repository
+        type: object
+        additionalProperties: false
+        required: [raw_manifest, kitti2015_manifest, train_scenes, val_scenes, excluded_scenes,
+                   base_url, local_archives]
+        properties:
+          raw_manifest: {$ref: "#/$defs/path"}
+          kitti2015_manifest: {$ref: "#/$defs/path"}
+          train_scenes: {$ref: "#/$defs/path"}
+          val_scenes: {$ref: "#/$defs/path"}
+          excluded_scenes: {$ref: "#/$defs/path"}
+          base_url:
+            description: base URL for relative manifest URLs (null = the manifest's URLs as they are)
+            type: [string, "null"]
+            minLength: 1
+          local_archives:
+            description: a local folder or mirror holding the archives; replaces base_url when set
+            type: [string, "null"]
+            minLength: 1
+
+  download:
+    type: object
+    additionalProperties: false
+    required: [jobs, retries]
+    properties:
+      jobs: {type: integer, minimum: 1}
+      retries: {type: integer, minimum: 0}
+
+  shard:
+    type: object
+    additionalProperties: false
+    required: [train_shards, val_shards, kitti2015_shards, image_format, seed, threads]
+    properties:
+      train_shards: {type: integer, minimum: 1}
+      val_shards: {type: integer, minimum: 1}
+      kitti2015_shards: {type: integer, minimum: 1}
+      image_format: {type: string, enum: [png, jpg]}
+      seed: {type: integer, minimum: 0}
+      threads: {$ref: "#/$defs/threads"}
+
+  train:
+    type: object
+    additionalProperties: false
+    required: [experiment, gpus, threads]
+    properties:
+      experiment: {$ref: "#/$defs/path"}
+      gpus:
+        description: GPUs per train/finetune job (>1 runs torchrun); a profile's set-resources may override
+        type: integer
+        minimum: 0
+      threads: {$ref: "#/$defs/threads"}
+
+  finetune:
+    type: object
+    additionalProperties: false
+    required: [stages]
+    properties:
+      stages:
+        description: fine-tuning stages run in order, each starting from the previous checkpoint
+        type: array
+        items:
+          type: object
+          additionalProperties: false
+          required: [name, experiment, train_ids, val_ids]
+          properties:
+            name: {type: string, pattern: "^[A-Za-z0-9]+$"}
+            experiment: {$ref: "#/$defs/path"}
+            train_ids: {$ref: "#/$defs/ids"}
+            val_ids:
+              description: KITTI 2015 ids for validation during the stage (null = none)
+              anyOf: [{$ref: "#/$defs/ids"}, {type: "null"}]
+
+  evaluate:
+    type: object
+    additionalProperties: false
+    required: [selfsup_ids, finetune_ids, baselines, pictures, export, threads]
+    properties:
+      selfsup_ids: {$ref: "#/$defs/ids"}
+      finetune_ids: {$ref: "#/$defs/ids"}
+      baselines: {type: boolean}
+      pictures: {type: boolean}
+      export: {type: boolean}
+      threads: {$ref: "#/$defs/threads"}
