@@ -53,7 +53,7 @@ shard:
   image_format: png
   # Seed of the permutation that spreads samples over shards.
   seed: 0
-  # CPU threads per shard job.
+  # CPU threads per validate / shard job (PNG checks, JPEG transcoding).
   threads: 4
 
 train:

@@ -14,7 +14,7 @@ data:
     base_url: null
     local_archives: null
 download: {jobs: 2, retries: 1}
-shard: {train_shards: 2, val_shards: 1, kitti2015_shards: 1, image_format: png, seed: 0, threads: 1}
+shard: {train_shards: 1, val_shards: 1, kitti2015_shards: 1, image_format: png, seed: 0, threads: 1}
 train: {experiment: configs/experiments/synthetic_selfsup.yaml, gpus: 0, threads: 1}
 finetune:
   stages:

@@ -26,9 +26,11 @@ correctly. Faults:
 from __future__ import annotations
 
 import collections
+import os
 import re
 import socket
 import struct
+import sys
 import threading
 import time
 from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
@@ -99,11 +101,9 @@ class _Handler(BaseHTTPRequestHandler):
             if fault == "cut":  # SO_LINGER 0: close() sends RST -> ConnectionResetError on the client
                 time.sleep(0.05)  # let the client drain its buffer first, or the kernel may drop it
                 self.connection.setsockopt(socket.SOL_SOCKET, socket.SO_LINGER, struct.pack("ii", 1, 0))
-                # Close here: socketserver would shutdown(SHUT_WR) first, a FIN the client reads as EOF.
-                self.wfile.flush()
-                self.rfile.close()
-                self.wfile.close()
-                self.connection.close()
+                # Close the descriptor now: socketserver would shutdown(SHUT_WR) first, a FIN the
+                # client reads as a clean EOF.
+                os.close(self.connection.detach())
             self.close_connection = True
             return
         if fault == "stall_body":
@@ -121,6 +121,11 @@ class _Handler(BaseHTTPRequestHandler):
 class _Server(ThreadingHTTPServer):
     daemon_threads = True
     owner: LoopbackServer
+
+    def handle_error(self, request, client_address):
+        # A client that timed out or gave up closes its end: expected in fault tests, not news.
+        if not isinstance(sys.exc_info()[1], (BrokenPipeError, ConnectionResetError)):
+            super().handle_error(request, client_address)
 
 
 class LoopbackServer:

@@ -92,16 +92,20 @@ def test_faults_recover(server, tmp_path, faults, resumed):
     assert not (tmp_path / ".partial" / "a.zip.part").exists()
 
 
-def test_resume_partial_from_earlier_run(server, tmp_path):
+@pytest.mark.parametrize("kept", ["prefix", "complete", "too_long"])
+def test_resume_partial_from_earlier_run(server, tmp_path, kept):
     blob = make_zip(3, frames=4)
+    partial = {"prefix": blob[:1000], "complete": blob, "too_long": blob + b"stale"}[kept]
     server.add("a.zip", blob)
     (tmp_path / ".partial").mkdir()
-    (tmp_path / ".partial" / "a.zip.part").write_bytes(blob[:1000])
+    (tmp_path / ".partial" / "a.zip.part").write_bytes(partial)
     report = download_archives(entries=[entry("a.zip", size=len(blob), sha256=sha(blob))], out_dir=tmp_path,
                                base_url=server.base_url, options=FAST)
-    assert server.requests_for("a.zip")[0][1] == "bytes=1000-"
-    assert report["archives"]["a.zip"]["resumed"] is True
+    assert server.requests_for("a.zip")[0][1] == f"bytes={len(partial)}-"
     assert (tmp_path / "a.zip").read_bytes() == blob
+    # "complete" is answered 416 bytes */N and needs no body; "too_long" (416 too) starts over.
+    assert len(server.requests_for("a.zip")) == (2 if kept == "too_long" else 1)
+    assert report["archives"]["a.zip"]["resumed"] is (kept == "prefix")
 
 
 def test_permanently_corrupt_archive_fails_naming_it(server, tmp_path):
@@ -176,6 +180,11 @@ def test_file_url_and_local_mirror(tmp_path):
     out = tmp_path / "abs"
     download_archives(entries=[entry("m0.zip", (mirror / "m0.zip").as_uri())], out_dir=out, options=FAST)
     assert (out / "m0.zip").read_bytes() == blobs["m0.zip"]
+    # An https manifest (the real KITTI one) with a local mirror: the mirror is used, by name.
+    out = tmp_path / "mirrored"
+    kitti = entry("m1.zip", "https://s3.eu-central-1.amazonaws.com/avg-kitti/raw_data/x/m1.zip")
+    download_archives(entries=[kitti], out_dir=out, base_url=str(mirror), options=FAST)
+    assert (out / "m1.zip").read_bytes() == blobs["m1.zip"]
 
 
 def test_user_placed_archive_is_verified(server, tmp_path):

@@ -56,7 +56,8 @@ def test_resolve_url_and_select(tmp_path):
     path = write(tmp_path, HEADER + "a.zip\traw data/a.zip\t\t\nb.zip\thttp://h/b.zip\t\t\n")
     a, b = read_manifest(path)
     assert resolve_url(a, "http://mirror/kitti") == "http://mirror/kitti/raw%20data/a.zip"
-    assert resolve_url(b, "http://mirror/kitti") == "http://h/b.zip"
+    assert resolve_url(b, None) == "http://h/b.zip"
+    assert resolve_url(b, "http://mirror/kitti/") == "http://mirror/kitti/b.zip"  # a flat mirror wins
     url = resolve_url(a, str(tmp_path))
     assert url.startswith("file://") and local_path(url) == tmp_path / "raw data" / "a.zip"
     with pytest.raises(ValueError, match="relative and no --base-url"):

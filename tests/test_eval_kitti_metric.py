@@ -73,8 +73,19 @@ def image_a(gt_root, pred_root, idx=0):
     flv[1, 4] = False
     obj = np.zeros((H, W), np.uint8)
     obj[:2, :2] = 3
-    write_gt(gt_root, idx, d0=full(50), d0v=d0v, d1=full(40), d1v=ones, fl=flow_field(10, 0), flv=flv,
-             obj=obj, d0v_noc=d0v_noc, d1v_noc=d1v_noc)
+    write_gt(
+        gt_root,
+        idx,
+        d0=full(50),
+        d0v=d0v,
+        d1=full(40),
+        d1v=ones,
+        fl=flow_field(10, 0),
+        flv=flv,
+        obj=obj,
+        d0v_noc=d0v_noc,
+        d1v_noc=d1v_noc,
+    )
     d0 = full(50)
     d0[0, 0], d0[0, 1], d0[1, 2], d0[2, 3], d0[3, 5] = 60, 53, 52.5, 40, 10
     d1 = full(40)
@@ -91,8 +102,17 @@ def image_b(gt_root, pred_root, idx=1):
     none = np.zeros((H, W), bool)
     d0v = none.copy()
     d0v[0, :2] = True
-    write_gt(gt_root, idx, d0=full(20), d0v=d0v, d1=full(20), d1v=none, fl=flow_field(0, 0), flv=none,
-             obj=np.zeros((H, W), np.uint8))
+    write_gt(
+        gt_root,
+        idx,
+        d0=full(20),
+        d0v=d0v,
+        d1=full(20),
+        d1v=none,
+        fl=flow_field(0, 0),
+        flv=none,
+        obj=np.zeros((H, W), np.uint8),
+    )
     d0 = full(20)
     d0[0, 0] = 30
     write_pred(pred_root, idx, d0=d0, d1=full(20), fl=flow_field(0, 0))
@@ -137,7 +157,12 @@ def test_single_image_hand_counts(tmp_path):
     # dense prediction: results equal, density 100 %
     assert m["occ_result"] == occ and m["noc_result"] == noc
     assert m["density"] == pytest.approx(100.0)
-    assert m["counts"]["occ"]["SF"]["all"] == {"errors": 4, "pixels": 22, "errors_result": 4, "pixels_result": 22}
+    assert m["counts"]["occ"]["SF"]["all"] == {
+        "errors": 4,
+        "pixels": 22,
+        "errors_result": 4,
+        "pixels_result": 22,
+    }
 
 
 def test_pooling_over_images_differs_from_mean_of_rates(tmp_path):
@@ -190,8 +215,17 @@ def test_empty_prediction(tmp_path):
         fl = flow_field(2, 2)  # |.| = 2.83 < 3: no outlier against (0, 0)
         fl[1, 0] = (3, 0)  # exactly 3 px: no
         fl[1, 1] = (0, 3.015625)  # just above 3 px: outlier
-        write_gt(gt_root, idx, d0=d0, d0v=ones, d1=full(1.0), d1v=ones, fl=fl, flv=ones,
-                 obj=np.zeros((H, W), np.uint8))
+        write_gt(
+            gt_root,
+            idx,
+            d0=d0,
+            d0v=ones,
+            d1=full(1.0),
+            d1v=ones,
+            fl=fl,
+            flv=ones,
+            obj=np.zeros((H, W), np.uint8),
+        )
         none = np.zeros((H, W), bool)
         write_pred(pred_root, idx, d0=full(0), d1=full(0), fl=flow_field(0, 0), d0v=none, d1v=none, flv=none)
 
@@ -212,8 +246,17 @@ def test_sparse_prediction_result_and_density(tmp_path):
 
     def build(gt_root, pred_root, idx):
         ones = np.ones((H, W), bool)
-        write_gt(gt_root, idx, d0=full(20), d0v=ones, d1=full(20), d1v=ones, fl=flow_field(1, 1), flv=ones,
-                 obj=np.zeros((H, W), np.uint8))
+        write_gt(
+            gt_root,
+            idx,
+            d0=full(20),
+            d0v=ones,
+            d1=full(20),
+            d1v=ones,
+            fl=flow_field(1, 1),
+            flv=ones,
+            obj=np.zeros((H, W), np.uint8),
+        )
         d0 = full(20)
         d0[0, 3] = 30
         d0v = np.zeros((H, W), bool)

@@ -46,8 +46,12 @@ def test_bilinear_sample_corners_and_shape_errors():
     got = bilinear_sample(img, x=np.array([0.0, 3.0, 1.5]), y=np.array([0.0, 2.0, 0.5]))
     assert got[:, 0].tolist() == [0.0, 11.0, 3.5]
     with pytest.raises(ValueError, match="sf_previous"):
-        temporal_consistency_sums(sf_current=np.zeros((H, W, 3)), sf_previous=np.zeros((H, W, 2)),
-                                  gt_flow=np.zeros((H, W, 2)), gt_valid=np.ones((H, W), bool))
+        temporal_consistency_sums(
+            sf_current=np.zeros((H, W, 3)),
+            sf_previous=np.zeros((H, W, 2)),
+            gt_flow=np.zeros((H, W, 2)),
+            gt_valid=np.ones((H, W), bool),
+        )
 
 
 def test_runtime_harness_counts_calls_and_reports_median():

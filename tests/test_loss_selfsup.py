@@ -10,10 +10,10 @@ import mmsf.losses.selfsup as selfsup_module
 from mmsf.losses.selfsup import SelfSupLossConfig, max_balance, selfsup_loss
 from mmsf.models.outputs import SceneFlowOutput
 
-H, W, B = 48, 128, 2
+H, W, B = 32, 96, 2
 FX, BASELINE = 100.0, 0.54
 DISP_PX, FLOW_PX = 4.0, 3.0  # true disparity and optical flow at full resolution
-SCALES = [(48, 128), (24, 64), (12, 32), (6, 16)]
+SCALES = [(32, 96), (16, 48), (8, 24), (4, 12)]
 DEPTH = FX * BASELINE / (DISP_PX + 1e-4)  # the loss's disparity->depth rule
 TX = FLOW_PX * DEPTH / FX  # lateral scene flow giving FLOW_PX at that depth
 
@@ -56,7 +56,10 @@ def _output(steps: int, *, disp_px=DISP_PX, tx=TX, tz=0.0, two_frame=False, grad
     return out, right
 
 
-def _loss(num_frames=4, config=SelfSupLossConfig(), detach=False, two_frame=False, **kwargs):
+DEFAULT = SelfSupLossConfig()
+
+
+def _loss(num_frames=4, config=DEFAULT, detach=False, two_frame=False, **kwargs):
     left, right = _clip(num_frames)
     steps = num_frames - 1 if two_frame else num_frames - 2
     out, disp_r = _output(steps, two_frame=two_frame, **kwargs)
@@ -95,7 +98,8 @@ def test_parts_add_up_and_balancing():
     config = SelfSupLossConfig()
     total, parts, _ = _loss(config=config, tx=TX * 1.3)
     dp = parts["dp_photo"] + config.disp_smooth_weight * parts["dp_smooth"]
-    sf = parts["sf_photo"] + config.point_weight * parts["sf_point"] + config.sf_smooth_weight * parts["sf_smooth"]
+    sf = (parts["sf_photo"] + config.point_weight * parts["sf_point"]
+          + config.sf_smooth_weight * parts["sf_smooth"])
     assert torch.allclose(parts["dp"], dp, rtol=1e-5) and torch.allclose(parts["sf"], sf, rtol=1e-5)
     assert torch.allclose(total, 2 * torch.maximum(parts["dp"], parts["sf"]), rtol=1e-6)
     assert set(parts) == {"dp", "sf", "sf_photo", "sf_point", "sf_smooth", "dp_photo", "dp_smooth", "total"}

@@ -91,3 +91,14 @@ def run_command(module, argv: list[str]) -> int:
     parser = argparse.ArgumentParser()
     module.add_arguments(parser)
     return module.run(parser.parse_args(argv))
+
+
+def one_torch_thread():
+    """Generator body of an autouse fixture: tiny tensor ops drown in thread-pool overhead on a
+    loaded 2-core machine, so loader tests run torch single-threaded (as loader workers do)."""
+    import torch
+
+    old = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(old)

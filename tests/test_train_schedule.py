@@ -7,7 +7,7 @@ import torch
 
 from mmsf.training.distributed import (
     DistInfo,
-    all_gather_strings,
+    all_gather_objects,
     all_reduce_mean,
     all_reduce_sum,
     init_distributed,
@@ -82,7 +82,7 @@ def test_single_process_distributed_helpers(monkeypatch):
     assert info.is_main and not info.distributed
     assert all_reduce_mean({"a": 2.0, "b": 4.0}, info=info) == {"a": 2.0, "b": 4.0}
     assert all_reduce_sum({"a": 3}, info=info) == {"a": 3.0}
-    assert all_gather_strings("x", info=info) == ["x"]
+    assert all_gather_objects("x", info=info) == ["x"]
 
 
 def test_device_choice_errors(monkeypatch):

@@ -28,7 +28,7 @@ def _parts():
 
 def _save(ckpt_dir, model, optimizer, scheduler, step, config=None):
     state = ckpt.TrainingState(
-        step=step, best_value=1.5, best_step=step, data={"train": {"epoch": 0, "consumed": step}}
+        step=step, best_value=1.5, best_step=step, data=[{"train": {"epoch": 0, "consumed": step}}]
     )
     return ckpt.save_latest(
         ckpt_dir,
@@ -67,7 +67,7 @@ def test_latest_rotation_and_restore(tmp_path):
         config={"a": 1},
         device=torch.device("cpu"),
     )
-    assert restored.step == 6 and restored.best_value == 1.5 and restored.data["train"]["consumed"] == 6
+    assert restored.step == 6 and restored.best_value == 1.5 and restored.data[0]["train"]["consumed"] == 6
     for a, b in zip(model.state_dict().values(), fresh.state_dict().values()):
         assert torch.equal(a, b)
     assert "code_version" in ckpt.checkpoint_extra(payload, path)

@@ -24,7 +24,7 @@ def test_lint_is_clean(tmp_path, name):
 def test_default_dry_run_plans_the_whole_synthetic_pipeline(tmp_path):
     result = snakemake("-n", "-p", "--cores", "2", workdir=tmp_path, configfile=CONFIGS / "pipeline.yaml")
     assert result.returncode == 0, result.stdout + result.stderr
-    assert job_counts(result.stdout) == {
+    assert job_counts(result) == {
         "synth": 1, "download": 2, "extract": 2, "split": 1, "validate": 1, "shard": 2,
         "shard_kitti2015": 3,  # all (self-supervised eval, baselines), train + val (fine-tuning)
         "train": 1, "finetune": 1, "evaluate": 2, "evaluate_baseline": 2, "export": 1, "all": 1,
@@ -34,7 +34,7 @@ def test_default_dry_run_plans_the_whole_synthetic_pipeline(tmp_path):
     # Synthetic archives are "downloaded" from the synth folder by absolute file:// URL.
     synth_url = (tmp_path / "results" / "synthetic" / "synth").as_uri() + "/"
     assert all(f"--base-url {synth_url} " in c for c in download), download
-    assert all(" > results/synthetic/logs/" in c and c.endswith(" 2>&1") for c in commands)
+    assert all(" > results/synthetic/logs/" in c and c.endswith(" 2>&1") for c in commands if c != "None")
 
 
 def test_kitti_dry_run_chains_two_finetune_stages(tmp_path):
@@ -42,7 +42,7 @@ def test_kitti_dry_run_chains_two_finetune_stages(tmp_path):
     result = snakemake("-n", "-p", "--cores", "2", "--config", f"data_dir={data_dir}",
                        workdir=tmp_path, configfile=CONFIGS / "pipeline_kitti.yaml")
     assert result.returncode == 0, result.stdout + result.stderr
-    counts = job_counts(result.stdout)
+    counts = job_counts(result)
     assert "synth" not in counts
     assert counts["download"] == 2 and counts["finetune"] == 2 and counts["train"] == 1
     commands = shell_commands(result.stdout)
@@ -82,22 +82,25 @@ def _kitti_data() -> dict:
 def test_unknown_key_is_an_error_naming_it(tmp_path, section, key):
     config = write_config(tmp_path / "bad.yaml", "pipeline_test.yaml", **{section: {key: 3}})
     result = snakemake("-n", "--cores", "1", workdir=tmp_path, configfile=config)
+    output = result.stdout + result.stderr
     assert result.returncode != 0
-    assert re.search(rf"'{key}' was unexpected", result.stderr), result.stderr
+    assert re.search(rf"'{key}' was unexpected", output), output
 
 
 def test_unknown_key_in_a_finetune_stage_is_an_error(tmp_path):
     stage = {"name": "a", "experiment": "x.yaml", "train_ids": "all", "val_ids": None, "epochs": 3}
     config = write_config(tmp_path / "bad.yaml", "pipeline_test.yaml", finetune={"stages": [stage]})
     result = snakemake("-n", "--cores", "1", workdir=tmp_path, configfile=config)
-    assert result.returncode != 0 and "'epochs' was unexpected" in result.stderr, result.stderr
+    output = result.stdout + result.stderr
+    assert result.returncode != 0 and "'epochs' was unexpected" in output, output
 
 
 def test_duplicate_stage_names_are_an_error(tmp_path):
     stage = {"name": "a", "experiment": "x.yaml", "train_ids": "all", "val_ids": None}
     config = write_config(tmp_path / "bad.yaml", "pipeline_test.yaml", finetune={"stages": [stage, stage]})
     result = snakemake("-n", "--cores", "1", workdir=tmp_path, configfile=config)
-    assert result.returncode != 0 and "stage names must be unique" in result.stderr, result.stderr
+    output = result.stdout + result.stderr
+    assert result.returncode != 0 and "stage names must be unique" in output, output
 
 
 @pytest.mark.parametrize("gpus, expected", [
@@ -114,18 +117,26 @@ def test_several_gpus_launch_torchrun(tmp_path, gpus, expected):
     assert finetune.startswith(expected.replace(" train ", " finetune "))
 
 
-def test_slurm_profile_gives_training_a_gpu(tmp_path):
+def _resources(stdout: str, rule: str) -> str:
+    block = stdout.split(f"rule {rule}:", 1)[1].split("\n\n", 1)[0]
+    return re.search(r"resources: (.*)", block).group(1)
+
+
+def test_slurm_profile_gives_training_a_gpu(tmp_path, monkeypatch):
+    monkeypatch.setenv("MMSF_SLURM_PARTITION", "cpu1")
+    monkeypatch.setenv("MMSF_SLURM_GPU_PARTITION", "gpu2")
+    monkeypatch.setenv("MMSF_SLURM_ACCOUNT", "proj3")
     result = snakemake("-n", "--profile", str(REPO / "workflow" / "profiles" / "slurm"),
-                       "--set-resources", "train:slurm_partition=gpu2", "--cores", "1",
                        workdir=tmp_path, configfile=CONFIGS / "pipeline_test.yaml")
     assert result.returncode == 0, result.stdout + result.stderr
-    block = result.stdout.split("rule train:", 1)[1].split("\n\n", 1)[0]
-    resources = re.search(r"resources: (.*)", block).group(1)
-    assert "gpu=1" in resources and "slurm_partition=gpu2" in resources and "runtime=4320" in resources
+    train = _resources(result.stdout, "train").split(", ")
+    assert {"gpu=1", "slurm_partition=gpu2", "slurm_account=proj3", "runtime=4320"} <= set(train), train
+    split = _resources(result.stdout, "split").split(", ")
+    assert {"slurm_partition=cpu1", "slurm_account=proj3", "runtime=120"} <= set(split), split
 
 
 def test_local_profile_dry_run(tmp_path):
     result = snakemake("-n", "--profile", str(REPO / "workflow" / "profiles" / "local"),
                        workdir=tmp_path, configfile=CONFIGS / "pipeline_test.yaml")
     assert result.returncode == 0, result.stdout + result.stderr
-    assert job_counts(result.stdout)["train"] == 1
+    assert job_counts(result)["train"] == 1

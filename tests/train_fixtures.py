@@ -88,3 +88,80 @@ def write_kitti_shards(out_dir: Path, *, ids: list[int], num_shards: int) -> Pat
         progress=False,
     )
     return out_dir
+
+
+TINY_MODEL = {
+    "encoder_channels": [8, 16, 24, 32, 48],
+    "trunk_channels": [32, 32, 24],
+    "head_channels": [16, 8],
+}
+EXPERIMENTS = Path(__file__).resolve().parent.parent / "configs" / "experiments"
+
+
+def _tiny_loader(section: dict, **changes) -> dict:
+    return {**section, "height": HEIGHT, "width": WIDTH, "num_workers": 0, **changes}
+
+
+def tiny_selfsup_config(
+    path: Path,
+    *,
+    total_steps: int = 6,
+    milestones=(3,),
+    ckpt_interval: int = 2,
+    val_interval: int = 3,
+    detach_steps: int = 2,
+    **run,
+) -> Path:
+    """The shipped synthetic recipe, shrunk to the tiny frames, a tiny network and a few steps."""
+    import yaml
+
+    cfg = yaml.safe_load((EXPERIMENTS / "synthetic_selfsup.yaml").read_text())
+    cfg["model"]["overrides"] = TINY_MODEL
+    cfg["train_data"] = _tiny_loader(cfg["train_data"], epoch_samples=4, shuffle_buffer=4)
+    cfg["val_data"] = _tiny_loader(cfg["val_data"])
+    cfg["schedule"] = {"total_steps": total_steps, "milestones": list(milestones), "gamma": 0.5}
+    cfg["detach_steps"] = detach_steps
+    cfg["run"].update(
+        {
+            "log_interval": 1,
+            "ckpt_interval": ckpt_interval,
+            "val_interval": val_interval,
+            "val_clips": 2,
+            "image_every": 2,
+            **run,
+        }
+    )
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    return path
+
+
+def tiny_finetune_config(path: Path, *, total_steps: int = 4, **run) -> Path:
+    import yaml
+
+    cfg = yaml.safe_load((EXPERIMENTS / "synthetic_finetune.yaml").read_text())
+    cfg["kitti_data"] = _tiny_loader(cfg["kitti_data"], epoch_samples=3, shuffle_buffer=2)
+    cfg["raw_data"] = _tiny_loader(cfg["raw_data"], epoch_samples=3, shuffle_buffer=2)
+    cfg["val_data"] = _tiny_loader(cfg["val_data"])
+    cfg["schedule"] = {"total_steps": total_steps, "milestones": [2], "gamma": 0.5}
+    cfg["run"].update(
+        {"log_interval": 1, "ckpt_interval": 2, "val_interval": 2, "val_clips": None, "image_every": 2, **run}
+    )
+    path.write_text(yaml.safe_dump(cfg, sort_keys=False))
+    return path
+
+
+def run_command(name: str, argv: list[str]) -> int:
+    """Run ``mmsf <name>`` in-process through its module's add_arguments/run (what cli.main does)."""
+    import argparse
+    import importlib
+
+    module = importlib.import_module(f"mmsf.commands.{name}")
+    parser = argparse.ArgumentParser(prog=f"mmsf {name}")
+    module.add_arguments(parser)
+    return module.run(parser.parse_args(argv))
+
+
+def read_log(path: Path) -> list[dict]:
+    import json
+
+    return [json.loads(line) for line in path.read_text().splitlines()]

@@ -42,10 +42,10 @@ def write_config(path: Path, base: str, **changes) -> Path:
     return path
 
 
-def job_counts(stdout: str) -> dict[str, int]:
-    """The 'Job stats' table of a snakemake run or dry run: rule -> number of jobs."""
+def job_counts(result: subprocess.CompletedProcess) -> dict[str, int]:
+    """The 'Job stats' table of a snakemake run (stderr) or dry run (stdout): rule -> number of jobs."""
     counts: dict[str, int] = {}
-    lines = stdout.splitlines()
+    lines = (result.stdout + result.stderr).splitlines()
     try:
         start = next(i for i, line in enumerate(lines) if line.startswith("Job stats:"))
     except StopIteration:

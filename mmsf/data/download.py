@@ -16,8 +16,6 @@ resuming from the bytes already on disk. Only the standard library speaks HTTP (
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import hashlib
 import http.client
 import logging
@@ -36,13 +34,12 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from mmsf.data.manifest import ArchiveEntry, local_path, resolve_url
-from mmsf.utils.io import atomic_write_json, atomic_write_text, read_json
+from mmsf.data.manifest import ArchiveEntry, Sha256Record, file_sha256, local_path, resolve_url
+from mmsf.utils.io import atomic_write_json, read_json
 
 log = logging.getLogger(__name__)
 
 REPORT_NAME = "download_report.json"
-SHA_NAME = "sha256.tsv"
 PARTIAL_DIR = ".partial"
 CHUNK_BYTES = 1 << 20  # big reads: per-call overhead must not make us slower than a plain copy
 HTML_HINT = (
@@ -83,49 +80,6 @@ class _HtmlBody(Exception):
 def _looks_like_html(head: bytes) -> bool:
     head = head.lstrip()[:64].lower()
     return head.startswith(b"<!doctype") or head.startswith(b"<html")
-
-
-class Sha256Record:
-    """``sha256.tsv`` shared by threads and processes: flock + atomic rewrite on every update."""
-
-    def __init__(self, out_dir: Path):
-        self.path = out_dir / SHA_NAME
-        self._lock_path = out_dir / (SHA_NAME + ".lock")
-        self._thread_lock = threading.Lock()
-
-    @contextlib.contextmanager
-    def _locked(self):
-        with self._thread_lock, open(self._lock_path, "a") as fh:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
-            try:
-                yield
-            finally:
-                fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
-
-    def _read(self) -> dict[str, str]:
-        if not self.path.exists():
-            return {}
-        table = {}
-        for n, line in enumerate(self.path.read_text(encoding="utf-8").splitlines(), 1):
-            if not line.strip():
-                continue
-            parts = line.split("\t")
-            if len(parts) != 2 or not re.fullmatch(r"[0-9a-f]{64}", parts[1].strip()):
-                raise ValueError(f"{self.path}:{n}: expected 'name<TAB>sha256', got {line!r}")
-            table[parts[0].strip()] = parts[1].strip()
-        return table
-
-    def get(self, name: str) -> str | None:
-        with self._locked():
-            return self._read().get(name)
-
-    def record(self, name: str, sha256: str) -> None:
-        with self._locked():
-            table = self._read()
-            if table.get(name) == sha256:
-                return
-            table[name] = sha256
-            atomic_write_text(self.path, "".join(f"{k}\t{v}\n" for k, v in sorted(table.items())))
 
 
 class _HashingWriter:
@@ -187,6 +141,7 @@ class _Fetcher:
         self.total: int | None = None  # size announced by the source
         self.hasher = hashlib.sha256()
         self.hashed = 0
+        self.counted = 0  # bytes shown on the progress bar for this archive
 
     def _sync_hasher(self) -> int:
         """Make the hasher cover exactly the bytes on disk (re-hashing a partial from an earlier run)."""
@@ -199,9 +154,14 @@ class _Fetcher:
                     self.hashed += len(chunk)
         return size
 
+    def _progress(self, on_disk: int) -> None:
+        self.bar.update(on_disk - self.counted)  # negative after a restart: the bar stays truthful
+        self.counted = on_disk
+
     def restart(self) -> None:
         self.part.unlink(missing_ok=True)
         self.hasher, self.hashed, self.total = hashlib.sha256(), 0, None
+        self._progress(0)
 
     def fetch(self) -> None:
         """Bring the .part file to the full length, retrying transient failures."""
@@ -209,6 +169,7 @@ class _Fetcher:
         while True:
             self.attempts += 1
             offset = self._sync_hasher()
+            self._progress(offset)
             try:
                 if local_path(self.url) is not None:
                     self._copy_local(offset)
@@ -253,7 +214,8 @@ class _Fetcher:
         try:
             response = urllib.request.urlopen(request, timeout=self.options.timeout)
         except urllib.error.HTTPError as exc:
-            self._http_error(exc, offset)
+            self._http_error(exc, offset)  # raises, unless the partial already holds everything
+            return
         except (urllib.error.URLError, http.client.HTTPException, OSError) as exc:
             raise _Transient(f"{type(exc).__name__}: {exc}") from None
         with response:
@@ -315,7 +277,7 @@ class _Fetcher:
                     if filled:
                         writer.submit(buf, filled)
                         received += filled
-                        self.bar.update(filled)
+                        self._progress(offset + received)
                     else:
                         writer.release(buf)
                     if eof:
@@ -347,14 +309,6 @@ def check_archive(path: Path, *, name: str, size: int | None, sha256: str, expec
         hint = "" if sha_source.startswith("the manifest") else (
             "; if the archive was changed upstream on purpose, delete its line there")
         raise _Integrity(f"sha256 {sha256} differs from {expected_sha} recorded in {sha_source}{hint}")
-
-
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(CHUNK_BYTES):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _previous_report(out_dir: Path) -> dict:
@@ -398,7 +352,7 @@ class _Downloader:
                 and prev.get("sha256") and expected in (None, prev["sha256"])
                 and (entry.size is None or entry.size == stat.st_size)):
             return {**prev, "attempts": 0, "resumed": False, "seconds": 0.0, "skipped": True}
-        sha = _file_sha256(final)  # e.g. an archive the user downloaded in a browser and put here
+        sha = file_sha256(final)  # e.g. an archive the user downloaded in a browser and put here
         try:
             check_archive(final, name=entry.name, size=entry.size, sha256=sha, expected_sha=expected,
                           sha_source=source)

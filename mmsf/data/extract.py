@@ -19,7 +19,6 @@ re-extracted and the files only the old version had are removed.
 from __future__ import annotations
 
 import contextlib
-import hashlib
 import logging
 import os
 import re
@@ -32,6 +31,7 @@ from pathlib import Path, PurePosixPath
 
 from tqdm import tqdm
 
+from mmsf.data.manifest import file_sha256
 from mmsf.utils.io import atomic_write_json, read_json
 
 log = logging.getLogger(__name__)
@@ -64,14 +64,6 @@ def safe_members(zf: zipfile.ZipFile, archive: str) -> list[zipfile.ZipInfo]:
             continue
         raise ValueError(f"{archive}: refusing member {name!r}: {problem}")
     return members
-
-
-def _file_sha256(path: Path) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(CHUNK_BYTES):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 def _unpack(zf: zipfile.ZipFile, members: list[zipfile.ZipInfo], tmp: Path, bar) -> list[str]:
@@ -110,7 +102,7 @@ def extract_archive(*, archive: Path, out_root: Path, expected_sha256: str | Non
     if marker and marker.get("size") == st.st_size and marker.get("mtime_ns") == st.st_mtime_ns and (
             expected_sha256 in (None, marker.get("sha256"))):
         return {"sha256": marker["sha256"], "files": len(marker["files"]), "skipped": True, "seconds": 0.0}
-    sha = _file_sha256(archive)
+    sha = file_sha256(archive)
     if expected_sha256 is not None and sha != expected_sha256:
         raise ValueError(f"{archive}: sha256 {sha} differs from the manifest's {expected_sha256}")
     if marker and marker.get("sha256") == sha:  # same bytes, only touched: refresh the marker

@@ -7,25 +7,36 @@ Format (tab-separated, UTF-8, one header line)::
     2011_09_26_drive_0001_sync.zip<TAB>2011_09_26_drive_0001/2011_09_26_drive_0001_sync.zip<TAB><TAB>
 
 ``url`` is absolute (``http://``, ``https://``, ``file://``) or relative to a base URL given at run
-time (``--base-url``: http(s)://, file:// or a plain local directory, e.g. a mirror on a shared disk).
+time (``--base-url``: http(s)://, file:// or a plain local directory, e.g. a mirror on a shared disk);
+with a base URL, absolute urls are replaced by ``<base>/<name>`` (see :func:`resolve_url`).
 ``size`` (bytes) and ``sha256`` (64 hex digits) may be empty when unknown: KITTI publishes no
 checksums (ecosystem facts §1.4), so the download stage records them on the first good download.
 Blank lines and lines starting with ``#`` are ignored.
+
+Also here: ``sha256.tsv`` (``name<TAB>sha256``, the hashes the download stage recorded; read and
+rewritten under a file lock by :class:`Sha256Record`) and :func:`file_sha256`.
 """
 
 from __future__ import annotations
 
+import contextlib
+import fcntl
+import hashlib
 import re
+import threading
 import urllib.parse
 import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
+
+from mmsf.utils.io import atomic_write_text
 
 HEADER = ("name", "url", "size", "sha256")
 SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
 # Archive names become file names in the download folder: no separators, no hidden/relative names.
 NAME_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+-]*$")
 ABSOLUTE_SCHEMES = ("http", "https", "file")
+SHA_NAME = "sha256.tsv"  # hashes recorded by the download stage, next to the archives
 
 
 @dataclass(frozen=True)
@@ -100,13 +111,18 @@ def select_entries(entries: list[ArchiveEntry], only: list[str] | None) -> list[
 
 
 def resolve_url(entry: ArchiveEntry, base_url: str | None) -> str:
-    """Absolute URL of ``entry``: its own when absolute, else joined onto ``base_url``.
+    """Where to fetch ``entry`` from.
 
-    ``base_url`` may be http(s)://, file:// or a plain directory path (turned into a file:// URL).
+    Without ``base_url``: the entry's own URL (a relative one is an error). With ``base_url``
+    (http(s)://, file:// or a plain directory, made a file:// URL) the base decides where archives
+    come from: a relative url is joined onto it, and an absolute one is replaced by
+    ``<base_url>/<name>`` — a flat mirror folder, such as the one a user fills with archives
+    downloaded in a browser from behind KITTI's login page.
     """
-    if urllib.parse.urlsplit(entry.url).scheme:
-        return entry.url
+    absolute = bool(urllib.parse.urlsplit(entry.url).scheme)
     if not base_url:
+        if absolute:
+            return entry.url
         raise ValueError(f"{entry.source}: url {entry.url!r} of {entry.name!r} is relative "
                          "and no --base-url was given")
     if not urllib.parse.urlsplit(base_url).scheme:
@@ -114,7 +130,7 @@ def resolve_url(entry: ArchiveEntry, base_url: str | None) -> str:
     if not base_url.endswith("/"):
         base_url += "/"
     # Each path component is quoted so names with spaces or '+' survive; '/' separates folders.
-    return urllib.parse.urljoin(base_url, urllib.parse.quote(entry.url))
+    return urllib.parse.urljoin(base_url, urllib.parse.quote(entry.name if absolute else entry.url))
 
 
 def local_path(url: str) -> Path | None:
@@ -123,3 +139,55 @@ def local_path(url: str) -> Path | None:
     if parts.scheme.lower() != "file":
         return None
     return Path(urllib.request.url2pathname(parts.path))
+
+
+def file_sha256(path: str | Path, chunk_bytes: int = 1 << 20) -> str:
+    """Hex sha256 of a file, read in big chunks."""
+    h = hashlib.sha256()
+    with open(path, "rb") as fh:
+        while chunk := fh.read(chunk_bytes):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class Sha256Record:
+    """``sha256.tsv`` shared by threads and processes: flock + atomic rewrite on every update."""
+
+    def __init__(self, out_dir: str | Path):
+        self.path = Path(out_dir) / SHA_NAME
+        self._lock_path = Path(out_dir) / f".{SHA_NAME}.lock"
+        self._thread_lock = threading.Lock()
+
+    @contextlib.contextmanager
+    def _locked(self):
+        with self._thread_lock, open(self._lock_path, "a") as fh:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+            try:
+                yield
+            finally:
+                fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+    def _read(self) -> dict[str, str]:
+        if not self.path.exists():
+            return {}
+        table = {}
+        for n, line in enumerate(self.path.read_text(encoding="utf-8").splitlines(), 1):
+            if not line.strip():
+                continue
+            parts = line.split("\t")
+            if len(parts) != 2 or not re.fullmatch(r"[0-9a-f]{64}", parts[1].strip()):
+                raise ValueError(f"{self.path}:{n}: expected 'name<TAB>sha256', got {line!r}")
+            table[parts[0].strip()] = parts[1].strip()
+        return table
+
+    def get(self, name: str) -> str | None:
+        with self._locked():
+            return self._read().get(name)
+
+    def record(self, name: str, sha256: str) -> None:
+        with self._locked():
+            table = self._read()
+            if table.get(name) == sha256:
+                return
+            table[name] = sha256
+            atomic_write_text(self.path, "".join(f"{k}\t{v}\n" for k, v in sorted(table.items())))

@@ -46,8 +46,8 @@ def json_bytes(obj) -> bytes:
     return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode("utf-8")
 
 
-def png_size(data: bytes, name: str) -> tuple[int, int]:
-    """Check a PNG's structure and every chunk CRC; return (W, H). Errors name ``name``.
+def png_size(data: bytes, name: str, *, bit_depth: int | None = 8) -> tuple[int, int]:
+    """Check a PNG's structure and every chunk CRC (and its bit depth); return (W, H). Errors name ``name``.
 
     Catches truncated, corrupted and non-PNG files at byte-copy speed (CRC-32 runs at GB/s), so the
     shard writer can keep the original bytes without decoding them.
@@ -70,8 +70,8 @@ def png_size(data: bytes, name: str) -> tuple[int, int]:
             if ctype != b"IHDR" or length < 13:
                 raise ValueError(f"{name}: PNG does not start with an IHDR chunk")
             w, h, depth = struct.unpack(">IIB", view[pos + 8 : pos + 17])
-            if depth != 8:
-                raise ValueError(f"{name}: expected an 8-bit image, got bit depth {depth}")
+            if bit_depth is not None and depth != bit_depth:
+                raise ValueError(f"{name}: expected a {bit_depth}-bit image, got bit depth {depth}")
             size = (w, h)
         pos = end
         if ctype == b"IEND":
@@ -114,7 +114,8 @@ def write_tar(path: Path, samples: Iterable[dict]) -> tuple[int, str]:
     """Write ``samples`` (dicts of ``__key__`` + ``field -> bytes``) into one tar; return (bytes, sha256)."""
     from webdataset import TarWriter
 
-    with open(path, "wb") as fh:
+    # a large buffer: tarfile's stream mode writes 10 KiB records, one syscall each otherwise
+    with open(path, "wb", buffering=8 << 20) as fh:
         hashing = _HashingFile(fh)
         writer = TarWriter(hashing, user=TAR_USER, group=TAR_USER, encoder=False, mtime=TAR_MTIME,
                            compress=False)

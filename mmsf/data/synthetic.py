@@ -24,12 +24,15 @@ function of the config only: zip members sorted with fixed timestamps, fixed PNG
 
 from __future__ import annotations
 
+import functools
 import hashlib
 import math
 import os
+import shutil
 import tempfile
 import zipfile
 from collections.abc import Iterable
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -100,7 +103,9 @@ def _zip_add(zf: zipfile.ZipFile, name: str, data: bytes) -> None:
 def _encode_image(image: np.ndarray, level: int) -> bytes:
     import cv2
 
-    ok, buf = cv2.imencode(".png", np.ascontiguousarray(image[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, level])
+    ok, buf = cv2.imencode(
+        ".png", np.ascontiguousarray(image[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, level]
+    )
     if not ok:
         raise RuntimeError("PNG encoding of a rendered image failed")
     return buf.tobytes()
@@ -118,13 +123,24 @@ def _timestamps(drive_number: int, num_frames: int) -> str:
     return "\n".join(lines) + "\n"
 
 
-def _write_drive_zip(path: Path, *, scene: DriveScene, name: str, number: int, level: int, bar) -> None:
-    """Render every frame (left then right, so members come out sorted) into the drive archive."""
+def _render_png(frame: int, *, scene: DriveScene, right: bool, level: int) -> bytes:
+    return _encode_image(render_image(scene, frame, right=right), level)
+
+
+def _write_drive_zip(
+    path: Path, *, scene: DriveScene, name: str, number: int, level: int, pool: ThreadPoolExecutor, bar
+) -> None:
+    """Render every frame (left then right, so members come out sorted) into the drive archive.
+
+    Frames render in ``pool``'s threads (numpy and cv2 release the GIL); each frame is independent,
+    so the bytes do not depend on the thread count.
+    """
     with atomic_path(path) as tmp, zipfile.ZipFile(tmp, "w") as zf:
         for camera, right in (("image_02", False), ("image_03", True)):
             prefix = f"{SYNTH_DATE}/{name}/{camera}"
-            for f in range(scene.num_frames):
-                _zip_add(zf, f"{prefix}/data/{f:010d}.png", _encode_image(render_image(scene, f, right=right), level))
+            job = functools.partial(_render_png, scene=scene, right=right, level=level)
+            for f, png in enumerate(pool.map(job, range(scene.num_frames))):
+                _zip_add(zf, f"{prefix}/data/{f:010d}.png", png)
                 bar.update(1)
             _zip_add(zf, f"{prefix}/timestamps.txt", _timestamps(number, scene.num_frames).encode())
 
@@ -140,12 +156,23 @@ def _calib_bytes(scene: DriveScene) -> bytes:
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "calib_cam_to_cam.txt"
-        write_calib_cam_to_cam(path, k=scene.k, baseline=scene.baseline, image_size=(scene.width, scene.height))
+        write_calib_cam_to_cam(
+            path, k=scene.k, baseline=scene.baseline, image_size=(scene.width, scene.height)
+        )
         return path.read_bytes()
 
 
-def _write_kitti_scene(kitti: Path, idx: int, *, scene: DriveScene, drive_zip: Path, name: str, centre: int,
-                       calib: bytes, members: dict[str, list[str]]) -> None:
+def _write_kitti_scene(
+    kitti: Path,
+    idx: int,
+    *,
+    scene: DriveScene,
+    drive_zip: Path,
+    name: str,
+    centre: int,
+    calib: bytes,
+    members: dict[str, list[str]],
+) -> None:
     """Scene ``idx``: multiview frames 00..20 (raw bytes), the _10/_11 pair, exact GT, calib."""
     from mmsf.data.kitti2015 import encode_disp_png, encode_flow_png, encode_obj_map
 
@@ -195,9 +222,17 @@ def _write_list(path: Path, names: Iterable[str]) -> None:
     atomic_write_text(path, "".join(f"{n}\n" for n in names))
 
 
-def render_world(cfg: SynthConfig, out_dir: str | os.PathLike, *, progress: bool = True) -> WorldPlan:
-    """Render the whole synthetic world described by ``cfg`` into ``out_dir`` (layout: module docstring)."""
+def render_world(
+    cfg: SynthConfig, out_dir: str | os.PathLike, *, progress: bool = True, threads: int = 2
+) -> WorldPlan:
+    """Render the whole synthetic world described by ``cfg`` into ``out_dir`` (layout: module docstring).
+
+    ``threads`` frames render at once; the output bytes are the same for any thread count.
+    """
     from tqdm import tqdm
+
+    if threads < 1:
+        raise ValueError(f"render_world: threads must be >= 1, got {threads}")
 
     out_dir = Path(out_dir)
     plan = plan_world(cfg)
@@ -207,22 +242,48 @@ def render_world(cfg: SynthConfig, out_dir: str | os.PathLike, *, progress: bool
     for idx, (name, centre) in enumerate(plan.kitti_scenes):
         scenes_by_drive.setdefault(name, []).append((idx, centre))
     members: dict[str, list[str]] = {tree: [] for tree in KITTI_TREES}
+    for tree in KITTI_TREES:  # stale scenes of an earlier, larger run must not linger in the trees
+        shutil.rmtree(kitti / tree, ignore_errors=True)
     archives = []
     calib = b""
     total = 2 * sum(plan.frames) + len(plan.kitti_scenes)
-    with tqdm(total=total, unit="img", desc="mmsf synth", disable=not progress) as bar:
+    with (
+        tqdm(total=total, unit="img", desc="mmsf synth", disable=not progress) as bar,
+        ThreadPoolExecutor(max_workers=threads) as pool,
+    ):
         for number, (name, num_frames) in enumerate(zip(plan.drives, plan.frames), start=1):
             anchors = tuple(c for _, c in scenes_by_drive.get(name, []))
-            scene = make_drive_scene(seed=cfg.seed, drive_index=number, num_frames=num_frames,
-                                     anchor_frames=anchors, height=cfg.height, width=cfg.width)
+            scene = make_drive_scene(
+                seed=cfg.seed,
+                drive_index=number,
+                num_frames=num_frames,
+                anchor_frames=anchors,
+                height=cfg.height,
+                width=cfg.width,
+            )
             calib = calib or _calib_bytes(scene)  # one date, one rig: every drive has the same calib
             bar.set_postfix_str(name)
             archives.append(raw / f"{name}.zip")
-            _write_drive_zip(archives[-1], scene=scene, name=name, number=number, level=cfg.png_compression,
-                             bar=bar)
+            _write_drive_zip(
+                archives[-1],
+                scene=scene,
+                name=name,
+                number=number,
+                level=cfg.png_compression,
+                pool=pool,
+                bar=bar,
+            )
             for idx, centre in scenes_by_drive.get(name, []):
-                _write_kitti_scene(kitti, idx, scene=scene, drive_zip=archives[-1], name=name, centre=centre,
-                                   calib=calib, members=members)
+                _write_kitti_scene(
+                    kitti,
+                    idx,
+                    scene=scene,
+                    drive_zip=archives[-1],
+                    name=name,
+                    centre=centre,
+                    calib=calib,
+                    members=members,
+                )
                 bar.update(1)
     archives.append(raw / f"{SYNTH_DATE}_calib.zip")
     with atomic_path(archives[-1]) as tmp, zipfile.ZipFile(tmp, "w") as zf:

@@ -4,7 +4,9 @@ A camera ray through pixel (u, v) (pixel centres at integer coordinates, as ``mm
 ``d_cam = ((u - cx) / fx, (v - cy) / fy, 1)``, so the ray parameter of a hit *is* its camera-frame
 depth Z. Surfaces: the road plane, the backdrop cylinder (below its skyline), the boxes (slab test,
 restricted to the pixels inside each box's projected bounding rectangle), else sky. Shading is
-deferred: one texture evaluation per pixel, band-limited by the ray-differential footprint.
+deferred: one texture evaluation per pixel, band-limited by the ray-differential footprint seen
+from the centre of the stereo rig (so a point has the same colour in both views); pixels on
+silhouettes and box creases are supersampled 2x2.
 
 Ground truth of frame t (left view) is computed from the geometry, never from the images:
 disp_0 = fx b / Z_t; the 3D point moves with its surface (static, or rigidly with its box) to t+1;
@@ -24,6 +26,11 @@ import numpy as np
 from mmsf.data.synthetic_scene import CAMERA_HEIGHT, DriveScene, shade, value_noise, yaw_matrix
 
 SKY, GROUND, BACKDROP, FIRST_BOX = -1, 0, 1, 2
+GROUND_STRETCH = 0.25
+# 3x3 subpixel samples (pixel units) of the anti-aliased edge pixels.
+SUBPIXEL_OFFSETS = np.array(
+    [(x, y) for y in (-1 / 3, 0, 1 / 3) for x in (-1 / 3, 0, 1 / 3)], dtype=np.float32
+)
 GT_DEPTH_MAX = 80.0  # like KITTI's LiDAR GT: surfaces farther away (and sky) carry no ground truth
 VISIBLE_TOLERANCE = 2e-3  # relative depth slack of the visibility test (float32 ray casting)
 MAX_FLOW = 400.0  # px; keeps every valid flow well inside the KITTI PNG range (+-512)
@@ -123,8 +130,15 @@ def _candidates(bounds, u: np.ndarray, v: np.ndarray, grid: tuple[int, int] | No
     return (np.arange(r0, r1)[:, None] * width + np.arange(c0, c1)[None, :]).ravel()
 
 
-def _box_local_rays(scene: DriveScene, index: int, frame: int, origin: np.ndarray, yaw: float,
-                    dcx: np.ndarray, dcy: np.ndarray):
+def _box_local_rays(
+    scene: DriveScene,
+    index: int,
+    frame: int,
+    origin: np.ndarray,
+    yaw: float,
+    dcx: np.ndarray,
+    dcy: np.ndarray,
+):
     """Ray origin (3 floats) and directions (3 float32 arrays) in box ``index``'s object frame."""
     box = scene.boxes[index]
     box_yaw = float(box.yaws[frame])
@@ -157,8 +171,16 @@ def _slab_test(half: np.ndarray, ol, dl):
     return t_near, (2 * axis + negative).astype(np.int8), hit
 
 
-def cast_rays(scene: DriveScene, frame: int, *, origin: np.ndarray, yaw: float, u: np.ndarray,
-              v: np.ndarray, grid: tuple[int, int] | None = None) -> Hits:
+def cast_rays(
+    scene: DriveScene,
+    frame: int,
+    *,
+    origin: np.ndarray,
+    yaw: float,
+    u: np.ndarray,
+    v: np.ndarray,
+    grid: tuple[int, int] | None = None,
+) -> Hits:
     """First hits of the rays of a camera at (origin (3,), yaw) through pixels (u, v) (N,) at ``frame``.
 
     ``grid`` = (H, W) says u, v are the full row-major pixel grid (fast box culling by slicing).
@@ -199,14 +221,23 @@ def cast_rays(scene: DriveScene, frame: int, *, origin: np.ndarray, yaw: float, 
     return Hits(depth=depth, surface=surface, face=face)
 
 
-def _shade_boxes(scene: DriveScene, frame: int, origin: np.ndarray, yaw: float, hits: Hits,
-                 dcx: np.ndarray, dcy: np.ndarray, colour: np.ndarray) -> None:
+def _shade_boxes(
+    scene: DriveScene,
+    frame: int,
+    origin: np.ndarray,
+    yaw: float,
+    hits: Hits,
+    dcx: np.ndarray,
+    dcy: np.ndarray,
+    footprint_shift: float,
+    colour: np.ndarray,
+) -> None:
     """Texture box pixels in place; the texture lives in the box's object frame (moves with it)."""
     fx, fy, _, _ = _intrinsics(scene)
     order = np.argsort(hits.surface, kind="stable")
     bounds = np.searchsorted(hits.surface[order], np.arange(FIRST_BOX, FIRST_BOX + len(scene.boxes) + 1))
     for i, box in enumerate(scene.boxes):
-        idx = order[bounds[i]:bounds[i + 1]]
+        idx = order[bounds[i] : bounds[i + 1]]
         if idx.size == 0:
             continue
         ol, dl = _box_local_rays(scene, i, frame, origin, yaw, dcx[idx], dcy[idx])
@@ -214,6 +245,7 @@ def _shade_boxes(scene: DriveScene, frame: int, origin: np.ndarray, yaw: float, 
         face = hits.face[idx]
         axis = face // 2
         p = [ol[a] + t * dl[a] for a in range(3)]
+        _, dl = _box_local_rays(scene, i, frame, origin, yaw, dcx[idx] - footprint_shift / t, dcy[idx])
         # Ray differentials (object frame): d dir/du = R(delta) (1/fx, 0, 0), d dir/dv = (0, 1/fy, 0);
         # on the plane with normal n: dp/du = t (ddu - d (n.ddu) / (n.d)), the same for v.
         delta = yaw - float(box.yaws[frame])
@@ -227,37 +259,68 @@ def _shade_boxes(scene: DriveScene, frame: int, origin: np.ndarray, yaw: float, 
         s_axis = np.where(axis == 0, 2, 0)
         t_axis = np.where(axis == 1, 2, 1)
         s = np.choose(s_axis, p) + face.astype(np.float32) * np.float32(53.0)
-        rgb = shade(box.material, s=s, t=np.choose(t_axis, p), sigma_s=np.choose(s_axis, sigma),
-                    sigma_t=np.choose(t_axis, sigma), lattice=scene.lattice)
+        rgb = shade(
+            box.material,
+            s=s,
+            t=np.choose(t_axis, p),
+            sigma_s=np.choose(s_axis, sigma),
+            sigma_t=np.choose(t_axis, sigma),
+            lattice=scene.lattice,
+        )
         colour[idx] = rgb * box.face_shade[face][:, None]
 
 
-def _shade_world(scene: DriveScene, origin: np.ndarray, yaw: float, hits: Hits, u: np.ndarray,
-                 v: np.ndarray, colour: np.ndarray) -> None:
+def _shade_world(
+    scene: DriveScene,
+    origin: np.ndarray,
+    yaw: float,
+    hits: Hits,
+    u: np.ndarray,
+    v: np.ndarray,
+    footprint_shift: float,
+    colour: np.ndarray,
+) -> None:
     """Texture road, backdrop and sky pixels in place (world-frame textures)."""
     fx, fy, _, _ = _intrinsics(scene)
     ox, oz = float(origin[0]), float(origin[2])
     idx = np.flatnonzero(hits.surface == GROUND)
     _, _, dwx, dwy, dwz = _world_dirs(scene, yaw, u[idx], v[idx])
     t = hits.depth[idx]
+    fp_x, fp_y, fp_z = _footprint_dirs(yaw, dwx, dwy, dwz, t, footprint_shift)
     # Road plane (normal y): dp/du = t (cos, 0, -sin) / fx ; dp/dv = -t d / (fy d_y) in x and z.
-    inv = np.float32(1.0 / fy) / dwy
-    sigma_x = t * np.hypot(np.float32(math.cos(yaw) / fx), dwx * inv)
-    sigma_z = t * np.hypot(np.float32(math.sin(yaw) / fx), dwz * inv)
-    colour[idx] = shade(scene.ground, s=ox + t * dwx, t=oz + t * dwz, sigma_s=sigma_x, sigma_t=sigma_z,
-                        lattice=scene.lattice)
+    inv = np.float32(1.0 / fy) / fp_y
+    sigma_x = t * np.hypot(np.float32(math.cos(yaw) / fx), fp_x * inv)
+    sigma_z = t * np.hypot(np.float32(math.sin(yaw) / fx), fp_z * inv)
+    # The road texture is stretched 4x along world z (streaks along the driving direction): seen at
+    # grazing angles its image-space detail then stays comparable along u and v.
+    stretch = np.float32(GROUND_STRETCH)
+    colour[idx] = shade(
+        scene.ground,
+        s=ox + t * dwx,
+        t=(oz + t * dwz) * stretch,
+        sigma_s=sigma_x,
+        sigma_t=sigma_z * stretch,
+        lattice=scene.lattice,
+    )
     idx = np.flatnonzero(hits.surface == BACKDROP)
     _, _, dwx, dwy, dwz = _world_dirs(scene, yaw, u[idx], v[idx])
     t = hits.depth[idx]
     radius = np.float32(scene.backdrop_radius)
     px = ox - scene.backdrop_centre[0] + t * dwx
     pz = oz - scene.backdrop_centre[1] + t * dwz
-    norm = np.sqrt(dwx * dwx + dwy * dwy + dwz * dwz)
+    fp_x, fp_y, fp_z = _footprint_dirs(yaw, dwx, dwy, dwz, t, footprint_shift)
+    norm = np.sqrt(fp_x * fp_x + fp_y * fp_y + fp_z * fp_z)
     # Far and nearly uniform: an isotropic footprint, widened where the ray grazes the cylinder.
-    cosine = np.maximum((px * dwx + pz * dwz) / (radius * norm), 0.3)
+    cosine = np.maximum((px * fp_x + pz * fp_z) / (radius * norm), 0.3)
     sigma = t * norm / (np.float32(min(fx, fy)) * cosine)
-    colour[idx] = shade(scene.backdrop, s=radius * np.arctan2(px, pz), t=float(origin[1]) + t * dwy,
-                        sigma_s=sigma, sigma_t=sigma, lattice=scene.lattice)
+    colour[idx] = shade(
+        scene.backdrop,
+        s=radius * np.arctan2(px, pz),
+        t=float(origin[1]) + t * dwy,
+        sigma_s=sigma,
+        sigma_t=sigma,
+        lattice=scene.lattice,
+    )
     idx = np.flatnonzero(hits.surface == SKY)
     _, _, dwx, dwy, dwz = _world_dirs(scene, yaw, u[idx], v[idx])
     norm = np.sqrt(dwx * dwx + dwy * dwy + dwz * dwz)
@@ -267,22 +330,71 @@ def _shade_world(scene: DriveScene, origin: np.ndarray, yaw: float, hits: Hits, 
     colour[idx] = scene.sky_horizon + (scene.sky_zenith - scene.sky_horizon) * mix + 0.08 * (clouds - 0.5)
 
 
+def _footprint_dirs(yaw: float, dwx, dwy, dwz, t, shift: float):
+    """World directions (3 x (N,)) towards the hits from the rig centre, ``shift`` m along camera x.
+
+    Texture band limits use ray differentials seen from the middle of the stereo rig, not from each
+    camera: a point then gets the same footprint, hence the same colour, in the left and right views.
+    """
+    c, s = np.float32(math.cos(yaw)), np.float32(math.sin(yaw))
+    step = np.float32(shift) / t
+    return dwx - c * step, dwy, dwz + s * step
+
+
+def _shade(
+    scene: DriveScene,
+    frame: int,
+    origin: np.ndarray,
+    yaw: float,
+    u: np.ndarray,
+    v: np.ndarray,
+    hits: Hits,
+    footprint_shift: float,
+) -> np.ndarray:
+    """Colours (N, 3) float32 of the hits of rays through pixels (u, v) (N,)."""
+    colour = np.empty((u.size, 3), dtype=np.float32)
+    _shade_world(scene, origin, yaw, hits, u, v, footprint_shift, colour)
+    dcx, dcy, _, _, _ = _world_dirs(scene, yaw, u, v)
+    _shade_boxes(scene, frame, origin, yaw, hits, dcx, dcy, footprint_shift, colour)
+    return colour
+
+
+def _edge_pixels(hits: Hits, height: int, width: int) -> np.ndarray:
+    """Flat indices of pixels next to a change of surface or box face (silhouettes and creases)."""
+    key = (hits.surface.astype(np.int32) * 8 + hits.face).reshape(height, width)
+    edge = np.zeros((height, width), dtype=bool)
+    across = key[:, 1:] != key[:, :-1]
+    edge[:, 1:] |= across
+    edge[:, :-1] |= across
+    down = key[1:] != key[:-1]
+    edge[1:] |= down
+    edge[:-1] |= down
+    return np.flatnonzero(edge)
+
+
 def render_image(scene: DriveScene, frame: int, *, right: bool) -> np.ndarray:
     """The left (image_02) or right (image_03) RGB image of ``frame``: uint8 (H, W, 3)."""
     origin, yaw = scene.camera_pose(frame, right=right)
     u, v = _pixel_grid(scene.height, scene.width)
-    grid = (scene.height, scene.width)
-    hits = cast_rays(scene, frame, origin=origin, yaw=yaw, u=u, v=v, grid=grid)
-    colour = np.empty((u.size, 3), dtype=np.float32)
-    _shade_world(scene, origin, yaw, hits, u, v, colour)
-    dcx, dcy, _, _, _ = _world_dirs(scene, yaw, u, v)
-    _shade_boxes(scene, frame, origin, yaw, hits, dcx, dcy, colour)
+    hits = cast_rays(scene, frame, origin=origin, yaw=yaw, u=u, v=v, grid=(scene.height, scene.width))
+    shift = -0.5 * scene.baseline if right else 0.5 * scene.baseline  # camera -> rig centre, along x
+    colour = _shade(scene, frame, origin, yaw, u, v, hits, shift)
+    # Textures are band-limited, geometry edges are not: supersample the pixels along silhouettes and
+    # creases (a few %), so edges are anti-aliased like a real camera's and survive subpixel warps.
+    idx = _edge_pixels(hits, scene.height, scene.width)
+    if idx.size:
+        su = (u[idx][None, :] + SUBPIXEL_OFFSETS[:, :1]).ravel()
+        sv = (v[idx][None, :] + SUBPIXEL_OFFSETS[:, 1:]).ravel()
+        sub_hits = cast_rays(scene, frame, origin=origin, yaw=yaw, u=su, v=sv)
+        sub = _shade(scene, frame, origin, yaw, su, sv, sub_hits, shift)
+        colour[idx] = sub.reshape(len(SUBPIXEL_OFFSETS), idx.size, 3).mean(axis=0)
     image = np.clip(colour, 0.0, 1.0) * 255.0 + 0.5
     return image.astype(np.uint8).reshape(scene.height, scene.width, 3)
 
 
-def _visible(scene: DriveScene, frame: int, *, right: bool, u: np.ndarray, v: np.ndarray,
-             depth: np.ndarray) -> np.ndarray:
+def _visible(
+    scene: DriveScene, frame: int, *, right: bool, u: np.ndarray, v: np.ndarray, depth: np.ndarray
+) -> np.ndarray:
     """True where the point at pixel (u, v) and depth Z of a camera at ``frame`` is the first hit."""
     origin, yaw = scene.camera_pose(frame, right=right)
     hits = cast_rays(scene, frame, origin=origin, yaw=yaw, u=u.astype(np.float32), v=v.astype(np.float32))

@@ -10,8 +10,10 @@ sky (no surface, hence no ground truth, like KITTI).
 
 Textures are procedural functions of surface coordinates in the object's own frame (metres), so a
 surface point keeps its colour over time and across views. They are multi-octave value noise plus
-box-filtered stripes/checkers (real edges), band-limited per pixel from its footprint (ray
-differentials computed by the renderer) instead of supersampled: octaves finer than ~2 px fade out.
+box-filtered stripes/checkers (real edges, ~2 px wide), band-limited per pixel from its footprint
+(ray differentials computed by the renderer) instead of supersampled: a noise octave has full weight
+while its period spans >= 8 pixels and none below 4, so nothing aliases and bilinear warping (as in
+the photometric losses) reproduces the texture closely. Silhouettes are not anti-aliased.
 """
 
 from __future__ import annotations
@@ -32,6 +34,7 @@ SYNTH_DATE = "2000_01_01"
 LATTICE_SIZE = 256  # value-noise lattice period (cells)
 ROAD_HALF_WIDTH = 4.0  # static boxes keep this far (plus their half width) from the camera path
 MIN_KITTI_FRAMES = 21  # a KITTI 2015 multiview sequence: frames 00..20
+MAX_ANCHORS = 150  # moving boxes anchored in view at KITTI 2015 frames, per drive
 
 
 @dataclass(frozen=True)
@@ -191,14 +194,26 @@ def shade(
     s = s + np.float32(material.offset[0])
     t = t + np.float32(material.offset[1])
     lum = np.zeros_like(s)
-    amplitude, frequency = 0.5, material.frequency
+    amplitude, frequency = 0.8, material.frequency
+    active = np.arange(s.size)  # pixels where the current octave still has weight (shrinks)
+    s_act, t_act, sigma_act = s, t, sigma
     for octave in range(material.octaves):
-        # Band limit: full weight while a cycle spans >= 4 footprints, zero below 2 (no aliasing).
-        weight = np.clip(2.0 - 4.0 * frequency * sigma, 0.0, 1.0)
-        if not weight.any():
+        # Band limit: full weight while a cycle spans >= 8 footprints, zero below 4: no aliasing, and
+        # detail that bilinear warping (as in the losses and the GT tests) reproduces well.
+        weight = np.clip(2.0 - 8.0 * frequency * sigma_act, 0.0, 1.0)
+        keep = weight > 0.0
+        count = np.count_nonzero(keep)
+        if count == 0:
             break
+        if count < 0.75 * keep.size:  # finer octaves only where they are resolved: cheaper
+            active, weight = active[keep], weight[keep]
+            s_act, t_act, sigma_act = s_act[keep], t_act[keep], sigma_act[keep]
         shift = np.float32(37.0 * octave)
-        lum += (amplitude * weight) * (value_noise(s * frequency + shift, t * frequency, lattice) - 0.5)
+        noise = value_noise(s_act * frequency + shift, t_act * frequency, lattice) - 0.5
+        if active.size == s.size:
+            lum += (amplitude * weight) * noise
+        else:
+            lum[active] += (amplitude * weight) * noise
         amplitude *= material.gain
         frequency *= 2.0
     chroma = value_noise(s * 0.11 + 91.0, t * 0.11 + 13.0, lattice) - 0.5
@@ -206,14 +221,15 @@ def shade(
     colour += chroma[:, None] * material.chroma_colour[None, :]
     if material.pattern:
         p = material.period
+        edge = np.float32(2.0)  # edges ~2 px wide, like a real lens: still edges, but warpable
         if material.pattern == 1:
-            a = filtered_square(s, period=p, width=sigma_s)
-            b = filtered_square(t, period=p, width=sigma_t)
+            a = filtered_square(s, period=p, width=edge * sigma_s)
+            b = filtered_square(t, period=p, width=edge * sigma_t)
             on = a + b - 2.0 * a * b
         elif material.pattern == 2:
-            on = filtered_square(s, period=p, width=sigma_s)
+            on = filtered_square(s, period=p, width=edge * sigma_s)
         else:
-            on = filtered_square(t, period=p, width=sigma_t)
+            on = filtered_square(t, period=p, width=edge * sigma_t)
         colour += (on - 0.5)[:, None] * material.pattern_colour[None, :]
     return colour.astype(np.float32, copy=False)
 
@@ -231,7 +247,7 @@ def random_material(rng: np.random.Generator, *, frequency: float, octaves: int)
         pattern_colour=pattern_dir.astype(np.float32),
         frequency=float(frequency * rng.uniform(0.8, 1.25)),
         octaves=octaves,
-        gain=float(rng.uniform(0.7, 0.85)),  # fairly flat spectrum: fine detail for census losses
+        gain=float(rng.uniform(0.75, 0.9)),  # fairly flat spectrum: fine detail for census losses
         pattern=int(rng.integers(0, 4)),
         period=float(rng.uniform(0.6, 2.5)),
         offset=(float(rng.uniform(0, 4096)), float(rng.uniform(0, 4096))),
@@ -344,7 +360,10 @@ def make_drive_scene(
     boxes = _static_boxes(
         rng, num_frames=num_frames, extended_positions=ext_positions, extended_yaws=ext_yaws, discs=discs
     )
-    anchors = list(anchor_frames) + [int(a) for a in rng.integers(0, num_frames, size=2 + num_frames // 15)]
+    anchors = list(anchor_frames)
+    if len(anchors) > MAX_ANCHORS:  # obj_map ids are uint8: spread a bounded number of movers instead
+        anchors = [anchors[i] for i in np.linspace(0, len(anchors) - 1, MAX_ANCHORS).round().astype(int)]
+    anchors += [int(a) for a in rng.integers(0, num_frames, size=2 + num_frames // 15)]
     instance = 0
     for anchor in anchors:
         for _ in range(30):  # rejection sampling; a deterministic function of the rng stream

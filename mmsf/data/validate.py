@@ -19,6 +19,7 @@ Report (JSON)::
 from __future__ import annotations
 
 import os
+import re
 from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
@@ -36,7 +37,7 @@ from mmsf.data.kitti_raw import (
 from mmsf.utils.io import read_json
 
 CAMERAS = ("image_02", "image_03")
-_SHORT_DRIVE_RE = DRIVE_RE.pattern.replace("_sync$", "$")
+_SHORT_DRIVE_RE = re.compile(DRIVE_RE.pattern.replace("_sync$", "$"))  # lists that omit "_sync"
 
 
 def _problem(path: Path, message: str) -> dict[str, str]:
@@ -48,12 +49,11 @@ def _problem(path: Path, message: str) -> dict[str, str]:
 def normalize_drive_name(text: str, *, source: str) -> str:
     """``2011_09_26_drive_0001_sync``; also accepts ``<date>/<name>`` and names without ``_sync``."""
     name = text.strip().rstrip("/").rsplit("/", 1)[-1]
-    import re
-
-    if re.match(_SHORT_DRIVE_RE, name):
+    if _SHORT_DRIVE_RE.match(name):
         name += "_sync"
     if not DRIVE_RE.match(name):
-        raise ValueError(f"{source}: {text.strip()!r} is not a KITTI raw drive name (<date>_drive_<NNNN>_sync)")
+        raise ValueError(f"{source}: {text.strip()!r} is not a KITTI raw drive name "
+                         "(<date>_drive_<NNNN>_sync)")
     return name
 
 
@@ -73,7 +73,8 @@ def read_split_drives(path: str | Path) -> list[str]:
     split = read_json(path)
     if not isinstance(split, dict) or not all(isinstance(split.get(k), list) for k in ("train", "val")):
         raise ValueError(f"{path}: a split JSON needs keys 'train' and 'val' holding lists of drive names")
-    return [normalize_drive_name(str(n), source=f"{path} [{key}]") for key in ("train", "val") for n in split[key]]
+    return [normalize_drive_name(str(n), source=f"{path} [{key}]")
+            for key in ("train", "val") for n in split[key]]
 
 
 def _list_frames(data_dir: Path, problems: list) -> dict[int, Path]:
@@ -96,28 +97,34 @@ def _check_structure(drive_dir: Path, problems: list) -> tuple[int, list[Path]]:
     """Frame lists and timestamps of both cameras; returns (frames of the drive, paths to decode)."""
     cams = {cam: _list_frames(drive_dir / cam / "data", problems) for cam in CAMERAS}
     expected = max((max(f) + 1 for f in cams.values() if f), default=0)
+    ext = next((p.suffix for f in cams.values() for p in f.values()), ".png")  # name missing frames alike
     for cam, frames in cams.items():
-        other = [c for c in CAMERAS if c != cam][0]
-        if not frames and (drive_dir / cam / "data").is_dir():
-            problems.append(_problem(drive_dir / cam / "data", "no frames"))
+        other, data_dir = [c for c in CAMERAS if c != cam][0], drive_dir / cam / "data"
+        if not data_dir.is_dir():
+            continue  # reported by _list_frames
+        if not frames:
+            problems.append(_problem(data_dir, "no frames"))
             continue
         for i in range(expected):
-            if i not in frames and (drive_dir / cam / "data").is_dir():
+            if i not in frames:
                 why = f"{other} has it" if i in cams[other] else f"gap in 0..{expected - 1}"
-                problems.append(_problem(drive_dir / cam / "data" / f"{i:010d}.png", f"missing frame ({why})"))
+                problems.append(_problem(data_dir / f"{i:010d}{ext}", f"missing frame ({why})"))
     counts = {cam: len(f) for cam, f in cams.items()}
     if counts["image_02"] != counts["image_03"]:
         problems.append(_problem(drive_dir, f"frame counts differ: image_02 has {counts['image_02']}, "
                                             f"image_03 has {counts['image_03']}"))
     for cam in CAMERAS:
+        if not (drive_dir / cam / "data").is_dir():
+            continue  # the missing folder is the problem, not its timestamps
         stamps_path = drive_dir / cam / "timestamps.txt"
         try:
             stamps = read_timestamps(stamps_path)
         except FileNotFoundError:
             problems.append(_problem(stamps_path, "timestamps file missing"))
             continue
-        if len(stamps) != expected:
-            problems.append(_problem(stamps_path, f"{len(stamps)} lines for {expected} frames"))
+        own = max(cams[cam], default=-1) + 1  # that camera's frames: a gap is reported once, above
+        if len(stamps) != own:
+            problems.append(_problem(stamps_path, f"{len(stamps)} lines for {own} frames"))
     return expected, [p for frames in cams.values() for p in frames.values()]
 
 
@@ -170,8 +177,8 @@ def validate_drives(*, root: str | Path, drives: list[str], jobs: int | None = N
             if result is not None:
                 drive_rows[name]["problems"].append(result)
     flat = [{"drive": name, **p} for name, row in drive_rows.items() for p in row["problems"]]
-    return {"ok": not flat, "root": str(root), "num_drives": len(drive_rows), "num_frames_checked": len(tasks),
-            "drives": drive_rows, "problems": flat}
+    return {"ok": not flat, "root": str(root), "num_drives": len(drive_rows),
+            "num_frames_checked": len(tasks), "drives": drive_rows, "problems": flat}
 
 
 def summarize(report: dict, *, max_per_drive: int = 20) -> str:

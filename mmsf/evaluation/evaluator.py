@@ -43,17 +43,20 @@ class ClipPrediction:
     def estimate(self) -> metrics.FrameEstimate:
         """Dense estimate for the devkit counts; non-finite values count as missing (interpolated)."""
         return metrics.FrameEstimate(
-            disp_0=self.disp_0, disp_0_valid=np.isfinite(self.disp_0),
-            disp_1=self.disp_1, disp_1_valid=np.isfinite(self.disp_1),
-            flow=self.flow, flow_valid=np.isfinite(self.flow).all(axis=-1),
+            disp_0=self.disp_0,
+            disp_0_valid=np.isfinite(self.disp_0),
+            disp_1=self.disp_1,
+            disp_1_valid=np.isfinite(self.disp_1),
+            flow=self.flow,
+            flow_valid=np.isfinite(self.flow).all(axis=-1),
         )
 
 
 def kitti_id(key: str) -> int:
     """``kitti2015-000123`` -> 123 (error names the key)."""
-    if not key.startswith(KITTI_KEY_PREFIX) or not key[len(KITTI_KEY_PREFIX):].isdigit():
+    if not key.startswith(KITTI_KEY_PREFIX) or not key[len(KITTI_KEY_PREFIX) :].isdigit():
         raise ValueError(f"sample key {key!r} is not a KITTI 2015 key ({KITTI_KEY_PREFIX}%06d)")
-    return int(key[len(KITTI_KEY_PREFIX):])
+    return int(key[len(KITTI_KEY_PREFIX) :])
 
 
 def run_model(model: torch.nn.Module, frames: torch.Tensor, k: torch.Tensor, *, flip_pp: bool):
@@ -88,7 +91,7 @@ def to_gt_resolution(
     }
 
 
-def _hwc(t: torch.Tensor) -> np.ndarray:
+def to_numpy_hwc(t: torch.Tensor) -> np.ndarray:
     """(C, H, W) tensor -> (H, W, C) float32 numpy ((H, W) for C = 1)."""
     arr = t.detach().float().cpu().numpy()
     return arr[0] if arr.shape[0] == 1 else np.ascontiguousarray(np.moveaxis(arr, 0, -1))
@@ -108,11 +111,17 @@ def predict_batch(model: torch.nn.Module, batch, *, flip_pp: bool = True) -> lis
     prev = F.interpolate(prev, size=gt_hw, mode="bilinear", align_corners=True) if prev is not None else None
     preds = []
     for b, key in enumerate(batch.keys):
-        preds.append(ClipPrediction(
-            key=key, disp_0=_hwc(cur["disp_0"][b]), disp_1=_hwc(cur["disp_1"][b]), depth=_hwc(cur["depth"][b]),
-            flow=_hwc(cur["flow"][b]), sceneflow=_hwc(cur["sceneflow"][b]),
-            sceneflow_previous=None if prev is None else _hwc(prev[b]),
-        ))
+        preds.append(
+            ClipPrediction(
+                key=key,
+                disp_0=to_numpy_hwc(cur["disp_0"][b]),
+                disp_1=to_numpy_hwc(cur["disp_1"][b]),
+                depth=to_numpy_hwc(cur["depth"][b]),
+                flow=to_numpy_hwc(cur["flow"][b]),
+                sceneflow=to_numpy_hwc(cur["sceneflow"][b]),
+                sceneflow_previous=None if prev is None else to_numpy_hwc(prev[b]),
+            )
+        )
     return preds
 
 
@@ -120,7 +129,7 @@ def frame_gt(gt, b: int) -> metrics.FrameGT:
     """Sample ``b`` of a loader ``KittiGT`` (tensors (B, C, H, W)) as numpy ``FrameGT``."""
     maps = {}
     for name in ("disp_occ_0", "disp_occ_1", "disp_noc_0", "disp_noc_1", "flow_occ", "flow_noc"):
-        maps[name] = _hwc(getattr(gt, name)[b])
+        maps[name] = to_numpy_hwc(getattr(gt, name)[b])
         maps[f"{name}_valid"] = getattr(gt, f"{name}_valid")[b, 0].cpu().numpy().astype(bool)
     maps["obj_map"] = gt.obj_map[b, 0].cpu().numpy()
     return metrics.FrameGT(**maps)
@@ -138,17 +147,29 @@ class EvaluationAccumulator:
         counts = metrics.frame_counts(gt=gt, estimate=pred.estimate())
         self.devkit.add(counts)
         for split in ("occ", "noc"):
-            s, n = metrics.flow_epe_sums(gt=getattr(gt, f"flow_{split}"), gt_valid=getattr(gt, f"flow_{split}_valid"),
-                                         estimate=pred.flow)
+            s, n = metrics.flow_epe_sums(
+                gt=getattr(gt, f"flow_{split}"),
+                gt_valid=getattr(gt, f"flow_{split}_valid"),
+                estimate=pred.flow,
+            )
             self.sums[f"epe_{split}"][0] += s
             self.sums[f"epe_{split}"][1] += n
-        d = metrics.depth_error_sums(gt_disparity=gt.disp_occ_0, gt_valid=gt.disp_occ_0_valid,
-                                     pred_depth=pred.depth, fx=fx, baseline=geometry.KITTI_BASELINE)
+        d = metrics.depth_error_sums(
+            gt_disparity=gt.disp_occ_0,
+            gt_valid=gt.disp_occ_0_valid,
+            pred_depth=pred.depth,
+            fx=fx,
+            baseline=geometry.KITTI_BASELINE,
+        )
         for name in self.depth:
             self.depth[name] += d[name]
         if pred.sceneflow_previous is not None:
-            s, n = temporal_consistency_sums(sf_current=pred.sceneflow, sf_previous=pred.sceneflow_previous,
-                                             gt_flow=gt.flow_occ, gt_valid=gt.flow_occ_valid)
+            s, n = temporal_consistency_sums(
+                sf_current=pred.sceneflow,
+                sf_previous=pred.sceneflow_previous,
+                gt_flow=gt.flow_occ,
+                gt_valid=gt.flow_occ_valid,
+            )
             self.sums["tc"][0] += s
             self.sums["tc"][1] += n
         return counts
@@ -157,18 +178,23 @@ class EvaluationAccumulator:
         out = self.devkit.summary()
         n = max(self.depth["count"], 1)
         out["depth"] = {
-            "abs_rel": self.depth["abs_rel"] / n, "sq_rel": self.depth["sq_rel"] / n,
-            "rmse": float(np.sqrt(self.depth["sq"] / n)), "pixels": self.depth["count"],
+            "abs_rel": self.depth["abs_rel"] / n,
+            "sq_rel": self.depth["sq_rel"] / n,
+            "rmse": float(np.sqrt(self.depth["sq"] / n)),
+            "pixels": self.depth["count"],
         }
-        out["EPE"] = {split: self.sums[f"epe_{split}"][0] / max(self.sums[f"epe_{split}"][1], 1)
-                      for split in ("occ", "noc")}
+        out["EPE"] = {
+            split: self.sums[f"epe_{split}"][0] / max(self.sums[f"epe_{split}"][1], 1)
+            for split in ("occ", "noc")
+        }
         tc_sum, tc_n = self.sums["tc"]
         out["temporal_consistency"] = {"aepe_m": tc_sum / tc_n if tc_n else None, "pixels": tc_n}
         return out
 
 
-def measure_step_runtime(model: torch.nn.Module, batch, *, device: torch.device, warmup: int = 2,
-                         repeats: int = 5) -> dict:
+def measure_step_runtime(
+    model: torch.nn.Module, batch, *, device: torch.device, warmup: int = 2, repeats: int = 5
+) -> dict:
     """Runtime of the plain forward (no flip post-processing) on one clip, per time step (triplet)."""
     from mmsf.evaluation.runtime import measure_runtime
 
@@ -193,13 +219,17 @@ def save_pictures(path: Path, *, batch, b: int, gt: metrics.FrameGT, pred: ClipP
     image = cv2.resize(image, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
     panels = [
         image,
-        colors.disparity_to_color(pred.disp_0, max_disp=float(gt.disp_occ_0[gt.disp_occ_0_valid].max(initial=1))),
+        colors.disparity_to_color(
+            pred.disp_0, max_disp=float(gt.disp_occ_0[gt.disp_occ_0_valid].max(initial=1))
+        ),
         colors.flow_to_color(pred.flow),
         colors.sceneflow_to_color(pred.sceneflow),
-        figures.disparity_error_map(estimate=pred.disp_0, gt=gt.disp_occ_0, valid=gt.disp_occ_0_valid,
-                                    noc_valid=gt.disp_noc_0_valid),
-        figures.flow_error_map(estimate=pred.flow, gt=gt.flow_occ, valid=gt.flow_occ_valid,
-                               noc_valid=gt.flow_noc_valid),
+        figures.disparity_error_map(
+            estimate=pred.disp_0, gt=gt.disp_occ_0, valid=gt.disp_occ_0_valid, noc_valid=gt.disp_noc_0_valid
+        ),
+        figures.flow_error_map(
+            estimate=pred.flow, gt=gt.flow_occ, valid=gt.flow_occ_valid, noc_valid=gt.flow_noc_valid
+        ),
     ]
     labels = ["input (frame 10)", "disparity", "optical flow", "scene flow (LAB)", "D1 error", "Fl error"]
     figures.write_png(path, figures.grid(panels, labels=labels, columns=2))

@@ -66,14 +66,17 @@ def read_frame_gt(gt_dir: Path, idx: int) -> FrameGT:
     shape = maps["disp_occ_0"].shape
     for key in kitti2015.GT_NAMES:
         if maps[key].shape[:2] != shape:
-            raise ValueError(f"{gt_dir / key / name}: size {maps[key].shape[:2]} differs from disp_occ_0 {shape}")
+            raise ValueError(
+                f"{gt_dir / key / name}: size {maps[key].shape[:2]} differs from disp_occ_0 {shape}"
+            )
     return FrameGT(**maps)
 
 
 def _check_size(path: Path, got: tuple[int, ...], shape: tuple[int, int], kind: str) -> None:
     if tuple(got[:2]) != tuple(shape):
         raise ValueError(
-            f"{path}: wrong size {got[1]}x{got[0]} px; input must be png, {kind}, 16 bit, {shape[1]}x{shape[0]} px"
+            f"{path}: wrong size {got[1]}x{got[0]} px; "
+            f"input must be png, {kind}, 16 bit, {shape[1]}x{shape[0]} px"
         )
 
 
@@ -92,8 +95,12 @@ def read_frame_estimate(pred_dir: str | Path, idx: int, *, shape: tuple[int, int
     flow, flow_valid = kitti2015.read_flow_png(paths["flow"])
     _check_size(paths["flow"], flow.shape, shape, "3 channel")
     return FrameEstimate(
-        disp_0=disp_0, disp_0_valid=disp_0_valid, disp_1=disp_1, disp_1_valid=disp_1_valid,
-        flow=flow, flow_valid=flow_valid,
+        disp_0=disp_0,
+        disp_0_valid=disp_0_valid,
+        disp_1=disp_1,
+        disp_1_valid=disp_1_valid,
+        flow=flow,
+        flow_valid=flow_valid,
     )
 
 
@@ -117,7 +124,9 @@ def evaluate_folders(gt_dir: str | Path, pred_dir: str | Path, *, progress: bool
     pred_dir = Path(pred_dir)
     for d in SUBMISSION_DIRS:
         if not (pred_dir / d).is_dir():
-            raise FileNotFoundError(f"{pred_dir / d}: prediction folder missing (need {', '.join(SUBMISSION_DIRS)})")
+            raise FileNotFoundError(
+                f"{pred_dir / d}: prediction folder missing (need {', '.join(SUBMISSION_DIRS)})"
+            )
     acc = DevkitAccumulator()
     for idx in tqdm(gt_ids(gt_dir), desc="kitti-eval", unit="img", disable=not progress):
         gt = read_frame_gt(gt_dir, idx)

@@ -40,15 +40,16 @@ def _row_fill(values: np.ndarray, valid: np.ndarray) -> tuple[np.ndarray, np.nda
         (filled (C, H, W) float32, row_valid (H,) bool: rows that had at least one valid pixel).
     """
     _, height, width = values.shape
+    if valid.all():  # dense estimate (the common case for CNNs): nothing to fill
+        return values.astype(np.float32), np.ones(height, dtype=bool)
     cols = np.arange(width)[None, :]
     # index of the nearest valid pixel to the left (-1: none) and to the right (width: none)
     left = np.maximum.accumulate(np.where(valid, cols, -1), axis=1)
     right = np.minimum.accumulate(np.where(valid, cols, width)[:, ::-1], axis=1)[:, ::-1]
     has_left = left >= 0
     has_right = right < width
-    rows = np.arange(height)[:, None]
-    left_val = values[:, rows, np.clip(left, 0, width - 1)]
-    right_val = values[:, rows, np.clip(right, 0, width - 1)]
+    left_val = np.take_along_axis(values, np.clip(left, 0, width - 1)[None], axis=2)
+    right_val = np.take_along_axis(values, np.clip(right, 0, width - 1)[None], axis=2)
     # interior run: min of both neighbours; border runs: the one neighbour that exists
     filled = np.where(has_left & has_right, np.minimum(left_val, right_val), 0.0)
     filled = np.where(has_left & ~has_right, left_val, filled)

@@ -122,7 +122,9 @@ def frame_counts(*, gt: FrameGT, estimate: FrameEstimate) -> dict[str, dict[str,
     shape = gt.shape
     for name in ("disp_0", "disp_1", "flow"):
         if getattr(estimate, name).shape[:2] != shape:
-            raise ValueError(f"estimate {name}: shape {getattr(estimate, name).shape[:2]} != GT shape {shape}")
+            raise ValueError(
+                f"estimate {name}: shape {getattr(estimate, name).shape[:2]} != GT shape {shape}"
+            )
     disp_0 = interpolate_disparity(estimate.disp_0, estimate.disp_0_valid)
     disp_1 = interpolate_disparity(estimate.disp_1, estimate.disp_1_valid)
     flow, _ = interpolate_flow(estimate.flow, estimate.flow_valid)
@@ -189,8 +191,12 @@ class DevkitAccumulator:
         out["density_per_metric"] = density
         out["num_images"] = self.num_images
         out["counts"] = {
-            s: {m: {r: dict(zip(COUNT_COLUMNS, map(int, self.counts[s][m][i]))) for i, r in enumerate(REGIONS)}
-                for m in METRICS}
+            s: {
+                m: {
+                    r: dict(zip(COUNT_COLUMNS, map(int, self.counts[s][m][i]))) for i, r in enumerate(REGIONS)
+                }
+                for m in METRICS
+            }
             for s in GT_SPLITS
         }
         return out

@@ -21,8 +21,9 @@ def synchronize(device: torch.device | str) -> None:
         torch.mps.synchronize()
 
 
-def measure_runtime(fn: Callable[[], object], *, device: torch.device | str, warmup: int = 3,
-                    repeats: int = 10) -> dict:
+def measure_runtime(
+    fn: Callable[[], object], *, device: torch.device | str, warmup: int = 3, repeats: int = 10
+) -> dict:
     """Time ``fn()`` (already bound to its inputs) under ``torch.inference_mode``.
 
     Returns ``{"median_s", "mean_s", "min_s", "times_s", "warmup", "repeats", "device"}``.

@@ -46,7 +46,11 @@ def temporal_consistency_sums(
         gt_flow: (H, W, 2) px, GT optical flow t -> t+1; gt_valid: (H, W) bool.
     """
     height, width = gt_valid.shape
-    for name, arr, c in (("sf_current", sf_current, 3), ("sf_previous", sf_previous, 3), ("gt_flow", gt_flow, 2)):
+    for name, arr, c in (
+        ("sf_current", sf_current, 3),
+        ("sf_previous", sf_previous, 3),
+        ("gt_flow", gt_flow, 2),
+    ):
         if arr.shape != (height, width, c):
             raise ValueError(f"{name}: expected shape {(height, width, c)}, got {arr.shape}")
     v, u = np.nonzero(gt_valid)

@@ -29,7 +29,7 @@ ROBUST_Q = 0.4
 MASK_EPS = 1e-8
 
 
-def _check_pair(image: torch.Tensor, reconstructed: torch.Tensor, mask: torch.Tensor) -> None:
+def check_image_pair(image: torch.Tensor, reconstructed: torch.Tensor, mask: torch.Tensor) -> None:
     if image.ndim != 4 or image.shape != reconstructed.shape:
         raise ValueError(
             f"census: image and reconstruction must both be (B, C, H, W) of one shape, got "
@@ -117,7 +117,7 @@ def occlusion_aware_census_loss(
     mask: visibility of the reference ``(B, 1, H, W)`` (bool or {0,1}; 1 = visible).
     Neighbours that are occluded in the reference do not count in a pixel's census distance.
     """
-    _check_pair(image, reconstructed, mask)
+    check_image_pair(image, reconstructed, mask)
     visible = mask.to(image.dtype)
     dist = _census_distance(image, reconstructed, neighbourhood(visible, patch_size=patch_size), patch_size)
     return masked_mean(dist, zero_border(visible, border))
@@ -136,7 +136,7 @@ def census_loss(
     Same arguments as ``occlusion_aware_census_loss``; every neighbour counts, the mask only selects
     which pixels enter the final mean.
     """
-    _check_pair(image, reconstructed, mask)
+    check_image_pair(image, reconstructed, mask)
     all_neighbours = torch.ones(1, patch_size * patch_size, 1, 1, dtype=image.dtype, device=image.device)
     dist = _census_distance(image, reconstructed, all_neighbours, patch_size)
     return masked_mean(dist, zero_border(mask.to(image.dtype), border))

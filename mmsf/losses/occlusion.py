@@ -8,6 +8,7 @@ Every mask is boolean ``(B, 1, H, W)``, True = visible, and detached (computed w
 * ``fb_consistency_mask``: the forward-backward check of UFlow (Jonschkowski et al. 2020), the
   alternative the paper compares against: visible where
   ``|f_ab + f_ba(x + f_ab)|^2 < 0.01 (|f_ab|^2 + |f_ba(x + f_ab)|^2) + 0.5``.
+  It has no "< half visible" fallback (UFlow has none either).
 
 ``OCCLUSION_MASKS`` maps ``SelfSupLossConfig.occlusion`` to a function
 ``(*, flow_ab, flow_ba) -> mask on view a`` so that the loss never branches on the variant.

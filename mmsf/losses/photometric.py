@@ -14,7 +14,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from mmsf.losses.census import _check_pair, masked_mean, zero_border
+from mmsf.losses.census import check_image_pair, masked_mean, zero_border
 
 SSIM_WEIGHT = 0.85
 SSIM_C1 = 0.01**2
@@ -55,7 +55,7 @@ def brightness_ssim_loss(
     ``census_border`` frame as the census variants so that the ablation changes only the per-pixel
     photometric measure (a deliberate deviation, see README "Deviations").
     """
-    _check_pair(image, reconstructed, mask)
+    check_image_pair(image, reconstructed, mask)
     l1 = (image - reconstructed).abs().sum(dim=1, keepdim=True)
     per_pixel = ((1.0 - ssim_weight) * l1 + ssim_weight * ssim_distance(image, reconstructed)).mean(
         dim=1, keepdim=True

@@ -279,6 +279,9 @@ def selfsup_loss(
     _check_inputs(left, right, k_left, baseline, disps, disps_r, output, config)
     b, t, _, h, w = left.shape
     layout = _layout(t, output.sceneflow_forward[0].shape[1], output.disparity_next is not None)
+    if disps[0].shape[1] != len(layout.frames):
+        raise ValueError(f"selfsup_loss: {disps[0].shape[1]} disparity time steps (disparity_next included) "
+                         f"for {len(layout.frames)} frames of this layout; expected one per scene-flow step")
     num_pairs = len(layout.src)
     photometric = PHOTOMETRIC_LOSSES[config.photometric]
     occlusion = OCCLUSION_MASKS[config.occlusion]

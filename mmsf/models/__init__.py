@@ -4,4 +4,11 @@ from mmsf.models.builder import PRESETS, build_model
 from mmsf.models.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from mmsf.models.outputs import SceneFlowOutput
 
-__all__ = ["PRESETS", "SceneFlowOutput", "build_model", "load_checkpoint", "read_checkpoint", "save_checkpoint"]
+__all__ = [
+    "PRESETS",
+    "SceneFlowOutput",
+    "build_model",
+    "load_checkpoint",
+    "read_checkpoint",
+    "save_checkpoint",
+]

@@ -15,8 +15,9 @@ from mmsf.models.layers import ConvAct
 class FeaturePyramidEncoder(nn.Module):
     """``(N, 3, H, W)`` images -> list of features, **coarsest first**.
 
-    With ``channels=(32, 64, 96, 128, 192)`` the list holds ``(N, 192, H/32, W/32)``, ``(N, 128, H/16, W/16)``,
-    ..., ``(N, 32, H/2, W/2)`` (sizes rounded up: a stride-2 3x3 conv gives ceil(h / 2)).
+    With ``channels=(32, 64, 96, 128, 192)`` the list holds ``(N, 192, H/32, W/32)``,
+    ``(N, 128, H/16, W/16)``, ..., ``(N, 32, H/2, W/2)`` (sizes round up: a stride-2 3x3 conv gives
+    ceil(h / 2)).
     """
 
     def __init__(self, *, in_channels: int = 3, channels: tuple[int, ...] = (32, 64, 96, 128, 192)) -> None:

@@ -36,7 +36,9 @@ class ConvAct(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         x = self.conv(x)
         if self.negative_slope is not None:
-            x = F.leaky_relu(x, self.negative_slope)
+            # In place: the conv output is not needed by autograd, and LeakyReLU's backward (positive
+            # slope) works from its result.
+            x = F.leaky_relu(x, self.negative_slope, inplace=True)
         return x
 
 
@@ -54,6 +56,11 @@ def initialize_msra(module: nn.Module) -> None:
             nn.init.kaiming_normal_(layer.weight)
             if layer.bias is not None:
                 nn.init.zeros_(layer.bias)
+
+
+def at_least_float32(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in float32, or unchanged if already float32/float64 (keeps float64 for gradcheck)."""
+    return x if x.dtype in (torch.float32, torch.float64) else x.float()
 
 
 def resize_as(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:

@@ -22,7 +22,7 @@ from mmsf import geometry
 from mmsf.models.correlation import cost_volume, normalize_features
 from mmsf.models.decoder import SceneFlowDecoder
 from mmsf.models.encoder import FeaturePyramidEncoder
-from mmsf.models.layers import LEAKY_SLOPE, resize_as
+from mmsf.models.layers import LEAKY_SLOPE, at_least_float32, resize_as
 from mmsf.models.outputs import SceneFlowOutput
 from mmsf.models.warping import sceneflow_to_optical_flow, warp_by_sceneflow
 
@@ -31,10 +31,8 @@ MIN_SIZE = 32  # the 1/32 level must keep at least one pixel
 
 @dataclass
 class _LevelState:
-    hidden_forward: torch.Tensor
-    hidden_backward: torch.Tensor
-    cell_forward: torch.Tensor | None
-    cell_backward: torch.Tensor | None
+    hidden: torch.Tensor  # (2B, C, h, w): forward direction first, then backward
+    cell: torch.Tensor  # (2B, C, h, w), same order
 
 
 @dataclass
@@ -80,14 +78,17 @@ class _SceneFlowBase(nn.Module):
             raise ValueError(f"frames must be (B, T, 3, H, W), got {shape}")
         b, t, _, h, w = frames.shape
         if t < self.min_frames:
-            raise ValueError(f"{type(self).__name__} needs T >= {self.min_frames} frames, got {tuple(frames.shape)}")
+            raise ValueError(f"{type(self).__name__} needs T >= {self.min_frames} frames, "
+                             f"got {tuple(frames.shape)}")
         if h < MIN_SIZE or w < MIN_SIZE:
             raise ValueError(f"frames must be at least {MIN_SIZE}x{MIN_SIZE}, got {tuple(frames.shape)}")
         if not frames.is_floating_point():
             raise ValueError(f"frames must be floating point in [0, 1], got dtype {frames.dtype}")
         if not isinstance(intrinsics, torch.Tensor) or tuple(intrinsics.shape) != (b, 3, 3):
-            shape = tuple(intrinsics.shape) if isinstance(intrinsics, torch.Tensor) else type(intrinsics).__name__
-            raise ValueError(f"intrinsics must be (B, 3, 3) = ({b}, 3, 3) for frames {tuple(frames.shape)}, got {shape}")
+            is_tensor = isinstance(intrinsics, torch.Tensor)
+            got = tuple(intrinsics.shape) if is_tensor else type(intrinsics).__name__
+            raise ValueError(f"intrinsics must be (B, 3, 3) = ({b}, 3, 3) for frames {tuple(frames.shape)}, "
+                             f"got {got}")
 
     def _encode(self, frames: torch.Tensor, intrinsics: torch.Tensor):
         """Encode every frame once. Returns per decoding level (coarsest first) the features
@@ -97,7 +98,8 @@ class _SceneFlowBase(nn.Module):
         num_levels = len(self.decoders)
         feats = [f.reshape(b, t, *f.shape[1:]) for f in pyramid[:num_levels]]
         # Released intrinsics scaling per level: fx, cx by w_l / W and fy, cy by h_l / H (facts §1.9).
-        ks = [geometry.scale_intrinsics(intrinsics.float(), f.shape[-1] / w, f.shape[-2] / h) for f in feats]
+        k = at_least_float32(intrinsics)
+        ks = [geometry.scale_intrinsics(k, f.shape[-1] / w, f.shape[-2] / h) for f in feats]
         # Each level's output is upsampled x4 to the size of the pyramid level two steps finer (facts §1.8).
         finer = [tuple(f.shape[-2:]) for f in pyramid[::-1]]
         out_sizes = [(h, w), *finer[: num_levels - 1]]
@@ -132,13 +134,13 @@ class MultiFrameSceneFlow(_SceneFlowBase):
         self.shared_cell_state = shared_cell_state
         self.recurrent = any(d.recurrent for d in self.decoders)
         if self.recurrent and self.decoders[0].recurrent:
-            raise ValueError("the coarsest level has no previous-level flow and is never recurrent (facts §1.6)")
+            raise ValueError("the coarsest level has no upsampled flow and is never recurrent (facts §1.6)")
 
     def forward(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> SceneFlowOutput:
         """``frames (B, T, 3, H, W)`` in [0, 1], ``intrinsics (B, 3, 3)`` at (H, W) -> T-2 steps."""
         self._check_inputs(frames, intrinsics)
         feats, ks, out_sizes = self._encode(frames, intrinsics)
-        k_full = intrinsics.float()
+        k_full = at_least_float32(intrinsics)
         state = None
         steps_f, steps_b, steps_d = [], [], []
         for t in range(frames.shape[1] - 2):
@@ -154,67 +156,66 @@ class MultiFrameSceneFlow(_SceneFlowBase):
                                sceneflow_backward=_stack(steps_b))
 
     def _triplet(self, triplet, ks, k_full, state: _StepState | None):
+        """Decode one triplet; both directions travel batched as (2B, ...) = (forward, backward)."""
         flow_full = None
         if state is not None and any(d.recurrent and d.propagation.mode == "forward" for d in self.decoders):
             # The splatting flow is detached (released); the splat metric keeps its gradient.
             flow_full = sceneflow_to_optical_flow(state.sceneflow.detach(), state.disparity.detach(), k_full,
                                                   baseline=self.baseline)
         out_f, out_b, out_d, levels = [], [], [], []
+        sf = disp = feat = None  # estimates of the previous (coarser) level
         for lvl, (x0, x1, x2) in enumerate(triplet):
             b, size = x1.shape[0], tuple(x1.shape[-2:])
             if lvl == 0:
-                x0_warp, x2_warp = x0, x2
+                warped = _cat(x2, x0)
             else:
-                sf_f, sf_b, disp = resize_as(sf_f, size), resize_as(sf_b, size), resize_as(disp, size)
-                up = resize_as(self.upconvs[lvl - 1](_cat(feat_f, feat_b)), size)
-                feat_f, feat_b = up[:b], up[b:]
-                warped = warp_by_sceneflow(_cat(x2, x0), _cat(sf_f, sf_b), _cat(disp, disp),
-                                           _cat(ks[lvl], ks[lvl]), baseline=self.baseline)
-                x2_warp, x0_warp = warped[:b], warped[b:]
-            x0n, x0_warp_n, x1n, x2_warp_n = normalize_features([_cat(x0, x0_warp, x1, x2_warp)])[0].split(b)
-            corr = self._correlate(_cat(x1n, x1n), _cat(x2_warp_n, x0_warp_n))
-            corr_f, corr_b = corr[:b], corr[b:]
+                sf, disp = resize_as(sf, size), resize_as(disp, size)
+                feat = resize_as(self.upconvs[lvl - 1](feat), size)
+                warped = warp_by_sceneflow(_cat(x2, x0), sf, _cat(disp, disp), _cat(ks[lvl], ks[lvl]),
+                                           baseline=self.baseline)
+            normalized = normalize_features([_cat(x0, x1, warped)])[0]
+            x0n, x1n, warped_n = normalized[:b], normalized[b:2 * b], normalized[2 * b:]
+            corr = self._correlate(_cat(x1n, x1n), warped_n)  # (corr_f; corr_b)
+            swapped = _cat(corr[b:], corr[:b])
             if lvl == 0:
-                in_f, in_b = torch.cat([x1, corr_f, corr_b], 1), torch.cat([x1, corr_b, corr_f], 1)
+                inputs = [_cat(x1, x1), corr, swapped]
             else:
-                in_f = torch.cat([x1, feat_f, corr_f, corr_b, sf_f, -sf_b, disp], 1)
-                in_b = torch.cat([x1, feat_b, corr_b, corr_f, sf_b, -sf_f, disp], 1)
+                # forward: corr_f, corr_b, sf_f, -sf_b; backward: corr_b, corr_f, sf_b, -sf_f (facts §1.4)
+                inputs = [_cat(x1, x1), feat, corr, swapped, sf, -_cat(sf[b:], sf[:b]), _cat(disp, disp)]
             decoder = self.decoders[lvl]
             align = None
             if decoder.recurrent and state is not None:
                 align = decoder.propagation.prepare(
-                    flow_full=flow_full, disparity_prev_full=state.disparity, feature_prev=x0n, feature_curr=x1n,
-                    sceneflow_backward=sf_b, disparity=disp, intrinsics=ks[lvl], baseline=self.baseline)
+                    flow_full=flow_full, disparity_prev_full=state.disparity, feature_prev=x0n,
+                    feature_curr=x1n, sceneflow_backward=sf[b:], disparity=disp, intrinsics=ks[lvl],
+                    baseline=self.baseline)
             prev = state.levels[lvl] if state is not None else None
-            (feat_f, res_f, logit_f, cell_f), (feat_b, res_b, logit_b, cell_b) = self._decode_pair(
-                decoder, in_f, in_b, align, prev)
-            sf_f, sf_b = (res_f, res_b) if lvl == 0 else (sf_f + res_f, sf_b + res_b)
-            disp = self._disparity((logit_f + logit_b) / 2)
-            out_f.append(sf_f)
-            out_b.append(sf_b)
+            feat, res, logit, cell = self._decode_pair(decoder, torch.cat(inputs, 1), align, prev)
+            sf = res if lvl == 0 else sf + res
+            disp = self._disparity((logit[:b] + logit[b:]) / 2)
+            out_f.append(sf[:b])
+            out_b.append(sf[b:])
             out_d.append(disp)
-            levels.append(_LevelState(feat_f, feat_b, cell_f, cell_b) if decoder.recurrent else None)
+            levels.append(_LevelState(hidden=feat, cell=cell) if decoder.recurrent else None)
         return out_f, out_b, out_d, levels
 
-    def _decode_pair(self, decoder: SceneFlowDecoder, in_f, in_b, align, prev: _LevelState | None):
-        """Run the level's decoder for both directions; returns two (feature, sf, logit, cell) tuples."""
-        b = in_f.shape[0]
-        if align is not None and self.shared_cell_state:
+    def _decode_pair(self, decoder: SceneFlowDecoder, x: torch.Tensor, align, prev: _LevelState | None):
+        """Run the level's decoder on ``x (2B, ...)`` = (forward; backward) inputs; outputs batched alike."""
+        if align is None:
+            return decoder(x, None)
+        b = x.shape[0] // 2
+        if self.shared_cell_state:
             # Released order: forward first (with the backward cell of t-1), then backward (with the new
             # forward cell). Sequential by construction.
-            h, c = align(torch.cat([prev.hidden_forward, prev.cell_backward], 1)).chunk(2, dim=1)
-            out_f = decoder(in_f, (h, c))
-            h, c = align(torch.cat([prev.hidden_backward, out_f[3]], 1)).chunk(2, dim=1)
-            return out_f, decoder(in_b, (h, c))
-        state = None
-        if align is not None:
-            h_f, c_f, h_b, c_b = align(torch.cat(
-                [prev.hidden_forward, prev.cell_forward, prev.hidden_backward, prev.cell_backward], 1)).chunk(4, 1)
-            state = (_cat(h_f, h_b), _cat(c_f, c_b))
-        outs = decoder(_cat(in_f, in_b), state)
-        out_f = tuple(None if o is None else o[:b] for o in outs)
-        out_b = tuple(None if o is None else o[b:] for o in outs)
-        return out_f, out_b
+            h, c = align(torch.cat([prev.hidden[:b], prev.cell[b:]], 1)).chunk(2, dim=1)
+            out_f = decoder(x[:b], (h, c))
+            h, c = align(torch.cat([prev.hidden[b:], out_f[3]], 1)).chunk(2, dim=1)
+            out_b = decoder(x[b:], (h, c))
+            return tuple(_cat(f, bk) for f, bk in zip(out_f, out_b))
+        # One splat for all four states: alignments are (B, ...), states stacked along channels.
+        stacked = [prev.hidden[:b], prev.cell[:b], prev.hidden[b:], prev.cell[b:]]
+        h_f, c_f, h_b, c_b = align(torch.cat(stacked, 1)).chunk(4, dim=1)
+        return decoder(x, (_cat(h_f, h_b), _cat(c_f, c_b)))
 
 
 class TwoFrameSceneFlow(_SceneFlowBase):
@@ -244,6 +245,7 @@ class TwoFrameSceneFlow(_SceneFlowBase):
     def _pair(self, pair, ks):
         """Decode one pair; both directions travel batched as (2B, ...) = (forward, backward)."""
         out = [[], [], [], []]
+        sf = disp = feat = None  # estimates of the previous (coarser) level
         for lvl, (xa, xb) in enumerate(pair):
             b, size = xa.shape[0], tuple(xa.shape[-2:])
             ref, target = _cat(xa, xb), _cat(xb, xa)

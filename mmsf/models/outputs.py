@@ -37,12 +37,13 @@ class SceneFlowOutput:
         disparity_fn: Callable[[torch.Tensor], torch.Tensor],
         sceneflow_fn: Callable[[torch.Tensor], torch.Tensor],
     ) -> SceneFlowOutput:
-        """A new output with ``disparity_fn`` applied to every disparity and ``sceneflow_fn`` to every flow."""
+        """A new output with ``disparity_fn`` applied to every disparity, ``sceneflow_fn`` to every flow."""
+        nxt = None if self.disparity_next is None else [disparity_fn(d) for d in self.disparity_next]
         return SceneFlowOutput(
             disparity=[disparity_fn(d) for d in self.disparity],
             sceneflow_forward=[sceneflow_fn(s) for s in self.sceneflow_forward],
             sceneflow_backward=[sceneflow_fn(s) for s in self.sceneflow_backward],
-            disparity_next=None if self.disparity_next is None else [disparity_fn(d) for d in self.disparity_next],
+            disparity_next=nxt,
         )
 
     def zip_map(
@@ -57,7 +58,9 @@ class SceneFlowOutput:
             nxt = [disparity_fn(a, b) for a, b in zip(self.disparity_next, other.disparity_next)]
         return SceneFlowOutput(
             disparity=[disparity_fn(a, b) for a, b in zip(self.disparity, other.disparity)],
-            sceneflow_forward=[sceneflow_fn(a, b) for a, b in zip(self.sceneflow_forward, other.sceneflow_forward)],
-            sceneflow_backward=[sceneflow_fn(a, b) for a, b in zip(self.sceneflow_backward, other.sceneflow_backward)],
+            sceneflow_forward=[sceneflow_fn(a, b) for a, b in zip(self.sceneflow_forward,
+                                                                   other.sceneflow_forward)],
+            sceneflow_backward=[sceneflow_fn(a, b) for a, b in zip(self.sceneflow_backward,
+                                                                    other.sceneflow_backward)],
             disparity_next=nxt,
         )

@@ -14,6 +14,7 @@ from typing import Literal
 import torch
 
 from mmsf.geometry import pixel_grid
+from mmsf.models.layers import at_least_float32
 
 SplatMode = Literal["summation", "average", "softmax"]
 
@@ -37,7 +38,8 @@ def _splat_sum(values: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
         xi, yi = x0 + ox, y0 + oy
         # Comparisons on float coordinates also reject NaN/inf targets.
         inside = (xi >= 0) & (xi <= w - 1) & (yi >= 0) & (yi <= h - 1)
-        index = (yi.clamp(0, h - 1) * w + xi.clamp(0, w - 1)).long().reshape(b, 1, h * w)
+        flat = torch.where(inside, yi * w + xi, torch.zeros_like(xi))
+        index = flat.long().reshape(b, 1, h * w)
         weight = torch.where(inside, weight, torch.zeros_like(weight)).reshape(b, 1, h * w)
         out = out.scatter_add(2, index.expand(b, c, h * w), src * weight.to(src.dtype))
     return out.reshape(b, c, h, w)
@@ -58,7 +60,7 @@ def softsplat(
     * ``softmax``:  sum of ``exp(metric) * input`` / (sum of ``exp(metric)`` + eps), ``metric (B, 1, H, W)``;
       larger metric wins collisions (the network uses disparity, i.e. nearer points win).
 
-    Computed in float32 (bf16 accumulation of many contributions is too coarse), returned in
+    Computed in at least float32 (bf16 accumulation of many contributions is too coarse), returned in
     ``input.dtype``. Pixels nobody splats to are 0 in every mode.
     """
     if input.ndim != 4 or flow.ndim != 4 or flow.shape[1] != 2:
@@ -66,8 +68,8 @@ def softsplat(
                          f"{tuple(input.shape)} and {tuple(flow.shape)}")
     if input.shape[0] != flow.shape[0] or input.shape[-2:] != flow.shape[-2:]:
         raise ValueError(f"softsplat: input {tuple(input.shape)} and flow {tuple(flow.shape)} disagree")
-    x = input.float()
-    flow = flow.float()
+    x = at_least_float32(input)
+    flow = flow.to(x.dtype)
     if mode == "summation":
         return _splat_sum(x, flow).to(input.dtype)
     if mode == "average":
@@ -76,7 +78,7 @@ def softsplat(
         if metric is None or metric.shape != (x.shape[0], 1, *x.shape[-2:]):
             got = None if metric is None else tuple(metric.shape)
             raise ValueError(f"softsplat softmax mode needs metric (B, 1, H, W), got {got}")
-        weight = torch.exp(metric.float())
+        weight = torch.exp(metric.to(x.dtype))
         x = torch.cat([x * weight, weight], 1)
     else:
         raise ValueError(f"softsplat mode must be summation, average or softmax, got {mode!r}")

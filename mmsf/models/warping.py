@@ -19,7 +19,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from mmsf import geometry
-from mmsf.models.layers import ConvAct, resize_as
+from mmsf.models.layers import ConvAct, at_least_float32, resize_as
 from mmsf.models.splatting import softsplat
 
 # The released projection clamps pixel coordinates to +-1.5 W (both axes use the width).
@@ -46,14 +46,20 @@ def sceneflow_to_optical_flow(
     """Optical flow ``(B, 2, H, W)`` in pixels induced by ``sceneflow (B, 3, H, W)`` at the points of
     ``disparity (B, 1, H, W)`` (fraction of width), ``intrinsics (B, 3, 3)`` valid at (H, W)."""
     with torch.autocast(device_type=sceneflow.device.type, enabled=False):
-        sceneflow, disparity, intrinsics = sceneflow.float(), disparity.float(), intrinsics.float()
+        sceneflow, disparity = at_least_float32(sceneflow), at_least_float32(disparity)
+        intrinsics = intrinsics.to(sceneflow.dtype)
         coords = _project_clamped(_points(disparity, intrinsics, baseline) + sceneflow, intrinsics)
         h, w = disparity.shape[-2:]
         return coords - geometry.pixel_grid(h, w, device=coords.device, dtype=coords.dtype)
 
 
 def warp_by_sceneflow(
-    x: torch.Tensor, sceneflow: torch.Tensor, disparity: torch.Tensor, intrinsics: torch.Tensor, *, baseline: float
+    x: torch.Tensor,
+    sceneflow: torch.Tensor,
+    disparity: torch.Tensor,
+    intrinsics: torch.Tensor,
+    *,
+    baseline: float,
 ) -> torch.Tensor:
     """Backward-warp ``x (B, C, H, W)`` of the target frame into the reference frame.
 
@@ -63,13 +69,15 @@ def warp_by_sceneflow(
     """
     h, w = x.shape[-2:]
     with torch.autocast(device_type=x.device.type, enabled=False):
-        k = intrinsics.float()
-        coords = _project_clamped(_points(disparity.float(), k, baseline) + sceneflow.float(), k)
+        xf = at_least_float32(x)
+        k = intrinsics.to(xf.dtype)
+        points = _points(disparity.to(xf.dtype), k, baseline) + sceneflow.to(xf.dtype)
+        coords = _project_clamped(points, k)
         # max(., 1) guards 1-pixel-wide levels of tiny inputs (the released code divides by zero there).
-        scale = torch.tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)], device=x.device).reshape(1, 2, 1, 1)
-        grid = (coords * scale - 1.0).permute(0, 2, 3, 1)
-        warped = F.grid_sample(x.float(), grid, mode="bilinear", padding_mode="zeros", align_corners=True)
-        ones = torch.ones_like(x[:, :1], dtype=torch.float32)
+        scale = torch.tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)], dtype=xf.dtype, device=x.device)
+        grid = (coords * scale.reshape(1, 2, 1, 1) - 1.0).permute(0, 2, 3, 1)
+        warped = F.grid_sample(xf, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+        ones = torch.ones_like(xf[:, :1])
         inside = F.grid_sample(ones, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
         warped = warped * (inside > INSIDE_THRESHOLD).to(warped.dtype)
     return warped.to(x.dtype)
@@ -97,7 +105,8 @@ class Alignment:
         if self.mode == "none":
             return state
         if self.mode == "backward":
-            return warp_by_sceneflow(state, self.sceneflow, self.disparity, self.intrinsics, baseline=self.baseline)
+            return warp_by_sceneflow(state, self.sceneflow, self.disparity, self.intrinsics,
+                                     baseline=self.baseline)
         warped = softsplat(state, self.flow, mode="softmax", metric=self.metric)
         return warped * self.mask.to(warped.dtype)
 
@@ -194,8 +203,8 @@ class StatePropagation(nn.Module):
         return Alignment(mode="forward", flow=flow, metric=metric, mask=mask)
 
     def _validity(self, feature_prev, feature_curr, flow, metric) -> torch.Tensor:
-        warped = softsplat(feature_prev, flow, mode="softmax", metric=metric).float()
-        curr = feature_curr.float()
+        warped = at_least_float32(softsplat(feature_prev, flow, mode="softmax", metric=metric))
+        curr = feature_curr.to(warped.dtype)
         score = (warped * curr).sum(dim=1, keepdim=True)
         if self.validity_mode == "learned":
             return (self.validity(score.to(feature_curr.dtype)) > self.validity_threshold).float()

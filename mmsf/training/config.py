@@ -42,7 +42,7 @@ class ScheduleConfig:
     gamma: float = 0.5
 
     def __post_init__(self) -> None:
-        check_milestones(milestones=self.milestones, total_steps=self.total_steps)
+        check_milestones(milestones=self.milestones, total_steps=self.total_steps, where="")
 
 
 @dataclass(frozen=True)

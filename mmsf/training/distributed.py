@@ -12,6 +12,7 @@ import datetime
 import os
 from collections.abc import Mapping
 from dataclasses import dataclass
+from typing import Any
 
 import torch
 import torch.distributed as dist
@@ -103,14 +104,16 @@ def all_reduce_sum(values: Mapping[str, float], *, info: DistInfo) -> dict[str, 
 
 def all_reduce_mean(values: Mapping[str, float], *, info: DistInfo) -> dict[str, float]:
     """Mean of logged scalars over ranks (each rank passes its own values for the same keys)."""
+    if not info.distributed:
+        return dict(values)
     summed = all_reduce_sum(values, info=info)
     return {k: v / info.world_size for k, v in summed.items()}
 
 
-def all_gather_strings(value: str, *, info: DistInfo) -> list[str]:
-    """Every rank's ``value``, indexed by rank."""
+def all_gather_objects(value: Any, *, info: DistInfo) -> list[Any]:
+    """Every rank's ``value`` (picklable), indexed by rank."""
     if not info.distributed:
         return [value]
-    gathered: list[str | None] = [None] * info.world_size
+    gathered: list[Any] = [None] * info.world_size
     dist.all_gather_object(gathered, value)
-    return [str(v) for v in gathered]
+    return gathered

@@ -12,28 +12,23 @@ initialisation for a resume and shifted its epoch counters, facts 7.2 #14).
 
 from __future__ import annotations
 
-import logging
 from pathlib import Path
 
-import numpy as np
 import torch
-import torch.nn.functional as F
 from torch import nn
 
 from mmsf.data.loader import ClipBatch
 from mmsf.data.shards import shard_urls
-from mmsf.evaluation.metrics import FrameEstimate, FrameGT, frame_counts
-from mmsf.geometry import disp_to_depth, disparity_next, sceneflow_to_flow
+from mmsf.evaluation.evaluator import frame_gt, predict_batch
+from mmsf.evaluation.metrics import frame_counts
 from mmsf.losses import FinetuneLossConfig, SelfSupLossConfig, finetune_loss
 from mmsf.models.checkpoint import load_checkpoint
-from mmsf.models.postprocess import flip_postprocess
+from mmsf.models.postprocess import blend_flipped, flipped_forward
 from mmsf.training.config import FinetuneConfig
 from mmsf.training.distributed import DistInfo
 from mmsf.training.fit import as_float32, autocast, fit, prepare_out_dir, resolve_flags, start
 from mmsf.training.loop import SelfSupStep, mean_over_clips
 from mmsf.training.streams import DataStream
-
-log = logging.getLogger(__name__)
 
 SF_METRICS = ("D1", "D2", "Fl", "SF")
 
@@ -56,9 +51,11 @@ class FinetuneStep(SelfSupStep):
         selfsup_total, selfsup_parts, output = self.selfsup(batch, detach_disparity=detach_disparity)
         output_pp = None
         if batch.gt is not None:
-            # Raw clips (no GT) skip this pass: its output only enters the supervised terms.
+            # = flip_postprocess(model, left, k_left), reusing the left pass: 3 network passes per step as
+            # released. Raw clips (no GT) skip the flipped pass: it only enters the supervised terms.
             with autocast(batch.left.device, self.amp):
-                output_pp = as_float32(flip_postprocess(self.model, batch.left, batch.k_left))
+                flipped = as_float32(flipped_forward(self.model, batch.left, batch.k_left))
+            output_pp = output.zip_map(flipped, blend_flipped, blend_flipped)
         total, parts = finetune_loss(
             selfsup_total=selfsup_total, output_pp=output_pp, gt=batch.gt, config=self.finetune_config
         )
@@ -66,55 +63,20 @@ class FinetuneStep(SelfSupStep):
         return total, parts, output
 
 
-def frame_estimate(output_pp, gt, index: int, baseline: float) -> FrameEstimate:
-    """Dense estimate of sample ``index`` at GT resolution from the last time step (facts 5.1)."""
-    hg, wg = gt.disp_occ_0.shape[-2:]
-    disparity = output_pp.disparity[0][index : index + 1, -1]  # (1, 1, h, w) fraction of width
-    sceneflow = output_pp.sceneflow_forward[0][index : index + 1, -1]  # (1, 3, h, w) m
-    disp_px = F.interpolate(disparity, size=(hg, wg), mode="bilinear", align_corners=True) * wg
-    sf = F.interpolate(sceneflow, size=(hg, wg), mode="bilinear", align_corners=True)
-    k = gt.k[index : index + 1].to(disp_px.dtype)
-    fx = k[:, 0, 0]
-    disp_1 = disparity_next(disp_px, sf[:, 2:3], fx, baseline)
-    flow = sceneflow_to_flow(sf, disp_to_depth(disp_px, fx, baseline), k)
-    d0, d1 = disp_px[0, 0].cpu().numpy(), disp_1[0, 0].cpu().numpy()
-    all_valid = np.ones((hg, wg), dtype=bool)
-    return FrameEstimate(
-        disp_0=d0,
-        disp_0_valid=all_valid,
-        disp_1=d1,
-        disp_1_valid=all_valid,
-        flow=flow[0].permute(1, 2, 0).cpu().numpy(),
-        flow_valid=all_valid,
-    )
+def sf_validation_sums(model: nn.Module, batch: ClipBatch) -> dict:
+    """name -> (100 x outlier pixels, GT pixels) of D1, D2, Fl, SF (all regions, occ GT) for one batch.
 
-
-def frame_gt(gt, index: int) -> FrameGT:
-    """Sample ``index`` of a batched ``KittiGT`` as the metric's numpy ``FrameGT``."""
-    fields = {}
-    for name in FrameGT.__dataclass_fields__:
-        value = getattr(gt, name)[index].cpu()
-        fields[name] = value.permute(1, 2, 0).numpy() if value.shape[0] == 2 else value[0].numpy()
-    return FrameGT(**fields)
-
-
-def sf_validation_sums(model: nn.Module, batch: ClipBatch, *, amp: bool, baseline: float) -> dict:
-    """name -> (outlier pixels, GT pixels) of D1, D2, Fl, SF (all regions, occ GT) for one batch."""
-    if batch.gt is None:
-        raise ValueError(f"fine-tune validation clips need KITTI 2015 ground truth (clips {batch.keys})")
-    with autocast(batch.left.device, amp):
-        output_pp = as_float32(flip_postprocess(model, batch.left, batch.k_left))
+    The prediction is the evaluation's (mmsf.evaluation.evaluator): flip post-processed, last time step,
+    at GT resolution, in float32 even when training runs under bf16 autocast.
+    """
     sums = {name: [0, 0] for name in SF_METRICS}
-    for index in range(batch.left.shape[0]):
-        counts = frame_counts(
-            gt=frame_gt(batch.gt, index), estimate=frame_estimate(output_pp, batch.gt, index, baseline)
-        )
+    for index, prediction in enumerate(predict_batch(model, batch, flip_pp=True)):
+        counts = frame_counts(gt=frame_gt(batch.gt, index), estimate=prediction.estimate())
         for name in SF_METRICS:
             errors, pixels = counts["occ"][name][2, :2]  # row "all", columns errors / pixels
             sums[name][0] += int(errors)
             sums[name][1] += int(pixels)
-    # percent, as the benchmark reports it
-    return {name: (100.0 * errors, pixels) for name, (errors, pixels) in sums.items()}
+    return {name: (100.0 * errors, pixels) for name, (errors, pixels) in sums.items()}  # percent
 
 
 def finetune(
@@ -130,7 +92,7 @@ def finetune(
     max_steps: int | None = None,
 ) -> Path:
     """Fine-tune the model of ``init`` into ``out_dir``; returns the path of ``final.ckpt``."""
-    prepare_out_dir(out_dir, resume=resume, config=config, info=info)
+    prepare_out_dir(out_dir, resume=resume, info=info)
     amp, channels_last = resolve_flags(config.run, info.device)
     # Even steps draw KITTI 2015, odd steps raw clips (released CustomBatchSampler_Multi).
     streams = [
@@ -157,9 +119,7 @@ def finetune(
             return mean_over_clips(
                 val_urls,
                 config.val_data,
-                lambda batch: sf_validation_sums(
-                    model, batch, amp=amp, baseline=config.finetune_loss.baseline
-                ),
+                lambda batch: sf_validation_sums(model, batch),
                 max_clips=config.run.val_clips,
                 info=info,
             )

@@ -23,8 +23,8 @@ from mmsf.config import save_config, to_dict
 from mmsf.models.checkpoint import read_checkpoint
 from mmsf.training import state as ckpt
 from mmsf.training.config import OptimizerConfig, RunConfig, ScheduleConfig
-from mmsf.training.distributed import DistInfo, all_gather_strings, all_reduce_mean, barrier
-from mmsf.training.logging import RunLogger, prediction_pictures
+from mmsf.training.distributed import DistInfo, all_gather_objects, all_reduce_mean, barrier
+from mmsf.training.logging import Meter, RunLogger, prediction_pictures
 from mmsf.training.schedule import build_scheduler, detach_disparity_at
 from mmsf.training.streams import DataStream
 from mmsf.utils.io import atomic_write_json
@@ -64,8 +64,8 @@ def state_hash(model: nn.Module) -> str:
     return digest.hexdigest()
 
 
-def prepare_out_dir(out_dir: Path, *, resume: bool, config, info: DistInfo) -> None:
-    """Refuse to overwrite an existing run unless resuming; write the resolved config."""
+def prepare_out_dir(out_dir: Path, *, resume: bool, info: DistInfo) -> None:
+    """Refuse to overwrite an existing run unless resuming."""
     existing = [p for p in (out_dir / "checkpoints" / ckpt.LATEST, out_dir / ckpt.FINAL) if p.exists()]
     if existing and not resume:
         raise ValueError(
@@ -74,7 +74,6 @@ def prepare_out_dir(out_dir: Path, *, resume: bool, config, info: DistInfo) -> N
         )
     if info.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
-        save_config(config, out_dir / "config.yaml")
     barrier(info)
 
 
@@ -94,9 +93,8 @@ class Run:
     out_dir: Path
     info: DistInfo
     model: nn.Module  # the bare model: checkpoints hold its weights
-    step_module: (
-        nn.Module
-    )  # forward(batch, detach_disparity) -> (total, parts, output); DDP-wrapped if distributed
+    # forward(batch, detach_disparity) -> (total, parts, output); DDP-wrapped when distributed
+    step_module: nn.Module
     optimizer: torch.optim.Optimizer
     scheduler: torch.optim.lr_scheduler.LRScheduler
     streams: Sequence[DataStream]  # step s draws its clip from streams[s % len(streams)]
@@ -150,13 +148,23 @@ def start(
             config=config_dict,
             device=info.device,
         )
+        positions = state.data[info.rank] if len(state.data) == info.world_size else state.data[0]
+        if len(state.data) != info.world_size:
+            log.warning(
+                "%s was written by %d ranks, this run has %d: data positions are approximate",
+                path,
+                len(state.data),
+                info.world_size,
+            )
         for stream in streams:
-            stream.load_state_dict(state.data[stream.name])
+            stream.load_state_dict(positions[stream.name])
         log.info("resumed from %s at step %d", path, state.step)
     elif resume:
         log.info("%s: no checkpoint yet; starting at step 0", out_dir / "checkpoints")
+    if info.is_main:  # only now: a resume with a different config must not overwrite the run's config.yaml
+        save_config(config, out_dir / "config.yaml")
     if info.distributed:
-        # find_unused_parameters: the `official` preset's level-0 LSTM weights never get a gradient (facts 1.11).
+        # find_unused_parameters: the `official` level-0 LSTM weights never get a gradient (facts 1.11).
         step_module = nn.parallel.DistributedDataParallel(step_module, find_unused_parameters=True)
     stop = schedule.total_steps if max_steps is None else min(schedule.total_steps, max_steps)
     return Run(
@@ -195,6 +203,25 @@ def train_step(run: Run, batch) -> tuple[dict[str, float], object, bool]:
     return values, output, finite
 
 
+def _check_skips(skips: int, *, step: int, keys: list[str]) -> int:
+    """Count consecutive skipped updates; too many in a row means the run has diverged."""
+    if skips:
+        log.warning("step %d: non-finite gradients (clips %s); update skipped", step, keys)
+    if skips >= MAX_CONSECUTIVE_SKIPS:
+        raise RuntimeError(f"{skips} consecutive steps with non-finite gradients up to step {step}: diverged")
+    return skips
+
+
+def _pictures(batch, output) -> dict:
+    """Pictures of sample 0's last centre frame (frame T-2 of the clip, output time step -1)."""
+    return prediction_pictures(
+        image=batch.left[0, -2],
+        disparity=output.disparity[0][0, -1],
+        sceneflow=output.sceneflow_forward[0][0, -1],
+        intrinsics=batch.k_left[0],
+    )
+
+
 def _due(step: int, interval: int) -> bool:
     return interval > 0 and step % interval == 0
 
@@ -219,7 +246,8 @@ def _validate(run: Run, logger: RunLogger) -> None:
 
 
 def _save_latest(run: Run, logger: RunLogger) -> None:
-    run.state.data = {stream.name: stream.state_dict() for stream in run.streams}
+    # Every rank's stream position: ranks reading finite (non-resampled) shards end epochs at different steps.
+    run.state.data = all_gather_objects({s.name: s.state_dict() for s in run.streams}, info=run.info)
     logger.flush()
     if run.info.is_main:
         ckpt.save_latest(
@@ -250,48 +278,26 @@ def fit(run: Run) -> Path:
         stop_step=run.stop_step,
     )
     skips = 0
-    interval: dict[str, tuple[float, int]] = {}  # name -> (sum, count) since the last log line
+    meter = Meter()  # loss parts averaged over the log interval
     try:
         while run.state.step < run.stop_step:
             batch = next(run.streams[run.state.step % len(run.streams)]).to(info.device)
+            lr = run.optimizer.param_groups[0]["lr"]  # the rate of this update (logged)
             values, output, applied = train_step(run, batch)
-            skips = 0 if applied else skips + 1
-            if skips:
-                log.warning(
-                    "step %d: non-finite gradients (clips %s); update skipped", run.state.step, batch.keys
-                )
-            if skips >= MAX_CONSECUTIVE_SKIPS:
-                raise RuntimeError(
-                    f"{skips} consecutive steps with non-finite gradients up to step "
-                    f"{run.state.step}: training diverged"
-                )
+            skips = _check_skips(0 if applied else skips + 1, step=run.state.step, keys=batch.keys)
             run.state.step += 1
-            step = run.state.step
-            last = step == run.stop_step
+            step, last = run.state.step, run.state.step == run.stop_step
             logger.sample_keys(step, batch.keys)
             logger.advance(1, loss=values["total"])
-            for name, value in {**values, "skipped": float(not applied)}.items():
-                previous_sum, previous_count = interval.get(name, (0.0, 0))
-                interval[name] = (previous_sum + value, previous_count + 1)
+            meter.add({**values, "skipped": float(not applied)})
             if _due(step, cfg.log_interval) or last:
-                means = {name: total / count for name, (total, count) in interval.items()}
-                means = all_reduce_mean(means, info=info) if info.distributed else means
-                means["lr"] = run.optimizer.param_groups[0]["lr"]
-                means["clips_per_s"] = logger.throughput(
-                    step, clips_per_step=info.world_size * batch.left.shape[0]
+                means = all_reduce_mean(meter.pop(), info=info)
+                clips = info.world_size * batch.left.shape[0]
+                logger.scalars(
+                    step, {**means, "lr": lr, "clips_per_s": logger.throughput(step, clips)}, group="train"
                 )
-                logger.scalars(step, means, group="train")
-                interval = {}
             if info.is_main and _due(step, cfg.image_every):
-                logger.images(
-                    step,
-                    prediction_pictures(
-                        image=batch.left[0, -2],
-                        disparity=output.disparity[0][0, -1],
-                        sceneflow=output.sceneflow_forward[0][0, -1],
-                        intrinsics=batch.k_left[0],
-                    ),
-                )
+                logger.images(step, _pictures(batch, output))
             if run.validate is not None and (_due(step, cfg.val_interval) or last):
                 _validate(run, logger)
             if _due(step, cfg.ckpt_interval) or last:
@@ -308,7 +314,7 @@ def _finish(run: Run, logger: RunLogger) -> Path:
         run.out_dir / "ranks" / f"rank-{run.info.rank:03d}.json",
         {"rank": run.info.rank, "step": run.state.step, "state_sha256": digest},
     )
-    digests = all_gather_strings(digest, info=run.info)
+    digests = all_gather_objects(digest, info=run.info)
     if len(set(digests)) != 1:
         raise RuntimeError(f"replicas hold different weights at step {run.state.step}: {digests}")
     final = run.out_dir / ckpt.FINAL

@@ -38,6 +38,25 @@ def _truncate_jsonl(path: Path, *, max_step: int) -> None:
     atomic_write_text(path, "".join(f"{line}\n" for line in kept))
 
 
+class Meter:
+    """Running means of named scalars between two log lines."""
+
+    def __init__(self) -> None:
+        self._sums: dict[str, float] = {}
+        self._counts: dict[str, int] = {}
+
+    def add(self, values: dict[str, float]) -> None:
+        for name, value in values.items():
+            self._sums[name] = self._sums.get(name, 0.0) + float(value)
+            self._counts[name] = self._counts.get(name, 0) + 1
+
+    def pop(self) -> dict[str, float]:
+        """The means since the last pop (then reset)."""
+        means = {name: total / self._counts[name] for name, total in self._sums.items()}
+        self._sums, self._counts = {}, {}
+        return means
+
+
 class RunLogger:
     """Create on every rank; only rank 0 writes the shared logs."""
 
@@ -79,7 +98,7 @@ class RunLogger:
             self._log.write(json.dumps({"event": event, "step": step, **fields}, sort_keys=True) + "\n")
             self._log.flush()
 
-    def throughput(self, step: int, *, clips_per_step: int) -> float:
+    def throughput(self, step: int, clips_per_step: int) -> float:
         """Clips per second since the last call (all ranks together)."""
         now = time.perf_counter()
         rate = (step - self._last_step) * clips_per_step / max(now - self._last_time, 1e-9)

@@ -21,7 +21,7 @@ from mmsf.losses import SelfSupLossConfig, selfsup_loss
 from mmsf.models import build_model
 from mmsf.models.postprocess import flipped_forward
 from mmsf.training.config import ExperimentConfig
-from mmsf.training.distributed import DistInfo, all_reduce_sum
+from mmsf.training.distributed import DistInfo, all_gather_objects
 from mmsf.training.fit import as_float32, autocast, fit, init_weights, prepare_out_dir, resolve_flags, start
 from mmsf.training.streams import DataStream
 
@@ -77,8 +77,12 @@ def mean_over_clips(
                 sums[name] = sums.get(name, 0.0) + float(value)
                 sums[f"{name}/count"] = sums.get(f"{name}/count", 0.0) + float(count)
             clips += 1
-    if info.distributed:
-        sums = all_reduce_sum(sums, info=info)
+    # Gathered rather than all-reduced: a rank whose shards held no validation clip has no keys at all.
+    merged: dict[str, float] = {}
+    for rank_sums in all_gather_objects(sums, info=info):
+        for name, value in rank_sums.items():
+            merged[name] = merged.get(name, 0.0) + value
+    sums = merged
     names = [k for k in sums if not k.endswith("/count")]
     if not names:
         raise RuntimeError(f"validation yielded no clips (shards: {urls[0]} ...)")
@@ -97,7 +101,7 @@ def train(
     max_steps: int | None = None,
 ) -> Path:
     """Self-supervised training into ``out_dir``; returns the path of ``final.ckpt``."""
-    prepare_out_dir(out_dir, resume=resume, config=config, info=info)
+    prepare_out_dir(out_dir, resume=resume, info=info)
     amp, channels_last = resolve_flags(config.run, info.device)
     torch.manual_seed(config.run.seed)  # identical initial weights on every rank (DDP also broadcasts them)
 

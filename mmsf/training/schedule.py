@@ -29,13 +29,14 @@ PAPER_FINETUNE_MILESTONES = (10_000, 20_000, 30_000, 35_000, 40_000)
 
 def check_milestones(*, milestones: Sequence[int], total_steps: int, where: str = "schedule") -> None:
     """Raise ValueError unless milestones are strictly increasing, positive and below total_steps."""
+    prefix = f"{where}: " if where else ""
     if total_steps <= 0:
-        raise ValueError(f"{where}: total_steps must be positive, got {total_steps}")
+        raise ValueError(f"{prefix}total_steps must be positive, got {total_steps}")
     ms = list(milestones)
     if any(m <= 0 for m in ms) or any(b <= a for a, b in zip(ms, ms[1:])):
-        raise ValueError(f"{where}: milestones must be positive and strictly increasing, got {ms}")
+        raise ValueError(f"{prefix}milestones must be positive and strictly increasing, got {ms}")
     if ms and ms[-1] >= total_steps:
-        raise ValueError(f"{where}: milestone {ms[-1]} is not below total_steps {total_steps}")
+        raise ValueError(f"{prefix}milestone {ms[-1]} is not below total_steps {total_steps}")
 
 
 def learning_rate_at(*, step: int, base_lr: float, milestones: Sequence[int], gamma: float) -> float:

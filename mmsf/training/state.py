@@ -43,7 +43,8 @@ class TrainingState:
     step: int = 0  # number of optimizer updates done
     best_value: float | None = None  # lowest validation value so far
     best_step: int | None = None
-    data: dict[str, dict[str, int]] = field(default_factory=dict)  # stream name -> DataStream.state_dict()
+    # per rank: stream name -> DataStream.state_dict()
+    data: list[dict[str, dict[str, int]]] = field(default_factory=list)
 
 
 def code_version() -> str:
@@ -145,11 +146,10 @@ def save_weights(
 
 
 def checkpoint_extra(payload: dict, path: Path) -> dict[str, Any]:
-    """The ``extra`` dict stored by save_checkpoint; a file without one is not a training checkpoint."""
-    extra = payload.get("extra")
-    if not isinstance(extra, dict) or "step" not in extra:
-        raise ValueError(f"{path}: not an mmsf training checkpoint (no 'extra' record with a step)")
-    return extra
+    """The training record that save_checkpoint stored beside the weights (its ``extra`` entries)."""
+    if "step" not in payload or "kind" not in payload:
+        raise ValueError(f"{path}: not an mmsf training checkpoint (no kind/step record)")
+    return payload
 
 
 def find_resume_checkpoint(ckpt_dir: Path) -> tuple[Path, dict] | None:
@@ -218,7 +218,7 @@ def restore_training(
         step=int(extra["step"]),
         best_value=extra["best_value"],
         best_step=extra["best_step"],
-        data={k: dict(v) for k, v in extra["data"].items()},
+        data=[{name: dict(position) for name, position in rank.items()} for rank in extra["data"]],
     )
 
 

@@ -1,17 +1,15 @@
 """Endless, resumable streams of training clips over data epochs.
 
-A ``DataStream`` rebuilds the WebDataset loader at every data epoch with a seed derived from
-(loader seed, epoch), so the clip order of epoch ``e`` is a pure function of the config and ``e``.
-Its position is ``(epoch, consumed)``; it is saved in ``latest.ckpt`` and on resume the epoch's loader
-is rebuilt and ``consumed`` clips are drawn and dropped. That makes a resumed run see exactly the
-clips an uninterrupted run would (bit-identical weights on CPU when the loader is deterministic for
-a fixed seed), at the cost of re-decoding at most one data epoch of clips on resume.
-(Plain webdataset has no cheaper mid-epoch seek; see ecosystem facts 6.)
+A ``DataStream`` iterates the loader epoch after epoch. The loader draws all its randomness from
+generators seeded by (seed, rank, worker, epoch), so the clips of epoch ``e`` are a pure function of the
+config and ``e``. The stream's position is ``(epoch, consumed)``; it is saved in ``latest.ckpt``, and on
+resume the loader is set to that epoch and ``consumed`` clips are drawn and dropped. A resumed run thus
+sees exactly the clips an uninterrupted run would (bit-identical weights on CPU), at the cost of
+re-decoding at most one data epoch on resume: plain webdataset has no cheaper mid-epoch seek.
 """
 
 from __future__ import annotations
 
-import dataclasses
 import logging
 from collections.abc import Iterator
 
@@ -21,25 +19,17 @@ from mmsf.data.loader import ClipBatch, LoaderConfig, make_loader
 
 log = logging.getLogger(__name__)
 
-_EPOCH_SEED_STRIDE = 1_000_003  # a prime, so (seed, epoch) pairs of nearby seeds do not collide
-
 
 class DataStream:
     """``next(stream)`` -> ClipBatch, forever; ``state_dict()`` / ``load_state_dict()`` for resume."""
 
     def __init__(self, *, name: str, urls: list[str], config: LoaderConfig, show_progress: bool = True):
-        if not urls:
-            raise ValueError(f"{name}: no shard urls")
         self.name = name
-        self.urls = list(urls)
-        self.config = config
+        self.loader = make_loader(urls, config)
         self.show_progress = show_progress
         self.epoch = 0
-        self.consumed = 0  # clips drawn from the current epoch
+        self.consumed = 0  # batches drawn from the current epoch
         self._iterator: Iterator[ClipBatch] | None = None
-
-    def epoch_config(self, epoch: int) -> LoaderConfig:
-        return dataclasses.replace(self.config, seed=self.config.seed + _EPOCH_SEED_STRIDE * epoch)
 
     def state_dict(self) -> dict[str, int]:
         return {"epoch": self.epoch, "consumed": self.consumed}
@@ -49,13 +39,18 @@ class DataStream:
         self._iterator = None
 
     def _open(self) -> Iterator[ClipBatch]:
-        iterator = iter(make_loader(self.urls, self.epoch_config(self.epoch)))
+        self.loader.epoch = self.epoch
+        iterator = iter(self.loader)
         if self.consumed:
-            log.info("%s: fast-forwarding %d clips into data epoch %d", self.name, self.consumed, self.epoch)
-            skip = range(self.consumed)
-            if self.show_progress:
-                skip = tqdm(skip, desc=f"{self.name}: resume data position", leave=False)
-            for _ in skip:
+            log.info(
+                "%s: fast-forwarding %d batches into data epoch %d", self.name, self.consumed, self.epoch
+            )
+            for _ in tqdm(
+                range(self.consumed),
+                desc=f"{self.name}: restore data position",
+                leave=False,
+                disable=not self.show_progress,
+            ):
                 if next(iterator, None) is None:
                     raise RuntimeError(
                         f"{self.name}: data epoch {self.epoch} ended before the saved position "
@@ -72,7 +67,7 @@ class DataStream:
         batch = next(self._iterator, None)
         if batch is None:
             if self.consumed == 0:
-                raise RuntimeError(f"{self.name}: the loader yielded no clips (shards: {self.urls[0]} ...)")
+                raise RuntimeError(f"{self.name}: data epoch {self.epoch} yielded no clips")
             self.epoch, self.consumed = self.epoch + 1, 0
             self._iterator = self._open()
             batch = next(self._iterator, None)

@@ -24,8 +24,16 @@ import numpy as np
 
 # KITTI devkit disparity colour map: (r, g, b, relative bin width)
 _DISP_MAP = np.array(
-    [[0, 0, 0, 114], [0, 0, 1, 185], [1, 0, 0, 114], [1, 0, 1, 174],
-     [0, 1, 0, 114], [0, 1, 1, 185], [1, 1, 0, 114], [1, 1, 1, 0]],
+    [
+        [0, 0, 0, 114],
+        [0, 0, 1, 185],
+        [1, 0, 0, 114],
+        [1, 0, 1, 174],
+        [0, 1, 0, 114],
+        [0, 1, 1, 185],
+        [1, 1, 0, 114],
+        [1, 1, 1, 0],
+    ],
     dtype=np.float64,
 )
 SCENEFLOW_L_CENTRE = 50.0
@@ -33,8 +41,9 @@ _LAB_AB_SCALE = 100.0
 _LAB_L_SCALE = 40.0
 
 
-def disparity_to_color(disparity: np.ndarray, *, max_disp: float | None = None,
-                       valid: np.ndarray | None = None) -> np.ndarray:
+def disparity_to_color(
+    disparity: np.ndarray, *, max_disp: float | None = None, valid: np.ndarray | None = None
+) -> np.ndarray:
     """Disparity ``(H, W)`` px to RGB ``(H, W, 3)`` uint8; ``max_disp`` defaults to the valid maximum.
     Invalid pixels (``valid`` False or non-finite) are black."""
     if disparity.ndim != 2:
@@ -57,9 +66,14 @@ def disparity_to_color(disparity: np.ndarray, *, max_disp: float | None = None,
 
 def _color_wheel() -> np.ndarray:
     """The Middlebury wheel ``(55, 3)`` float in [0, 255], starting at red and going towards yellow."""
-    segments = [(15, (255, 0, 0), (255, 255, 0)), (6, (255, 255, 0), (0, 255, 0)),
-                (4, (0, 255, 0), (0, 255, 255)), (11, (0, 255, 255), (0, 0, 255)),
-                (13, (0, 0, 255), (255, 0, 255)), (6, (255, 0, 255), (255, 0, 0))]
+    segments = [
+        (15, (255, 0, 0), (255, 255, 0)),
+        (6, (255, 255, 0), (0, 255, 0)),
+        (4, (0, 255, 0), (0, 255, 255)),
+        (11, (0, 255, 255), (0, 0, 255)),
+        (13, (0, 0, 255), (255, 0, 255)),
+        (6, (255, 0, 255), (255, 0, 0)),
+    ]
     rows = []
     for count, start, end in segments:
         t = np.arange(count)[:, None] / count
@@ -70,8 +84,9 @@ def _color_wheel() -> np.ndarray:
 _WHEEL = _color_wheel()
 
 
-def flow_to_color(flow: np.ndarray, *, max_flow: float | None = None,
-                  valid: np.ndarray | None = None) -> np.ndarray:
+def flow_to_color(
+    flow: np.ndarray, *, max_flow: float | None = None, valid: np.ndarray | None = None
+) -> np.ndarray:
     """Optical flow ``(H, W, 2)`` [u, v] px to RGB ``(H, W, 3)`` uint8 (Middlebury wheel).
 
     ``max_flow`` (px) defaults to the largest valid magnitude; invalid pixels are black."""
@@ -114,8 +129,11 @@ def sceneflow_to_lab(sceneflow: np.ndarray, *, max_magnitude: float | None = Non
     scale = np.minimum(1.0, 1.0 / np.maximum(np.linalg.norm(unit, axis=-1), 1e-12))
     unit = unit * scale[..., None]
     lab = np.stack(
-        [SCENEFLOW_L_CENTRE - _LAB_L_SCALE * unit[..., 1], _LAB_AB_SCALE * unit[..., 0],
-         _LAB_AB_SCALE * unit[..., 2]],
+        [
+            SCENEFLOW_L_CENTRE - _LAB_L_SCALE * unit[..., 1],
+            _LAB_AB_SCALE * unit[..., 0],
+            _LAB_AB_SCALE * unit[..., 2],
+        ],
         axis=-1,
     )
     return lab.astype(np.float32)

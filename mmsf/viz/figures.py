@@ -19,9 +19,18 @@ from mmsf.utils.io import atomic_write_bytes
 
 # (lower, upper, r, g, b) of the devkit's log colour map
 _LOG_COLORS = np.array(
-    [[0, 0.0625, 49, 54, 149], [0.0625, 0.125, 69, 117, 180], [0.125, 0.25, 116, 173, 209],
-     [0.25, 0.5, 171, 217, 233], [0.5, 1, 224, 243, 248], [1, 2, 254, 224, 144], [2, 4, 253, 174, 97],
-     [4, 8, 244, 109, 67], [8, 16, 215, 48, 39], [16, 1e9, 165, 0, 38]],
+    [
+        [0, 0.0625, 49, 54, 149],
+        [0.0625, 0.125, 69, 117, 180],
+        [0.125, 0.25, 116, 173, 209],
+        [0.25, 0.5, 171, 217, 233],
+        [0.5, 1, 224, 243, 248],
+        [1, 2, 254, 224, 144],
+        [2, 4, 253, 174, 97],
+        [4, 8, 244, 109, 67],
+        [8, 16, 215, 48, 39],
+        [16, 1e9, 165, 0, 38],
+    ],
     dtype=np.float64,
 )
 
@@ -35,8 +44,9 @@ def _log_error_colors(norm_err: np.ndarray, *, valid: np.ndarray, noc_valid: np.
     return rgb.astype(np.uint8)
 
 
-def disparity_error_map(*, estimate: np.ndarray, gt: np.ndarray, valid: np.ndarray,
-                        noc_valid: np.ndarray | None = None) -> np.ndarray:
+def disparity_error_map(
+    *, estimate: np.ndarray, gt: np.ndarray, valid: np.ndarray, noc_valid: np.ndarray | None = None
+) -> np.ndarray:
     """Disparity error picture. estimate, gt: (H, W) px; valid (occ), noc_valid: (H, W) bool
     -> (H, W, 3) uint8 RGB."""
     err = np.abs(estimate.astype(np.float64) - gt.astype(np.float64))
@@ -45,8 +55,9 @@ def disparity_error_map(*, estimate: np.ndarray, gt: np.ndarray, valid: np.ndarr
     return _log_error_colors(np.nan_to_num(norm, nan=0.0, posinf=1e9), valid=valid, noc_valid=noc_valid)
 
 
-def flow_error_map(*, estimate: np.ndarray, gt: np.ndarray, valid: np.ndarray,
-                   noc_valid: np.ndarray | None = None) -> np.ndarray:
+def flow_error_map(
+    *, estimate: np.ndarray, gt: np.ndarray, valid: np.ndarray, noc_valid: np.ndarray | None = None
+) -> np.ndarray:
     """Optical flow error picture. estimate, gt: (H, W, 2) px; valid, noc_valid: (H, W) bool."""
     err = np.linalg.norm(estimate.astype(np.float64) - gt.astype(np.float64), axis=-1)
     mag = np.linalg.norm(gt.astype(np.float64), axis=-1)

@@ -18,9 +18,19 @@ _VERTEX_DTYPE = np.dtype(
 
 
 def _header(count: int, fmt: str) -> bytes:
-    lines = ["ply", f"format {fmt} 1.0", "comment written by mmsf", f"element vertex {count}",
-             "property float x", "property float y", "property float z",
-             "property uchar red", "property uchar green", "property uchar blue", "end_header"]
+    lines = [
+        "ply",
+        f"format {fmt} 1.0",
+        "comment written by mmsf",
+        f"element vertex {count}",
+        "property float x",
+        "property float y",
+        "property float z",
+        "property uchar red",
+        "property uchar green",
+        "property uchar blue",
+        "end_header",
+    ]
     return ("\n".join(lines) + "\n").encode("ascii")
 
 
@@ -64,7 +74,7 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     count = next((int(line.split()[2]) for line in header if line.startswith("element vertex ")), None)
     if fmt is None or count is None:
         raise ValueError(f"{path}: PLY header lacks 'format' or 'element vertex'")
-    body = data[end + len(b"end_header\n"):]
+    body = data[end + len(b"end_header\n") :]
     if fmt == "binary_little_endian":
         if len(body) != count * _VERTEX_DTYPE.itemsize:
             raise ValueError(f"{path}: expected {count} vertices, body has {len(body)} bytes")
@@ -80,8 +90,9 @@ def read_ply(path: str | Path) -> tuple[np.ndarray, np.ndarray]:
     raise ValueError(f"{path}: unsupported PLY format {fmt!r}")
 
 
-def depth_to_point_cloud(*, depth: np.ndarray, k: np.ndarray, image: np.ndarray,
-                         max_depth: float | None = None) -> tuple[np.ndarray, np.ndarray]:
+def depth_to_point_cloud(
+    *, depth: np.ndarray, k: np.ndarray, image: np.ndarray, max_depth: float | None = None
+) -> tuple[np.ndarray, np.ndarray]:
     """Back-project a depth map: P = depth * K^-1 [u, v, 1] (same convention as ``mmsf.geometry``).
 
     Args: depth (H, W) m; k (3, 3) valid at (H, W); image (H, W, 3) uint8 RGB.

@@ -2,8 +2,8 @@
 #
 # Layout (R = <results_dir>/<run_name>, D = data_dir or R/data):
 #   R/synth/                      synthetic world (source: synthetic)
-#   D/archives/{raw,kitti2015}/   verified zips + download_report.json
-#   D/{raw,kitti2015}/            extracted trees + extract_report.json
+#   D/archives/raw/, D/archives/kitti2015/<archive>/   verified zips + download_report.json
+#   D/raw/, D/kitti2015/<archive>/  extracted trees + .extracted/extract_report.json
 #   R/split.json, R/reports/      split manifest, validation report
 #   R/shards/{train,val}/         raw clips;  R/shards/kitti2015_{all,train,val}/  KITTI 2015 sets
 #   R/models/selfsup/, R/models/finetune_<stage>/      final.ckpt (+ checkpoints/ kept for resume)
@@ -23,7 +23,8 @@ SOURCE = config["data"]["source"]
 RESULTS = os.path.join(config["results_dir"], config["run_name"])
 DATA = config["data_dir"] or os.path.join(RESULTS, "data")
 SYNTH = os.path.join(RESULTS, "synth")
-ARCHIVE_KINDS = ("raw", "kitti2015")
+# The KITTI 2015 archives, each extracted into <data_dir>/kitti2015/<name>/ (see download.smk).
+KITTI2015_ARCHIVES = ("data_scene_flow", "data_scene_flow_multiview", "data_scene_flow_calib")
 FINETUNE_STAGES = [stage["name"] for stage in config["finetune"]["stages"]]
 
 # Every rule runs `python -m mmsf` from this checkout (installed editable or not, in the current
@@ -37,7 +38,7 @@ if len(set(FINETUNE_STAGES)) != len(FINETUNE_STAGES):
 
 
 wildcard_constraints:
-    kind="raw|kitti2015",
+    archive_set="raw|kitti2015/(" + "|".join(KITTI2015_ARCHIVES) + ")",
     subset="train|val",
     ids="all|train|val",
     stage="[A-Za-z0-9]+",
@@ -63,13 +64,17 @@ def repo_path(path):
     return path if os.path.isabs(path) else os.path.join(workflow.basedir, path)
 
 
-def dir_of(name):
-    """params helper: the folder of a named input/output file (stage CLIs take folders, rules
-    declare the done file inside them)."""
+def dir_of(name, levels=1):
+    """params helper: the folder of a named input/output file (stage CLIs take folders, rules declare
+    the done file inside them); levels=2 for ROOT/.extracted/extract_report.json -> ROOT. For a
+    named list of files, the first one's."""
 
     def folder(wildcards, input, output):
-        files = {**dict(input.items()), **dict(output.items())}
-        return os.path.dirname(files[name])
+        path = {**dict(input.items()), **dict(output.items())}[name]
+        path = path if isinstance(path, str) else path[0]
+        for _ in range(levels):
+            path = os.path.dirname(path)
+        return path
 
     return folder
 
@@ -78,9 +83,22 @@ def dir_of(name):
 
 
 def get_manifest(wildcards):
+    kind = wildcards.archive_set.split("/")[0]  # raw | kitti2015
     if SOURCE == "synthetic":
-        return os.path.join(SYNTH, f"{wildcards.kind}_manifest.tsv")
-    return repo_path(config["data"]["kitti"][f"{wildcards.kind}_manifest"])
+        return os.path.join(SYNTH, f"{kind}_manifest.tsv")
+    return repo_path(config["data"]["kitti"][f"{kind}_manifest"])
+
+
+def only_flag(wildcards):
+    """A KITTI 2015 archive set is one archive of the manifest."""
+    kind, _, name = wildcards.archive_set.partition("/")
+    return f"--only {name}.zip" if name else ""
+
+
+def extract_manifest_flag(wildcards, input):
+    """The raw set extracts exactly the manifest's archives; a KITTI 2015 set is its folder's one zip
+    (the manifest lists all three)."""
+    return f"--manifest {shlex.quote(input.manifest)}" if wildcards.archive_set == "raw" else ""
 
 
 def get_base_url(wildcards):
@@ -100,6 +118,10 @@ def get_scene_list(name):
     if SOURCE == "synthetic":
         return os.path.join(SYNTH, "scenes", f"{name}_scenes.txt")
     return repo_path(config["data"]["kitti"][f"{name}_scenes"])
+
+
+def extract_report(archive_set):
+    return data_path(archive_set, ".extracted", "extract_report.json")
 
 
 def shard_index(name):

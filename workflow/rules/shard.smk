@@ -6,11 +6,11 @@ rule shard:
         split=results("split.json"),
         # Shards are written only from drives the validation report passed.
         validated=results("reports", "validate_raw.json"),
-        extracted=data_path("raw", "extract_report.json"),
+        extracted=extract_report("raw"),
     output:
         index=shard_index("{subset}"),
     params:
-        root=dir_of("extracted"),
+        root=dir_of("extracted", levels=2),
         out=dir_of("index"),
         shards=lambda wildcards: config["shard"][f"{wildcards.subset}_shards"],
         image_format=config["shard"]["image_format"],
@@ -28,18 +28,19 @@ rule shard:
 
 rule shard_kitti2015:
     input:
-        extracted=data_path("kitti2015", "extract_report.json"),
+        extracted=expand(extract_report("kitti2015/{archive}"), archive=KITTI2015_ARCHIVES),
     output:
         index=kitti2015_index("{ids}"),
     params:
-        root=dir_of("extracted"),
+        root=dir_of("extracted", levels=3),  # ROOT/<archive>/.extracted/extract_report.json
         out=dir_of("index"),
         shards=config["shard"]["kitti2015_shards"],
+        seed=config["shard"]["seed"],
     log:
         log_file("shard_kitti2015_{ids}.log"),
     conda:
         MMSF_ENV
-    threads: config["shard"]["threads"]
+    threads: 1
     shell:
         "python -m mmsf shard-kitti2015 --root {params.root:q} --ids {wildcards.ids} --out {params.out:q}"
-        " --shards {params.shards} > {log:q} 2>&1"
+        " --shards {params.shards} --seed {params.seed} --no-progress > {log:q} 2>&1"

@@ -6,11 +6,11 @@ rule split:
         train=get_scene_list("train"),
         val=get_scene_list("val"),
         exclude=get_scene_list("excluded"),
-        extracted=data_path("raw", "extract_report.json"),
+        extracted=extract_report("raw"),
     output:
         split=results("split.json"),
     params:
-        root=dir_of("extracted"),
+        root=dir_of("extracted", levels=2),
     log:
         log_file("split.log"),
     conda:

@@ -20,4 +20,4 @@ rule synth:
         "python -m mmsf synth --out {params.out:q} --seed {params.world[seed]}"
         " --drives {params.world[drives]} --frames {params.world[frames]}"
         " --kitti2015 {params.world[kitti2015]} --height {params.world[height]}"
-        " --width {params.world[width]} > {log:q} 2>&1"
+        " --width {params.world[width]} --no-progress > {log:q} 2>&1"

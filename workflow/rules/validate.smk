@@ -4,35 +4,36 @@
 rule extract:
     input:
         manifest=get_manifest,
-        downloaded=data_path("archives", "{kind}", "download_report.json"),
+        downloaded=data_path("archives", "{archive_set}", "download_report.json"),
     output:
-        report=data_path("{kind}", "extract_report.json"),
+        report=extract_report("{archive_set}"),
     params:
         archives=dir_of("downloaded"),
-        root=dir_of("report"),
+        root=dir_of("report", levels=2),
+        manifest=extract_manifest_flag,
     log:
-        log_file("extract_{kind}.log"),
+        log_file("extract", "{archive_set}.log"),
     conda:
         MMSF_ENV
     threads: 1
     shell:
-        "python -m mmsf extract --archives {params.archives:q} --out {params.root:q}"
-        " --manifest {input.manifest:q} > {log:q} 2>&1"
+        "python -m mmsf extract --archives {params.archives:q} --out {params.root:q} {params.manifest}"
+        " --no-progress > {log:q} 2>&1"
 
 
 rule validate:
     input:
         split=results("split.json"),
-        extracted=data_path("raw", "extract_report.json"),
+        extracted=extract_report("raw"),
     output:
         report=results("reports", "validate_raw.json"),
     params:
-        root=dir_of("extracted"),
+        root=dir_of("extracted", levels=2),
     log:
         log_file("validate_raw.log"),
     conda:
         MMSF_ENV
-    threads: 1
+    threads: config["shard"]["threads"]
     shell:
         "python -m mmsf validate --root {params.root:q} --split {input.split:q}"
-        " --report {output.report:q} > {log:q} 2>&1"
+        " --report {output.report:q} --jobs {threads} --no-progress > {log:q} 2>&1"

@@ -1,0 +1,421 @@
+"""WebDataset loader of stereo clips: shards -> decoded, augmented ``ClipBatch``es.
+
+Pipeline per worker (webdataset stages): seeded shard order (same on every rank) -> split by node
+(rank) -> split by worker -> tar expansion -> sample shuffle buffer -> decode with cv2 (16-bit GT
+intact) and cut windows -> augmentation (``mmsf.data.augment``, torch on CPU) -> batches. With
+``resampled=True`` each (rank, worker) draws shards with replacement instead and ``epoch_samples``
+ends the epoch. All randomness comes from one generator per (seed, rank, worker, epoch).
+
+Windows. A raw sample stores a run of frames and owns the windows listed in meta.json
+``window_starts`` (see ``mmsf.data.shards``). ``windows="random"`` picks one owned window per sample
+per epoch (the released sampler's random phase), ``"first"`` the first, ``"all"`` every owned one;
+``"auto"`` = random when augmenting, first otherwise. A ``frames`` shorter than the stored clip length
+takes the window that *ends* where the owned one ends (KITTI 2015: frames .. 10, 11).
+
+Corrupt samples (undecodable image, missing field, bad JSON, truncated tar) are skipped, counted and
+reported at the end of the epoch (a log line and ``loader.stats``); ``strict=True`` raises instead,
+naming the shard and the key.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import logging
+import os
+import random
+from dataclasses import dataclass, field
+from typing import Literal
+
+import numpy as np
+import torch
+
+from mmsf.data import augment
+from mmsf.data.augment import Clip
+
+log = logging.getLogger(__name__)
+
+GT_DISP = ("disp_occ_0", "disp_occ_1", "disp_noc_0", "disp_noc_1")
+GT_FLOW = ("flow_occ", "flow_noc")
+
+
+@dataclass(frozen=True, kw_only=True)
+class LoaderConfig:
+    """How clips are read, cut, augmented and batched. ``height, width``: network resolution."""
+
+    height: int
+    width: int
+    frames: int = 5  # window length T
+    crop_hw: tuple[int, int] | None = None  # dataset-level crop (KITTI: 370 x 1224); random if augment
+    augment: bool = False  # flip + scale-crop-resize + photometric; else resize only
+    photometric_p: float = 0.5
+    scale_range: tuple[float, float] = (0.93, 1.0)
+    max_translation: float = 0.07
+    flip_p: float = 0.5  # never applied to samples with GT (as released)
+    shuffle_buffer: int = 0  # samples; 0 or 1 = no sample shuffle
+    batch_size: int = 1
+    num_workers: int = 0
+    resampled: bool = False  # draw shards with replacement (infinite; use epoch_samples)
+    epoch_samples: int | None = None  # clips per epoch on this rank (rounded up to whole batches)
+    strict: bool = False  # raise on a corrupt sample instead of skipping it
+    seed: int = 0
+    windows: Literal["auto", "random", "first", "all"] = "auto"
+    shardshuffle: bool = True  # shuffle the shard order per epoch (same order on every rank)
+    exact_intrinsics: bool = True  # False: the released conventions (cx' = W - cx, scale W'/w)
+    rank: int | None = None  # None: torch.distributed, else env RANK, else 0
+    world_size: int | None = None  # None: torch.distributed, else env WORLD_SIZE, else 1
+
+    def __post_init__(self) -> None:
+        if self.height < 2 or self.width < 2 or self.frames < 1 or self.batch_size < 1:
+            raise ValueError("height, width >= 2 and frames, batch_size >= 1 required")
+        if self.num_workers < 0 or self.shuffle_buffer < 0:
+            raise ValueError("num_workers and shuffle_buffer must be >= 0")
+        if not 0 < self.scale_range[0] <= self.scale_range[1] <= 1:
+            raise ValueError(f"scale_range must satisfy 0 < lo <= hi <= 1, got {self.scale_range}")
+        if self.epoch_samples is not None and self.epoch_samples < 1:
+            raise ValueError(f"epoch_samples must be >= 1 or null, got {self.epoch_samples}")
+        for name in ("photometric_p", "flip_p", "max_translation"):
+            if not 0 <= getattr(self, name) <= 1:
+                raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
+
+
+def _to(obj, device):
+    tensors = {f.name: getattr(obj, f.name) for f in dataclasses.fields(obj)}
+    moved = {k: v.to(device) for k, v in tensors.items() if isinstance(v, torch.Tensor)}
+    return dataclasses.replace(obj, **moved)
+
+
+@dataclass
+class KittiGT:
+    """KITTI 2015 GT cropped like the images but NOT resized: maps ``(B, C, Hg, Wg)`` in pixels."""
+
+    disp_occ_0: torch.Tensor
+    disp_occ_0_valid: torch.Tensor
+    disp_occ_1: torch.Tensor
+    disp_occ_1_valid: torch.Tensor
+    disp_noc_0: torch.Tensor
+    disp_noc_0_valid: torch.Tensor
+    disp_noc_1: torch.Tensor
+    disp_noc_1_valid: torch.Tensor
+    flow_occ: torch.Tensor  # (B, 2, Hg, Wg) [u, v]
+    flow_occ_valid: torch.Tensor
+    flow_noc: torch.Tensor
+    flow_noc_valid: torch.Tensor
+    obj_map: torch.Tensor  # (B, 1, Hg, Wg) int64
+    k: torch.Tensor  # (B, 3, 3) original K after the crop, valid at (Hg, Wg)
+
+    def to(self, device) -> KittiGT:
+        return _to(self, device)
+
+
+@dataclass
+class ClipBatch:
+    """left/right ``(B, T, 3, H, W)`` in [0, 1]; k_* ``(B, 3, 3)`` valid at (H, W); baseline ``(B,)`` m."""
+
+    left: torch.Tensor
+    right: torch.Tensor
+    k_left: torch.Tensor
+    k_right: torch.Tensor
+    baseline: torch.Tensor
+    keys: list[str]
+    gt: KittiGT | None = None
+    frames: list[tuple[int, ...]] = field(default_factory=list)  # source frame indices per clip
+
+    def to(self, device) -> ClipBatch:
+        out = _to(self, device)
+        return dataclasses.replace(out, gt=None if self.gt is None else self.gt.to(device))
+
+
+class SampleError(ValueError):
+    """A corrupt or incomplete sample (skipped unless strict)."""
+
+
+def _json(sample: dict, name: str) -> dict:
+    if name not in sample:
+        raise SampleError(f"missing field {name}")
+    try:
+        value = json.loads(sample[name])
+    except (ValueError, UnicodeDecodeError) as exc:
+        raise SampleError(f"bad JSON in {name} ({exc})") from None
+    if not isinstance(value, dict):
+        raise SampleError(f"{name} is not a JSON object")
+    return value
+
+
+def _field(sample: dict, stem: str) -> tuple[str, bytes]:
+    for ext in ("png", "jpg"):
+        if f"{stem}.{ext}" in sample:
+            return f"{stem}.{ext}", sample[f"{stem}.{ext}"]
+    raise SampleError(f"missing field {stem}.png / {stem}.jpg")
+
+
+def window_starts(meta: dict, *, stored: int, frames: int, mode: str, rng: random.Random) -> list[int]:
+    """Offsets into the stored run of the windows this sample yields (see the module docstring)."""
+    clip_length = int(meta.get("clip_length", stored))
+    owned = [int(s) for s in meta.get("window_starts", range(stored - clip_length + 1))]
+    if frames > clip_length:
+        raise ValueError(f"the loader wants {frames}-frame windows but the shards hold {clip_length}-frame "
+                         f"clips; re-shard with --clip-length {frames}")
+    starts = [s + clip_length - frames for s in owned if s + clip_length <= stored]
+    if not starts:
+        raise SampleError(f"no complete window in {stored} stored frames")
+    if mode == "random":
+        return [starts[rng.randrange(len(starts))]]
+    return starts[:1] if mode == "first" else starts
+
+
+def _decode_gt(sample: dict, key: str) -> dict[str, torch.Tensor]:
+    from mmsf.data import kitti2015
+
+    gt: dict[str, torch.Tensor] = {}
+    for name in (*GT_DISP, *GT_FLOW, "obj_map"):
+        if f"{name}.png" not in sample:
+            raise SampleError(f"missing field {name}.png")
+        data, where = sample[f"{name}.png"], f"{key}.{name}.png"
+        if name in GT_DISP:
+            disp, valid = kitti2015.decode_disp_png(data, where)
+            gt[name], gt[f"{name}_valid"] = torch.from_numpy(disp)[None], torch.from_numpy(valid)[None]
+        elif name in GT_FLOW:
+            flow, valid = kitti2015.decode_flow_png(data, where)
+            gt[name] = torch.from_numpy(np.ascontiguousarray(flow.transpose(2, 0, 1)))
+            gt[f"{name}_valid"] = torch.from_numpy(valid)[None]
+        else:
+            gt[name] = torch.from_numpy(kitti2015.decode_obj_map(data, where).astype(np.int64))[None]
+    shapes = {tuple(v.shape[-2:]) for v in gt.values()}
+    if len(shapes) != 1:
+        raise SampleError(f"GT maps differ in size: {sorted(shapes)}")
+    return gt
+
+
+def decode_sample(sample: dict, cfg: LoaderConfig, rng: random.Random) -> list[tuple[Clip, tuple[int, ...]]]:
+    """Raw tar sample -> [(uint8 Clip of one window, source frame indices)]; raises ``SampleError``."""
+    from mmsf.data.kitti_raw import decode_image
+
+    key = sample.get("__key__", "?")
+    meta, calib = _json(sample, "meta.json"), _json(sample, "calib.json")
+    stored = sum(1 for k in sample if k.startswith("l") and k[1:].split(".")[0].isdigit())
+    frame_ids = list(meta.get("frames", range(stored)))
+    if stored == 0 or len(frame_ids) != stored:
+        raise SampleError(f"{stored} stored left frames but meta.json lists {len(frame_ids)}")
+    try:
+        k_left = torch.tensor(calib["k_left"], dtype=torch.float64)
+        k_right = torch.tensor(calib["k_right"], dtype=torch.float64)
+        baseline = float(calib["baseline"])
+        size = tuple(int(v) for v in calib["image_size"])
+    except (KeyError, TypeError, ValueError) as exc:
+        raise SampleError(f"bad calib.json ({exc!r})") from None
+    if k_left.shape != (3, 3) or k_right.shape != (3, 3):
+        raise SampleError("calib.json intrinsics are not 3x3")
+    mode = cfg.windows if cfg.windows != "auto" else ("random" if cfg.augment else "first")
+    starts = window_starts(meta, stored=stored, frames=cfg.frames, mode=mode, rng=rng)
+    needed = sorted({s + t for s in starts for t in range(cfg.frames)})
+    images: dict[tuple[str, int], np.ndarray] = {}
+    for view in ("l", "r"):
+        for t in needed:
+            name, data = _field(sample, f"{view}{t}")
+            try:
+                img = decode_image(data, f"{key}.{name}")
+            except ValueError as exc:
+                raise SampleError(str(exc)) from None
+            if (img.shape[1], img.shape[0]) != size:
+                raise SampleError(f"{name} is {img.shape[1]}x{img.shape[0]}, calib.json says "
+                                  f"{size[0]}x{size[1]}")
+            images[view, t] = img
+    gt = _decode_gt(sample, key) if "disp_occ_0.png" in sample else None
+    if gt is not None and tuple(next(iter(gt.values())).shape[-2:]) != (size[1], size[0]):
+        raise SampleError(f"GT size differs from the image size {size[0]}x{size[1]}")
+    clips = []
+    for s in starts:
+        left, right = (torch.from_numpy(np.stack([images[v, s + t] for t in range(cfg.frames)]))
+                       .permute(0, 3, 1, 2) for v in ("l", "r"))
+        k_gt = None if gt is None else k_left.clone()
+        clips.append((Clip(left, right, k_left, k_right, baseline, gt, k_gt),
+                      tuple(int(frame_ids[s + t]) for t in range(cfg.frames))))
+    return clips
+
+
+def process_clip(clip: Clip, cfg: LoaderConfig, gen: torch.Generator) -> Clip:
+    """uint8 Clip -> float Clip at (height, width): crop, flip, scale-crop-resize, photometric."""
+    exact, out_hw = cfg.exact_intrinsics, (cfg.height, cfg.width)
+    if cfg.crop_hw is not None:
+        clip = (augment.random_crop(clip, crop_hw=cfg.crop_hw, gen=gen) if cfg.augment
+                else augment.center_crop(clip, crop_hw=cfg.crop_hw))
+    if cfg.augment and clip.gt is None and float(torch.rand(1, generator=gen)) < cfg.flip_p:
+        clip = augment.flip(clip, exact=exact)  # on uint8: cheaper
+    clip = dataclasses.replace(clip, left=clip.left.float().div_(255.0), right=clip.right.float().div_(255.0))
+    if not cfg.augment:
+        return augment.resize(clip, out_hw=out_hw, exact=exact)
+    clip = augment.random_scale_crop_resize(clip, out_hw=out_hw, scale_range=cfg.scale_range,
+                                            max_translation=cfg.max_translation, gen=gen, exact=exact)
+    if float(torch.rand(1, generator=gen)) < cfg.photometric_p:
+        clip = augment.random_photometric(clip, gen=gen)
+    return clip
+
+
+def collate(items: list[tuple[Clip, str, tuple[int, ...]]]) -> ClipBatch:
+    """Stack processed clips; GT maps must share one size (crop them, or use batch_size 1)."""
+    clips = [c for c, _, _ in items]
+    with_gt = {c.gt is not None for c in clips}
+    if len(with_gt) != 1:
+        raise ValueError("a batch mixes samples with and without KITTI 2015 GT; use separate loaders")
+    gt = None
+    if clips[0].gt is not None:
+        shapes = {tuple(c.gt["disp_occ_0"].shape) for c in clips}
+        if len(shapes) != 1:
+            raise ValueError(f"GT sizes differ within a batch {sorted(shapes)}: set crop_hw or batch_size 1")
+        gt = KittiGT(**{name: torch.stack([c.gt[name] for c in clips]) for name in clips[0].gt},
+                     k=torch.stack([c.k_gt for c in clips]).float())
+    return ClipBatch(
+        left=torch.stack([c.left for c in clips]), right=torch.stack([c.right for c in clips]),
+        k_left=torch.stack([c.k_left for c in clips]).float(),
+        k_right=torch.stack([c.k_right for c in clips]).float(),
+        baseline=torch.tensor([c.baseline for c in clips], dtype=torch.float32),
+        keys=[k for _, k, _ in items], gt=gt, frames=[f for _, _, f in items])
+
+
+def resolve_rank(cfg: LoaderConfig) -> tuple[int, int]:
+    """(rank, world size): the config, else torch.distributed, else env RANK / WORLD_SIZE, else (0, 1)."""
+    if cfg.rank is not None or cfg.world_size is not None:
+        rank, world = cfg.rank or 0, cfg.world_size or 1
+    elif torch.distributed.is_available() and torch.distributed.is_initialized():
+        rank, world = torch.distributed.get_rank(), torch.distributed.get_world_size()
+    else:
+        rank, world = int(os.environ.get("RANK", 0)), int(os.environ.get("WORLD_SIZE", 1))
+    if not 0 <= rank < world:
+        raise ValueError(f"rank {rank} outside world size {world}")
+    return rank, world
+
+
+def worker_seed(*parts: int) -> int:
+    return int(np.random.SeedSequence([int(p) & 0xFFFFFFFF for p in parts]).generate_state(1)[0])
+
+
+def split_by_node(urls: list[str], *, rank: int, world_size: int) -> list[str]:
+    """This rank's shards (``webdataset.split_by_node`` semantics, with an explicit rank)."""
+    return urls[rank::world_size]
+
+
+def split_by_worker(urls: list[str], *, worker: int, num_workers: int) -> list[str]:
+    return urls[worker::num_workers]
+
+
+class ClipDataset(torch.utils.data.IterableDataset):
+    """The per-worker pipeline; yields ``{"batch": ClipBatch | None, "skipped": [records]}``.
+
+    ``epoch`` is set by ``ClipLoader`` before each pass (workers get a fresh copy per epoch).
+    """
+
+    def __init__(self, urls: list[str], cfg: LoaderConfig, *, rank: int, world_size: int):
+        super().__init__()
+        self.urls, self.cfg, self.rank, self.world_size = list(urls), cfg, rank, world_size
+        self.epoch = 0
+
+    def _shards(self, worker: int, num_workers: int, rng: random.Random):
+        cfg = self.cfg
+        if cfg.resampled:  # with replacement, independently per (rank, worker): no splitting needed
+            while True:
+                yield {"url": rng.choice(self.urls)}
+        urls = list(self.urls)
+        if cfg.shardshuffle:  # the same permutation on every rank, so split_by_node partitions it
+            random.Random(worker_seed(cfg.seed, self.epoch, 0x5EED)).shuffle(urls)
+        urls = split_by_node(urls, rank=self.rank, world_size=self.world_size)
+        for url in split_by_worker(urls, worker=worker, num_workers=num_workers):
+            yield {"url": url}
+
+    def __iter__(self):
+        import webdataset as wds
+
+        cfg = self.cfg
+        info = torch.utils.data.get_worker_info()
+        worker, num_workers = (0, 1) if info is None else (info.id, info.num_workers)
+        seed = worker_seed(cfg.seed, self.rank, worker, self.epoch)
+        rng, gen = random.Random(seed), torch.Generator().manual_seed(seed)
+        skipped: list[dict] = []
+
+        def on_tar_error(exn: Exception) -> bool:
+            url = next((a for a in exn.args if isinstance(a, str) and a in self.urls), "?")
+            if cfg.strict:
+                raise RuntimeError(f"{url}: unreadable shard ({exn.args[0]!r})") from exn
+            skipped.append({"url": url, "key": None, "reason": f"unreadable shard: {exn.args[0]!r}"})
+            return True
+
+        samples = wds.tarfile_to_samples(handler=on_tar_error)(self._shards(worker, num_workers, rng))
+        if cfg.shuffle_buffer > 1:
+            samples = wds.filters._shuffle(samples, bufsize=cfg.shuffle_buffer,
+                                           initial=max(1, cfg.shuffle_buffer // 2), rng=rng)
+        pending: list[tuple[Clip, str, tuple[int, ...]]] = []
+        for sample in samples:
+            key, url = sample.get("__key__", "?"), sample.get("__url__", "?")
+            try:
+                decoded = decode_sample(sample, cfg, rng)
+            except SampleError as exc:
+                if cfg.strict:
+                    raise ValueError(f"{url}: sample {key}: {exc}") from None
+                skipped.append({"url": url, "key": key, "reason": str(exc)})
+                continue
+            for clip, frames in decoded:
+                pending.append((process_clip(clip, cfg, gen), key, frames))
+                if len(pending) == cfg.batch_size:
+                    yield {"batch": collate(pending), "skipped": skipped}
+                    pending, skipped = [], []
+        if pending or skipped:
+            yield {"batch": collate(pending) if pending else None, "skipped": skipped}
+
+
+class ClipLoader:
+    """Iterable of ``ClipBatch``; one pass = one epoch. ``stats`` describes the last (or running) epoch."""
+
+    def __init__(self, urls: list[str], cfg: LoaderConfig):
+        if not urls:
+            raise ValueError("no shard urls given to the loader")
+        self.cfg = cfg
+        self.rank, self.world_size = resolve_rank(cfg)
+        if not cfg.resampled and len(urls) < self.world_size:
+            raise ValueError(f"{len(urls)} shards for {self.world_size} ranks: a rank without shards would "
+                             f"hang DDP; write more shards (mmsf shard --shards) or use resampled=True")
+        self.dataset = ClipDataset(urls, cfg, rank=self.rank, world_size=self.world_size)
+        self.epoch = 0
+        self.stats: dict = {}
+
+    def __iter__(self):
+        import webdataset as wds
+
+        cfg = self.cfg
+        self.dataset.epoch = self.epoch
+        self.stats = {"epoch": self.epoch, "clips": 0, "batches": 0, "skipped": 0, "skipped_keys": [],
+                      "errors": []}
+        limit = None if cfg.epoch_samples is None else -(-cfg.epoch_samples // cfg.batch_size)
+        loader = wds.WebLoader(self.dataset, batch_size=None, num_workers=cfg.num_workers,
+                               prefetch_factor=2 if cfg.num_workers else None, persistent_workers=False)
+        try:
+            for item in loader:
+                for record in item["skipped"]:
+                    self.stats["skipped"] += 1
+                    self.stats["errors"].append(record)
+                    if record["key"] is not None:
+                        self.stats["skipped_keys"].append(record["key"])
+                if item["batch"] is None:
+                    continue
+                self.stats["batches"] += 1
+                self.stats["clips"] += len(item["batch"].keys)
+                yield item["batch"]
+                if limit is not None and self.stats["batches"] >= limit:
+                    break
+        finally:
+            self._report()
+            self.epoch += 1
+
+    def _report(self) -> None:
+        s = self.stats
+        if s["skipped"]:
+            log.warning("loader epoch %d (rank %d): %d clips in %d batches; %d corrupt samples skipped: %s",
+                        s["epoch"], self.rank, s["clips"], s["batches"], s["skipped"],
+                        "; ".join(f"{e['url']}:{e['key']}: {e['reason']}" for e in s["errors"][:10]))
+        else:
+            log.info("loader epoch %d (rank %d): %d clips in %d batches", s["epoch"], self.rank, s["clips"],
+                     s["batches"])
+
+
+def make_loader(urls: list[str], cfg: LoaderConfig) -> ClipLoader:
+    """The loader of ``urls`` (tar paths, e.g. ``mmsf.data.shards.shard_urls(dir)``) under ``cfg``."""
+    return ClipLoader(list(urls), cfg)

@@ -1,0 +1,120 @@
+"""Shared plumbing of ``evaluate``, ``export-kitti`` and ``infer``: device, checkpoint, resolution, data.
+
+Kept apart from the pure metric code so that the metric never imports the model or the loader.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import logging
+from pathlib import Path
+
+import torch
+
+log = logging.getLogger(__name__)
+# sections of a stored experiment config whose loader settings give the evaluation resolution,
+# in order of preference (validation data is never augmented or cropped)
+_LOADER_SECTIONS = ("val_data", "kitti_data", "train_data", "raw_data")
+_CHECKPOINT_RESERVED = ("format", "version", "spec", "state_dict", "sha256", "optimizer", "scheduler", "rng")
+
+
+def resolve_device(name: str) -> torch.device:
+    """``auto`` picks CUDA when available; ``cuda`` without a GPU is an error."""
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    device = torch.device(name)
+    if device.type == "cuda" and not torch.cuda.is_available():
+        raise RuntimeError("--device cuda requested but no CUDA device is available")
+    return device
+
+
+def file_sha256(path: str | Path) -> str:
+    digest = hashlib.sha256()
+    with open(path, "rb") as fh:
+        for block in iter(lambda: fh.read(1 << 20), b""):
+            digest.update(block)
+    return digest.hexdigest()
+
+
+def load_model(checkpoint: str | Path, device: torch.device) -> tuple[torch.nn.Module, dict]:
+    """Rebuild the network of a checkpoint (eval mode, on ``device``) and return its ``extra`` record."""
+    from mmsf.models.checkpoint import load_checkpoint, read_checkpoint
+
+    checkpoint = Path(checkpoint)
+    if not checkpoint.is_file():
+        raise FileNotFoundError(f"{checkpoint}: checkpoint not found")
+    payload = read_checkpoint(checkpoint, map_location="cpu")
+    model = load_checkpoint(checkpoint, map_location="cpu").to(device).eval()
+    # save_checkpoint stores ``extra`` entries next to the weights; accept a nested "extra" dict too
+    nested = payload.get("extra")
+    if isinstance(nested, dict):
+        return model, nested
+    return model, {k: v for k, v in payload.items() if k not in _CHECKPOINT_RESERVED}
+
+
+def network_hw(
+    extra: dict, *, height: int | None, width: int | None, checkpoint: str | Path
+) -> tuple[int, int]:
+    """The model's input resolution: explicit flags win, else the checkpoint's stored experiment config
+    (``extra["config"][<loader section>]["height"/"width"]``); an error when neither is available."""
+    if height is not None and width is not None:
+        return int(height), int(width)
+    config = extra.get("config") if isinstance(extra, dict) else None
+    if isinstance(config, dict):
+        for section in _LOADER_SECTIONS:
+            loader = config.get(section)
+            if isinstance(loader, dict) and loader.get("height") and loader.get("width"):
+                log.info(
+                    "input resolution %sx%s from the checkpoint's config (%s)",
+                    loader["height"],
+                    loader["width"],
+                    section,
+                )
+                return int(loader["height"]), int(loader["width"])
+    raise ValueError(f"{checkpoint}: no stored config with the input resolution; pass --height and --width")
+
+
+def model_config_record(extra: dict) -> dict | None:
+    """The resolved experiment config stored in the checkpoint (None for a bare model file)."""
+    config = extra.get("config") if isinstance(extra, dict) else None
+    return config if isinstance(config, dict) else None
+
+
+def kitti_batches(data_dir: str | Path, *, hw: tuple[int, int], extra: dict | None = None, workers: int = 0):
+    """One un-augmented, un-cropped pass over a KITTI 2015-style shard set in index order, batch size 1
+    (image sizes vary), on this process alone (no rank split even under torchrun). The intrinsics
+    convention (``exact_intrinsics``) follows the checkpoint's stored loader config when present.
+
+    Returns (iterable of ClipBatch, sha256 of the set's index.json).
+    """
+    from mmsf.data.loader import LoaderConfig, make_loader
+    from mmsf.data.shards import INDEX_NAME, shard_urls
+
+    data_dir = Path(data_dir)
+    urls = shard_urls(data_dir)
+    exact = True
+    config = model_config_record(extra or {})
+    for section in _LOADER_SECTIONS:
+        if config and isinstance(config.get(section), dict) and "exact_intrinsics" in config[section]:
+            exact = bool(config[section]["exact_intrinsics"])
+            break
+    cfg = LoaderConfig(
+        frames=5,
+        height=hw[0],
+        width=hw[1],
+        crop_hw=None,
+        augment=False,
+        shuffle_buffer=0,
+        batch_size=1,
+        num_workers=workers,
+        resampled=False,
+        epoch_samples=None,
+        strict=True,
+        seed=0,
+        windows="first",
+        shardshuffle=False,
+        exact_intrinsics=exact,
+        rank=0,
+        world_size=1,
+    )
+    return make_loader(urls, cfg), file_sha256(data_dir / INDEX_NAME)

@@ -1,0 +1,194 @@
+"""evaluate, export-kitti, kitti-eval and infer end to end with an untrained tiny model.
+
+A tiny KITTI 2015 tree (GT, multiview frames 07..11, calib) is sharded with the real writer
+(``mmsf.data.kitti2015_shards``); its ``training`` folder is also the GT that ``kitti-eval`` scores the
+exported submission against, to compare with ``evaluate``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+
+import cv2
+import numpy as np
+import pytest
+
+from mmsf.commands import evaluate, export_kitti, infer, kitti_eval
+from mmsf.data import kitti2015
+from mmsf.data.kitti2015_shards import write_kitti2015_shards
+from mmsf.data.kitti_raw import write_calib_cam_to_cam
+from mmsf.models import build_model
+from mmsf.models.checkpoint import save_checkpoint
+from mmsf.viz.ply import read_ply
+
+GT_HW = (40, 100)  # original image size; the network runs at 32 x 96
+NET_HW = (32, 96)
+K = [[70.0, 0.0, 49.5], [0.0, 70.0, 19.5], [0.0, 0.0, 1.0]]
+IDS = (3, 7)
+TINY = dict(
+    encoder_channels=(8, 8, 8, 8, 8), trunk_channels=(8, 8, 8), head_channels=(8, 8), max_displacement=1
+)
+
+
+def run_command(module, argv):
+    parser = argparse.ArgumentParser()
+    module.add_arguments(parser)
+    return module.run(parser.parse_args(argv))
+
+
+def write_png(path, rgb):
+    path.parent.mkdir(parents=True, exist_ok=True)
+    assert cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
+
+
+def write_gt(train, idx):
+    """Random but plausible GT of scene ``idx`` in the official encodings."""
+    rng = np.random.default_rng(idx)
+    h, w = GT_HW
+    name = f"{idx:06d}_10.png"
+    disp = rng.uniform(5, 30, size=(h, w)).astype(np.float32)
+    disp_valid = rng.random((h, w)) > 0.3
+    disp1 = (disp * rng.uniform(0.8, 1.2, size=(h, w))).astype(np.float32)
+    flow = rng.uniform(-6, 6, size=(h, w, 2)).astype(np.float32)
+    flow_valid = rng.random((h, w)) > 0.2
+    noc = rng.random((h, w)) > 0.1
+    obj = np.zeros((h, w), np.uint8)
+    obj[10:25, 30:60] = 1
+    kitti2015.write_disp_png(train / "disp_occ_0" / name, disp, disp_valid)
+    kitti2015.write_disp_png(train / "disp_noc_0" / name, disp, disp_valid & noc)
+    kitti2015.write_disp_png(train / "disp_occ_1" / name, disp1, disp_valid)
+    kitti2015.write_disp_png(train / "disp_noc_1" / name, disp1, disp_valid & noc)
+    kitti2015.write_flow_png(train / "flow_occ" / name, flow, flow_valid)
+    kitti2015.write_flow_png(train / "flow_noc" / name, flow, flow_valid & noc)
+    kitti2015.write_obj_map(train / "obj_map" / name, obj)
+
+
+def make_kitti2015_root(root):
+    """data_scene_flow (GT), data_scene_flow_multiview (frames 07..11) and data_scene_flow_calib."""
+    h, w = GT_HW
+    for idx in IDS:
+        write_gt(root / "data_scene_flow" / "training", idx)
+        rng = np.random.default_rng(100 + idx)
+        for view in (2, 3):
+            for frame in range(7, 12):
+                img = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
+                write_png(kitti2015.multiview_image_path(root, idx, view, frame), img)
+        calib = root / "data_scene_flow_calib" / "training" / "calib_cam_to_cam" / f"{idx:06d}.txt"
+        calib.parent.mkdir(parents=True, exist_ok=True)
+        write_calib_cam_to_cam(calib, k=np.array(K), baseline=0.54, image_size=(w, h))
+    return root
+
+
+@pytest.fixture(scope="module")
+def world(tmp_path_factory):
+    root = make_kitti2015_root(tmp_path_factory.mktemp("e2e"))
+    shards = root / "shards"
+    write_kitti2015_shards(
+        root=root, ids="all", kitti_ids=list(IDS), out_dir=shards, num_shards=2, progress=False
+    )
+    model = build_model("mmsf", **TINY)
+    ckpt = root / "model.ckpt"
+    extra = {"config": {"val_data": {"height": NET_HW[0], "width": NET_HW[1]}}}
+    save_checkpoint(ckpt, model=model, extra=extra)
+    return {"root": root, "shards": shards, "gt": root / "data_scene_flow" / "training", "ckpt": ckpt}
+
+
+@pytest.mark.slow
+def test_evaluate_export_and_kitti_eval_agree(world):
+    root = world["root"]
+    metrics_path = root / "metrics.json"
+    common = [
+        "--checkpoint",
+        str(world["ckpt"]),
+        "--data",
+        str(world["shards"]),
+        "--device",
+        "cpu",
+        "--quiet",
+    ]
+    assert (
+        run_command(
+            evaluate,
+            [*common, "--out", str(metrics_path), "--pictures", str(root / "pics"), "--runtime-repeats", "2"],
+        )
+        == 0
+    )
+    m = json.loads(metrics_path.read_text())
+    assert m["num_images"] == 2 and m["density"] == 100.0 and m["input_hw"] == list(NET_HW)
+    assert len(m["checkpoint_sha256"]) == 64 and len(m["data_index_sha256"]) == 64
+    assert m["config"] == {"val_data": {"height": NET_HW[0], "width": NET_HW[1]}}
+    assert m["runtime"]["time_steps_per_clip"] == 3 and m["runtime"]["per_time_step_s"] > 0
+    assert m["temporal_consistency"]["pixels"] > 0 and m["temporal_consistency"]["aepe_m"] >= 0
+    assert m["depth"]["abs_rel"] > 0 and m["EPE"]["occ"] > 0
+    assert 0 < m["occ"]["D1"]["all"] <= 100
+    assert sorted(p.name for p in (root / "pics").iterdir()) == [f"kitti2015-{i:06d}.png" for i in IDS]
+
+    sub = root / "submission"
+    assert run_command(export_kitti, [*common, "--out", str(sub)]) == 0
+    for folder in ("disp_0", "disp_1", "flow"):
+        assert sorted(p.name for p in (sub / folder).iterdir()) == [f"{i:06d}_10.png" for i in IDS]
+        img = cv2.imread(str(sub / folder / f"{IDS[0]:06d}_10.png"), cv2.IMREAD_UNCHANGED)
+        assert img.dtype == np.uint16 and img.shape[:2] == GT_HW
+    disp0 = cv2.imread(str(sub / "disp_0" / f"{IDS[0]:06d}_10.png"), cv2.IMREAD_UNCHANGED)
+    assert disp0.min() >= 1  # dense, never "invalid"
+
+    ke_path = root / "kitti_eval.json"
+    assert (
+        run_command(
+            kitti_eval, ["--gt", str(world["gt"]), "--pred", str(sub), "--out", str(ke_path), "--quiet"]
+        )
+        == 0
+    )
+    ke = json.loads(ke_path.read_text())
+    for split in ("occ", "noc"):
+        for metric in ("D1", "D2", "Fl", "SF"):
+            a, b = m["counts"][split][metric]["all"], ke["counts"][split][metric]["all"]
+            assert a["pixels"] == b["pixels"]
+            # only pixels within the 1/256 px (1/64 px for flow) quantisation of the threshold may differ
+            assert abs(a["errors"] - b["errors"]) <= max(3, a["pixels"] // 500), (split, metric, a, b)
+
+
+@pytest.mark.slow
+def test_infer_sequence_outputs(world, tmp_path):
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    rng = np.random.default_rng(5)
+    for i in range(6):
+        cv2.imwrite(str(frames / f"{i:04d}.png"), rng.integers(0, 256, size=(*GT_HW, 3), dtype=np.uint8))
+    out = tmp_path / "out"
+    argv = [
+        "--checkpoint",
+        str(world["ckpt"]),
+        "--images",
+        str(frames),
+        "--out",
+        str(out),
+        "--device",
+        "cpu",
+        "--intrinsics",
+        "70,70,49.5,19.5",
+        "--ply",
+        "--quiet",
+    ]
+    assert run_command(infer, argv) == 0
+    # windows 0..4 and 1..5 -> results named after frame index 3 of each window
+    assert sorted(p.name for p in out.iterdir()) == [
+        f"00000{i}.{ext}" for i in (3, 4) for ext in ("npz", "ply", "png")
+    ]
+    with np.load(out / "000003.npz") as npz:
+        assert npz["depth"].shape == GT_HW and npz["disparity"].shape == GT_HW
+        assert npz["sceneflow"].shape == (*GT_HW, 3) and npz["optical_flow"].shape == (*GT_HW, 2)
+        assert str(npz["source"]) == "0003.png"
+        np.testing.assert_allclose(
+            npz["depth"], np.clip(70 * 0.54 / (npz["disparity"] + 1e-4), 1e-3, 80), rtol=1e-4
+        )
+    points, colors = read_ply(out / "000003.ply")
+    assert points.shape[1] == 3 and len(points) == len(colors) > 0
+
+    few = tmp_path / "few"
+    few.mkdir()
+    for i in range(4):
+        cv2.imwrite(str(few / f"{i}.png"), np.zeros((*GT_HW, 3), np.uint8))
+    with pytest.raises(ValueError, match=r"few: found 4 frame\(s\), need at least 5"):
+        run_command(infer, [*argv[:2], "--images", str(few), "--out", str(tmp_path / "o2")])

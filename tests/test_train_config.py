@@ -1,0 +1,84 @@
+"""The shipped experiment YAMLs load strictly and hold the paper's recipe."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import pytest
+import yaml
+
+from mmsf.config import ConfigError, load_config
+from mmsf.training.config import ExperimentConfig, FinetuneConfig
+from mmsf.training.schedule import (
+    KITTI_DETACH_STEPS,
+    PAPER_FINETUNE_MILESTONES,
+    PAPER_FINETUNE_STEPS,
+    PAPER_SELFSUP_MILESTONES,
+    PAPER_SELFSUP_STEPS,
+)
+
+EXPERIMENTS = Path(__file__).resolve().parent.parent / "configs" / "experiments"
+
+
+def test_kitti_selfsup_is_the_paper_recipe():
+    cfg = load_config(EXPERIMENTS / "kitti_selfsup.yaml", ExperimentConfig)
+    assert (cfg.optimizer.lr, cfg.optimizer.betas, cfg.optimizer.weight_decay) == (2e-4, (0.9, 0.999), 0.0)
+    assert (
+        cfg.schedule.total_steps == PAPER_SELFSUP_STEPS
+        and cfg.schedule.milestones == PAPER_SELFSUP_MILESTONES
+    )
+    assert cfg.schedule.gamma == 0.5 and cfg.detach_steps == KITTI_DETACH_STEPS
+    assert (
+        cfg.train_data.height,
+        cfg.train_data.width,
+        cfg.train_data.frames,
+        cfg.train_data.batch_size,
+    ) == (256, 832, 5, 1)
+    assert cfg.train_data.crop_hw == (370, 1224) and cfg.train_data.scale_range == (0.93, 1.0)
+    assert cfg.train_data.resampled and not cfg.val_data.augment and not cfg.val_data.resampled
+    assert cfg.loss.scale_weights == (4.0, 2.0, 1.0, 1.0) and cfg.loss.sf_smooth_weight == 1000.0
+
+
+@pytest.mark.parametrize(
+    "name,epoch", [("kitti_finetune_stage1.yaml", 160), ("kitti_finetune_stage2.yaml", 200)]
+)
+def test_kitti_finetune_stages(name, epoch):
+    cfg = load_config(EXPERIMENTS / name, FinetuneConfig)
+    assert cfg.optimizer.lr == 4e-5 and cfg.detach_steps == 0
+    assert cfg.schedule.total_steps == PAPER_FINETUNE_STEPS
+    assert cfg.schedule.milestones == PAPER_FINETUNE_MILESTONES
+    assert cfg.kitti_data.flip_p == 0.0 and cfg.raw_data.flip_p == 0.5
+    assert cfg.kitti_data.scale_range == (0.94, 1.0) and cfg.kitti_data.epoch_samples == epoch
+    assert (cfg.val_data is not None) == (epoch == 160)
+
+
+def test_synthetic_recipes_load():
+    selfsup = load_config(EXPERIMENTS / "synthetic_selfsup.yaml", ExperimentConfig)
+    finetune = load_config(EXPERIMENTS / "synthetic_finetune.yaml", FinetuneConfig)
+    assert selfsup.schedule.total_steps <= 2000 and finetune.schedule.total_steps <= 1000
+    assert selfsup.train_data.height * selfsup.train_data.width <= 96 * 320
+
+
+def test_unknown_key_names_the_key_and_file(tmp_path):
+    data = yaml.safe_load((EXPERIMENTS / "synthetic_selfsup.yaml").read_text())
+    data["run"]["ckpt_every"] = 5
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=r"bad\.yaml.*ckpt_every"):
+        load_config(path, ExperimentConfig)
+
+
+@pytest.mark.parametrize(
+    "section,key,value,message",
+    [
+        ("schedule", "milestones", [5, 3], "strictly increasing"),
+        ("run", "ckpt_interval", 0, "ckpt_interval"),
+    ],
+)
+def test_bad_values_are_rejected(tmp_path, section, key, value, message):
+    data = yaml.safe_load((EXPERIMENTS / "synthetic_selfsup.yaml").read_text())
+    data[section][key] = value
+    path = tmp_path / "bad.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=message):
+        load_config(path, ExperimentConfig)
