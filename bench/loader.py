@@ -72,9 +72,10 @@ def main() -> None:
     with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_DIR")) as tmp:
         tmp = Path(tmp)
         names = make_tree(tmp / "raw", 1, args.frames)
-        write_split(Split(tuple(names), (), (), {names[0]: args.frames}, str(tmp / "raw")), tmp / "split.json")
-        write_raw_shards(split_path=tmp / "split.json", subset="train", root=tmp / "raw", out_dir=tmp / "shards",
-                         num_shards=2 * args.workers, progress=False)
+        split = Split(tuple(names), (), (), {names[0]: args.frames}, str(tmp / "raw"))
+        write_split(split, tmp / "split.json")
+        write_raw_shards(split_path=tmp / "split.json", subset="train", root=tmp / "raw",
+                         out_dir=tmp / "shards", num_shards=2 * args.workers, progress=False)
         urls = shard_urls(tmp / "shards")
         drive = tmp / "raw" / "2011_09_26" / names[0]
         pngs = [(drive / cam / "data" / f"{f:010d}.png").read_bytes() for cam in ("image_02", "image_03")

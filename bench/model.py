@@ -32,17 +32,25 @@ def sync(device: torch.device) -> None:
         torch.cuda.synchronize()
 
 
-def timed(fn, device: torch.device, repeats: int) -> float:
-    """Median wall time of ``fn()`` over ``repeats`` runs (after one warm-up)."""
-    fn()
-    sync(device)
-    times = []
-    for _ in range(repeats):
+def timed_pair(fn_a, fn_b, device: torch.device, repeats: int) -> tuple[float, float, float]:
+    """Median times of ``fn_a`` and ``fn_b`` and the median of their per-round ratio.
+
+    The two are run alternately (after one warm-up each) so that a shared machine's load drifts affect
+    both alike; the ratio of each round is taken before the median.
+    """
+    def once(fn):
+        sync(device)
         start = time.perf_counter()
         fn()
         sync(device)
-        times.append(time.perf_counter() - start)
-    return sorted(times)[len(times) // 2]
+        return time.perf_counter() - start
+
+    once(fn_a)
+    once(fn_b)
+    rounds = [(once(fn_a), once(fn_b)) for _ in range(repeats)]
+    a, b = zip(*rounds)
+    ratios = sorted(x / y for x, y in rounds)
+    return sorted(a)[len(a) // 2], sorted(b)[len(b) // 2], ratios[len(ratios) // 2]
 
 
 def record_convs(model: nn.Module, run) -> list[tuple[nn.Conv2d, torch.Size, torch.dtype, bool]]:
@@ -68,7 +76,7 @@ def main() -> None:
     parser.add_argument("--size", type=parse_size, default=None,
                         help="HxW (default 128x416 on CPU, 256x832 on CUDA)")
     parser.add_argument("--frames", type=int, default=5)
-    parser.add_argument("--repeats", type=int, default=3)
+    parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
     parser.add_argument("--fp32", action="store_true", help="CUDA: no bf16 autocast / channels_last")
@@ -95,12 +103,6 @@ def main() -> None:
         with torch.no_grad(), autocast:
             net(frames, k)
 
-    if device.type == "cuda":
-        torch.cuda.reset_peak_memory_stats()
-    t_model = timed(forward, device, args.repeats)
-    peak = (f"{torch.cuda.max_memory_allocated() / 2**20:.0f} MiB (CUDA allocated)" if device.type == "cuda"
-            else f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB (process max RSS)")
-
     calls = record_convs(model, forward)
     fmt = torch.channels_last
     inputs = [torch.randn(shape, device=device, dtype=dtype).contiguous(memory_format=fmt if cl else
@@ -112,7 +114,12 @@ def main() -> None:
             for (conv, *_), x in zip(calls, inputs):
                 conv(x)
 
-    t_conv = timed(convs_only, device, args.repeats)
+    if device.type == "cuda":
+        torch.cuda.reset_peak_memory_stats()
+    t_model, t_conv, ratio = timed_pair(forward, convs_only, device, args.repeats)
+    peak = (f"{torch.cuda.max_memory_allocated() / 2**20:.0f} MiB (CUDA allocated, incl. conv inputs)"
+            if device.type == "cuda"
+            else f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB (process max RSS)")
     params = sum(p.numel() for p in model.parameters())
     where = f"{device} ({torch.get_num_threads()} threads)" if device.type == "cpu" else str(device)
     print(f"device {where} | preset {args.preset} | input 1x{frames_per_clip}x3x{h}x{w} | "
@@ -121,7 +128,7 @@ def main() -> None:
     print(f"forward per clip    {t_model * 1e3:8.1f} ms   ({steps} time steps)")
     print(f"forward per step    {t_model / steps * 1e3:8.1f} ms")
     print(f"convolutions only   {t_conv * 1e3:8.1f} ms   ({len(calls)} conv calls)")
-    print(f"overhead ratio      {t_model / t_conv:8.2f}    (model / its convs; target <= 1.5)")
+    print(f"overhead ratio      {ratio:8.2f}    (model / its convs, median of paired rounds; target <= 1.5)")
     print(f"peak memory         {peak}")
     if args.profile:
         with torch.profiler.profile() as prof:

@@ -26,7 +26,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from mmsf.data.kitti_raw import write_calib_cam_to_cam  # noqa: E402
 from mmsf.data.shards import write_raw_shards  # noqa: E402
-from mmsf.data.splits import make_split, write_split  # noqa: E402
+from mmsf.data.splits import Split, write_split  # noqa: E402
 
 SIZE = (1242, 375)
 K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])
@@ -49,7 +49,8 @@ def make_tree(root: Path, drives: int, frames: int) -> list[str]:
     for d in range(drives):
         name = f"2011_09_26_drive_{d + 1:04d}_sync"
         names.append(name)
-        write_calib_cam_to_cam(root / "2011_09_26" / "calib_cam_to_cam.txt", k=K, baseline=0.54, image_size=SIZE)
+        write_calib_cam_to_cam(root / "2011_09_26" / "calib_cam_to_cam.txt", k=K, baseline=0.54,
+                               image_size=SIZE)
         for cam in ("image_02", "image_03"):
             folder = root / "2011_09_26" / name / cam
             (folder / "data").mkdir(parents=True, exist_ok=True)
@@ -82,11 +83,8 @@ def main() -> None:
     with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_DIR")) as tmp:
         tmp = Path(tmp)
         names = make_tree(tmp / "raw", args.drives, args.frames)
-        split = make_split(train=names, val=names[:1] if len(names) == 1 else names[-1:],
-                           excluded=[], root=tmp / "raw") if len(names) > 1 else None
-        if split is None:  # one drive: train and val cannot share it; shard it as "train" of a fake split
-            from mmsf.data.splits import Split
-            split = Split(tuple(names), (), (), {n: args.frames for n in names}, str(tmp / "raw"))
+        # one split object covering all drives as "train" (bench only: no validation drives needed)
+        split = Split(tuple(names), (), (), {n: args.frames for n in names}, str(tmp / "raw"))
         write_split(split, tmp / "split.json")
         best = {"shard": float("inf"), "copy": float("inf"), "copy_fsync": float("inf")}
         for _ in range(args.repeats):
@@ -102,8 +100,8 @@ def main() -> None:
             best["shard"] = min(best["shard"], time.perf_counter() - t)
         out_bytes = sum(s["bytes"] for s in index["shards"])
         mb = 1e6
-        print(f"{2 * args.drives * args.frames} PNGs, {in_bytes / mb:.1f} MB in, {out_bytes / mb:.1f} MB of tars "
-              f"({index['num_samples']} samples, each frame stored {out_bytes / in_bytes:.2f}x)")
+        print(f"{2 * args.drives * args.frames} PNGs, {in_bytes / mb:.1f} MB in, {out_bytes / mb:.1f} MB of "
+              f"tars ({index['num_samples']} samples, each frame stored {out_bytes / in_bytes:.2f}x)")
         for label in ("copy", "copy_fsync"):
             print(f"plain copy{' + fsync per file' if label == 'copy_fsync' else ''}: "
                   f"{in_bytes / best[label] / mb:8.1f} MB/s")

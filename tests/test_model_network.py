@@ -168,3 +168,12 @@ def test_cell_state_order_released_quirk_vs_per_direction():
     fixed._decode_pair(dec, x, Alignment(mode="none"), prev)
     ((h, c),) = dec.calls  # both directions in one batched call, each with its own cell
     assert h[:, 0, 0, 0].tolist() == [1.0, 2.0] and c[:, 0, 0, 0].tolist() == [3.0, 4.0]
+
+
+def test_estimates_are_float32_under_autocast():
+    model = build_model("lstm_backward_warp").eval()
+    frames, k = make_inputs(b=1, t=3)
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
+        out = model(frames, k)
+    maps = out.disparity + out.sceneflow_forward + out.sceneflow_backward
+    assert {x.dtype for x in maps} == {torch.float32}

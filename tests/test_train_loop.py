@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 from train_fixtures import read_log, run_command, tiny_selfsup_config, write_raw_shards
 
 from mmsf.config import load_config
@@ -59,7 +60,10 @@ def test_train_writes_every_output(tmp_path, shards):
         "ranks/rank-000.json",
     ):
         assert (out / name).is_file(), name
-    assert any((out / "tensorboard").iterdir())
+    events = EventAccumulator(str(out / "tensorboard"))
+    events.Reload()
+    assert {"images/image", "images/disparity", "images/flow"} <= set(events.Tags()["images"])
+    assert {"train/total", "train/lr", "train/clips_per_s", "val/total"} <= set(events.Tags()["scalars"])
     assert load_config(out / "config.yaml", ExperimentConfig) == load_config(config, ExperimentConfig)
 
     log = read_log(out / "train_log.jsonl")
@@ -174,3 +178,11 @@ def test_detach_window_reaches_the_loss(tmp_path, shards, monkeypatch):
     )
     assert _train(config, tmp_path / "run", shards[:1] + (None,)) == 0
     assert calls == [(True, True), (True, True), (True, False), (True, False)]
+
+
+@pytest.mark.parametrize("flag,value", [("--max-steps", "0"), ("--threads", "-1")])
+def test_bad_run_flags(tmp_path, shards, flag, value):
+    config = tiny_selfsup_config(tmp_path / "exp.yaml")
+    with pytest.raises(ValueError, match=flag):
+        _train(config, tmp_path / "run", shards, flag, value)
+    assert not (tmp_path / "run").exists()

@@ -26,7 +26,8 @@ UPSTREAM = [
 
 def run(workdir, *targets, extra=()):
     started = time.monotonic()
-    result = snakemake("--cores", "2", *extra, *targets, workdir=workdir,
+    # Targets first: --forcerun takes any number of values and would swallow them.
+    result = snakemake("--cores", "2", *targets, *extra, workdir=workdir,
                        configfile=CONFIGS / "pipeline_test.yaml")
     assert result.returncode == 0, result.stdout + result.stderr
     return result, time.monotonic() - started

@@ -93,7 +93,7 @@ run:
   seed: 1
   log_interval: 100
   ckpt_interval: 1000
-  val_interval: 320             # once per released fine-tuning epoch (2 x 160 iterations)
+  val_interval: 320       # once per released fine-tuning epoch (2 x 160 iterations)
   val_clips: null
   image_every: 2000
   amp: null

@@ -77,7 +77,7 @@ run:
   seed: 1
   log_interval: 100
   ckpt_interval: 1000
-  val_interval: 0               # no validation in stage 2
+  val_interval: 0         # no validation in stage 2
   val_clips: null
   image_every: 2000
   amp: null

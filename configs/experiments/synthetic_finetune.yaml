@@ -1,5 +1,5 @@
 # Semi-supervised fine-tuning on the synthetic world's KITTI 2015-layout set, sized for a 2-core CPU
-# (64x208 network input, 200 iterations; the paper's 45k-step schedule shape scaled down).
+# (64x208 network input, 150 iterations; the paper's 45k-step schedule shape scaled down).
 # Loaded strictly by `mmsf finetune --config` (mmsf.training.config.FinetuneConfig).
 
 kitti_data:               # KITTI 2015-style clips with GT; no flip (facts 4.4)
@@ -78,8 +78,8 @@ optimizer:
   weight_decay: 0.0
 
 schedule:                 # the paper's 10/45, 20/45, 30/45, 35/45, 40/45 milestones
-  total_steps: 200
-  milestones: [44, 89, 133, 156, 178]
+  total_steps: 150
+  milestones: [33, 67, 100, 117, 133]
   gamma: 0.5
 
 detach_steps: 0
@@ -88,7 +88,7 @@ run:
   seed: 1
   log_interval: 10
   ckpt_interval: 50
-  val_interval: 100
+  val_interval: 75
   val_clips: null
   image_every: 50
   amp: null

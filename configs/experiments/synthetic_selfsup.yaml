@@ -1,6 +1,7 @@
 # Self-supervised training on the embedded synthetic world (configs/pipeline.yaml), sized for a 2-core
 # CPU: the paper's recipe (model, loss, optimizer, schedule shape) at half the synthetic resolution
-# (128x416 rendered -> 64x208 network input) and 1/500 of the iterations. Loaded strictly by
+# (128x416 rendered -> 64x208 network input) and 600 of the paper's 400k iterations (~3 s/step on a
+# busy 2-core CPU with --threads 1, so ~30 min). Loaded strictly by
 # `mmsf train --config` (mmsf.training.config.ExperimentConfig).
 
 model:
@@ -21,7 +22,7 @@ train_data:               # mmsf.data.loader.LoaderConfig
   batch_size: 1
   num_workers: 1
   resampled: true
-  epoch_samples: 100      # a data epoch, in clips
+  epoch_samples: 75       # a data epoch, in clips
   strict: true            # synthetic shards are never corrupt: fail loudly
   seed: 2
 
@@ -61,17 +62,17 @@ optimizer:
   weight_decay: 0.0
 
 schedule:                 # the paper's milestones at 150/400, 250/400, 300/400, 350/400 of the run
-  total_steps: 800
-  milestones: [300, 500, 600, 700]
+  total_steps: 600
+  milestones: [225, 375, 450, 525]
   gamma: 0.5
 
-detach_steps: 200         # "the first 2 epochs" = 2 x epoch_samples
+detach_steps: 150         # "the first 2 epochs" = 2 x epoch_samples
 
 run:
   seed: 1
   log_interval: 10
   ckpt_interval: 100
-  val_interval: 200
+  val_interval: 150
   val_clips: 16
   image_every: 100
   amp: null

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mmsf.commands.train import add_run_arguments, check_max_steps
+from mmsf.commands.train import add_run_arguments, apply_run_arguments
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -39,7 +39,7 @@ def run(args: argparse.Namespace) -> int:
     from mmsf.training.distributed import init_distributed, shutdown_distributed
     from mmsf.training.finetune import finetune
 
-    check_max_steps(args.max_steps)
+    apply_run_arguments(args)
     config = load_config(args.config, FinetuneConfig)
     info = init_distributed(device_choice=args.device)
     try:

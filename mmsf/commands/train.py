@@ -27,6 +27,12 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         help="auto = CUDA when available (under torchrun: the GPU of LOCAL_RANK)",
     )
     parser.add_argument(
+        "--threads",
+        type=int,
+        default=None,
+        help="torch CPU threads of this process (default: torch's choice); on a busy CPU, fewer is faster",
+    )
+    parser.add_argument(
         "--max-steps",
         type=int,
         default=None,
@@ -51,9 +57,16 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def check_max_steps(value: int | None) -> None:
-    if value is not None and value <= 0:
-        raise ValueError(f"--max-steps must be positive, got {value}")
+def apply_run_arguments(args: argparse.Namespace) -> None:
+    """Check the shared run-level flags and apply --threads."""
+    if args.max_steps is not None and args.max_steps <= 0:
+        raise ValueError(f"--max-steps must be positive, got {args.max_steps}")
+    if args.threads is not None:
+        if args.threads <= 0:
+            raise ValueError(f"--threads must be positive, got {args.threads}")
+        import torch
+
+        torch.set_num_threads(args.threads)
 
 
 def run(args: argparse.Namespace) -> int:
@@ -62,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
     from mmsf.training.distributed import init_distributed, shutdown_distributed
     from mmsf.training.loop import train
 
-    check_max_steps(args.max_steps)
+    apply_run_arguments(args)
     config = load_config(args.config, ExperimentConfig)
     info = init_distributed(device_choice=args.device)
     try:

@@ -149,6 +149,22 @@ def _field(sample: dict, stem: str) -> tuple[str, bytes]:
     raise SampleError(f"missing field {stem}.png / {stem}.jpg")
 
 
+def _decode_bgr(data: bytes, name: str) -> np.ndarray:
+    """8-bit image bytes -> uint8 BGR (H, W, 3) (cv2 ``IMREAD_UNCHANGED``; gray / BGRA converted)."""
+    import cv2
+
+    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
+    if img is None:
+        raise SampleError(f"{name}: cannot decode image (truncated or not a PNG/JPEG)")
+    if img.dtype != np.uint8:
+        raise SampleError(f"{name}: expected an 8-bit image, got {img.dtype}")
+    if img.ndim == 2:
+        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    elif img.shape[2] == 4:
+        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
+    return img
+
+
 def window_starts(meta: dict, *, stored: int, frames: int, mode: str, rng: random.Random) -> list[int]:
     """Offsets into the stored run of the windows this sample yields (see the module docstring)."""
     clip_length = int(meta.get("clip_length", stored))
@@ -189,8 +205,6 @@ def _decode_gt(sample: dict, key: str) -> dict[str, torch.Tensor]:
 
 def decode_sample(sample: dict, cfg: LoaderConfig, rng: random.Random) -> list[tuple[Clip, tuple[int, ...]]]:
     """Raw tar sample -> [(uint8 Clip of one window, source frame indices)]; raises ``SampleError``."""
-    from mmsf.data.kitti_raw import decode_image
-
     key = sample.get("__key__", "?")
     meta, calib = _json(sample, "meta.json"), _json(sample, "calib.json")
     stored = sum(1 for k in sample if k.startswith("l") and k[1:].split(".")[0].isdigit())
@@ -213,10 +227,7 @@ def decode_sample(sample: dict, cfg: LoaderConfig, rng: random.Random) -> list[t
     for view in ("l", "r"):
         for t in needed:
             name, data = _field(sample, f"{view}{t}")
-            try:
-                img = decode_image(data, f"{key}.{name}")
-            except ValueError as exc:
-                raise SampleError(str(exc)) from None
+            img = _decode_bgr(data, name)
             if (img.shape[1], img.shape[0]) != size:
                 raise SampleError(f"{name} is {img.shape[1]}x{img.shape[0]}, calib.json says "
                                   f"{size[0]}x{size[1]}")
@@ -226,12 +237,19 @@ def decode_sample(sample: dict, cfg: LoaderConfig, rng: random.Random) -> list[t
         raise SampleError(f"GT size differs from the image size {size[0]}x{size[1]}")
     clips = []
     for s in starts:
-        left, right = (torch.from_numpy(np.stack([images[v, s + t] for t in range(cfg.frames)]))
-                       .permute(0, 3, 1, 2) for v in ("l", "r"))
+        # one uint8 pass: BGR (T, H, W, 3) -> RGB (T, 3, H, W), contiguous
+        left, right = (torch.from_numpy(np.ascontiguousarray(
+            np.stack([images[v, s + t] for t in range(cfg.frames)])[..., ::-1].transpose(0, 3, 1, 2)))
+            for v in ("l", "r"))
         k_gt = None if gt is None else k_left.clone()
         clips.append((Clip(left, right, k_left, k_right, baseline, gt, k_gt),
                       tuple(int(frame_ids[s + t]) for t in range(cfg.frames))))
     return clips
+
+
+def to_float(x: torch.Tensor) -> torch.Tensor:
+    """uint8 -> float32 in [0, 1] in one pass (true division promotes the type)."""
+    return torch.div(x, 255.0)
 
 
 def process_clip(clip: Clip, cfg: LoaderConfig, gen: torch.Generator) -> Clip:
@@ -242,7 +260,7 @@ def process_clip(clip: Clip, cfg: LoaderConfig, gen: torch.Generator) -> Clip:
                 else augment.center_crop(clip, crop_hw=cfg.crop_hw))
     if cfg.augment and clip.gt is None and float(torch.rand(1, generator=gen)) < cfg.flip_p:
         clip = augment.flip(clip, exact=exact)  # on uint8: cheaper
-    clip = dataclasses.replace(clip, left=clip.left.float().div_(255.0), right=clip.right.float().div_(255.0))
+    clip = dataclasses.replace(clip, left=to_float(clip.left), right=to_float(clip.right))
     if not cfg.augment:
         return augment.resize(clip, out_hw=out_hw, exact=exact)
     clip = augment.random_scale_crop_resize(clip, out_hw=out_hw, scale_range=cfg.scale_range,
@@ -265,8 +283,11 @@ def collate(items: list[tuple[Clip, str, tuple[int, ...]]]) -> ClipBatch:
             raise ValueError(f"GT sizes differ within a batch {sorted(shapes)}: set crop_hw or batch_size 1")
         gt = KittiGT(**{name: torch.stack([c.gt[name] for c in clips]) for name in clips[0].gt},
                      k=torch.stack([c.k_gt for c in clips]).float())
+    def stack(tensors):  # batch of one: a view, not a copy of ~50 MB
+        return tensors[0].unsqueeze(0) if len(tensors) == 1 else torch.stack(tensors)
+
     return ClipBatch(
-        left=torch.stack([c.left for c in clips]), right=torch.stack([c.right for c in clips]),
+        left=stack([c.left for c in clips]), right=stack([c.right for c in clips]),
         k_left=torch.stack([c.k_left for c in clips]).float(),
         k_right=torch.stack([c.k_right for c in clips]).float(),
         baseline=torch.tensor([c.baseline for c in clips], dtype=torch.float32),
@@ -339,7 +360,11 @@ class ClipDataset(torch.utils.data.IterableDataset):
             skipped.append({"url": url, "key": None, "reason": f"unreadable shard: {exn.args[0]!r}"})
             return True
 
-        samples = wds.tarfile_to_samples(handler=on_tar_error)(self._shards(worker, num_workers, rng))
+        from webdataset.tariterators import group_by_keys, tar_file_expander, url_opener
+
+        # a 4 MiB read buffer: tarfile streams members in 10 KiB records
+        streams = url_opener(self._shards(worker, num_workers, rng), handler=on_tar_error, bufsize=4 << 20)
+        samples = group_by_keys(tar_file_expander(streams, handler=on_tar_error), handler=on_tar_error)
         if cfg.shuffle_buffer > 1:
             samples = wds.filters._shuffle(samples, bufsize=cfg.shuffle_buffer,
                                            initial=max(1, cfg.shuffle_buffer // 2), rng=rng)

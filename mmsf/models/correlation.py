@@ -71,14 +71,16 @@ def _cost_volume_gemm(feat1: torch.Tensor, feat2: torch.Tensor, r: int) -> torch
     block = min(GEMM_BLOCK, w)
     num_blocks = -(-w // block)
     wp = num_blocks * block
-    # f1[b, y, k, i, :] = feat1 at column k*block + i; f2[b, y', k, :, j] = feat2 at column k*block + j - r.
-    f1 = F.pad(feat1 / c, (0, wp - w)).reshape(b, c, h, num_blocks, block).permute(0, 2, 3, 4, 1).contiguous()
+    # Rows lead so that the row window of each dy is one contiguous batch for matmul (no copy):
+    # f1[y, b, k, i, :] = feat1 at column k*block + i; f2[y', b, k, :, j] = feat2 at column k*block + j - r.
+    f1 = F.pad(feat1 / c, (0, wp - w)).reshape(b, c, h, num_blocks, block).permute(2, 0, 3, 4, 1).contiguous()
     f2 = F.pad(feat2, (r, r + wp - w, r, r)).unfold(3, block + 2 * r, block)
-    f2 = f2.permute(0, 2, 3, 1, 4).contiguous()
+    f2 = f2.permute(2, 0, 3, 1, 4).contiguous()
     out = []
     for dy in range(2 * r + 1):
-        pairs = torch.matmul(f1, f2[:, dy:dy + h])  # (B, H, blocks, block, block + 2r)
+        pairs = torch.matmul(f1, f2[dy:dy + h])  # (H, B, blocks, block, block + 2r)
         # pairs[..., i, i + dx] pairs column x = i with column x + dx - r.
         out.extend(pairs.diagonal(offset=dx, dim1=-2, dim2=-1) for dx in range(2 * r + 1))
-    # One copy: the diagonals are stacked straight into (B, D^2, H, blocks, block).
-    return torch.stack(out, dim=1).reshape(b, len(out), h, wp)[..., :w]
+    # One copy: the diagonals are stacked straight into (D^2, H, B, blocks, block).
+    volume = torch.stack(out, dim=0).permute(2, 0, 1, 3, 4).reshape(b, len(out), h, wp)
+    return volume[..., :w]

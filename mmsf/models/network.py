@@ -113,7 +113,7 @@ class _SceneFlowBase(nn.Module):
         return F.leaky_relu(cost_volume(feat1, feat2, max_displacement=self.max_displacement), LEAKY_SLOPE)
 
     def _disparity(self, logit: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(logit) * self.disparity_scale
+        return torch.sigmoid(at_least_float32(logit)) * self.disparity_scale
 
 
 def _stack(steps: list[list[torch.Tensor]]) -> list[torch.Tensor]:
@@ -191,6 +191,8 @@ class MultiFrameSceneFlow(_SceneFlowBase):
                     baseline=self.baseline)
             prev = state.levels[lvl] if state is not None else None
             feat, res, logit, cell = self._decode_pair(decoder, torch.cat(inputs, 1), align, prev)
+            # Estimates stay float32 under autocast: they feed geometry and the losses.
+            res = at_least_float32(res)
             sf = res if lvl == 0 else sf + res
             disp = self._disparity((logit[:b] + logit[b:]) / 2)
             out_f.append(sf[:b])
@@ -259,6 +261,8 @@ class TwoFrameSceneFlow(_SceneFlowBase):
             corr = self._correlate(ref_n, warped_n)
             inputs = [ref, corr] if lvl == 0 else [ref, feat, corr, sf, disp]
             feat, res, logit, _ = self.decoders[lvl](torch.cat(inputs, 1))
+            # Estimates stay float32 under autocast: they feed geometry and the losses.
+            res = at_least_float32(res)
             sf = res if lvl == 0 else sf + res
             disp = self._disparity(logit)
             for acc, x in zip(out, (sf[:b], sf[b:], disp[:b], disp[b:])):

@@ -41,7 +41,8 @@ def _splat_sum(values: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
         flat = torch.where(inside, yi * w + xi, torch.zeros_like(xi))
         index = flat.long().reshape(b, 1, h * w)
         weight = torch.where(inside, weight, torch.zeros_like(weight)).reshape(b, 1, h * w)
-        out = out.scatter_add(2, index.expand(b, c, h * w), src * weight.to(src.dtype))
+        # In place on the fresh zeros: the out-of-place variant would copy ``out`` four times.
+        out.scatter_add_(2, index.expand(b, c, h * w), src * weight.to(src.dtype))
     return out.reshape(b, c, h, w)
 
 
@@ -84,3 +85,4 @@ def softsplat(
         raise ValueError(f"softsplat mode must be summation, average or softmax, got {mode!r}")
     out = _splat_sum(x, flow)
     return (out[:, :-1] / (out[:, -1:] + eps)).to(input.dtype)
+

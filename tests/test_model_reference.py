@@ -1,0 +1,136 @@
+"""The batched network against a literal, sequential transcription of the released forward pass.
+
+The reference follows the released control flow call by call (facts §1.4-1.8, §2.1): one direction at a
+time, forward before backward, a stateful per-level cell, the disocclusion/validity test inside every
+state warp. It reuses only the separately tested primitives (encoder/decoder layers, softsplat, warping).
+"""
+
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mmsf import geometry
+from mmsf.models import build_model
+from mmsf.models.correlation import cost_volume
+from mmsf.models.splatting import softsplat
+from mmsf.models.warping import sceneflow_to_optical_flow, warp_by_sceneflow
+
+
+@pytest.fixture(autouse=True)
+def _single_thread():
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(threads)
+
+
+def interp(x, like):
+    return F.interpolate(x, size=like.shape[-2:], mode="bilinear", align_corners=True)
+
+
+def normalize(x):
+    mean, var = x.mean(dim=(1, 2, 3), keepdim=True), x.var(dim=(1, 2, 3), keepdim=True)
+    return (x - mean) / torch.sqrt(var + 1e-16)
+
+
+def featprop(x, flow, disp, feat1, feat2, prop):
+    flow_full_h, flow_full_w = flow.shape[-2:]
+    flow, disp = interp(flow, x), interp(disp, x)
+    if prop.scale_flow:  # mmsf's fix; the released code splats the full-resolution pixel flow
+        factor = torch.tensor([x.shape[-1] / flow_full_w, x.shape[-2] / flow_full_h])
+        flow = flow * factor.reshape(1, 2, 1, 1)
+    b, _, h, w = flow.shape
+    disocc = (softsplat(torch.ones(b, 1, h, w), flow, mode="summation") > 0.5).float()
+    metric = -20.0 * (0.4 - disp)
+    x_warp = softsplat(x, flow, mode="softmax", metric=metric)
+    f_warp = softsplat(feat1, flow, mode="softmax", metric=metric)
+    score = (f_warp * feat2).sum(1, keepdim=True)
+    if prop.validity_mode == "learned":
+        valid = (prop.validity(score) > 0.5).float()
+    else:
+        cos = score / (f_warp.norm(dim=1, keepdim=True) * feat2.norm(dim=1, keepdim=True) + 1e-8)
+        valid = (cos > 0.5).float()
+    if prop.reset_scope == "batch":
+        if disocc.sum() < b * h * w / 2:
+            return torch.zeros_like(x)
+        return x_warp * valid
+    keep = (disocc.sum(dim=(1, 2, 3), keepdim=True) >= h * w / 2).float()
+    return x_warp * valid * keep
+
+
+def decode(dec, lvl, inp, h_prev, cells, key, context):
+    """One released decoder call; ``cells[key]`` is the stateful cell (shared by directions if key is)."""
+    x_curr = dec.trunk(inp)
+    if lvl == 0 or h_prev is None:
+        cells[key] = dec.lstm.cell_init(x_curr) if dec.lstm is not None else None
+    else:
+        h_w = featprop(h_prev, *context, dec.propagation)
+        c_w = featprop(cells[key], *context, dec.propagation)
+        x_curr, cells[key] = dec.lstm(x_curr, h_w, c_w)
+    return x_curr, dec.sceneflow_head(x_curr), dec.disparity_head(x_curr)
+
+
+def reference_forward(model, frames, k):
+    b, t, _, h, w = frames.shape
+    pyramids = [model.encoder(frames[:, i]) + [frames[:, i]] for i in range(t)]
+    cells, prev, outputs = {}, None, []
+    for tt in range(1, t - 1):
+        f0, f1, f2 = pyramids[tt - 1], pyramids[tt], pyramids[tt + 1]
+        fl = None if prev is None else sceneflow_to_optical_flow(prev[0], prev[1], k, baseline=0.54)
+        sfs_f, sfs_b, dps, outs_f, outs_b = [], [], [], [], []
+        sf_f = sf_b = dp = xo_f = xo_b = None
+        for lvl in range(4):
+            dec = model.decoders[lvl]
+            x0, x1, x2 = f0[lvl], f1[lvl], f2[lvl]
+            kl = geometry.scale_intrinsics(k, x1.shape[-1] / w, x1.shape[-2] / h)
+            if lvl == 0:
+                x0_w, x2_w = x0, x2
+            else:
+                sf_f, sf_b, dp = interp(sf_f, x1), interp(sf_b, x1), interp(dp, x1)
+                xo_f = interp(model.upconvs[lvl - 1](xo_f), x1)
+                xo_b = interp(model.upconvs[lvl - 1](xo_b), x1)
+                x2_w = warp_by_sceneflow(x2, sf_f, dp, kl, baseline=0.54)
+                x0_w = warp_by_sceneflow(x0, sf_b, dp, kl, baseline=0.54)
+            x0n, x0_wn, x1n, x2_wn = (normalize(x) for x in (x0, x0_w, x1, x2_w))
+            c_f = F.leaky_relu(cost_volume(x1n, x2_wn, method="shifts"), 0.1)
+            c_b = F.leaky_relu(cost_volume(x1n, x0_wn, method="shifts"), 0.1)
+            context = None if prev is None else (fl, prev[1], x0n, x1n)
+            key_f, key_b = (lvl, lvl) if model.shared_cell_state else ((lvl, "f"), (lvl, "b"))
+            hf = prev[2][lvl] if prev is not None else None
+            hb = prev[3][lvl] if prev is not None else None
+            if lvl == 0:
+                xo_f, sf_f, d_f = decode(dec, lvl, torch.cat([x1, c_f, c_b], 1), None, cells, key_f, context)
+                xo_b, sf_b, d_b = decode(dec, lvl, torch.cat([x1, c_b, c_f], 1), None, cells, key_b, context)
+            else:
+                in_f = torch.cat([x1, xo_f, c_f, c_b, sf_f, -sf_b, dp], 1)
+                in_b = torch.cat([x1, xo_b, c_b, c_f, sf_b, -sf_f, dp], 1)
+                xo_f, r_f, d_f = decode(dec, lvl, in_f, hf, cells, key_f, context)
+                xo_b, r_b, d_b = decode(dec, lvl, in_b, hb, cells, key_b, context)
+                sf_f, sf_b = sf_f + r_f, sf_b + r_b
+            dp = torch.sigmoid((d_f + d_b) / 2.0) * 0.3
+            for acc, x in zip((sfs_f, sfs_b, dps, outs_f, outs_b), (sf_f, sf_b, dp, xo_f, xo_b)):
+                acc.append(x)
+        refs = f0[::-1]  # image, 1/2, 1/4, ...
+        ups = [[interp(x, ref) for x, ref in zip(lst[::-1], refs)] for lst in (sfs_f, sfs_b, dps)]
+        outputs.append(ups)
+        prev = (ups[0][0], ups[2][0], outs_f, outs_b)
+    return outputs
+
+
+@pytest.mark.parametrize("preset", ["official", "mmsf"])
+def test_batched_network_matches_literal_released_control_flow(preset):
+    torch.manual_seed(0)
+    model = build_model(preset).eval()
+    with torch.no_grad():
+        for dec in model.decoders:  # modest motions so that states are splatted, not reset
+            dec.sceneflow_head[-1].conv.weight.mul_(0.02)
+    frames = torch.rand(2, 4, 3, 64, 96)
+    k = torch.tensor([[70.0, 0.0, 47.0], [0.0, 70.0, 31.0], [0.0, 0.0, 1.0]]).expand(2, 3, 3).clone()
+    with torch.no_grad():
+        out = model(frames, k)
+        ref = reference_forward(model, frames, k)
+    for step, (sf_f, sf_b, dp) in enumerate(ref):
+        for s in range(4):
+            torch.testing.assert_close(out.sceneflow_forward[s][:, step], sf_f[s], atol=1e-4, rtol=1e-4)
+            torch.testing.assert_close(out.sceneflow_backward[s][:, step], sf_b[s], atol=1e-4, rtol=1e-4)
+            torch.testing.assert_close(out.disparity[s][:, step], dp[s], atol=1e-5, rtol=1e-4)
