@@ -65,7 +65,10 @@ train:
   experiment: configs/experiments/synthetic_selfsup.yaml
   # GPUs per train / finetune job: 0 = CPU or whatever device the experiment picks, >1 = torchrun.
   gpus: 0
-  # CPU threads per train / finetune job (loader workers).
+  # Stop every train / finetune job after this many steps (null = the experiment's full schedule);
+  # a smoke test of the chain, not a way to train.
+  max_steps: null
+  # CPU threads per train / finetune job (torch threads).
   threads: 2
 
 finetune:

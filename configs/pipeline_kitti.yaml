@@ -11,7 +11,7 @@
 run_name: kitti
 # Folder holding all runs.
 results_dir: results
-# Where downloaded archives and extracted trees live (~350 GB: zips + trees).
+# Where downloaded archives and extracted trees live (~400 GB: zips + trees).
 data_dir: data/kitti
 
 data:
@@ -61,7 +61,10 @@ train:
   experiment: configs/experiments/kitti_selfsup.yaml
   # GPUs per train / finetune job (>1 = torchrun --standalone inside the job).
   gpus: 1
-  # CPU threads per train / finetune job (loader workers).
+  # Stop every train / finetune job after this many steps (null = the experiment's full schedule);
+  # a smoke test of the chain, not a way to train.
+  max_steps: null
+  # CPU threads per train / finetune job (torch threads).
   threads: 16
 
 finetune:

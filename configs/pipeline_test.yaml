@@ -1,4 +1,5 @@
-# Tiny synthetic run used by tests/test_workflow_*.py (seconds per stage on one core).
+# Tiny synthetic run used by tests/test_workflow_*.py (seconds per stage on one core): every stage
+# runs, training stops after max_steps.
 run_name: test
 results_dir: results
 data_dir: null
@@ -15,8 +16,12 @@ data:
     local_archives: null
 download: {jobs: 2, retries: 1}
 shard: {train_shards: 1, val_shards: 1, kitti2015_shards: 1, image_format: png, seed: 0, threads: 1}
-train: {experiment: configs/experiments/synthetic_selfsup.yaml, gpus: 0, threads: 1}
+train: {experiment: configs/experiments/synthetic_selfsup.yaml, gpus: 0, threads: 1, max_steps: 2}
 finetune:
   stages:
-    - {name: synthetic, experiment: configs/experiments/synthetic_finetune.yaml, train_ids: all, val_ids: null}
-evaluate: {selfsup_ids: all, finetune_ids: all, baselines: true, pictures: false, export: true, threads: 1}
+    - name: synthetic
+      experiment: configs/experiments/synthetic_finetune.yaml
+      train_ids: train
+      val_ids: val
+# 3 KITTI 2015-style scenes: ids 0, 1 are "train", id 2 is "val" (the first of the 40 held-out ids).
+evaluate: {selfsup_ids: all, finetune_ids: val, baselines: true, pictures: true, export: true, threads: 1}

@@ -33,6 +33,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "kitti-eval": ("kitti_eval", "KITTI devkit scene flow metric on any method's PNGs"),
     "export-kitti": ("export_kitti", "write a KITTI benchmark submission (disp_0, disp_1, flow)"),
     "infer": ("infer", "run a checkpoint on an image sequence: depth, scene flow, pictures, .ply"),
+    "make-baseline": ("make_baseline", "write the untrained-network or constant baseline as a checkpoint"),
     "import-official": ("import_official", "convert a released Multi-Mono-SF checkpoint"),
 }
 

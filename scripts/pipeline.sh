@@ -4,4 +4,5 @@
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bash scripts/setup.sh
+export PATH="$PWD/.venv/bin:$PATH"  # rules call `python -m mmsf` from PATH
 exec .venv/bin/snakemake --cores "${MMSF_CORES:-2}" --printshellcmds "$@"

@@ -41,8 +41,12 @@ def test_data_stages_run_and_a_forced_stage_reruns_alone(tmp_path):
     for target in (*SHARDS, *UPSTREAM, *KITTI2015_EXTRACTED):
         assert (tmp_path / target).is_file(), target
     # Every job wrote its log; the stage CLIs name what they did there.
-    logs = sorted(p.relative_to(tmp_path / RUN / "logs").as_posix() for p in (tmp_path / RUN / "logs").rglob("*.log"))
-    assert "synth.log" in logs and "download/raw.log" in logs and "extract/kitti2015/data_scene_flow.log" in logs
+    log_dir = tmp_path / RUN / "logs"
+    logs = {p.relative_to(log_dir).as_posix() for p in log_dir.rglob("*.log")}
+    expected_logs = {"synth.log", "download/raw.log", "extract/kitti2015/data_scene_flow.log",
+                     "shard/train.log"}
+    assert expected_logs <= logs, logs
+    assert "synth: 3 drives" in (log_dir / "synth.log").read_text()
     assert json.loads((tmp_path / RUN / "reports" / "validate_raw.json").read_text())
     for index in SHARDS:
         shard_dir = (tmp_path / index).parent

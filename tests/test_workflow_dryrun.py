@@ -25,9 +25,10 @@ def test_default_dry_run_plans_the_whole_synthetic_pipeline(tmp_path):
     result = snakemake("-n", "-p", "--cores", "2", workdir=tmp_path, configfile=CONFIGS / "pipeline.yaml")
     assert result.returncode == 0, result.stdout + result.stderr
     assert job_counts(result) == {
-        "synth": 1, "download": 2, "extract": 2, "split": 1, "validate": 1, "shard": 2,
+        # download / extract: the raw set + one job per KITTI 2015 archive
+        "synth": 1, "download": 4, "extract": 4, "split": 1, "validate": 1, "shard": 2,
         "shard_kitti2015": 3,  # all (self-supervised eval, baselines), train + val (fine-tuning)
-        "train": 1, "finetune": 1, "evaluate": 2, "evaluate_baseline": 2, "export": 1, "all": 1,
+        "train": 1, "finetune": 1, "make_baseline": 2, "evaluate": 4, "export": 1, "all": 1,
     }
     commands = shell_commands(result.stdout)
     download = [c for c in commands if c.startswith("python -m mmsf download")]
@@ -44,7 +45,7 @@ def test_kitti_dry_run_chains_two_finetune_stages(tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
     counts = job_counts(result)
     assert "synth" not in counts
-    assert counts["download"] == 2 and counts["finetune"] == 2 and counts["train"] == 1
+    assert counts["download"] == 4 and counts["finetune"] == 2 and counts["train"] == 1
     commands = shell_commands(result.stdout)
     downloads = [c for c in commands if " mmsf download " in c]
     assert all("data_manifests/kitti" in c and "--base-url" not in c for c in downloads), downloads
@@ -69,7 +70,8 @@ def test_local_archives_become_the_base_url(tmp_path):
     result = snakemake("-n", "-p", "--cores", "1", "data", workdir=tmp_path, configfile=config)
     assert result.returncode == 0, result.stdout + result.stderr
     downloads = [c for c in shell_commands(result.stdout) if " mmsf download " in c]
-    assert len(downloads) == 2 and all(f"--base-url {archives.as_uri()}/ " in c for c in downloads)
+    # (the download stage looks an absolute-URL archive up by name under a base URL: a flat folder)
+    assert len(downloads) == 4 and all(f"--base-url {archives.as_uri()}/ " in c for c in downloads)
 
 
 def _kitti_data() -> dict:
@@ -109,7 +111,8 @@ def test_duplicate_stage_names_are_an_error(tmp_path):
 ])
 def test_several_gpus_launch_torchrun(tmp_path, gpus, expected):
     config = write_config(tmp_path / "gpu.yaml", "pipeline_test.yaml", train={"gpus": gpus})
-    result = snakemake("-n", "-p", "--cores", "1", "--resources", "gpu=8", workdir=tmp_path, configfile=config)
+    result = snakemake("-n", "-p", "--cores", "1", "--resources", "gpu=8", workdir=tmp_path,
+                       configfile=config)
     assert result.returncode == 0, result.stdout + result.stderr
     commands = shell_commands(result.stdout)
     assert any(c.startswith(expected) for c in commands), commands

@@ -12,6 +12,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "data_scene_flow_calib/ (the extracted archives)")
     parser.add_argument("--ids", choices=("all", "train", "val"), default="all",
                         help="all 200, the 160 fine-tuning ids, or the 40 held-out validation ids")
+    parser.add_argument("--num-scenes", type=int, default=200,
+                        help="training scenes the set holds "
+                             "(KITTI 2015: 200; a smaller synthetic set: its size)")
     parser.add_argument("--out", required=True, type=Path, help="shard set directory (replaced atomically)")
     parser.add_argument("--shards", type=int, default=8, help="number of tars (default 8)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sample-to-shard permutation")
@@ -24,7 +27,8 @@ def run(args: argparse.Namespace) -> int:
     if args.shards < 1:
         raise ValueError(f"--shards must be >= 1, got {args.shards}")
     index = write_kitti2015_shards(root=args.root, ids=args.ids, out_dir=args.out, num_shards=args.shards,
-                                   seed=args.seed, progress=not args.no_progress)
+                                   seed=args.seed, progress=not args.no_progress,
+                                   num_scenes=args.num_scenes)
     total = sum(s["bytes"] for s in index["shards"])
     print(f"shard-kitti2015: {index['num_samples']} scenes in {index['num_shards']} shards, "
           f"{total / 1e6:.1f} MB -> {args.out}")

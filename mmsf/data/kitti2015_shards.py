@@ -24,14 +24,23 @@ DATE_BY_WIDTH = {1242: "2011_09_26", 1224: "2011_09_28", 1238: "2011_09_29", 122
                  1241: "2011_10_03"}
 
 
-def select_ids(ids: str) -> list[int]:
-    """``all`` (200), ``train`` (the 160 non-validation ids) or ``val`` (the 40 held-out ids)."""
+def select_ids(ids: str, num_scenes: int = 200) -> list[int]:
+    """``all``, ``train`` (the non-validation ids) or ``val`` (the held-out ids) among ``0..num_scenes-1``.
+
+    KITTI 2015 has 200 training scenes (160 train + 40 val); a smaller set (the synthetic world's)
+    declares its size explicitly so that a missing scene in a full set is still an error.
+    """
     from mmsf.data.kitti2015 import NUM_TRAINING, TRAIN_IDS, VALIDATION_IDS
 
+    if not 1 <= num_scenes <= NUM_TRAINING:
+        raise ValueError(f"num_scenes must be in 1..{NUM_TRAINING}, got {num_scenes}")
     choices = {"all": list(range(NUM_TRAINING)), "train": list(TRAIN_IDS), "val": list(VALIDATION_IDS)}
     if ids not in choices:
         raise ValueError(f"--ids must be one of {sorted(choices)}, got {ids!r}")
-    return choices[ids]
+    selected = [i for i in choices[ids] if i < num_scenes]
+    if not selected:
+        raise ValueError(f"--ids {ids} selects no scene among the first {num_scenes}")
+    return selected
 
 
 def _read(path: Path) -> bytes:
@@ -79,10 +88,11 @@ def make_kitti2015_sample(root: Path, idx: int) -> dict:
 
 
 def write_kitti2015_shards(*, root: Path, ids: str, out_dir: Path, num_shards: int = 8, seed: int = 0,
-                           progress: bool = True, kitti_ids: list[int] | None = None) -> dict:
+                           progress: bool = True, kitti_ids: list[int] | None = None,
+                           num_scenes: int = 200) -> dict:
     """Shard the KITTI 2015 training scenes of ``ids`` (or exactly ``kitti_ids``); returns the index."""
     root, out_dir = Path(root), Path(out_dir)
-    selected = select_ids(ids) if kitti_ids is None else sorted(int(i) for i in kitti_ids)
+    selected = select_ids(ids, num_scenes) if kitti_ids is None else sorted(int(i) for i in kitti_ids)
     for sub in ("data_scene_flow", "data_scene_flow_multiview", "data_scene_flow_calib"):
         if not (root / sub / "training").is_dir():
             raise FileNotFoundError(

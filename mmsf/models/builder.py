@@ -10,6 +10,8 @@
   LSTM / cell-init / validity weights are not created.
 * ``official`` — every quirk of the released code, weight-compatible with its checkpoints
   (``mmsf import-official``); 7,536,920 parameters.
+* ``constant`` — not a network: the reference predictor (``disparity=<fraction of width>``, zero
+  scene flow) that evaluation compares every trained model against.
 * ablations of paper Table 5: ``baseline_2frame`` (2 frames, no LSTM, one cost volume per direction),
   ``three_frame_no_lstm``, ``lstm_no_warp``, ``lstm_backward_warp`` (previous states backward-warped with
   the current step's backward scene flow of the previous level); all built on ``mmsf``'s fixes.
@@ -23,6 +25,7 @@ from typing import Any
 from torch import nn
 
 from mmsf.geometry import KITTI_BASELINE
+from mmsf.models.constant import ConstantSceneFlow
 from mmsf.models.convlstm import ConvLSTMCell
 from mmsf.models.decoder import SceneFlowDecoder
 from mmsf.models.encoder import FeaturePyramidEncoder
@@ -112,6 +115,11 @@ def build_model(preset: str = "mmsf", **overrides: Any) -> nn.Module:
     The result carries ``model.spec = {"preset": preset, "overrides": overrides}``, from which
     ``mmsf.models.checkpoint.load_checkpoint`` rebuilds it.
     """
+    if preset == "constant":
+        # The reference predictor (not a paper network): median disparity everywhere, zero scene flow.
+        model = ConstantSceneFlow(**overrides)
+        model.spec = {"preset": preset, "overrides": dict(overrides)}
+        return model
     v = resolve_preset(preset, overrides)
     encoder = FeaturePyramidEncoder(channels=v["encoder_channels"])
     level_channels = v["encoder_channels"][::-1][: v["num_levels"]]

@@ -46,6 +46,13 @@ def _cat(*xs: torch.Tensor) -> torch.Tensor:
     return torch.cat(xs, dim=0)
 
 
+def _channels(inputs: list[torch.Tensor]) -> torch.Tensor:
+    """Concatenate decoder inputs along channels in the features' dtype (under autocast the float32
+    estimates would otherwise promote the whole input to float32)."""
+    dtype = inputs[0].dtype
+    return torch.cat([x.to(dtype) for x in inputs], dim=1)
+
+
 class _SceneFlowBase(nn.Module):
     min_frames = 3
 
@@ -190,7 +197,7 @@ class MultiFrameSceneFlow(_SceneFlowBase):
                     feature_curr=x1n, sceneflow_backward=sf[b:], disparity=disp, intrinsics=ks[lvl],
                     baseline=self.baseline)
             prev = state.levels[lvl] if state is not None else None
-            feat, res, logit, cell = self._decode_pair(decoder, torch.cat(inputs, 1), align, prev)
+            feat, res, logit, cell = self._decode_pair(decoder, _channels(inputs), align, prev)
             # Estimates stay float32 under autocast: they feed geometry and the losses.
             res = at_least_float32(res)
             sf = res if lvl == 0 else sf + res
@@ -260,7 +267,7 @@ class TwoFrameSceneFlow(_SceneFlowBase):
             ref_n, warped_n = normalize_features([_cat(ref, warped)])[0].split(2 * b)
             corr = self._correlate(ref_n, warped_n)
             inputs = [ref, corr] if lvl == 0 else [ref, feat, corr, sf, disp]
-            feat, res, logit, _ = self.decoders[lvl](torch.cat(inputs, 1))
+            feat, res, logit, _ = self.decoders[lvl](_channels(inputs))
             # Estimates stay float32 under autocast: they feed geometry and the losses.
             res = at_least_float32(res)
             sf = res if lvl == 0 else sf + res

@@ -6,14 +6,16 @@
 #   D/raw/, D/kitti2015/<archive>/  extracted trees + .extracted/extract_report.json
 #   R/split.json, R/reports/      split manifest, validation report
 #   R/shards/{train,val}/         raw clips;  R/shards/kitti2015_{all,train,val}/  KITTI 2015 sets
-#   R/models/selfsup/, R/models/finetune_<stage>/      final.ckpt (+ checkpoints/ kept for resume)
-#   R/eval/<model>/<ids>/metrics.json, R/export/<model>/<ids>/
+#   R/models/{selfsup,finetune_<stage>}/   final.ckpt (+ checkpoints/ kept for resume)
+#   R/models/baseline_{untrained,constant}/final.ckpt
+#   R/eval/<model>/<ids>/metrics.json (+ pictures/), R/export/<model>/<ids>/export.json
 #   R/logs/                       one log per job
 
 import os
 import shlex
 from pathlib import Path
 
+import yaml
 from snakemake.utils import validate
 
 
@@ -30,7 +32,8 @@ FINETUNE_STAGES = [stage["name"] for stage in config["finetune"]["stages"]]
 # Every rule runs `python -m mmsf` from this checkout (installed editable or not, in the current
 # environment or the rule's conda env); Snakemake's default prefix is kept. Braces are doubled
 # because Snakemake formats the prefix like a shell command.
-shell.prefix(f"set -euo pipefail; export PYTHONPATH={shlex.quote(workflow.basedir)}${{{{PYTHONPATH:+:$PYTHONPATH}}}}; ")
+_REPO = shlex.quote(workflow.basedir)
+shell.prefix(f"set -euo pipefail; export PYTHONPATH={_REPO}${{{{PYTHONPATH:+:$PYTHONPATH}}}}; ")
 MMSF_ENV = "../envs/mmsf.yaml"
 
 if len(set(FINETUNE_STAGES)) != len(FINETUNE_STAGES):
@@ -43,7 +46,7 @@ wildcard_constraints:
     ids="all|train|val",
     stage="[A-Za-z0-9]+",
     baseline="untrained|constant",
-    model="selfsup|finetune_[A-Za-z0-9]+",
+    model="selfsup|finetune_[A-Za-z0-9]+|baseline_(untrained|constant)",
 
 
 def results(*parts):
@@ -124,6 +127,12 @@ def extract_report(archive_set):
     return data_path(archive_set, ".extracted", "extract_report.json")
 
 
+def kitti2015_scenes():
+    """Training scenes of the KITTI 2015 set: 200, or the synthetic world's count (ids above it are
+    simply absent there, so `train` / `val` keep their meaning)."""
+    return config["data"]["synthetic"]["kitti2015"] if SOURCE == "synthetic" else 200
+
+
 def shard_index(name):
     return results("shards", name, "index.json")
 
@@ -140,6 +149,11 @@ def launcher(wildcards, resources):
     if resources.gpu > 1:
         return f"torchrun --standalone --nproc-per-node {resources.gpu} -m mmsf"
     return "python -m mmsf"
+
+
+def max_steps_flag(wildcards):
+    steps = config["train"]["max_steps"]
+    return f"--max-steps {steps}" if steps else ""
 
 
 def get_stage(wildcards):
@@ -166,8 +180,13 @@ def get_finetune_input(wildcards):
     return inputs
 
 
-def val_flag(wildcards, input):
-    return f"--val-shards {shlex.quote(os.path.dirname(input.val))}" if "val" in input.keys() else ""
+def optional_dir_flag(flag, name):
+    """params helper: `<flag> <folder of input.name>`, or nothing when the rule has no such input."""
+
+    def render(wildcards, input):
+        return f"{flag} {shlex.quote(os.path.dirname(input[name]))}" if name in input.keys() else ""
+
+    return render
 
 
 def pictures_flag(wildcards, output):
@@ -175,6 +194,25 @@ def pictures_flag(wildcards, output):
         return ""
     # Error pictures are for people to look at, not inputs of any rule: not declared as outputs.
     return f"--pictures {shlex.quote(os.path.join(os.path.dirname(output.metrics), 'pictures'))}"
+
+
+def get_baseline_input(wildcards):
+    inputs = {"experiment": repo_path(config["train"]["experiment"])}
+    if wildcards.baseline == "constant":
+        # Median GT disparity of the fine-tuning ids, disjoint from the held-out val ids.
+        inputs["kitti"] = kitti2015_index("train")
+    return inputs
+
+
+def experiment_model(path):
+    """Preset and evaluation resolution of an experiment YAML (model.preset, val_data.height/width)."""
+    with open(path) as handle:
+        experiment = yaml.safe_load(handle)
+    try:
+        return {"preset": experiment["model"]["preset"], "height": experiment["val_data"]["height"],
+                "width": experiment["val_data"]["width"]}
+    except (KeyError, TypeError) as error:
+        raise ValueError(f"{path}: no model.preset / val_data.height / val_data.width ({error})") from None
 
 
 def final_model():
@@ -193,7 +231,7 @@ def all_targets():
         targets += [results("eval", f"baseline_{b}", ev["selfsup_ids"], "metrics.json")
                     for b in ("untrained", "constant")]
     if ev["export"]:
-        targets.append(results("export", final_model(), ev["finetune_ids"], "export_report.json"))
+        targets.append(results("export", final_model(), ev["finetune_ids"], "export.json"))
     return targets
 
 

@@ -1,5 +1,6 @@
-# Evaluate checkpoints (and the untrained / constant baselines) on KITTI 2015 shards; export the
-# final model's estimates in the KITTI submission format.
+# Evaluate checkpoints (trained ones and the untrained / constant baselines, which are written as
+# ordinary checkpoints) on KITTI 2015 shards; export the final model's estimates in the KITTI
+# submission format.
 
 
 rule evaluate:
@@ -12,7 +13,7 @@ rule evaluate:
         data=dir_of("data"),
         pictures=pictures_flag,
     log:
-        log_file("evaluate_{model}_{ids}.log"),
+        log_file("evaluate", "{model}", "{ids}.log"),
     conda:
         MMSF_ENV
     threads: config["evaluate"]["threads"]
@@ -21,24 +22,24 @@ rule evaluate:
         " --out {output.metrics:q} {params.pictures} > {log:q} 2>&1"
 
 
-rule evaluate_baseline:
+rule make_baseline:
     input:
-        # The untrained network uses the self-supervised experiment's model definition.
-        experiment=repo_path(config["train"]["experiment"]),
-        data=kitti2015_index("{ids}"),
+        unpack(get_baseline_input),
     output:
-        metrics=results("eval", "baseline_{baseline}", "{ids}", "metrics.json"),
+        checkpoint=model_checkpoint("baseline_{baseline}"),
     params:
-        data=dir_of("data"),
-        pictures=pictures_flag,
+        # The untrained network is the self-supervised experiment's, at its evaluation resolution.
+        model=lambda wildcards, input: experiment_model(input.experiment),
+        kitti=optional_dir_flag("--kitti-shards", "kitti"),
     log:
-        log_file("evaluate_baseline_{baseline}_{ids}.log"),
+        log_file("make_baseline", "{baseline}.log"),
     conda:
         MMSF_ENV
-    threads: config["evaluate"]["threads"]
+    threads: 1
     shell:
-        "python -m mmsf evaluate --baseline {wildcards.baseline} --config {input.experiment:q}"
-        " --data {params.data:q} --out {output.metrics:q} {params.pictures} > {log:q} 2>&1"
+        "python -m mmsf make-baseline --kind {wildcards.baseline} --out {output.checkpoint:q}"
+        " --height {params.model[height]} --width {params.model[width]} --preset {params.model[preset]}"
+        " {params.kitti} > {log:q} 2>&1"
 
 
 rule export:
@@ -46,12 +47,13 @@ rule export:
         checkpoint=model_checkpoint("{model}"),
         data=kitti2015_index("{ids}"),
     output:
-        report=results("export", "{model}", "{ids}", "export_report.json"),
+        # export.json (provenance) is written last, beside disp_0/, disp_1/, flow/.
+        report=results("export", "{model}", "{ids}", "export.json"),
     params:
         data=dir_of("data"),
         out=dir_of("report"),
     log:
-        log_file("export_{model}_{ids}.log"),
+        log_file("export", "{model}", "{ids}.log"),
     conda:
         MMSF_ENV
     threads: config["evaluate"]["threads"]

@@ -16,7 +16,7 @@ rule shard:
         image_format=config["shard"]["image_format"],
         seed=config["shard"]["seed"],
     log:
-        log_file("shard_{subset}.log"),
+        log_file("shard", "{subset}.log"),
     conda:
         MMSF_ENV
     threads: config["shard"]["threads"]
@@ -34,13 +34,15 @@ rule shard_kitti2015:
     params:
         root=dir_of("extracted", levels=3),  # ROOT/<archive>/.extracted/extract_report.json
         out=dir_of("index"),
+        scenes=kitti2015_scenes(),
         shards=config["shard"]["kitti2015_shards"],
         seed=config["shard"]["seed"],
     log:
-        log_file("shard_kitti2015_{ids}.log"),
+        log_file("shard_kitti2015", "{ids}.log"),
     conda:
         MMSF_ENV
     threads: 1
     shell:
-        "python -m mmsf shard-kitti2015 --root {params.root:q} --ids {wildcards.ids} --out {params.out:q}"
-        " --shards {params.shards} --seed {params.seed} --no-progress > {log:q} 2>&1"
+        "python -m mmsf shard-kitti2015 --root {params.root:q} --ids {wildcards.ids}"
+        " --num-scenes {params.scenes} --out {params.out:q} --shards {params.shards}"
+        " --seed {params.seed} --no-progress > {log:q} 2>&1"

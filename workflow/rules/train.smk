@@ -2,6 +2,7 @@
 #
 # Both commands always get --resume: a retried or rerun job continues from its latest checkpoint
 # (DIR/checkpoints/, deliberately not an output, so Snakemake never deletes it) instead of restarting.
+# So --forcerun train continues the same run; to train again from scratch, delete DIR first.
 
 
 rule train:
@@ -13,19 +14,21 @@ rule train:
         checkpoint=model_checkpoint("selfsup"),
     params:
         launch=launcher,
+        max_steps=max_steps_flag,
         out=dir_of("checkpoint"),
         train=dir_of("train"),
         val=dir_of("val"),
     log:
-        log_file("train_selfsup.log"),
+        log_file("train.log"),
     conda:
         MMSF_ENV
     threads: config["train"]["threads"]
     resources:
         gpu=config["train"]["gpus"],
     shell:
-        "{params.launch} train --config {input.experiment:q} --out {params.out:q}"
-        " --train-shards {params.train:q} --val-shards {params.val:q} --resume > {log:q} 2>&1"
+        "{params.launch} train --config {input.experiment:q} --out {params.out:q} --threads {threads}"
+        " --train-shards {params.train:q} --val-shards {params.val:q} --resume {params.max_steps}"
+        " > {log:q} 2>&1"
 
 
 rule finetune:
@@ -35,12 +38,13 @@ rule finetune:
         checkpoint=model_checkpoint("finetune_{stage}"),
     params:
         launch=launcher,
+        max_steps=max_steps_flag,
         out=dir_of("checkpoint"),
         kitti=dir_of("kitti"),
         raw=dir_of("raw"),
-        val=val_flag,
+        val=optional_dir_flag("--val-shards", "val"),
     log:
-        log_file("finetune_{stage}.log"),
+        log_file("finetune", "{stage}.log"),
     conda:
         MMSF_ENV
     threads: config["train"]["threads"]
@@ -48,4 +52,5 @@ rule finetune:
         gpu=config["train"]["gpus"],
     shell:
         "{params.launch} finetune --config {input.experiment:q} --init {input.init:q} --out {params.out:q}"
-        " --kitti-shards {params.kitti:q} --raw-shards {params.raw:q} {params.val} --resume > {log:q} 2>&1"
+        " --threads {threads} --kitti-shards {params.kitti:q} --raw-shards {params.raw:q} {params.val}"
+        " --resume {params.max_steps} > {log:q} 2>&1"

@@ -30,7 +30,7 @@ rule validate:
     params:
         root=dir_of("extracted", levels=2),
     log:
-        log_file("validate_raw.log"),
+        log_file("validate.log"),
     conda:
         MMSF_ENV
     threads: config["shard"]["threads"]

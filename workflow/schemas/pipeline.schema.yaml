@@ -101,9 +101,13 @@ properties:
   train:
     type: object
     additionalProperties: false
-    required: [experiment, gpus, threads]
+    required: [experiment, gpus, threads, max_steps]
     properties:
       experiment: {$ref: "#/$defs/path"}
+      max_steps:
+        description: stop every train / finetune job after this many steps (null = the experiment's schedule)
+        type: [integer, "null"]
+        minimum: 1
       gpus:
         description: GPUs per train/finetune job (>1 runs torchrun); a profile's set-resources may override
         type: integer

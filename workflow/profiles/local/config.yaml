@@ -7,6 +7,5 @@ rerun-incomplete: true
 keep-going: true
 printshellcmds: true
 show-failed-logs: true
-# Local GPUs: `--resources gpu=N` caps how many GPUs concurrent jobs may claim together.
-resources:
-  gpu: 1
+# GPUs: train / finetune claim `gpu` = train.gpus of the pipeline config; add `--resources gpu=N`
+# (N = the machine's GPUs) so that concurrent jobs never claim more GPUs than there are.
