@@ -14,7 +14,7 @@ from mmsf.data.augment import Clip
 from mmsf.data.loader import LoaderConfig, process_clip
 
 H, W = 60, 160
-K = torch.tensor([[100.0, 0.0, 70.3], [0.0, 95.0, 28.7], [0.0, 0.0, 1.0]], dtype=torch.float64)
+K = np.array([[100.0, 0.0, 70.3], [0.0, 95.0, 28.7], [0.0, 0.0, 1.0]])
 BASELINE = 0.5
 POINT = np.array([3.8, 0.75, 8.0])  # projects to about (117.8, 37.6) in the left view
 
@@ -28,11 +28,11 @@ def project(point, k) -> np.ndarray:
     return p[:2] / p[2]
 
 
-def dot_image(uv, height=H, width=W, sigma=3.0) -> torch.Tensor:
-    """uint8 (3, H, W) Gaussian dot centred at sub-pixel (u, v)."""
+def dot_image(uv, height=H, width=W, sigma=3.0) -> np.ndarray:
+    """uint8 (H, W, 3) Gaussian dot centred at sub-pixel (u, v) (a decoded BGR frame)."""
     v, u = np.mgrid[0:height, 0:width]
     img = 255.0 * np.exp(-((u - uv[0]) ** 2 + (v - uv[1]) ** 2) / (2 * sigma**2))
-    return torch.from_numpy(np.round(img).astype(np.uint8))[None].expand(3, -1, -1).clone()
+    return np.repeat(np.round(img).astype(np.uint8)[..., None], 3, axis=2)
 
 
 def centroid(img: torch.Tensor) -> np.ndarray:
@@ -46,13 +46,13 @@ def centroid(img: torch.Tensor) -> np.ndarray:
 
 def stereo_clip(frames=2, with_gt=False) -> Clip:
     right_point = POINT - np.array([BASELINE, 0.0, 0.0])
-    left = dot_image(project(POINT, K))[None].repeat(frames, 1, 1, 1)
-    right = dot_image(project(right_point, K))[None].repeat(frames, 1, 1, 1)
+    left = [dot_image(project(POINT, K)) for _ in range(frames)]
+    right = [dot_image(project(right_point, K)) for _ in range(frames)]
     gt = k_gt = None
     if with_gt:
-        gt = {"disp_occ_0": dot_image(project(POINT, K))[:1].float()}
-        k_gt = K.clone()
-    return Clip(left, right, K.clone(), K.clone(), BASELINE, gt, k_gt)
+        gt = {"disp_occ_0": torch.from_numpy(dot_image(project(POINT, K))[..., 0]).float()[None]}
+        k_gt = K.copy()
+    return Clip(left, right, K.copy(), K.copy(), BASELINE, gt, k_gt)
 
 
 def expected(out: Clip, flipped: bool) -> tuple[np.ndarray, np.ndarray]:
@@ -113,8 +113,8 @@ def test_photometric_is_shared_by_all_frames_and_views():
     cfg = LoaderConfig(height=60, width=160, augment=True, photometric_p=1.0, flip_p=0.0,
                        scale_range=(1.0, 1.0))
     clip = stereo_clip(frames=3)
-    clip = dataclasses.replace(clip, left=torch.full((3, 3, H, W), 128, dtype=torch.uint8),
-                               right=torch.full((3, 3, H, W), 128, dtype=torch.uint8))
+    grey = [np.full((H, W, 3), 128, dtype=np.uint8) for _ in range(3)]
+    clip = dataclasses.replace(clip, left=grey, right=[g.copy() for g in grey])
     out = process_clip(clip, cfg, torch.Generator().manual_seed(0))
     colours = torch.cat([out.left, out.right]).mean(dim=(2, 3))  # (2T, 3)
     assert torch.allclose(colours, colours[:1].expand_as(colours), atol=1e-6)

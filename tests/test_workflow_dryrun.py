@@ -26,7 +26,8 @@ def test_default_dry_run_plans_the_whole_synthetic_pipeline(tmp_path):
     assert result.returncode == 0, result.stdout + result.stderr
     assert job_counts(result) == {
         # download / extract: the raw set + one job per KITTI 2015 archive
-        "synth": 1, "download": 4, "extract": 4, "split": 1, "validate": 1, "shard": 2,
+        "synth": 1, "download": 4, "extract": 4, "split": 1, "validate": 1,
+        "shard": 3,  # train, val (self-supervised), all = val + train (raw clips of fine-tuning)
         "shard_kitti2015": 3,  # all (self-supervised eval, baselines), train + val (fine-tuning)
         "train": 1, "finetune": 1, "make_baseline": 2, "evaluate": 4, "export": 1, "all": 1,
     }

@@ -12,16 +12,20 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--manifest", type=Path, default=None,
                         help="archive manifest TSV: extract exactly its archives (and check their sha256 "
                              "where it has one); default: every *.zip in --archives")
+    parser.add_argument("--only", nargs="+", metavar="NAME", default=None,
+                        help="with --manifest: extract only these archives of it")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
 def run(args: argparse.Namespace) -> int:
     from mmsf.data.extract import MARKER_DIR, REPORT_NAME, extract_archives
-    from mmsf.data.manifest import read_manifest
+    from mmsf.data.manifest import read_manifest, select_entries
 
     names, expected = None, None
+    if args.only and args.manifest is None:
+        raise ValueError("--only needs --manifest (the archives are named there)")
     if args.manifest is not None:
-        entries = read_manifest(args.manifest)
+        entries = select_entries(read_manifest(args.manifest), args.only)
         names = [e.name for e in entries]
         expected = {e.name: e.sha256 for e in entries if e.sha256}
     report = extract_archives(archives_dir=args.archives, out_root=args.out, names=names,

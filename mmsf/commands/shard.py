@@ -14,7 +14,8 @@ from pathlib import Path
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--split", required=True, type=Path, help="split manifest from `mmsf split`")
-    parser.add_argument("--subset", required=True, choices=("train", "val"), help="which drives to shard")
+    parser.add_argument("--subset", required=True, choices=("train", "val", "all"),
+                        help="which drives to shard (all = val + train, the raw clips of fine-tuning)")
     parser.add_argument("--root", required=True, type=Path, help="KITTI raw tree (ROOT/<date>/<drive>/...)")
     parser.add_argument("--out", required=True, type=Path, help="shard set directory (replaced atomically)")
     parser.add_argument("--shards", type=int, default=8,

@@ -1,47 +1,74 @@
-"""The paper's augmentations of a stereo clip, with the camera intrinsics kept exact.
+"""The paper's augmentations of a stereo clip, on uint8 frames with OpenCV, intrinsics kept exact.
 
-One sample is a ``Clip``: left/right frames ``(T, 3, H, W)`` float32 in [0, 1], their intrinsics
-``(3, 3)`` float64, and for KITTI 2015 samples the ground-truth maps ``(C, Hg, Wg)`` with their own K.
-Every random draw is shared by all frames and both views (paper supplementary, Table 4). Order, as
-released (facts §4.4): dataset-level crop -> flip with left/right swap -> scale-crop-resize ->
-photometric. Evaluation is resize only.
+A decoded sample is a ``Clip``: T uint8 BGR frames ``(H0, W0, 3)`` per view exactly as cv2 decodes them
+(never modified), the intrinsics ``(3, 3)`` float64 of the *current* view, and for KITTI 2015 samples
+the ground-truth maps ``(C, Hg, Wg)`` with their own K. Every random draw is shared by all frames and
+both views (paper supplementary, Table 4). Order, as released (facts §4.4): dataset-level crop ->
+flip with left/right swap -> scale-crop-resize -> photometric. Evaluation is resize only.
+
+Lazy rendering. The geometric steps only compose ``to_source``, a 3x3 affine mapping a pixel of the
+current view to a pixel of the source frame, and the photometric step only composes a per-channel
+256-entry float32 table. ``render`` then makes each output image with ONE
+``cv2.warpAffine(WARP_INVERSE_MAP, INTER_LINEAR, BORDER_REPLICATE)`` (a plain slice when the map is an
+integer shift) and writes the RGB ``(3, H, W)`` float32 planes with ``cv2.LUT`` (table = photometric
+and the /255 normalisation): one pass over the output pixels, straight into the caller's buffer.
+Departures from the released float pipeline: the resampled image is rounded to uint8 (1/255) before
+the photometric table is applied, and cv2's bilinear is fixed point (1/32 px positions, 15-bit
+weights; measured dot-centroid error < 0.01 px). The photometric function itself is exact in float.
 
 Intrinsics exactness. Pixel centres sit at integer coordinates (u in 0..W-1, as in ``geometry``).
 With ``exact=True`` (default) every transform keeps a 3D point's projection where the resampled image
-shows it: a flip maps u -> W-1-u, so cx' = W-1-cx; a bilinear ``align_corners=True`` resample of the
-window [x0, x0+w-1] to W' pixels scales by (W'-1)/(w-1). The released code uses cx' = W-cx and the
-scale W'/w instead (up to ~1 px and ~0.3 px off at the image border); ``exact=False`` reproduces it.
-GT maps are cropped like the images but never resized or flipped (sparse GT cannot be interpolated);
-their K is the original K after the crop.
+shows it: K_out = inv(to_source) @ K_source (times diag(-1, 1, 1) after a flip: the mirrored world).
+A flip maps u -> W-1-u, so cx' = W-1-cx; resampling the window [x0, x0+w-1] to W' pixels
+(``align_corners=True``) scales by (W'-1)/(w-1). The released code uses cx' = W-cx and the scale W'/w
+instead (up to ~1 px and ~0.3 px off at the image border); ``exact=False`` reproduces it (the images
+are the same, only K differs). GT maps are cropped like the images but never resized or flipped
+(sparse GT cannot be interpolated); their K is the original K after the crop.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
+import numpy as np
 import torch
-import torch.nn.functional as F
 
 from mmsf.geometry import crop_intrinsics, flip_intrinsics, scale_intrinsics
+
+NORMALISE = (torch.arange(256, dtype=torch.uint8) / 255.0).numpy()  # float32 x/255, as uint8 -> [0, 1]
+
+
+def _affine(a: float, c: float, e: float, f: float) -> np.ndarray:
+    """[[a, 0, c], [0, e, f], [0, 0, 1]]: the only maps these augmentations compose."""
+    return np.array([[a, 0.0, c], [0.0, e, f], [0.0, 0.0, 1.0]])
 
 
 @dataclass
 class Clip:
-    """One stereo clip. ``gt``: name -> ``(C, Hg, Wg)`` tensor (KITTI 2015 only), valid with ``k_gt``."""
+    """One stereo clip (see the module docstring). ``hw``: size of the current view."""
 
-    left: torch.Tensor
-    right: torch.Tensor
-    k_left: torch.Tensor
-    k_right: torch.Tensor
+    left: list[np.ndarray]  # T frames, uint8 BGR (H0, W0, 3), as decoded
+    right: list[np.ndarray]
+    k_left: np.ndarray  # (3, 3) float64, valid for the current view
+    k_right: np.ndarray
     baseline: float
-    gt: dict[str, torch.Tensor] | None = None
-    k_gt: torch.Tensor | None = None
+    gt: dict[str, torch.Tensor] | None = None  # name -> (C, Hg, Wg)
+    k_gt: np.ndarray | None = None
+    to_source: np.ndarray = field(default_factory=lambda: np.eye(3))  # current pixel -> source pixel
+    hw: tuple[int, int] = (0, 0)  # (0, 0): the source size
+    tables: np.ndarray | None = None  # (3, 256) float32 per RGB channel; None = x / 255
 
-    @property
-    def hw(self) -> tuple[int, int]:
-        return int(self.left.shape[-2]), int(self.left.shape[-1])
+    def __post_init__(self) -> None:
+        if len(self.left) != len(self.right) or not self.left:
+            raise ValueError(f"a clip needs as many left as right frames (>= 1), got "
+                             f"{len(self.left)} and {len(self.right)}")
+        shapes = {f.shape for f in (*self.left, *self.right)}
+        if len(shapes) != 1 or len(next(iter(shapes))) != 3 or next(iter(shapes))[2] != 3:
+            raise ValueError(f"clip frames must share one (H, W, 3) shape, got {sorted(shapes)}")
+        if self.hw == (0, 0):
+            self.hw = tuple(int(s) for s in self.left[0].shape[:2])
 
 
 def crop(clip: Clip, *, x0: int, y0: int, height: int, width: int) -> Clip:
@@ -49,12 +76,11 @@ def crop(clip: Clip, *, x0: int, y0: int, height: int, width: int) -> Clip:
     h, w = clip.hw
     if height > h or width > w or x0 < 0 or y0 < 0 or x0 + width > w or y0 + height > h:
         raise ValueError(f"crop {height}x{width} at ({x0}, {y0}) does not fit a {h}x{w} image")
-    window = (slice(y0, y0 + height), slice(x0, x0 + width))
-    gt = None if clip.gt is None else {k: v[..., window[0], window[1]] for k, v in clip.gt.items()}
+    gt = None if clip.gt is None else {k: v[..., y0:y0 + height, x0:x0 + width] for k, v in clip.gt.items()}
     k_gt = None if clip.k_gt is None else crop_intrinsics(clip.k_gt, x0, y0)
-    return Clip(clip.left[..., window[0], window[1]], clip.right[..., window[0], window[1]],
-                crop_intrinsics(clip.k_left, x0, y0), crop_intrinsics(clip.k_right, x0, y0),
-                clip.baseline, gt, k_gt)
+    return dataclasses.replace(clip, k_left=crop_intrinsics(clip.k_left, x0, y0),
+                               k_right=crop_intrinsics(clip.k_right, x0, y0), gt=gt, k_gt=k_gt,
+                               to_source=clip.to_source @ _affine(1.0, x0, 1.0, y0), hw=(height, width))
 
 
 def flip(clip: Clip, *, exact: bool = True) -> Clip:
@@ -68,9 +94,10 @@ def flip(clip: Clip, *, exact: bool = True) -> Clip:
     w = clip.hw[1]
     # exact: u' = W-1-u; released convention: cx' = W - cx (facts §1.10).
     axis_width = w - 1 if exact else w
-    return Clip(torch.flip(clip.right, dims=[-1]), torch.flip(clip.left, dims=[-1]),
-                flip_intrinsics(clip.k_right, axis_width), flip_intrinsics(clip.k_left, axis_width),
-                clip.baseline)
+    return dataclasses.replace(clip, left=clip.right, right=clip.left,
+                               k_left=flip_intrinsics(clip.k_right, axis_width),
+                               k_right=flip_intrinsics(clip.k_left, axis_width),
+                               to_source=clip.to_source @ _affine(-1.0, w - 1.0, 1.0, 0.0))
 
 
 def _resample_scale(dst: int, window: int, exact: bool) -> float:
@@ -79,34 +106,29 @@ def _resample_scale(dst: int, window: int, exact: bool) -> float:
     return dst / window  # released: sx = W' / w (facts §1.10)
 
 
+def _step(dst: int, window: int) -> float:
+    """Source pixels per output pixel of the align_corners=True resampling."""
+    return (window - 1) / (dst - 1) if dst > 1 else 0.0
+
+
 def scale_crop_resize(clip: Clip, *, x0: float, y0: float, crop_hw: tuple[int, int],
                       out_hw: tuple[int, int], exact: bool = True) -> Clip:
     """Bilinearly resample the window of size ``crop_hw`` at sub-pixel corner (x0, y0) to ``out_hw``.
 
-    Output pixel (u, v) samples the source at (x0 + u (w-1)/(W'-1), y0 + v (h-1)/(H'-1)), the
+    Output pixel (u, v) samples the current view at (x0 + u (w-1)/(W'-1), y0 + v (h-1)/(H'-1)), the
     ``align_corners=True`` mapping of the released ``grid_sample``. GT is left untouched.
     """
     (h, w), (hc, wc), (ho, wo) = clip.hw, crop_hw, out_hw
     if x0 < 0 or y0 < 0 or x0 + wc - 1 > w - 1 + 1e-6 or y0 + hc - 1 > h - 1 + 1e-6:
         raise ValueError(f"window {hc}x{wc} at ({x0:.2f}, {y0:.2f}) leaves the {h}x{w} image")
-    dtype, device = clip.left.dtype, clip.left.device
-    xs = x0 + torch.arange(wo, dtype=torch.float64) * ((wc - 1) / max(wo - 1, 1))
-    ys = y0 + torch.arange(ho, dtype=torch.float64) * ((hc - 1) / max(ho - 1, 1))
-    # normalised coordinates for align_corners=True: -1 at pixel 0, +1 at pixel W-1
-    gx = (2.0 * xs / max(w - 1, 1) - 1.0).to(dtype)
-    gy = (2.0 * ys / max(h - 1, 1) - 1.0).to(dtype)
-    grid = torch.stack(torch.meshgrid(gy, gx, indexing="ij")[::-1], dim=-1).to(device)
-    frames = torch.cat([clip.left, clip.right], dim=0)
-    out = F.grid_sample(frames, grid.expand(frames.shape[0], -1, -1, -1), mode="bilinear",
-                        padding_mode="border", align_corners=True)
-    t = clip.left.shape[0]
     sx, sy = _resample_scale(wo, wc, exact), _resample_scale(ho, hc, exact)
 
     def adjust(k):
         return scale_intrinsics(crop_intrinsics(k, x0, y0), sx, sy)
 
-    return Clip(out[:t], out[t:], adjust(clip.k_left), adjust(clip.k_right), clip.baseline, clip.gt,
-                clip.k_gt)
+    return dataclasses.replace(clip, k_left=adjust(clip.k_left), k_right=adjust(clip.k_right),
+                               to_source=clip.to_source @ _affine(_step(wo, wc), x0, _step(ho, hc), y0),
+                               hw=(int(ho), int(wo)))
 
 
 def resize(clip: Clip, *, out_hw: tuple[int, int], exact: bool = True) -> Clip:
@@ -114,22 +136,79 @@ def resize(clip: Clip, *, out_hw: tuple[int, int], exact: bool = True) -> Clip:
     h, w = clip.hw
     if (h, w) == tuple(out_hw):
         return clip
-    t = clip.left.shape[0]
-    out = F.interpolate(torch.cat([clip.left, clip.right], dim=0), size=tuple(out_hw), mode="bilinear",
-                        align_corners=True)
-    sx, sy = _resample_scale(out_hw[1], w, exact), _resample_scale(out_hw[0], h, exact)
-    return Clip(out[:t], out[t:], scale_intrinsics(clip.k_left, sx, sy),
-                scale_intrinsics(clip.k_right, sx, sy), clip.baseline, clip.gt, clip.k_gt)
+    return scale_crop_resize(clip, x0=0.0, y0=0.0, crop_hw=(h, w), out_hw=out_hw, exact=exact)
 
 
 def photometric(clip: Clip, *, gamma: float, brightness: float, colour: torch.Tensor) -> Clip:
-    """``clamp(img ** gamma * brightness * colour[c], 0, 1)`` on every frame of both views."""
-    c = colour.to(clip.left.dtype).view(1, 3, 1, 1)
+    """``clamp(img ** gamma * brightness * colour[c], 0, 1)`` on every frame of both views.
 
-    def apply(x):
-        return (x.clamp(min=0.0) ** gamma * (brightness * c)).clamp(0.0, 1.0)
+    Composed into the per-channel tables: the same float32 expression as the released float pipeline,
+    evaluated at the 256 input levels (exact for uint8 inputs).
+    """
+    tables = np.broadcast_to(NORMALISE, (3, 256)) if clip.tables is None else clip.tables
+    x = torch.from_numpy(np.ascontiguousarray(tables, dtype=np.float32))
+    c = colour.to(torch.float32).view(3, 1)
+    out = (x.clamp(min=0.0) ** gamma * (brightness * c)).clamp(0.0, 1.0)
+    return dataclasses.replace(clip, tables=out.numpy())
 
-    return dataclasses.replace(clip, left=apply(clip.left), right=apply(clip.right))
+
+@dataclass
+class RenderedClip:
+    """A rendered clip: left/right ``(T, 3, H, W)`` float32 RGB in [0, 1]; K ``(3, 3)`` float64."""
+
+    left: torch.Tensor
+    right: torch.Tensor
+    k_left: torch.Tensor
+    k_right: torch.Tensor
+    baseline: float
+    gt: dict[str, torch.Tensor] | None = None
+    k_gt: torch.Tensor | None = None
+
+
+def _integer_shift(m: np.ndarray) -> tuple[int, int] | None:
+    """(x0, y0) when ``m`` is a pure integer translation (a crop: slicing, no resampling)."""
+    if m[0, 0] == 1.0 and m[1, 1] == 1.0 and float(m[0, 2]).is_integer() and float(m[1, 2]).is_integer():
+        return int(m[0, 2]), int(m[1, 2])
+    return None
+
+
+def render(clip: Clip, *, left: torch.Tensor | None = None, right: torch.Tensor | None = None) -> RenderedClip:
+    """Resample and normalise every frame into ``left`` / ``right`` ``(T, 3, H, W)`` float32 (new if None).
+
+    The buffers may live in shared memory (the loader's worker batches); they are written once.
+    """
+    import cv2
+
+    (h, w), t = clip.hw, len(clip.left)
+    tables = np.broadcast_to(NORMALISE, (3, 256)) if clip.tables is None else clip.tables
+    luts = [np.ascontiguousarray(tables[c], dtype=np.float32).reshape(1, 256) for c in range(3)]
+    outputs = []
+    for frames, out in ((clip.left, left), (clip.right, right)):
+        if out is None:
+            out = torch.empty((t, 3, h, w), dtype=torch.float32)
+        if tuple(out.shape) != (t, 3, h, w) or out.dtype != torch.float32 or not out.is_contiguous():
+            raise ValueError(f"render buffer must be contiguous float32 {(t, 3, h, w)}, got "
+                             f"{out.dtype} {tuple(out.shape)}")
+        planes_out = out.numpy()
+        shift = _integer_shift(clip.to_source)
+        for i, frame in enumerate(frames):
+            if shift is not None:  # crop / identity: a view, no copy
+                img = frame[shift[1]:shift[1] + h, shift[0]:shift[0] + w]
+            else:
+                img = cv2.warpAffine(frame, clip.to_source[:2], (w, h),
+                                     flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
+                                     borderMode=cv2.BORDER_REPLICATE)
+            bgr = cv2.split(img)
+            for c in range(3):  # RGB output channel c is BGR plane 2 - c
+                dst = planes_out[i, c]
+                res = cv2.LUT(bgr[2 - c], luts[c], dst=dst)
+                if not np.shares_memory(res, dst):  # cv2 allocated instead of writing in place
+                    dst[...] = res
+        outputs.append(out)
+    k_gt = None if clip.k_gt is None else torch.from_numpy(np.asarray(clip.k_gt, dtype=np.float64))
+    return RenderedClip(outputs[0], outputs[1], torch.from_numpy(np.asarray(clip.k_left, dtype=np.float64)),
+                        torch.from_numpy(np.asarray(clip.k_right, dtype=np.float64)), clip.baseline,
+                        clip.gt, k_gt)
 
 
 def _uniform(gen: torch.Generator, low: float, high: float, size: int = 1) -> torch.Tensor:

@@ -2,7 +2,8 @@
 
 Pipeline per worker (webdataset stages): seeded shard order (same on every rank) -> split by node
 (rank) -> split by worker -> tar expansion -> sample shuffle buffer -> decode with cv2 (16-bit GT
-intact) and cut windows -> augmentation (``mmsf.data.augment``, torch on CPU) -> batches. With
+intact) and cut windows -> augmentation composed per clip (``mmsf.data.augment``) and rendered with
+OpenCV on uint8 straight into the float32 batch (in shared memory when in a worker) -> batches. With
 ``resampled=True`` each (rank, worker) draws shards with replacement instead and ``epoch_samples``
 ends the epoch. All randomness comes from one generator per (seed, rank, worker, epoch).
 
@@ -31,7 +32,7 @@ import numpy as np
 import torch
 
 from mmsf.data import augment
-from mmsf.data.augment import Clip
+from mmsf.data.augment import Clip, RenderedClip
 
 log = logging.getLogger(__name__)
 
@@ -212,8 +213,8 @@ def decode_sample(sample: dict, cfg: LoaderConfig, rng: random.Random) -> list[t
     if stored == 0 or len(frame_ids) != stored:
         raise SampleError(f"{stored} stored left frames but meta.json lists {len(frame_ids)}")
     try:
-        k_left = torch.tensor(calib["k_left"], dtype=torch.float64)
-        k_right = torch.tensor(calib["k_right"], dtype=torch.float64)
+        k_left = np.asarray(calib["k_left"], dtype=np.float64)
+        k_right = np.asarray(calib["k_right"], dtype=np.float64)
         baseline = float(calib["baseline"])
         size = tuple(int(v) for v in calib["image_size"])
     except (KeyError, TypeError, ValueError) as exc:
@@ -237,41 +238,49 @@ def decode_sample(sample: dict, cfg: LoaderConfig, rng: random.Random) -> list[t
         raise SampleError(f"GT size differs from the image size {size[0]}x{size[1]}")
     clips = []
     for s in starts:
-        # one uint8 pass: BGR (T, H, W, 3) -> RGB (T, 3, H, W), contiguous
-        left, right = (torch.from_numpy(np.ascontiguousarray(
-            np.stack([images[v, s + t] for t in range(cfg.frames)])[..., ::-1].transpose(0, 3, 1, 2)))
-            for v in ("l", "r"))
-        k_gt = None if gt is None else k_left.clone()
-        clips.append((Clip(left, right, k_left, k_right, baseline, gt, k_gt),
+        # the decoded BGR arrays themselves (no copy): ``augment.render`` reads them once
+        left, right = ([images[v, s + t] for t in range(cfg.frames)] for v in ("l", "r"))
+        k_gt = None if gt is None else k_left.copy()
+        clips.append((Clip(left, right, k_left.copy(), k_right.copy(), baseline, gt, k_gt),
                       tuple(int(frame_ids[s + t]) for t in range(cfg.frames))))
     return clips
 
 
-def to_float(x: torch.Tensor) -> torch.Tensor:
-    """uint8 -> float32 in [0, 1] in one pass (true division promotes the type)."""
-    return torch.div(x, 255.0)
+def empty_frames(shape: tuple[int, ...]) -> torch.Tensor:
+    """Uninitialised float32 tensor; inside a DataLoader worker it lives in shared memory, so the
+    batch reaches the main process as a file descriptor instead of being copied (as torch's
+    ``default_collate`` does in workers). Full-resolution clips are ~56 MB of float32."""
+    if torch.utils.data.get_worker_info() is None:
+        return torch.empty(shape, dtype=torch.float32)
+    numel = int(np.prod(shape))
+    storage = torch.UntypedStorage._new_shared(numel * 4)
+    return torch.empty(0, dtype=torch.float32).set_(storage, 0, shape)
 
 
-def process_clip(clip: Clip, cfg: LoaderConfig, gen: torch.Generator) -> Clip:
-    """uint8 Clip -> float Clip at (height, width): crop, flip, scale-crop-resize, photometric."""
+def process_clip(clip: Clip, cfg: LoaderConfig, gen: torch.Generator, *,
+                 left: torch.Tensor | None = None, right: torch.Tensor | None = None) -> RenderedClip:
+    """uint8 Clip -> float32 (T, 3, height, width) RGB in [0, 1]: crop, flip, scale-crop-resize,
+    photometric (all composed, then rendered in one pass into ``left`` / ``right`` if given)."""
     exact, out_hw = cfg.exact_intrinsics, (cfg.height, cfg.width)
     if cfg.crop_hw is not None:
         clip = (augment.random_crop(clip, crop_hw=cfg.crop_hw, gen=gen) if cfg.augment
                 else augment.center_crop(clip, crop_hw=cfg.crop_hw))
     if cfg.augment and clip.gt is None and float(torch.rand(1, generator=gen)) < cfg.flip_p:
-        clip = augment.flip(clip, exact=exact)  # on uint8: cheaper
-    clip = dataclasses.replace(clip, left=to_float(clip.left), right=to_float(clip.right))
+        clip = augment.flip(clip, exact=exact)
     if not cfg.augment:
-        return augment.resize(clip, out_hw=out_hw, exact=exact)
-    clip = augment.random_scale_crop_resize(clip, out_hw=out_hw, scale_range=cfg.scale_range,
-                                            max_translation=cfg.max_translation, gen=gen, exact=exact)
-    if float(torch.rand(1, generator=gen)) < cfg.photometric_p:
-        clip = augment.random_photometric(clip, gen=gen)
-    return clip
+        clip = augment.resize(clip, out_hw=out_hw, exact=exact)
+    else:
+        clip = augment.random_scale_crop_resize(clip, out_hw=out_hw, scale_range=cfg.scale_range,
+                                                max_translation=cfg.max_translation, gen=gen, exact=exact)
+        if float(torch.rand(1, generator=gen)) < cfg.photometric_p:
+            clip = augment.random_photometric(clip, gen=gen)
+    return augment.render(clip, left=left, right=right)
 
 
-def collate(items: list[tuple[Clip, str, tuple[int, ...]]]) -> ClipBatch:
-    """Stack processed clips; GT maps must share one size (crop them, or use batch_size 1)."""
+def collate(items: list[tuple[RenderedClip, str, tuple[int, ...]]], *,
+            left: torch.Tensor | None = None, right: torch.Tensor | None = None) -> ClipBatch:
+    """Stack rendered clips (or take ``left``/``right`` ``(B, T, 3, H, W)`` they were rendered into);
+    GT maps must share one size (crop them, or use batch_size 1)."""
     clips = [c for c, _, _ in items]
     with_gt = {c.gt is not None for c in clips}
     if len(with_gt) != 1:
@@ -283,15 +292,22 @@ def collate(items: list[tuple[Clip, str, tuple[int, ...]]]) -> ClipBatch:
             raise ValueError(f"GT sizes differ within a batch {sorted(shapes)}: set crop_hw or batch_size 1")
         gt = KittiGT(**{name: torch.stack([c.gt[name] for c in clips]) for name in clips[0].gt},
                      k=torch.stack([c.k_gt for c in clips]).float())
-    def stack(tensors):  # batch of one: a view, not a copy of ~50 MB
-        return tensors[0].unsqueeze(0) if len(tensors) == 1 else torch.stack(tensors)
-
+    if left is None or right is None:
+        left, right = torch.stack([c.left for c in clips]), torch.stack([c.right for c in clips])
     return ClipBatch(
-        left=stack([c.left for c in clips]), right=stack([c.right for c in clips]),
+        left=left, right=right,
         k_left=torch.stack([c.k_left for c in clips]).float(),
         k_right=torch.stack([c.k_right for c in clips]).float(),
         baseline=torch.tensor([c.baseline for c in clips], dtype=torch.float32),
         keys=[k for _, k, _ in items], gt=gt, frames=[f for _, _, f in items])
+
+
+def init_worker(worker_id: int) -> None:
+    """One thread per library in each DataLoader worker: the workers already occupy the cores."""
+    import cv2
+
+    torch.set_num_threads(1)
+    cv2.setNumThreads(1)
 
 
 def resolve_rank(cfg: LoaderConfig) -> tuple[int, int]:
@@ -368,7 +384,9 @@ class ClipDataset(torch.utils.data.IterableDataset):
         if cfg.shuffle_buffer > 1:
             samples = wds.filters._shuffle(samples, bufsize=cfg.shuffle_buffer,
                                            initial=max(1, cfg.shuffle_buffer // 2), rng=rng)
-        pending: list[tuple[Clip, str, tuple[int, ...]]] = []
+        batch_shape = (cfg.batch_size, cfg.frames, 3, cfg.height, cfg.width)
+        pending: list[tuple[RenderedClip, str, tuple[int, ...]]] = []
+        left = right = None
         for sample in samples:
             key, url = sample.get("__key__", "?"), sample.get("__url__", "?")
             try:
@@ -379,12 +397,22 @@ class ClipDataset(torch.utils.data.IterableDataset):
                 skipped.append({"url": url, "key": key, "reason": str(exc)})
                 continue
             for clip, frames in decoded:
-                pending.append((process_clip(clip, cfg, gen), key, frames))
+                if not pending:  # each batch gets fresh buffers: the consumer may still hold the last
+                    left, right = empty_frames(batch_shape), empty_frames(batch_shape)
+                i = len(pending)
+                pending.append((process_clip(clip, cfg, gen, left=left[i], right=right[i]), key, frames))
                 if len(pending) == cfg.batch_size:
-                    yield {"batch": collate(pending), "skipped": skipped}
+                    yield {"batch": collate(pending, left=left, right=right), "skipped": skipped}
                     pending, skipped = [], []
         if pending or skipped:
-            yield {"batch": collate(pending) if pending else None, "skipped": skipped}
+            n = len(pending)  # a last, partial batch: copied into buffers of its own size (once an epoch)
+            batch = None
+            if pending:
+                part = (empty_frames((n, *batch_shape[1:])), empty_frames((n, *batch_shape[1:])))
+                part[0].copy_(left[:n])
+                part[1].copy_(right[:n])
+                batch = collate(pending, left=part[0], right=part[1])
+            yield {"batch": batch, "skipped": skipped}
 
 
 class ClipLoader:
@@ -411,7 +439,8 @@ class ClipLoader:
                       "errors": []}
         limit = None if cfg.epoch_samples is None else -(-cfg.epoch_samples // cfg.batch_size)
         loader = wds.WebLoader(self.dataset, batch_size=None, num_workers=cfg.num_workers,
-                               prefetch_factor=2 if cfg.num_workers else None, persistent_workers=False)
+                               prefetch_factor=2 if cfg.num_workers else None, persistent_workers=False,
+                               worker_init_fn=init_worker if cfg.num_workers else None)
         try:
             for item in loader:
                 for record in item["skipped"]:

@@ -34,8 +34,12 @@ class Split:
     root: str
 
     def drives(self, subset: str) -> tuple[str, ...]:
+        """Drives of ``train``, ``val`` or ``all`` (validation then train: the released
+        kitti_train_scenes_all.txt order, used for the raw clips of fine-tuning)."""
+        if subset == "all":
+            return self.val + self.train
         if subset not in ("train", "val"):
-            raise ValueError(f"subset must be 'train' or 'val', got {subset!r}")
+            raise ValueError(f"subset must be 'train', 'val' or 'all', got {subset!r}")
         return getattr(self, subset)
 
     def to_json(self) -> dict:

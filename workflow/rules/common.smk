@@ -42,7 +42,7 @@ if len(set(FINETUNE_STAGES)) != len(FINETUNE_STAGES):
 
 wildcard_constraints:
     archive_set="raw|kitti2015/(" + "|".join(KITTI2015_ARCHIVES) + ")",
-    subset="train|val",
+    subset="train|val|all",
     ids="all|train|val",
     stage="[A-Za-z0-9]+",
     baseline="untrained|constant",
@@ -92,16 +92,34 @@ def get_manifest(wildcards):
     return repo_path(config["data"]["kitti"][f"{kind}_manifest"])
 
 
+def needed_raw_archives():
+    """KITTI: only the train + val drives and their dates' calibration (the 29 excluded drives, about
+    46 GB, are never read). Synthetic: None = every archive of the world's manifest."""
+    if SOURCE == "synthetic":
+        return None
+    drives = []
+    for name in ("train", "val"):
+        with open(get_scene_list(name)) as fh:
+            drives += [line.strip() for line in fh if line.strip()]
+    dates = sorted({drive[:10] for drive in drives})
+    return [f"{d}_calib.zip" for d in dates] + [f"{drive}.zip" for drive in drives]
+
+
 def only_flag(wildcards):
-    """A KITTI 2015 archive set is one archive of the manifest."""
+    """A KITTI 2015 archive set is one archive of the manifest; the raw set is the needed drives."""
     kind, _, name = wildcards.archive_set.partition("/")
-    return f"--only {name}.zip" if name else ""
+    if name:
+        return f"--only {name}.zip"
+    needed = needed_raw_archives()
+    return "--only " + " ".join(needed) if needed else ""
 
 
 def extract_manifest_flag(wildcards, input):
     """The raw set extracts exactly the manifest's archives; a KITTI 2015 set is its folder's one zip
     (the manifest lists all three)."""
-    return f"--manifest {shlex.quote(input.manifest)}" if wildcards.archive_set == "raw" else ""
+    if wildcards.archive_set != "raw":
+        return ""
+    return f"--manifest {shlex.quote(input.manifest)} {only_flag(wildcards)}"
 
 
 def get_base_url(wildcards):
@@ -173,7 +191,8 @@ def get_finetune_input(wildcards):
         "experiment": repo_path(stage["experiment"]),
         "init": init,
         "kitti": kitti2015_index(stage["train_ids"]),
-        "raw": shard_index("train"),
+        # Raw clips of all 32 drives (validation + train), as the released fine-tuning recipe.
+        "raw": shard_index("all"),
     }
     if stage["val_ids"]:
         inputs["val"] = kitti2015_index(stage["val_ids"])

@@ -12,7 +12,8 @@ rule shard:
     params:
         root=dir_of("extracted", levels=2),
         out=dir_of("index"),
-        shards=lambda wildcards: config["shard"][f"{wildcards.subset}_shards"],
+        # "all" (val + train, for fine-tuning) is sized like the train set.
+        shards=lambda wildcards: config["shard"][f"{wildcards.subset.replace('all', 'train')}_shards"],
         image_format=config["shard"]["image_format"],
         seed=config["shard"]["seed"],
     log:
