@@ -19,7 +19,7 @@ data:
     # Seed of the renderer: same seed, same bytes.
     seed: 0
     # Number of raw drives (split into train / val / excluded scene lists by `mmsf synth`).
-    drives: 8
+    drives: 10
     # Frames per drive.
     frames: 40
     # Number of KITTI 2015-style scenes; 40 holds 7 of the 40 KITTI validation ids (2, 34..39).

@@ -1,16 +1,19 @@
 # Semi-supervised fine-tuning on the synthetic world's KITTI 2015-layout set, sized for a 2-core CPU
-# (64x208 network input, 150 iterations; the paper's 45k-step schedule shape scaled down).
+# (64x208 network input, 300 iterations; the paper's 45k-step schedule shape scaled down). Two departures
+# from the KITTI recipe, both for the 150x shorter run: lr 2e-4 instead of 4e-5 (at 4e-5, 300 steps barely
+# move the weights), and the KITTI 2015-style clips get the integer random crop below but not the extra
+# random scale crop, so that the cropped GT stays pixel-aligned with the network input.
 # Loaded strictly by `mmsf finetune --config` (mmsf.training.config.FinetuneConfig).
 
 kitti_data:               # KITTI 2015-style clips with GT; no flip (facts 4.4)
   frames: 5
   height: 64
   width: 208
-  crop_hw: null
+  crop_hw: [120, 400]    # integer random crop of images and GT alike
   augment: true
   photometric_p: 0.5
-  scale_range: [0.94, 1.0]
-  max_translation: 0.07
+  scale_range: [1.0, 1.0]
+  max_translation: 0.0
   flip_p: 0.0
   shuffle_buffer: 40
   batch_size: 1
@@ -72,14 +75,14 @@ finetune_loss:
   baseline: 0.54
 
 optimizer:
-  lr: 4.0e-5
+  lr: 2.0e-4
   betas: [0.9, 0.999]
   eps: 1.0e-8
   weight_decay: 0.0
 
 schedule:                 # the paper's 10/45, 20/45, 30/45, 35/45, 40/45 milestones
-  total_steps: 150
-  milestones: [33, 67, 100, 117, 133]
+  total_steps: 300
+  milestones: [67, 133, 200, 233, 267]
   gamma: 0.5
 
 detach_steps: 0
@@ -88,7 +91,7 @@ run:
   seed: 1
   log_interval: 10
   ckpt_interval: 50
-  val_interval: 75
+  val_interval: 100
   val_clips: null
   image_every: 50
   amp: null

@@ -76,15 +76,17 @@ def plan_world(cfg: SynthConfig) -> WorldPlan:
     val = sorted(order[n_excluded : n_excluded + n_val])
     train = sorted(order[n_excluded + n_val :])
     per_drive = math.ceil(cfg.kitti2015 / n_excluded) if n_excluded else 0
-    # Excluded drives must hold 21-frame windows (frames 00..20 around each scene's frame 10).
-    long_frames = max(cfg.frames, MIN_KITTI_FRAMES - 1 + per_drive)
+    # Excluded drives hold one 21-frame window (frames 00..20 around frame 10) per scene, and the
+    # windows do not overlap: otherwise a held-out validation scene would share 20 of its 21 frames
+    # with a fine-tuning scene and the validation numbers would measure memorisation.
+    long_frames = max(cfg.frames, MIN_KITTI_FRAMES * per_drive)
     frames = tuple(long_frames if n in excluded else cfg.frames for n in names)
     scenes = []
     for j, name in enumerate(excluded):
         count = min(per_drive, cfg.kitti2015 - j * per_drive)
         if count <= 0:
             break
-        centres = np.linspace(10, long_frames - 11, count).round().astype(int)
+        centres = 10 + MIN_KITTI_FRAMES * np.arange(count)
         scenes += [(name, int(c)) for c in centres]
     # KITTI's ids are not ordered by drive: shuffle so every id range mixes drives and frames.
     scenes = [scenes[i] for i in rng.permutation(len(scenes))]
