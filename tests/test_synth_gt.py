@@ -69,7 +69,8 @@ def test_gt_warps_reproduce_the_reference_image(world, idx):
     # whose floor is about twice the others' (surfaces gain texture detail as they come closer), so
     # its wrong GT is two pixels off to keep the same 3x separation.
     wrong_disp_1 = _warp_errors(world, idx, gt_error=2.0)[2]
-    for name, ok, bad, px in zip(("disp_0", "flow", "disp_1"), correct, (*wrong[:2], wrong_disp_1), (1, 1, 2)):
+    bad_values = (*wrong[:2], wrong_disp_1)
+    for name, ok, bad, px in zip(("disp_0", "flow", "disp_1"), correct, bad_values, (1, 1, 2)):
         assert ok < 0.03, f"{name}: warp error {ok:.4f} with the true GT"
         assert bad > 3.0 * ok, f"{name}: {px} px wrong GT gives {bad:.4f}, true GT {ok:.4f}"
 
