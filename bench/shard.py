@@ -3,7 +3,8 @@
     .venv/bin/python bench/shard.py [--frames 24] [--drives 1] [--repeats 2]
 
 Builds a KITTI-sized tree (375x1242 PNGs of smooth noise, ~1 MB each, like KITTI's ~0.9 MB), then
-times (a) `write_raw_shards` keeping the PNG bytes (CRC check, tar, sha256, fsync per shard) and
+times (a) `write_raw_shards` keeping the PNG bytes (CRC check, tar, sha256, fsync per shard; into a
+fresh directory each repeat) and
 (b) copying every PNG once (read + write, with and without an fsync per file). Each frame is stored
 twice by design (runs of 8 frames every 4), so two ratios are printed: input PNG bytes per second
 (frames sharded per second) and tar bytes written per second.
@@ -98,6 +99,8 @@ def main() -> None:
             index = write_raw_shards(split_path=tmp / "split.json", subset="train", root=tmp / "raw",
                                      out_dir=tmp / "shards", num_shards=4, progress=False)
             best["shard"] = min(best["shard"], time.perf_counter() - t)
+            # like the copies' rmtree: removing the previous set is not part of the timed write
+            shutil.rmtree(tmp / "shards")
         out_bytes = sum(s["bytes"] for s in index["shards"])
         mb = 1e6
         print(f"{2 * args.drives * args.frames} PNGs, {in_bytes / mb:.1f} MB in, {out_bytes / mb:.1f} MB of "

@@ -102,9 +102,16 @@ def test_gt_is_cropped_not_resized_and_k_gt_is_the_cropped_k():
     for seed in range(4):
         out = process_clip(stereo_clip(with_gt=True), cfg, torch.Generator().manual_seed(seed))
         gt = out.gt["disp_occ_0"]
-        assert gt.shape == (1, 56, 150) and out.left.shape[-2:] == (40, 96)
+        # cropped to the scale-crop window (inside the 56x150 dataset crop), never resized
+        assert 0.93 * 56 - 1 <= gt.shape[1] <= 56 and 0.93 * 150 - 1 <= gt.shape[2] <= 150
+        assert out.left.shape[-2:] == (40, 96)
         assert out.k_gt[0, 0] == K[0, 0] and out.k_gt[1, 1] == K[1, 1]
         assert np.abs(centroid(gt) - project(POINT, out.k_gt)).max() < 0.02
+        # the network input upsampled to the GT size (what the supervised loss and the metric do)
+        # lands on the GT's pixel grid
+        up = torch.nn.functional.interpolate(out.left[0][None], size=tuple(gt.shape[-2:]), mode="bilinear",
+                                             align_corners=True)[0]
+        assert np.abs(centroid(up) - centroid(gt)).max() < 0.1
         exp_left, _ = expected(out, flipped=False)
         assert np.abs(centroid(out.left[0]) - exp_left).max() < 0.05
 
@@ -120,3 +127,28 @@ def test_photometric_is_shared_by_all_frames_and_views():
     assert torch.allclose(colours, colours[:1].expand_as(colours), atol=1e-6)
     assert not torch.allclose(colours[0], torch.full((3,), 128 / 255), atol=1e-3)
     assert out.left.min() >= 0 and out.left.max() <= 1
+
+
+def test_exact_k_is_the_inverse_warp_applied_to_the_source_k():
+    from mmsf.data import augment
+
+    gen = torch.Generator().manual_seed(3)
+    clip = augment.random_crop(stereo_clip(), crop_hw=(56, 150), gen=gen)
+    for flipped in (False, True):
+        c = augment.flip(clip) if flipped else clip
+        c = augment.random_scale_crop_resize(c, out_hw=(40, 96), scale_range=(0.9, 0.95),
+                                             max_translation=0.07, gen=gen)
+        mirror = np.diag([-1.0, 1.0, 1.0]) if flipped else np.eye(3)
+        assert np.allclose(c.k_left, np.linalg.inv(c.to_source) @ K @ mirror, atol=1e-9)
+
+
+def test_photometric_table_equals_the_float_formula_on_uint8_levels():
+    from mmsf.data import augment
+
+    frames = [np.random.default_rng(i).integers(0, 256, (H, W, 3), dtype=np.uint8) for i in range(2)]
+    clip = Clip(frames, frames, K.copy(), K.copy(), BASELINE)
+    colour = torch.tensor([0.85, 1.0, 1.15], dtype=torch.float64)
+    out = augment.render(augment.photometric(clip, gamma=1.1, brightness=1.7, colour=colour))
+    x = torch.from_numpy(np.stack(frames)[..., ::-1].transpose(0, 3, 1, 2).copy()) / 255.0  # RGB float
+    ref = (x.clamp(min=0.0) ** 1.1 * (1.7 * colour.float().view(1, 3, 1, 1))).clamp(0.0, 1.0)
+    assert out.left.dtype == torch.float32 and torch.equal(out.left, ref)

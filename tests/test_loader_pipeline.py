@@ -156,3 +156,19 @@ def test_truncated_tar_is_reported(shards, tmp_path):
     assert loader.stats["skipped"] >= 1
     with pytest.raises((ValueError, RuntimeError), match="cut.tar"):
         list(make_loader([str(path)], dataclasses.replace(PLAIN, strict=True)))
+
+
+def test_worker_batches_in_shared_memory_match_the_in_process_ones(shards):
+    cfg = dataclasses.replace(PLAIN, batch_size=2, shardshuffle=False)
+
+    def by_window(c):
+        out = {}
+        for b in make_loader(shard_urls(shards), c):
+            assert b.left.dtype == torch.float32 and 0 <= float(b.left.min()) <= float(b.left.max()) <= 1
+            for i, key in enumerate(b.keys):
+                out[key, b.frames[i]] = (b.left[i].clone(), b.right[i].clone())
+        return out
+
+    local, workers = by_window(cfg), by_window(dataclasses.replace(cfg, num_workers=2))
+    assert local.keys() == workers.keys() and len(local) == len(all_windows())  # includes partial batches
+    assert all(torch.equal(local[k][v], workers[k][v]) for k in local for v in (0, 1))

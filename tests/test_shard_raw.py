@@ -133,3 +133,43 @@ def test_corrupt_and_missing_frames_are_named(data, tmp_path):
     target.unlink()
     with pytest.raises(ValueError, match="image_03 has 9 frames but image_03|image_02 has 9 frames"):
         run_command(shard_command, args)
+
+
+def test_write_tar_is_byte_identical_to_webdataset_tarwriter(tmp_path):
+    from webdataset import TarWriter
+
+    from mmsf.data.shards import TAR_MTIME, TAR_USER, write_tar
+
+    rng = np.random.default_rng(0)
+    samples = [{"__key__": "a-0000000000", "l0.png": rng.bytes(70_000), "meta.json": b"{}",
+                "calib.json": b"text", "__extra__": b"dropped", "x.bin": b""},
+               {"__key__": "b" * 120, "l0.png": rng.bytes(511), "r0.png": bytearray(rng.bytes(1537))}]
+    size, digest = write_tar(tmp_path / "ours.tar", samples)
+    with open(tmp_path / "wds.tar", "wb") as fh:
+        writer = TarWriter(fh, user=TAR_USER, group=TAR_USER, encoder=False, mtime=TAR_MTIME, compress=False)
+        for sample in samples:
+            writer.write({k: v for k, v in sample.items() if k != "__extra__"})
+        writer.close()
+    ours = (tmp_path / "ours.tar").read_bytes()
+    assert ours == (tmp_path / "wds.tar").read_bytes()
+    assert size == len(ours) and digest == hashlib.sha256(ours).hexdigest()
+    read = list(wds.WebDataset(str(tmp_path / "ours.tar"), shardshuffle=False, empty_check=False))
+    assert read[1]["__key__"] == "b" * 120 and read[1]["r0.png"] == bytes(samples[1]["r0.png"])
+    with pytest.raises(ValueError, match="doesn't map to bytes"):
+        write_tar(tmp_path / "bad.tar", [{"__key__": "k", "x.png": "text"}])
+
+
+def test_prefetch_keeps_order_and_reraises():
+    from mmsf.data.shards import prefetch
+
+    assert list(prefetch(iter(range(50)))) == list(range(50))
+
+    def failing():
+        yield 1
+        raise ValueError("frame 7: truncated")
+
+    with pytest.raises(ValueError, match="frame 7"):
+        list(prefetch(failing()))
+    early = prefetch(iter(range(100)), depth=1)
+    assert next(early) == 0
+    early.close()  # a consumer that stops early does not leave the producer thread blocked

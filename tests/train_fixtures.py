@@ -139,7 +139,10 @@ def tiny_finetune_config(path: Path, *, total_steps: int = 4, **run) -> Path:
     import yaml
 
     cfg = yaml.safe_load((EXPERIMENTS / "synthetic_finetune.yaml").read_text())
-    cfg["kitti_data"] = _tiny_loader(cfg["kitti_data"], epoch_samples=3, shuffle_buffer=2)
+    # a dataset-level crop plus the random scale crop: the GT is cropped to the same whole-pixel window
+    cfg["kitti_data"] = _tiny_loader(cfg["kitti_data"], epoch_samples=3, shuffle_buffer=2,
+                                     crop_hw=[HEIGHT - 2, WIDTH - 6], scale_range=[0.94, 1.0],
+                                     max_translation=0.07)
     cfg["raw_data"] = _tiny_loader(cfg["raw_data"], epoch_samples=3, shuffle_buffer=2)
     cfg["val_data"] = _tiny_loader(cfg["val_data"])
     cfg["schedule"] = {"total_steps": total_steps, "milestones": [2], "gamma": 0.5}

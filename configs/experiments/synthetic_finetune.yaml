@@ -1,19 +1,18 @@
 # Semi-supervised fine-tuning on the synthetic world's KITTI 2015-layout set, sized for a 2-core CPU
-# (64x208 network input, 300 iterations; the paper's 45k-step schedule shape scaled down). Two departures
-# from the KITTI recipe, both for the 150x shorter run: lr 2e-4 instead of 4e-5 (at 4e-5, 300 steps barely
-# move the weights), and the KITTI 2015-style clips get the integer random crop below but not the extra
-# random scale crop, so that the cropped GT stays pixel-aligned with the network input.
+# (64x208 network input, 300 iterations; the paper's 45k-step schedule shape scaled down). One departure
+# from the KITTI recipe, for the 150x shorter run: lr 2e-4 instead of 4e-5 (at 4e-5, 300 steps barely
+# move the weights).
 # Loaded strictly by `mmsf finetune --config` (mmsf.training.config.FinetuneConfig).
 
 kitti_data:               # KITTI 2015-style clips with GT; no flip (facts 4.4)
   frames: 5
   height: 64
   width: 208
-  crop_hw: [120, 400]    # integer random crop of images and GT alike
+  crop_hw: null           # the synthetic frames are already KITTI-cropped
   augment: true
   photometric_p: 0.5
-  scale_range: [1.0, 1.0]
-  max_translation: 0.0
+  scale_range: [0.94, 1.0]  # GT is cropped to the same whole-pixel window
+  max_translation: 0.07
   flip_p: 0.0
   shuffle_buffer: 40
   batch_size: 1

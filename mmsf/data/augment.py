@@ -116,7 +116,9 @@ def scale_crop_resize(clip: Clip, *, x0: float, y0: float, crop_hw: tuple[int, i
     """Bilinearly resample the window of size ``crop_hw`` at sub-pixel corner (x0, y0) to ``out_hw``.
 
     Output pixel (u, v) samples the current view at (x0 + u (w-1)/(W'-1), y0 + v (h-1)/(H'-1)), the
-    ``align_corners=True`` mapping of the released ``grid_sample``. GT is left untouched.
+    ``align_corners=True`` mapping of the released ``grid_sample``. GT (sparse, never interpolated) is
+    cropped to the same window but not resized, as in the released fine-tuning: the window must then sit
+    on whole pixels, so that the prediction upsampled to the GT size lands on the GT's pixel grid.
     """
     (h, w), (hc, wc), (ho, wo) = clip.hw, crop_hw, out_hw
     if x0 < 0 or y0 < 0 or x0 + wc - 1 > w - 1 + 1e-6 or y0 + hc - 1 > h - 1 + 1e-6:
@@ -126,7 +128,15 @@ def scale_crop_resize(clip: Clip, *, x0: float, y0: float, crop_hw: tuple[int, i
     def adjust(k):
         return scale_intrinsics(crop_intrinsics(k, x0, y0), sx, sy)
 
+    gt, k_gt = clip.gt, clip.k_gt
+    if gt is not None:
+        if x0 != int(x0) or y0 != int(y0):
+            raise ValueError(f"a sample with GT needs a whole-pixel window, got corner ({x0}, {y0})")
+        xi, yi = int(x0), int(y0)
+        gt = {k: v[..., yi:yi + hc, xi:xi + wc] for k, v in gt.items()}
+        k_gt = None if k_gt is None else crop_intrinsics(k_gt, xi, yi)
     return dataclasses.replace(clip, k_left=adjust(clip.k_left), k_right=adjust(clip.k_right),
+                               gt=gt, k_gt=k_gt,
                                to_source=clip.to_source @ _affine(_step(wo, wc), x0, _step(ho, hc), y0),
                                hw=(int(ho), int(wo)))
 
@@ -172,7 +182,8 @@ def _integer_shift(m: np.ndarray) -> tuple[int, int] | None:
     return None
 
 
-def render(clip: Clip, *, left: torch.Tensor | None = None, right: torch.Tensor | None = None) -> RenderedClip:
+def render(clip: Clip, *, left: torch.Tensor | None = None,
+           right: torch.Tensor | None = None) -> RenderedClip:
     """Resample and normalise every frame into ``left`` / ``right`` ``(T, 3, H, W)`` float32 (new if None).
 
     The buffers may live in shared memory (the loader's worker batches); they are written once.
@@ -246,6 +257,8 @@ def random_scale_crop_resize(clip: Clip, *, out_hw: tuple[int, int], scale_range
     # the released code resamples t until the window is inside; clamping gives the same support
     x0 = min(max(x0, 0.0), float(w - wc))
     y0 = min(max(y0, 0.0), float(h - hc))
+    if clip.gt is not None:  # GT is cropped, not resampled: keep the window on whole pixels
+        x0, y0 = float(round(x0)), float(round(y0))
     return scale_crop_resize(clip, x0=x0, y0=y0, crop_hw=(hc, wc), out_hw=out_hw, exact=exact)
 
 

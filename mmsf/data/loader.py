@@ -303,11 +303,12 @@ def collate(items: list[tuple[RenderedClip, str, tuple[int, ...]]], *,
 
 
 def init_worker(worker_id: int) -> None:
-    """One thread per library in each DataLoader worker: the workers already occupy the cores."""
-    import cv2
+    """One torch thread per DataLoader worker: the workers already occupy the cores.
 
+    Not ``cv2.setNumThreads(1)``: in a forked worker whose parent already ran OpenCV's thread pool it
+    deadlocks (it waits for the parent's pool threads, which do not exist in the child).
+    """
     torch.set_num_threads(1)
-    cv2.setNumThreads(1)
 
 
 def resolve_rank(cfg: LoaderConfig) -> tuple[int, int]:

@@ -8,9 +8,10 @@ A shard set is a directory::
 
 Determinism: same samples and seed give byte-identical tars. Members are written by webdataset's
 ``TarWriter`` (USTAR, fixed mtime, uid/gid 0, fixed user/group names, mode 0444), fields of a sample in
-sorted order, samples in a seeded permutation order. Samples are spread over the shards round-robin
-along one seeded permutation of all samples, so every shard mixes drives and a small shuffle buffer
-suffices. The set is written into a temporary sibling directory and renamed into place.
+sorted order, samples in a seeded permutation order (``write_tar`` writes the same bytes directly,
+hashing in a second thread while the next sample is read in a third). Samples are spread over the
+shards round-robin along one seeded permutation of all samples, so every shard mixes drives and a
+small shuffle buffer suffices. The set is written into a temporary sibling directory and renamed into place.
 """
 
 from __future__ import annotations
@@ -20,10 +21,14 @@ import hashlib
 import json
 import logging
 import os
+import queue
 import shutil
 import struct
+import tarfile
+import threading
 import zlib
-from collections.abc import Callable, Iterable
+from collections.abc import Callable, Iterable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 
 import numpy as np
@@ -90,45 +95,158 @@ def assign_shards(num_samples: int, num_shards: int, seed: int) -> list[list[int
     return [[int(i) for i in order[j::num_shards]] for j in range(num_shards)]
 
 
-class _HashingFile:
-    """Write-only file wrapper that hashes and counts what goes through it."""
+class _HashingSink:
+    """Unbuffered writer that hashes what it writes in a second thread (hashlib releases the GIL on
+    large buffers, so hashing overlaps the writes and the reading of the next frames).
+
+    Small pieces (tar headers, JSON, padding) are gathered into ~1 MiB writes; large members go to
+    the file as they are (no copy). One sha256 over exactly the written byte sequence.
+    """
+
+    SMALL = 1 << 16
+    GATHER = 1 << 20
 
     def __init__(self, fh):
         self._fh = fh
-        self.sha256 = hashlib.sha256()
+        self._pending = bytearray()
         self.bytes = 0
-        self.abandoned = False
+        self._digest = hashlib.sha256()
+        # bounded: at most ~32 buffers (a few samples) wait for the hasher
+        self._queue: queue.Queue = queue.Queue(maxsize=32)
+        self._thread = threading.Thread(target=self._hash, name="shard-sha256", daemon=True)
+        self._thread.start()
 
-    def write(self, data) -> int:
-        if self.abandoned:  # the tar stream flushing itself during cleanup after an error
-            return len(data)
-        self.sha256.update(data)
-        self.bytes += len(data)
-        return self._fh.write(data)
+    def _hash(self) -> None:
+        while (chunk := self._queue.get()) is not None:
+            self._digest.update(chunk)
+
+    def _emit(self, data) -> None:
+        view = memoryview(data)
+        done = 0
+        while done < len(view):
+            done += self._fh.write(view[done:])
+        self._queue.put(data)
+        self.bytes += len(view)
+
+    def write(self, data) -> None:
+        if len(data) >= self.SMALL:
+            self.flush()
+            self._emit(data)
+        else:
+            self._pending += data
+            if len(self._pending) >= self.GATHER:
+                self.flush()
 
     def flush(self) -> None:
-        self._fh.flush()
+        if self._pending:
+            self._emit(bytes(self._pending))
+            self._pending = bytearray()
+
+    def finish(self) -> str:
+        """Flush, stop the hasher and return the hex digest."""
+        self.flush()
+        self._queue.put(None)
+        self._thread.join()
+        return self._digest.hexdigest()
+
+    def abandon(self) -> None:
+        self._pending = bytearray()
+        self._queue.put(None)
+        self._thread.join()
 
 
-def write_tar(path: Path, samples: Iterable[dict]) -> tuple[int, str]:
-    """Write ``samples`` (dicts of ``__key__`` + ``field -> bytes``) into one tar; return (bytes, sha256)."""
-    from webdataset import TarWriter
+def tar_member_header(name: str, size: int) -> bytes:
+    """The header webdataset's ``TarWriter(user=group=TAR_USER, mtime=TAR_MTIME)`` writes for a member:
+    tarfile's default format (PAX; plain USTAR for short ASCII names), mode 0444, uid/gid 0."""
+    info = tarfile.TarInfo(name)
+    info.size, info.mtime, info.mode = size, TAR_MTIME, 0o444
+    info.uname = info.gname = TAR_USER
+    return info.tobuf(tarfile.DEFAULT_FORMAT, tarfile.ENCODING, "surrogateescape")
 
-    # a large buffer: tarfile's stream mode writes 10 KiB records, one syscall each otherwise
-    with open(path, "wb", buffering=8 << 20) as fh:
-        hashing = _HashingFile(fh)
-        writer = TarWriter(hashing, user=TAR_USER, group=TAR_USER, encoder=False, mtime=TAR_MTIME,
-                           compress=False)
+
+def write_tar(path: Path, samples: Iterable[dict], *, sync: bool = True) -> tuple[int, str]:
+    """Write ``samples`` (dicts of ``__key__`` + ``field -> bytes``) into one tar; return (bytes, sha256).
+
+    Byte-identical to webdataset's ``TarWriter`` (fields of a sample in sorted order, keys starting
+    with "_" dropped, 512-byte blocks, two zero blocks, padded to 10 KiB records), written directly:
+    tarfile's stream mode copies every member through 10 KiB records. ``sync``: fsync before returning.
+    """
+    offset = 0
+    with open(path, "wb", buffering=0) as fh:
+        sink = _HashingSink(fh)
         try:
             for sample in samples:
-                writer.write(sample)
+                if "__key__" not in sample:
+                    raise ValueError("object must contain a __key__")
+                key = sample["__key__"]
+                for name in sorted(sample):
+                    if name[0] == "_":
+                        continue
+                    data = sample[name]
+                    if not isinstance(data, (bytes, bytearray, memoryview)):
+                        raise ValueError(f"{key}.{name} doesn't map to bytes ({type(data)})")
+                    size = memoryview(data).nbytes
+                    header = tar_member_header(f"{key}.{name}", size)  # > 512 bytes for long names
+                    sink.write(header)
+                    sink.write(data)
+                    pad = -size % tarfile.BLOCKSIZE
+                    if pad:
+                        sink.write(tarfile.NUL * pad)
+                    offset += len(header) + size + pad
+            offset += 2 * tarfile.BLOCKSIZE
+            sink.write(tarfile.NUL * (2 * tarfile.BLOCKSIZE + (-offset % tarfile.RECORDSIZE)))
+            digest = sink.finish()
         except BaseException:
-            hashing.abandoned = True
+            sink.abandon()
             raise
-        writer.close()
-        fh.flush()
-        os.fsync(fh.fileno())
-    return hashing.bytes, hashing.sha256.hexdigest()
+        if sync:
+            os.fsync(fh.fileno())
+    return sink.bytes, digest
+
+
+def fsync_path(path: Path) -> None:
+    """fsync a closed file (Linux flushes the inode's dirty pages whichever descriptor asks)."""
+    fd = os.open(path, os.O_RDONLY)
+    try:
+        os.fsync(fd)
+    finally:
+        os.close(fd)
+
+
+def prefetch(items: Iterable, depth: int = 2) -> Iterator:
+    """Iterate ``items`` in a background thread, ``depth`` ahead (file reads and CRC checks release
+    the GIL, so the next sample is read while the current one is written and hashed)."""
+    buffer: queue.Queue = queue.Queue(maxsize=depth)
+    stop = threading.Event()
+    done = object()
+
+    def run() -> None:
+        try:
+            for item in items:
+                if stop.is_set():
+                    return
+                buffer.put((item, None))
+        except BaseException as exc:  # re-raised in the consumer
+            buffer.put((None, exc))
+            return
+        buffer.put((done, None))
+
+    thread = threading.Thread(target=run, name="shard-prefetch", daemon=True)
+    thread.start()
+    try:
+        while True:
+            item, exc = buffer.get()
+            if exc is not None:
+                raise exc
+            if item is done:
+                return
+            yield item
+    finally:
+        stop.set()
+        while thread.is_alive():  # unblock a producer waiting on a full queue
+            with contextlib.suppress(queue.Empty):
+                buffer.get(timeout=0.05)
+        thread.join()
 
 
 @contextlib.contextmanager
@@ -181,9 +299,9 @@ def write_shard_set(
         log.warning("%s: %d shards requested for %d samples; writing %d shards", out_dir, num_shards,
                     len(keys), len(keys))
     groups = assign_shards(len(keys), min(num_shards, len(keys)), seed)
-    entries = []
-    with staging_dir(out_dir) as tmp, tqdm(total=len(keys), desc=f"shard {out_dir.name}", unit="clip",
-                                           disable=not progress) as bar:
+    entries, syncs = [], []
+    bar = tqdm(total=len(keys), desc=f"shard {out_dir.name}", unit="clip", disable=not progress)
+    with staging_dir(out_dir) as tmp, ThreadPoolExecutor(1) as syncer, bar:
         for j, group in enumerate(groups):
             name = SHARD_PATTERN % j
 
@@ -195,9 +313,13 @@ def write_shard_set(
                     yield sample
                     bar.update(1)
 
-            size, digest = write_tar(tmp / name, samples())
+            # the fsync of this shard runs in a thread while the next one is written
+            size, digest = write_tar(tmp / name, prefetch(samples()), sync=False)
+            syncs.append(syncer.submit(fsync_path, tmp / name))
             entries.append({"name": name, "samples": [keys[i] for i in group], "num_samples": len(group),
                             "bytes": size, "sha256": digest})
+        for job in syncs:  # every tar is durable before the index names it
+            job.result()
         index = {"format": FORMAT, **extra, "num_samples": len(keys), "num_shards": len(entries),
                  "requested_shards": num_shards, "seed": seed, "shards": entries}
         atomic_write_json(tmp / INDEX_NAME, index)
