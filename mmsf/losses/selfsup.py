@@ -70,6 +70,14 @@ class SelfSupLossConfig:
     smooth_beta: float = 150.0
     census_border: int = 3
     official_border_propagation: bool = False
+    # Not in the paper (0 = the released loss): weight of a photometric + smoothness term on the two
+    # outer flows of a clip, sf_b of the first step (centre 1 -> frame 0) and sf_f of the last step
+    # (centre T-2 -> frame T-1). The released loss never trains them, yet the last step's forward flow
+    # is what KITTI evaluation reports: it only becomes right once the shared decoder has learnt to tell
+    # the directions apart, which takes far longer than a short CPU run (there it mirrors the backward
+    # flow and points the wrong way). Masked by stereo visibility and by staying inside the image (no
+    # disocclusion mask exists for them: the flow from the outer frame is not estimated).
+    outer_flow_weight: float = 0.0
 
 
 def max_balance(terms: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -210,6 +218,37 @@ def sceneflow_terms(
     return photo, point, smooth
 
 
+def outer_flow_terms(
+    *,
+    image_src: torch.Tensor,
+    image_tgt: torch.Tensor,
+    disparity_src: torch.Tensor,
+    sceneflow: torch.Tensor,
+    visible_src: torch.Tensor,
+    k: torch.Tensor,
+    baseline: torch.Tensor,
+    photometric: Callable[..., torch.Tensor],
+    beta: float,
+    border: int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Photometric and 3D smoothness terms of one outer flow (see ``SelfSupLossConfig.outer_flow_weight``).
+
+    images ``(P, 3, H, W)``, disparity_src ``(P, 1, H, W)`` fraction of width, sceneflow ``(P, 3, H, W)`` m
+    from src to tgt, visible_src ``(P, 1, H, W)`` bool, k ``(P, 3, 3)``, baseline ``(P,)``.
+    Returns (photo, smooth); smooth not yet divided by 2^s.
+    """
+    h, w = image_src.shape[-2:]
+    points = backproject(disp_to_depth(disparity_src * w, k[:, 0, 0], baseline), k)
+    coords = project(points + sceneflow, k).clamp(-COORD_CLAMP * w, COORD_CLAMP * w)
+    with torch.no_grad():
+        inside = reconstruct(torch.ones_like(image_src[:, :1]), coords) > 0
+    photo = photometric(image=image_src, reconstructed=reconstruct(image_tgt, coords),
+                        mask=inside & visible_src.bool(), border=border)
+    smooth = edge_aware_smoothness(field=sceneflow, image=image_src, beta=beta,
+                                   norm=points.norm(dim=1, keepdim=True))
+    return photo, smooth
+
+
 def _stack_views(
     output: Any, disparity_right: Sequence[torch.Tensor], disparity_right_next: Sequence[torch.Tensor] | None
 ) -> tuple[list[torch.Tensor], list[torch.Tensor]]:
@@ -249,6 +288,24 @@ def _check_inputs(left, right, k_left, baseline, disps, disps_r, output, config)
                 f"selfsup_loss: scale {s}: expected disparity (B, N, 1, h, w), disparity_right alike and "
                 f"sceneflow (B, S, 3, h, w); got {tuple(d.shape)}, {tuple(dr.shape)}, {tuple(f.shape)}, "
                 f"{tuple(bw.shape)}")
+
+
+def _outer_flows(*, images_l, left, disp, visible, output, s, k, baseline, photometric, beta, border):
+    """Both outer flows of every clip at scale ``s``, pooled: (photo, smooth)."""
+    b, t = left.shape[:2]
+    hs, ws = disp.shape[-2:]
+    last = disp.shape[1] - 1
+    outer_frames = _resize(_flat(left[:, [0, t - 1]]), (hs, ws)).reshape(b, 2, 3, hs, ws)
+    # images_l holds the centre frames 1..T-2 (layout.frames), so index 0 is frame 1 and -1 is frame T-2
+    src = torch.cat([images_l[:, 0], images_l[:, -1]])
+    tgt = torch.cat([outer_frames[:, 0], outer_frames[:, 1]])
+    k_s = scale_intrinsics(k.to(left.dtype), ws / left.shape[-1], hs / left.shape[-2])
+    return outer_flow_terms(
+        image_src=src, image_tgt=tgt, disparity_src=torch.cat([disp[:, 0], disp[:, last]]),
+        sceneflow=torch.cat([output.sceneflow_backward[s][:, 0], output.sceneflow_forward[s][:, last]]),
+        visible_src=torch.cat([visible[:, 0], visible[:, last]]), k=torch.cat([k_s, k_s]),
+        baseline=torch.cat([baseline, baseline]).to(left.dtype), photometric=photometric, beta=beta,
+        border=border)
 
 
 def selfsup_loss(
@@ -317,6 +374,13 @@ def selfsup_loss(
         smooth_f = smooth_f / 2**s
         sf_total = sf_total + weight * (photo_f + config.point_weight * point_f
                                         + config.sf_smooth_weight * smooth_f)
+        if config.outer_flow_weight and output.disparity_next is None:
+            photo_o, smooth_o = _outer_flows(images_l=images_l, left=left, disp=disp_sf, visible=visible,
+                                             output=output, s=s, k=k_left, baseline=baseline,
+                                             photometric=photometric, beta=beta, border=border)
+            outer = photo_o + config.sf_smooth_weight * smooth_o / 2**s
+            sf_total = sf_total + weight * config.outer_flow_weight * outer
+            acc["sf_outer"] = acc.get("sf_outer", left.new_zeros(())) + weight * outer.detach()
         for key, value in (("dp_photo", photo_d), ("dp_smooth", smooth_d), ("sf_photo", photo_f),
                            ("sf_point", point_f), ("sf_smooth", smooth_f)):
             acc[key] = acc[key] + weight * value.detach()

@@ -1,0 +1,135 @@
+"""Oracle test of the self-supervised scene-flow loss on the real synthetic renderer.
+
+A tiny drive is rendered (64x208, 4 frames: centre frames 1 and 2, one scene-flow pair); the exact
+disparity and the exact forward (1 -> 2) and backward (2 -> 1) scene flow come from the scene geometry
+(sky at the 80 m depth clamp). The true scene flow must give a clearly lower scene-flow photometric
+loss than zero flow, than a wrongly scaled / offset flow and than the time-reversed flow; and the
+scene-flow terms must be invariant under a horizontal flip of the whole pair (geometry's flip
+convention). This guards the loss, the geometry, the warping and the time direction end to end.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+import torch.nn.functional as F
+
+from mmsf.data.synthetic_render import FIRST_BOX, cast_rays, render_image
+from mmsf.data.synthetic_scene import make_drive_scene, yaw_matrix
+from mmsf.geometry import DEPTH_MAX, flip_image, flip_intrinsics, flip_sceneflow
+from mmsf.losses import SelfSupLossConfig, selfsup_loss
+from mmsf.losses.occlusion import OCCLUSION_MASKS
+from mmsf.losses.selfsup import PHOTOMETRIC_LOSSES, sceneflow_terms
+from mmsf.models.outputs import SceneFlowOutput
+
+H, W, T = 64, 208, 4
+SCALES = 4
+
+
+def _oracle(scene, frame: int, other: int, *, right: bool = False) -> tuple[np.ndarray, np.ndarray]:
+    """Depth ``(H, W)`` (clamped to 80 m) of ``frame`` and its exact scene flow ``(3, H, W)`` to ``other``."""
+    k = scene.k
+    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
+    u, v = u.ravel(), v.ravel()
+    origin, yaw = scene.camera_pose(frame, right=right)
+    hits = cast_rays(scene, frame, origin=origin, yaw=yaw, u=u, v=v, grid=(H, W))
+    z = np.minimum(hits.depth.astype(np.float64), DEPTH_MAX)
+    rays = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], 1)
+    cam = z[:, None] * rays
+    world = origin + cam @ yaw_matrix(yaw).T
+    for i, box in enumerate(scene.boxes):  # box points move rigidly with their box
+        on = hits.surface == FIRST_BOX + i
+        local = (world[on] - box.centres[frame]) @ yaw_matrix(float(box.yaws[frame]))
+        world[on] = box.centres[other] + local @ yaw_matrix(float(box.yaws[other])).T
+    origin_o, yaw_o = scene.camera_pose(other, right=right)
+    cam_o = (world - origin_o) @ yaw_matrix(yaw_o)
+    return z.reshape(H, W), (cam_o - cam).T.reshape(3, H, W)
+
+
+def _pyramid(x: torch.Tensor) -> list[torch.Tensor]:
+    """(B, S, C, H, W) -> the SCALES output sizes, finest first (bilinear, align_corners=True)."""
+    b, s, c = x.shape[:3]
+    out = [x]
+    for i in range(1, SCALES):
+        size = (H // 2**i, W // 2**i)
+        out.append(F.interpolate(x.flatten(0, 1), size=size, mode="bilinear", align_corners=True)
+                   .reshape(b, s, c, *size))
+    return out
+
+
+@pytest.fixture(scope="module", params=[5, 7])
+def world(request):
+    scene = make_drive_scene(seed=request.param, drive_index=1, num_frames=T, anchor_frames=(1,),
+                             height=H, width=W)
+
+    def frames(right: bool) -> torch.Tensor:
+        imgs = np.stack([render_image(scene, f, right=right) for f in range(T)]).astype(np.float32) / 255
+        return torch.from_numpy(imgs).permute(0, 3, 1, 2)[None]
+
+    fx, base = scene.k[0, 0], scene.baseline
+    disp, disp_r, sf_f, sf_b = [], [], [], []
+    for t in range(1, T - 1):
+        z, forward = _oracle(scene, t, t + 1)
+        _, backward = _oracle(scene, t, t - 1)
+        z_right, _ = _oracle(scene, t, t, right=True)
+        disp.append(fx * base / z / W)
+        disp_r.append(fx * base / z_right / W)
+        sf_f.append(forward)
+        sf_b.append(backward)
+
+    def stack(maps: list[np.ndarray]) -> torch.Tensor:
+        x = torch.tensor(np.stack(maps), dtype=torch.float32)[None]
+        return x[:, :, None] if x.ndim == 4 else x
+
+    return dict(left=frames(False), right=frames(True), k=torch.tensor(scene.k, dtype=torch.float32)[None],
+                baseline=torch.tensor([base], dtype=torch.float32), disp=stack(disp),
+                disp_r=stack(disp_r), sf_f=stack(sf_f), sf_b=stack(sf_b))
+
+
+def _sf_photo(world, sf_f: torch.Tensor, sf_b: torch.Tensor) -> float:
+    output = SceneFlowOutput(disparity=_pyramid(world["disp"]), sceneflow_forward=_pyramid(sf_f),
+                             sceneflow_backward=_pyramid(sf_b))
+    _, parts = selfsup_loss(left=world["left"], right=world["right"], k_left=world["k"], output=output,
+                            disparity_right=_pyramid(world["disp_r"]), baseline=world["baseline"],
+                            detach_disparity=False, config=SelfSupLossConfig())
+    return float(parts["sf_photo"])
+
+
+def test_oracle_sceneflow_beats_zero_and_perturbed_flow(world):
+    sf_f, sf_b = world["sf_f"], world["sf_b"]
+    assert float(sf_f[:, :, 2].mean()) < -0.3, "the camera drives forward: points approach it"
+    oracle = _sf_photo(world, sf_f, sf_b)
+    offset = torch.tensor([0.3, 0.0, 0.0]).reshape(1, 1, 3, 1, 1)
+    wrong = {
+        "zero": _sf_photo(world, 0 * sf_f, 0 * sf_b),
+        "x1.5": _sf_photo(world, 1.5 * sf_f, 1.5 * sf_b),
+        "x0.5": _sf_photo(world, 0.5 * sf_f, 0.5 * sf_b),
+        "+0.3 m in x": _sf_photo(world, sf_f + offset, sf_b - offset),
+        "time-reversed": _sf_photo(world, sf_b, sf_f),
+    }
+    for name, value in wrong.items():
+        assert oracle < 0.92 * value, f"oracle sf_photo {oracle:.3f} not clearly below {name}: {value:.3f}"
+
+
+def _pair_terms(world, *, flip: bool) -> tuple[float, float]:
+    """Scene-flow photometric and point terms of the pair (1, 2) at full resolution, optionally flipped."""
+    src, tgt = world["left"][:, 1], world["left"][:, 2]
+    d_src, d_tgt = world["disp"][:, 0], world["disp"][:, 1]
+    sf_f, sf_b, k = world["sf_f"][:, 0], world["sf_b"][:, 1], world["k"]
+    if flip:  # mirrored pixel u -> W-1-u: cx' = (W - 1) - cx, scene flow x negated
+        src, tgt, d_src, d_tgt = (flip_image(x) for x in (src, tgt, d_src, d_tgt))
+        sf_f, sf_b, k = flip_sceneflow(sf_f), flip_sceneflow(sf_b), flip_intrinsics(k, W - 1)
+    visible = torch.ones_like(d_src, dtype=torch.bool)
+    photo, point, _ = sceneflow_terms(
+        image_src=src, image_tgt=tgt, disparity_src=d_src, disparity_tgt=d_tgt, sf_forward=sf_f,
+        sf_backward=sf_b, visible_src=visible, visible_tgt=visible, k=k, baseline=world["baseline"],
+        photometric=PHOTOMETRIC_LOSSES["occ_census"], occlusion=OCCLUSION_MASKS["disocclusion"],
+        beta=150.0, border=3, propagate_border=lambda mask, border: mask)
+    return float(photo), float(point)
+
+
+def test_sceneflow_terms_are_flip_invariant(world):
+    plain, flipped = _pair_terms(world, flip=False), _pair_terms(world, flip=True)
+    # exact under cx' = (W - 1) - cx; the released cx' = W - cx already differs by ~0.4 %
+    np.testing.assert_allclose(flipped, plain, rtol=1e-4)
