@@ -74,7 +74,7 @@ def test_flipped_forward_flips_intrinsics():
 
     frames, k = inputs()
     flipped_forward(Spy(), frames, k)
-    assert torch.allclose(seen["k"][:, 0, 2], 40 - k[:, 0, 2])
+    assert torch.allclose(seen["k"][:, 0, 2], (40 - 1) - k[:, 0, 2])  # column u -> W-1-u
 
 
 def test_blend_of_identical_maps_is_identity():

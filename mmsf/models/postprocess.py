@@ -21,7 +21,9 @@ from mmsf.models.outputs import SceneFlowOutput
 
 def flipped_forward(model: nn.Module, frames: torch.Tensor, intrinsics: torch.Tensor) -> SceneFlowOutput:
     """Run ``model`` on horizontally flipped ``frames (B, T, 3, H, W)``; results mirrored back."""
-    out = model(geometry.flip_image(frames), geometry.flip_intrinsics(intrinsics, frames.shape[-1]))
+    # Mirroring column u to W-1-u maps cx to W-1-cx (the loader's exact convention); the released code
+    # uses W-cx, a 1 px principal-point error (README "Deviations").
+    out = model(geometry.flip_image(frames), geometry.flip_intrinsics(intrinsics, frames.shape[-1] - 1))
     return out.map(geometry.flip_image, geometry.flip_sceneflow)
 
 
