@@ -16,7 +16,7 @@ kitti_data:
   scale_range: [0.94, 1.0]
   max_translation: 0.07
   flip_p: 0.0
-  shuffle_buffer: 1000
+  shuffle_buffer: 32         # per worker; a raw KITTI sample is ~14 MB (16 PNGs), shards already mix drives
   batch_size: 1
   num_workers: 4
   resampled: true
@@ -35,7 +35,7 @@ raw_data:
   scale_range: [0.94, 1.0]
   max_translation: 0.07
   flip_p: 0.5
-  shuffle_buffer: 1000
+  shuffle_buffer: 32         # per worker; a raw KITTI sample is ~14 MB (16 PNGs), shards already mix drives
   batch_size: 1
   num_workers: 4
   resampled: true

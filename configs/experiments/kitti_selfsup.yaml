@@ -17,7 +17,7 @@ train_data:               # mmsf.data.loader.LoaderConfig
   scale_range: [0.93, 1.0]
   max_translation: 0.07
   flip_p: 0.5
-  shuffle_buffer: 1000
+  shuffle_buffer: 32         # per worker; a raw KITTI sample is ~14 MB (16 PNGs), shards already mix drives
   batch_size: 1           # the paper: one clip per iteration
   num_workers: 8
   resampled: true         # endless shard resampling: every DDP rank steps equally

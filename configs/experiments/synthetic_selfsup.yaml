@@ -44,7 +44,7 @@ val_data:
   strict: true
   seed: 0
 
-loss:                     # mmsf.losses.SelfSupLossConfig: the paper's loss unchanged
+loss:                     # mmsf.losses.SelfSupLossConfig: the paper's loss + the outer-flow term
   photometric: occ_census
   occlusion: disocclusion
   scale_weights: [4.0, 2.0, 1.0, 1.0]
@@ -54,6 +54,10 @@ loss:                     # mmsf.losses.SelfSupLossConfig: the paper's loss unch
   smooth_beta: 150.0
   census_border: 3
   official_border_propagation: false
+  # Not in the paper (README "Deviations"): also train the two outer flows of each clip. The released
+  # loss never trains the last step's forward flow, which evaluation reports; in a run this short the
+  # decoder cannot yet tell the directions apart, so that output would mirror the backward flow.
+  outer_flow_weight: 1.0
 
 optimizer:
   lr: 2.0e-4
