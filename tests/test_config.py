@@ -48,3 +48,19 @@ def test_missing_and_wrong_type(tmp_path):
         load_config(p, Outer)
     with pytest.raises(ConfigError, match="not found"):
         load_config(tmp_path / "nope.yaml", Outer)
+
+
+def test_atomic_writes_get_normal_permissions(tmp_path):
+    import os
+    import stat
+
+    from mmsf.utils.io import atomic_write_text
+
+    mask = os.umask(0o022)
+    try:
+        atomic_write_text(tmp_path / "x.txt", "hi")
+    finally:
+        os.umask(mask)
+    mode = stat.S_IMODE((tmp_path / "x.txt").stat().st_mode)
+    assert mode & 0o044, f"artifact not readable by group/others: {oct(mode)}"
+    assert not list(tmp_path.glob(".x.txt.*")), "temporary file left behind"
