@@ -29,7 +29,8 @@ def test_default_dry_run_plans_the_whole_synthetic_pipeline(tmp_path):
         "synth": 1, "download": 4, "extract": 4, "split": 1, "validate": 1,
         "shard": 3,  # train, val (self-supervised), all = val + train (raw clips of fine-tuning)
         "shard_kitti2015": 3,  # all (self-supervised eval, baselines), train + val (fine-tuning)
-        "train": 1, "finetune": 1, "make_baseline": 2, "evaluate": 4, "export": 1, "all": 1,
+        "train": 1, "finetune": 1, "make_baseline": 2, "export": 1, "all": 1,
+        "evaluate": 6,  # selfsup (all ids), finetuned (val ids), both baselines on all and on val
     }
     commands = shell_commands(result.stdout)
     download = [c for c in commands if c.startswith("python -m mmsf download")]

@@ -1,7 +1,6 @@
 # Semi-supervised fine-tuning on the synthetic world's KITTI 2015-layout set, sized for a 2-core CPU
-# (64x208 network input, 300 iterations; the paper's 45k-step schedule shape scaled down). One departure
-# from the KITTI recipe, for the 150x shorter run: lr 2e-4 instead of 4e-5 (at 4e-5, 300 steps barely
-# move the weights).
+# (64x208 network input, 300 iterations; the paper's 45k-step schedule shape and learning rate). A
+# higher rate (2e-4) collapsed the finest disparity to zero within 100 steps in our runs.
 # Loaded strictly by `mmsf finetune --config` (mmsf.training.config.FinetuneConfig).
 
 kitti_data:               # KITTI 2015-style clips with GT; no flip (facts 4.4)
@@ -74,7 +73,7 @@ finetune_loss:
   baseline: 0.54
 
 optimizer:
-  lr: 2.0e-4
+  lr: 4.0e-5
   betas: [0.9, 0.999]
   eps: 1.0e-8
   weight_decay: 0.0

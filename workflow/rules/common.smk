@@ -247,8 +247,10 @@ def all_targets():
     if FINETUNE_STAGES:
         targets.append(results("eval", final_model(), ev["finetune_ids"], "metrics.json"))
     if ev["baselines"]:
-        targets += [results("eval", f"baseline_{b}", ev["selfsup_ids"], "metrics.json")
-                    for b in ("untrained", "constant")]
+        # on the self-supervised model's ids and on the fine-tuned model's, so each has its reference
+        targets += [results("eval", f"baseline_{b}", ids, "metrics.json")
+                    for b in ("untrained", "constant")
+                    for ids in dict.fromkeys((ev["selfsup_ids"], ev["finetune_ids"]))]
     if ev["export"]:
         targets.append(results("export", final_model(), ev["finetune_ids"], "export.json"))
     return targets
