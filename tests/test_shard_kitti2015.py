@@ -85,9 +85,12 @@ def test_loader_crops_gt_like_images_without_resizing(shards):
     _, out = shards
     cfg = LoaderConfig(height=16, width=40, crop_hw=(30, 90), augment=True, flip_p=1.0, seed=3)
     for batch in make_loader(shard_urls(out), cfg):
-        assert batch.left.shape == (1, 5, 3, 16, 40) and batch.gt.disp_occ_0.shape == (1, 1, 30, 90)
+        # GT follows the dataset crop (30x90) and then the whole-pixel scale-crop window (s >= 0.93)
+        hg, wg = batch.gt.disp_occ_0.shape[-2:]
+        assert batch.left.shape == (1, 5, 3, 16, 40)
+        assert int(0.93 * 30) <= hg <= 30 and int(0.93 * 90) <= wg <= 90
         assert batch.gt.k[0, 0, 0] == 70.0  # original focal length: cropped, not scaled
-        assert 47.0 - 6 <= batch.gt.k[0, 0, 2] <= 47.0
+        assert 47.0 - 6 - (90 - int(0.93 * 90)) <= batch.gt.k[0, 0, 2] <= 47.0
 
 
 def test_missing_folder_is_named(tmp_path):

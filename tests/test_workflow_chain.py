@@ -17,11 +17,13 @@ def test_default_target_runs_every_stage(tmp_path):
     result = snakemake("--cores", "2", workdir=tmp_path, configfile=CONFIGS / "pipeline_test.yaml")
     assert result.returncode == 0, result.stdout + result.stderr
     counts = job_counts(result)
-    expected = {"train": 1, "finetune": 1, "make_baseline": 2, "evaluate": 4, "export": 1}
+    # evaluate: selfsup (all), finetuned (val), both baselines on all and on val
+    expected = {"train": 1, "finetune": 1, "make_baseline": 2, "evaluate": 6, "export": 1}
     assert expected.items() <= counts.items(), counts
     # 3 KITTI 2015-style scenes: "all" = ids 0..2, "val" = id 2.
     evaluated = (("selfsup", "all", 3), ("finetune_synthetic", "val", 1), ("baseline_untrained", "all", 3),
-                 ("baseline_constant", "all", 3))
+                 ("baseline_constant", "all", 3), ("baseline_untrained", "val", 1),
+                 ("baseline_constant", "val", 1))
     for model, ids, images in evaluated:
         metrics = json.loads((tmp_path / RUN / "eval" / model / ids / "metrics.json").read_text())
         assert metrics["num_images"] == images, model
