@@ -129,8 +129,9 @@ def read_timestamps(path: str | Path) -> list[str]:
         raise FileNotFoundError(f"{path}: timestamps file not found") from None
 
 
-def decode_image(data: bytes, name: str) -> np.ndarray:
-    """Decode PNG/JPEG bytes to uint8 RGB ``(H, W, 3)``; a bad image raises naming ``name``."""
+def decode_image_bgr(data: bytes, name: str) -> np.ndarray:
+    """Decode PNG/JPEG bytes to uint8 BGR ``(H, W, 3)`` (gray / BGRA converted); a bad image raises
+    ValueError naming ``name``."""
     if not data:
         raise ValueError(f"{name}: empty image file")
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
@@ -139,12 +140,15 @@ def decode_image(data: bytes, name: str) -> np.ndarray:
     if img.dtype != np.uint8:
         raise ValueError(f"{name}: expected an 8-bit image, got {img.dtype}")
     if img.ndim == 2:
-        img = cv2.cvtColor(img, cv2.COLOR_GRAY2RGB)
-    elif img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2RGB)
-    else:
-        img = cv2.cvtColor(img, cv2.COLOR_BGR2RGB)
+        return cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
+    if img.shape[2] == 4:
+        return cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
     return img
+
+
+def decode_image(data: bytes, name: str) -> np.ndarray:
+    """Decode PNG/JPEG bytes to uint8 RGB ``(H, W, 3)``; a bad image raises naming ``name``."""
+    return cv2.cvtColor(decode_image_bgr(data, name), cv2.COLOR_BGR2RGB)
 
 
 def read_image(path: str | Path) -> np.ndarray:

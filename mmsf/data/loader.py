@@ -151,19 +151,13 @@ def _field(sample: dict, stem: str) -> tuple[str, bytes]:
 
 
 def _decode_bgr(data: bytes, name: str) -> np.ndarray:
-    """8-bit image bytes -> uint8 BGR (H, W, 3) (cv2 ``IMREAD_UNCHANGED``; gray / BGRA converted)."""
-    import cv2
+    """8-bit image bytes -> uint8 BGR (H, W, 3); a bad image is a SampleError (skipped unless strict)."""
+    from mmsf.data.kitti_raw import decode_image_bgr
 
-    img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED) if data else None
-    if img is None:
-        raise SampleError(f"{name}: cannot decode image (truncated or not a PNG/JPEG)")
-    if img.dtype != np.uint8:
-        raise SampleError(f"{name}: expected an 8-bit image, got {img.dtype}")
-    if img.ndim == 2:
-        img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
-    elif img.shape[2] == 4:
-        img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
-    return img
+    try:
+        return decode_image_bgr(data, name)
+    except ValueError as exc:
+        raise SampleError(str(exc)) from None
 
 
 def window_starts(meta: dict, *, stored: int, frames: int, mode: str, rng: random.Random) -> list[int]:
