@@ -318,3 +318,19 @@ def test_real_cli_prints_table(tmp_path, capsys):
     (pred_root / "disp_0" / "000000_10.png").unlink()
     assert cli.main(["kitti-eval", "--gt", str(gt_root), "--pred", str(pred_root), "--out", str(out)]) == 2
     assert "disp_0/000000_10.png" in capsys.readouterr().err
+
+
+def test_ids_restrict_scoring_to_the_held_out_ids(tmp_path):
+    gt_root, pred_root = tmp_path / "gt" / "training", tmp_path / "pred"
+    image_a(gt_root, pred_root, idx=2)  # 2 is one of the 40 validation ids
+    image_b(gt_root, pred_root, idx=1)
+    (pred_root / "disp_0" / "000001_10.png").unlink()  # a prediction only for the val id is complete
+    out = tmp_path / "m.json"
+    with pytest.raises(FileNotFoundError, match="000001_10.png: prediction file missing"):
+        run_kitti_eval(["--gt", str(gt_root), "--pred", str(pred_root), "--out", str(out), "--quiet"])
+    assert run_kitti_eval(["--gt", str(gt_root), "--pred", str(pred_root), "--out", str(out), "--quiet",
+                           "--ids", "val"]) == 0
+    val = json.loads(out.read_text())
+    alone = evaluate(tmp_path / "alone", image_a)
+    assert val["num_images"] == 1 and val["ids"] == "val"
+    assert val["occ"] == alone["occ"]

@@ -116,8 +116,11 @@ def write_frame_estimate(out_dir: str | Path, idx: int, estimate: FrameEstimate)
     kitti2015.write_flow_png(out_dir / "flow" / name, estimate.flow, flow_valid)
 
 
-def evaluate_folders(gt_dir: str | Path, pred_dir: str | Path, *, progress: bool = True) -> dict:
-    """Score a submission folder against every image of a GT folder; returns the pooled summary."""
+def evaluate_folders(
+    gt_dir: str | Path, pred_dir: str | Path, *, progress: bool = True, ids: str = "all"
+) -> dict:
+    """Score a submission folder against the GT folder's images (``ids``: all of them, as the devkit,
+    or only the KITTI training ``train`` / held-out ``val`` ids among them); returns the pooled summary."""
     from tqdm import tqdm
 
     gt_dir = resolve_gt_dir(gt_dir)
@@ -127,8 +130,14 @@ def evaluate_folders(gt_dir: str | Path, pred_dir: str | Path, *, progress: bool
             raise FileNotFoundError(
                 f"{pred_dir / d}: prediction folder missing (need {', '.join(SUBMISSION_DIRS)})"
             )
+    selected = gt_ids(gt_dir)
+    if ids != "all":
+        keep = set(kitti2015.VALIDATION_IDS if ids == "val" else kitti2015.TRAIN_IDS)
+        selected = [i for i in selected if i in keep]
+    if not selected:
+        raise ValueError(f"{gt_dir}: no GT image among the {ids!r} ids")
     acc = DevkitAccumulator()
-    for idx in tqdm(gt_ids(gt_dir), desc="kitti-eval", unit="img", disable=not progress):
+    for idx in tqdm(selected, desc="kitti-eval", unit="img", disable=not progress):
         gt = read_frame_gt(gt_dir, idx)
         acc.add(frame_counts(gt=gt, estimate=read_frame_estimate(pred_dir, idx, shape=gt.shape)))
     return acc.summary()
