@@ -96,9 +96,8 @@ def _build(cls: type[T], data: dict, where: str) -> T:
     fields = {f.name: f for f in dataclasses.fields(cls) if f.init}
     unknown = sorted(set(data) - set(fields))
     if unknown:
-        raise ConfigError(
-            f"{where}: unknown key(s) {unknown} for {cls.__name__}; allowed: {sorted(fields)}"
-        )
+        at = f"{where}: " if where else ""  # top-level keys: from_dict prefixes the file name
+        raise ConfigError(f"{at}unknown key(s) {unknown} for {cls.__name__}; allowed: {sorted(fields)}")
     kwargs = {}
     for name, field in fields.items():
         key_where = f"{where}.{name}" if where else name

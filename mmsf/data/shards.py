@@ -342,12 +342,16 @@ def read_index(shard_dir: str | Path) -> dict:
     return index
 
 
+def _listed_tars(shard_dir: Path) -> list[tuple[dict, Path]]:
+    """(index entry, tar path) of every shard index.json lists, in index order."""
+    return [(entry, shard_dir / entry["name"]) for entry in read_index(shard_dir)["shards"]]
+
+
 def shard_urls(shard_dir: str | Path) -> list[str]:
     """Paths of the tars of a shard set, in index order; a listed tar that is missing is an error."""
     shard_dir = Path(shard_dir)
     urls = []
-    for entry in read_index(shard_dir)["shards"]:
-        path = shard_dir / entry["name"]
+    for _, path in _listed_tars(shard_dir):
         if not path.is_file():
             raise FileNotFoundError(f"{path}: shard listed in {shard_dir / INDEX_NAME} is missing")
         urls.append(str(path))
@@ -356,10 +360,8 @@ def shard_urls(shard_dir: str | Path) -> list[str]:
 
 def verify_shards(shard_dir: str | Path) -> list[str]:
     """Problems found by re-hashing every tar against index.json (empty list = intact)."""
-    shard_dir = Path(shard_dir)
     problems = []
-    for entry in read_index(shard_dir)["shards"]:
-        path = shard_dir / entry["name"]
+    for entry, path in _listed_tars(Path(shard_dir)):
         if not path.is_file():
             problems.append(f"{path}: missing")
             continue
