@@ -2,6 +2,7 @@
 #
 #   snakemake --cores 4                                   # the synthetic world, end to end
 #   snakemake --cores 4 data                              # data stages only (shards + validation)
+#   snakemake --cores 4 curate_wsvd                       # stage 4 only: curated stereo web videos
 #   snakemake --profile workflow/profiles/slurm \
 #       --configfile configs/pipeline_kitti.yaml --config data_dir=/big/disk/kitti
 #
@@ -21,6 +22,8 @@ include: "workflow/rules/download.smk"
 include: "workflow/rules/validate.smk"
 include: "workflow/rules/split.smk"
 include: "workflow/rules/shard.smk"
+include: "workflow/rules/wsvd_common.smk"
+include: "workflow/rules/wsvd.smk"
 include: "workflow/rules/train.smk"
 include: "workflow/rules/evaluate.smk"
 
@@ -34,8 +37,10 @@ rule all:
     default_target: True
     input:
         all_targets(),
+        wsvd_targets(),
 
 
 rule data:
     input:
         data_targets(),
+        wsvd_targets(),

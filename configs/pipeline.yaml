@@ -60,6 +60,25 @@ shard:
   # CPU threads per validate / shard job (PNG checks, JPEG transcoding).
   threads: 1
 
+wsvd:
+  # Stage 4: stereo web videos (WSVD-style), quality-filtered into shards R/shards/wsvd with a report
+  # of every clip (R/reports/curate_wsvd.json + .png contact sheet).
+  enabled: true
+  # synthetic (tiny rendered videos with injected defects), videos (a folder of side-by-side videos)
+  # or frames (ROOT/data/<video_id>/<frame:06d>_l.jpg + _r.jpg, the released WSVD loader's layout).
+  source: synthetic
+  # The video folder or frame-folder root (source videos / frames).
+  path: null
+  # Clip list: our JSON manifest or a released WSVD *_clip_frame_ids.pkl (null = each video is one clip).
+  clips: null
+  # Curation thresholds (null = the built-in defaults, meant for web videos of 360p and more).
+  config: configs/curation/wsvd_synthetic.yaml
+  # Number of tars, and the seed of the permutation that spreads samples over them.
+  shards: 2
+  seed: 0
+  # `mmsf synth-wsvd` (source synthetic): 2 clean videos + one per defect.
+  synthetic: {seed: 0, frames: 28, height: 64, width: 96}
+
 train:
   # Experiment of the self-supervised training (model, loss, schedule, loader).
   experiment: configs/experiments/synthetic_selfsup.yaml

@@ -56,6 +56,22 @@ shard:
   # CPU threads per validate / shard job (PNG checks, JPEG transcoding).
   threads: 4
 
+wsvd:
+  # Stage 4: stereo web videos (WSVD-style) curated into R/shards/wsvd (+ R/reports/curate_wsvd.json).
+  # Download the WSVD videos yourself (YouTube ids of the WSVD release), then set enabled: true and path.
+  enabled: false
+  # videos (a folder of side-by-side <video_id>.mp4) or frames (ROOT/data/<id>/<frame:06d>_l.jpg + _r.jpg).
+  source: videos
+  path: null
+  # Clip list: the released wsvd_train_clip_frame_ids.pkl, or our JSON manifest (null = whole videos).
+  clips: null
+  # Curation thresholds (null = the built-in defaults of mmsf.data.wsvd_filters.CurationConfig).
+  config: null
+  shards: 64
+  seed: 0
+  # Unused unless source is synthetic (the schema wants the section).
+  synthetic: {seed: 0, frames: 28, height: 64, width: 96}
+
 train:
   # Self-supervised training on the 25 train drives, validated on the 7 val drives.
   experiment: configs/experiments/kitti_selfsup.yaml

@@ -16,6 +16,15 @@ data:
     local_archives: null
 download: {jobs: 2, retries: 1}
 shard: {train_shards: 1, val_shards: 1, kitti2015_shards: 1, image_format: png, seed: 0, threads: 1}
+wsvd:
+  enabled: false
+  source: synthetic
+  path: null
+  clips: null
+  config: configs/curation/wsvd_synthetic.yaml
+  shards: 1
+  seed: 0
+  synthetic: {seed: 0, frames: 20, height: 64, width: 96}
 train: {experiment: configs/experiments/synthetic_selfsup.yaml, gpus: 0, threads: 1, max_steps: 2}
 finetune:
   stages:

@@ -27,6 +27,8 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "split": ("split", "build the scene-level train/validation split manifest"),
     "shard": ("shard", "write 5-frame stereo clips into deterministic WebDataset shards"),
     "shard-kitti2015": ("shard_kitti2015", "write KITTI 2015 (frames 07..11 + all GT) shards"),
+    "synth-wsvd": ("synth_wsvd", "render synthetic side-by-side stereo videos with injected defects"),
+    "curate-wsvd": ("curate_wsvd", "filter WSVD-style stereo videos into shards + a report of every clip"),
     "train": ("train", "self-supervised training"),
     "finetune": ("finetune", "semi-supervised fine-tuning on KITTI 2015 + raw clips"),
     "evaluate": ("evaluate", "evaluate a checkpoint on KITTI 2015-style shards (D1/D2/Fl/SF)"),

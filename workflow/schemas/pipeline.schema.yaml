@@ -5,7 +5,7 @@ description: >
   (additionalProperties: false) so that a misspelt key is an error naming the key.
 type: object
 additionalProperties: false
-required: [run_name, results_dir, data_dir, data, download, shard, train, finetune, evaluate]
+required: [run_name, results_dir, data_dir, data, download, shard, wsvd, train, finetune, evaluate]
 
 $defs:
   path:
@@ -97,6 +97,45 @@ properties:
       image_format: {type: string, enum: [png, jpg]}
       seed: {type: integer, minimum: 0}
       threads: {$ref: "#/$defs/threads"}
+
+  wsvd:
+    description: >
+      stage 4, WSVD-style stereo web videos curated into shards (`mmsf curate-wsvd`); the shards are
+      R/shards/wsvd, the report R/reports/curate_wsvd.json (+ .png contact sheet)
+    type: object
+    additionalProperties: false
+    required: [enabled, source, path, clips, config, shards, seed, synthetic]
+    properties:
+      enabled: {type: boolean}
+      source:
+        description: synthetic (rendered by `mmsf synth-wsvd`), videos (a folder of side-by-side videos)
+          or frames (a root holding data/<video_id>/<frame:06d>_l.jpg and _r.jpg)
+        type: string
+        enum: [synthetic, videos, frames]
+      path:
+        description: the video folder or frame-folder root (source videos / frames)
+        type: [string, "null"]
+        minLength: 1
+      clips:
+        description: clip list, our JSON manifest or a released WSVD *_clip_frame_ids.pkl (null = whole videos)
+        type: [string, "null"]
+        minLength: 1
+      config:
+        description: curation thresholds YAML (repository-relative; null = the built-in defaults)
+        type: [string, "null"]
+        minLength: 1
+      shards: {type: integer, minimum: 1}
+      seed: {type: integer, minimum: 0}
+      synthetic:
+        description: arguments of `mmsf synth-wsvd` (source synthetic)
+        type: object
+        additionalProperties: false
+        required: [seed, frames, height, width]
+        properties:
+          seed: {type: integer, minimum: 0}
+          frames: {type: integer, minimum: 17}
+          height: {type: integer, minimum: 16}
+          width: {type: integer, minimum: 16}
 
   train:
     type: object

@@ -1,0 +1,59 @@
+"""``mmsf curate-wsvd``: filter WSVD-style stereo web videos (or their extracted frame folders) and write
+the kept clips as WebDataset shards in the raw-KITTI sample schema, with a report of every clip.
+
+Filters (thresholds in a YAML of ``mmsf.data.wsvd_filters.CurationConfig`` keys, --config): resolution,
+static scene, burnt-in text/watermarks, blur, stereo matches, vertical disparity, lens distortion,
+narrow baseline, swapped views; black borders are cropped. Every 4th frame, every 2nd sequence.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    source = parser.add_mutually_exclusive_group(required=True)
+    source.add_argument("--videos", type=Path, help="folder of side-by-side stereo videos <video_id>.mp4 "
+                                                    "(left view = left half)")
+    source.add_argument("--frames", type=Path,
+                        help="frame-folder root: ROOT/data/<video_id>/<frame:06d>_l.jpg and _r.jpg "
+                             "(the released WSVD loader's layout)")
+    parser.add_argument("--clips", type=Path, default=None,
+                        help="clip list: our JSON manifest or a released WSVD *_clip_frame_ids.pkl "
+                             "(default: each whole video is one clip)")
+    parser.add_argument("--out", required=True, type=Path, help="shard set directory (replaced atomically)")
+    parser.add_argument("--report", required=True, type=Path,
+                        help="JSON report of every clip; the contact sheet goes beside it as .png")
+    parser.add_argument("--config", type=Path, default=None,
+                        help="YAML of filter thresholds / sampling / assumed camera (default: built-in)")
+    parser.add_argument("--shards", type=int, default=4, help="number of tars (default 4)")
+    parser.add_argument("--seed", type=int, default=0, help="seed of the sample-to-shard permutation")
+    parser.add_argument("--save-config", type=Path, default=None, help="write the resolved config here")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bars")
+
+
+def run(args: argparse.Namespace) -> int:
+    from mmsf.config import load_config, save_config
+    from mmsf.data.wsvd import curate_wsvd
+    from mmsf.data.wsvd_filters import CurationConfig
+    from mmsf.data.wsvd_report import sheet_path, summary_text
+
+    if args.shards < 1:
+        raise ValueError(f"--shards must be >= 1, got {args.shards}")
+    cfg = load_config(args.config, CurationConfig) if args.config is not None else CurationConfig()
+    if args.save_config is not None:
+        save_config(cfg, args.save_config)
+    try:
+        report = curate_wsvd(out_dir=args.out, report_path=args.report, cfg=cfg, videos=args.videos,
+                             frames=args.frames, clip_list=args.clips, num_shards=args.shards, seed=args.seed,
+                             progress=not args.no_progress)
+    except RuntimeError:
+        from mmsf.utils.io import read_json
+
+        if args.report.is_file():
+            print(summary_text(read_json(args.report)))
+        raise
+    print(summary_text(report))
+    print(f"report: {args.report} (contact sheet {sheet_path(args.report)}); shards -> {args.out}")
+    return 0

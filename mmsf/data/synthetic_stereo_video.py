@@ -1,0 +1,221 @@
+"""Synthetic WSVD-style stereo web videos: side-by-side stereo clips of the synthetic world, clean or
+with one injected defect each, so that the curation stage (``mmsf curate-wsvd``) runs and is tested
+without YouTube.
+
+Frames come from the ray-casting renderer of ``mmsf.data.synthetic_render`` (a drive of the synthetic
+world, square pixels: f = 0.9 W, principal point at the centre). A defect is applied to the rendered
+views; each one targets exactly one filter of ``mmsf.data.wsvd_filters``:
+
+==================  =================================================================  ================
+defect              what is done                                                       filter
+==================  =================================================================  ================
+clean               nothing                                                            (kept)
+vertical            right view shifted down by 3 px                                    vertical
+distortion          barrel distortion of the right view only (a mismatched lens)       distortion
+narrow_baseline     right view rendered with 2 % of the baseline                       narrow_baseline
+swapped             left and right views exchanged                                     swapped
+letterbox           black bars (top 8, bottom 4, left 6, right 2 px of a 96x64 view)  (kept, cropped)
+blur                Gaussian blur, sigma 2                                             blur
+overlay             burnt-in caption and logo (cv2.putText) in both views              overlay
+low_resolution      views downscaled by 2                                              resolution
+static_scene        the first frame repeated                                           static_scene
+==================  =================================================================  ================
+
+Outputs (either layout or both): ``videos/<id>.mp4`` side by side (left = left half, as WSVD), and the
+frame folders of the released Multi-Mono-SF loader ``frames/data/<id>/<frame:06d>_l.jpg`` / ``_r.jpg``;
+``clips.json`` (a clip manifest of ``mmsf curate-wsvd``, one clip = the whole video) and
+``expected.json`` (defect -> the filter that must drop it). Video codec: ``mp4v`` in an .mp4 (what
+this OpenCV build writes: its FFmpeg has no H.264 encoder), or ``mjpg`` in an .avi, or lossless
+``ffv1`` in an .avi. Same arguments, same frames (the encoders themselves are deterministic here).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from pathlib import Path
+
+import numpy as np
+
+from mmsf.utils.io import atomic_path, atomic_write_bytes, atomic_write_json
+
+DEFECTS = ("clean", "vertical", "distortion", "narrow_baseline", "swapped", "letterbox", "blur", "overlay",
+           "low_resolution", "static_scene")
+# defect -> the filter of mmsf.data.wsvd_filters that must drop it (None: the clip is kept)
+EXPECTED_FILTER = {"clean": None, "vertical": "vertical", "distortion": "distortion",
+                   "narrow_baseline": "narrow_baseline", "swapped": "swapped", "letterbox": None,
+                   "blur": "blur", "overlay": "overlay", "low_resolution": "resolution",
+                   "static_scene": "static_scene"}
+CODECS = {"mp4v": ("mp4v", ".mp4"), "mjpg": ("MJPG", ".avi"), "ffv1": ("FFV1", ".avi")}
+VERTICAL_SHIFT_PX = 3.0
+BARREL_K = 0.3  # displacement k r^2 of the half-diagonal, r = 1 at the corners
+NARROW_BASELINE_SCALE = 0.02
+BLUR_SIGMA = 2.0
+# letterbox / pillarbox bars as fractions of the view (8, 4, 6, 2 px of a 96x64 view)
+LETTERBOX = {"top": 8 / 64, "bottom": 4 / 64, "left": 6 / 96, "right": 2 / 96}
+
+
+def letterbox_bars(*, height: int, width: int) -> dict[str, int]:
+    """The bars (px) the letterbox defect paints on a ``height`` x ``width`` view."""
+    return {side: int(round(frac * (height if side in ("top", "bottom") else width)))
+            for side, frac in LETTERBOX.items()}
+
+
+def render_views(*, seed: int, drive_index: int, frames: int, height: int, width: int,
+                 baseline_scale: float = 1.0, right_only: bool = False
+                 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Left and right BGR views ``(H, W, 3)`` uint8 of one synthetic drive (right only: left = [])."""
+    from mmsf.data.synthetic_render import render_image
+    from mmsf.data.synthetic_scene import make_drive_scene
+
+    scene = make_drive_scene(seed=seed, drive_index=drive_index, num_frames=frames, anchor_frames=(),
+                             height=height, width=width)
+    f = 0.9 * width  # square pixels, like a web video (KITTI's resized K is anisotropic at this size)
+    k = np.array([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
+    scene = dataclasses.replace(scene, k=k, baseline=scene.baseline * baseline_scale)
+
+    def view(right: bool) -> list[np.ndarray]:  # the renderer gives RGB; OpenCV's files want BGR
+        return [render_image(scene, t, right=right)[..., ::-1].copy() for t in range(frames)]
+
+    lefts = [] if right_only else view(False)
+    return lefts, view(True)
+
+
+def _barrel(image: np.ndarray, k: float) -> np.ndarray:
+    import cv2
+
+    h, w = image.shape[:2]
+    v, u = np.mgrid[0:h, 0:w].astype(np.float32)
+    xn, yn = (u - w / 2) / (w / 2), (v - h / 2) / (h / 2)
+    scale = 1 + k * (xn**2 + yn**2) / 2  # sample farther out: content is pulled towards the centre
+    map_x, map_y = xn * scale * (w / 2) + w / 2, yn * scale * (h / 2) + h / 2
+    return cv2.remap(image, map_x, map_y, cv2.INTER_LINEAR, borderMode=cv2.BORDER_REFLECT)
+
+
+def _overlay(image: np.ndarray) -> np.ndarray:
+    import cv2
+
+    h, w = image.shape[:2]
+    out = image.copy()
+    scale = h / 160
+    for colour, thickness in (((0, 0, 0), 3), ((255, 255, 255), 1)):  # outlined, as subtitles
+        cv2.putText(out, "3D SBS", (int(0.08 * w), int(0.9 * h)), cv2.FONT_HERSHEY_SIMPLEX, scale, colour,
+                    thickness, cv2.LINE_AA)
+        cv2.putText(out, "TV", (int(0.72 * w), int(0.2 * h)), cv2.FONT_HERSHEY_SIMPLEX, scale, colour,
+                    thickness, cv2.LINE_AA)
+    return out
+
+
+def apply_defect(defect: str, lefts: list[np.ndarray], rights: list[np.ndarray]
+                 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """The views with ``defect`` injected (narrow_baseline is rendered, see ``make_video``)."""
+    import cv2
+
+    if defect in ("clean", "narrow_baseline"):
+        return lefts, rights
+    if defect == "vertical":
+        shift = np.float32([[1, 0, 0], [0, 1, VERTICAL_SHIFT_PX]])
+        h, w = rights[0].shape[:2]
+        return lefts, [cv2.warpAffine(r, shift, (w, h), borderMode=cv2.BORDER_REFLECT) for r in rights]
+    if defect == "distortion":
+        return lefts, [_barrel(r, BARREL_K) for r in rights]
+    if defect == "swapped":
+        return rights, lefts
+    if defect == "letterbox":
+        h, w = lefts[0].shape[:2]
+        bars = letterbox_bars(height=h, width=w)
+
+        def paint(image: np.ndarray) -> np.ndarray:
+            out = image.copy()
+            out[: bars["top"]], out[h - bars["bottom"]:] = 0, 0
+            out[:, : bars["left"]], out[:, w - bars["right"]:] = 0, 0
+            return out
+
+        return [paint(i) for i in lefts], [paint(i) for i in rights]
+    if defect == "blur":
+        return ([cv2.GaussianBlur(i, (0, 0), BLUR_SIGMA) for i in lefts],
+                [cv2.GaussianBlur(i, (0, 0), BLUR_SIGMA) for i in rights])
+    if defect == "overlay":
+        return [_overlay(i) for i in lefts], [_overlay(i) for i in rights]
+    if defect == "low_resolution":
+        h, w = lefts[0].shape[:2]
+        return ([cv2.resize(i, (w // 2, h // 2), interpolation=cv2.INTER_AREA) for i in lefts],
+                [cv2.resize(i, (w // 2, h // 2), interpolation=cv2.INTER_AREA) for i in rights])
+    if defect == "static_scene":
+        return [lefts[0]] * len(lefts), [rights[0]] * len(rights)
+    raise ValueError(f"unknown defect {defect!r}; known: {', '.join(DEFECTS)}")
+
+
+def write_sbs_video(path: Path, lefts: list[np.ndarray], rights: list[np.ndarray], *, fps: float = 10.0,
+                    codec: str = "mp4v") -> None:
+    """Side-by-side video (left half = left view), written atomically."""
+    import cv2
+
+    if codec not in CODECS:
+        raise ValueError(f"unknown codec {codec!r}; known: {', '.join(CODECS)}")
+    fourcc, suffix = CODECS[codec]
+    h, w = lefts[0].shape[:2]
+    with atomic_path(path, suffix=suffix) as tmp:
+        writer = cv2.VideoWriter(str(tmp), cv2.VideoWriter_fourcc(*fourcc), fps, (2 * w, h))
+        if not writer.isOpened():
+            raise RuntimeError(f"{path}: this OpenCV build cannot write {codec} video")
+        if codec == "mjpg":
+            writer.set(cv2.VIDEOWRITER_PROP_QUALITY, 95)
+        for left, right in zip(lefts, rights):
+            writer.write(np.ascontiguousarray(np.concatenate([left, right], axis=1)))
+        writer.release()
+
+
+def write_frame_folder(root: Path, video_id: str, lefts: list[np.ndarray], rights: list[np.ndarray], *,
+                       quality: int = 95) -> None:
+    """The released Multi-Mono-SF WSVD layout: ``root/data/<id>/<frame:06d>_l.jpg`` and ``_r.jpg``."""
+    import cv2
+
+    folder = Path(root) / "data" / video_id
+    for t, (left, right) in enumerate(zip(lefts, rights)):
+        for view, image in (("l", left), ("r", right)):
+            ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, quality])
+            if not ok:
+                raise RuntimeError(f"{folder}: JPEG encoding failed")
+            atomic_write_bytes(folder / f"{t:06d}_{view}.jpg", buf.tobytes())
+
+
+def make_synthetic_wsvd(out: Path, *, seed: int = 0, frames: int = 28, height: int = 64, width: int = 96,
+                        defects: tuple[str, ...] = DEFECTS, clean_videos: int = 2,
+                        layout: str = "both", codec: str = "mp4v", progress: bool = True) -> dict:
+    """Render one video per defect (``clean_videos`` clean ones) into ``out``; return expected.json."""
+    from tqdm import tqdm
+
+    if layout not in ("videos", "frames", "both"):
+        raise ValueError(f"layout must be videos, frames or both, got {layout!r}")
+    unknown = sorted(set(defects) - set(DEFECTS))
+    if unknown:
+        raise ValueError(f"unknown defect(s) {unknown}; known: {', '.join(DEFECTS)}")
+    if frames < 2 or height < 16 or width < 16:
+        raise ValueError(f"need frames >= 2 and views >= 16x16, got {frames} frames of {width}x{height}")
+    out = Path(out)
+    plan = [(f"clean_{i}", "clean", i) for i in range(clean_videos if "clean" in defects else 0)]
+    # Defect videos reuse the clean videos' drives (rendering dominates the cost; the filters judge
+    # every clip on its own, so a shared drive proves nothing about another video).
+    plan += [(d, d, j % max(1, clean_videos)) for j, d in enumerate(d for d in defects if d != "clean")]
+    base: dict[int, tuple[list, list]] = {}
+    expected, manifest = {}, []
+    for video_id, defect, drive in tqdm(plan, desc="synth-wsvd", unit="video", disable=not progress):
+        lefts, rights = base.setdefault(drive, render_views(seed=seed, drive_index=drive, frames=frames,
+                                                            height=height, width=width))
+        if defect == "narrow_baseline":
+            _, rights = render_views(seed=seed, drive_index=drive, frames=frames, height=height, width=width,
+                                     baseline_scale=NARROW_BASELINE_SCALE, right_only=True)
+        lefts, rights = apply_defect(defect, lefts, rights)
+        if layout in ("videos", "both"):
+            write_sbs_video(out / "videos" / f"{video_id}{CODECS[codec][1]}", lefts, rights, codec=codec)
+        if layout in ("frames", "both"):
+            write_frame_folder(out / "frames", video_id, lefts, rights)
+        expected[video_id] = {"defect": defect, "filter": EXPECTED_FILTER[defect]}
+        manifest.append({"video_id": video_id, "clips": [{"frames": list(range(frames)), "label": 1}]})
+    atomic_write_json(out / "clips.json", manifest)
+    record = {"seed": seed, "frames": frames, "height": height, "width": width, "codec": codec,
+              "layout": layout, "videos": expected}
+    if "letterbox" in defects:
+        record["letterbox_bars"] = letterbox_bars(height=height, width=width)
+    atomic_write_json(out / "expected.json", record)
+    return record

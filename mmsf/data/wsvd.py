@@ -1,0 +1,280 @@
+"""Curation of WSVD-style stereo web videos into training shards (Multi-Mono-SF supplementary,
+"Self-Supervised Learning in the Wild": discard videos with low resolution, poor image quality, texts
+or watermarks, vertical disparity, lens distortion, narrow baselines; remove black edges; sample every
+4th frame and every 2nd sequence).
+
+Per clip (a clip list, or a whole video as one clip): the clip's frames are subsampled (every
+``frame_sampling``-th listed frame, as the released loader: list positions, gaps in the indices are
+kept), a few sampled frames are analysed (black-border crop box, then the filters of
+``mmsf.data.wsvd_filters``), and a kept clip is cut into ``clip_length``-frame sequences starting every
+``sequence_sampling``-th sampled frame. Clips with fewer than ``clip_length`` sampled frames are dropped.
+
+Shards follow the raw-KITTI schema (``mmsf.data.shards``): a sample stores a run of sampled frames
+``l0..lN`` / ``r0..rN`` and owns the sequences listed in meta.json ``window_starts`` (two per sample for
+sampling 2 and length 5: 7 frames, next sample 4 frames later, so every frame is stored at most twice).
+calib.json holds the *assumed* camera: f = ``focal_px`` (700) and the principal point at the centre
+of the cropped image (letterbox bars are padding, not part of the picture the lens formed), KITTI's
+0.54 m baseline; meta.json says so (``assumed_intrinsics``, ``assumed_baseline``). Frames are stored
+at their cropped video resolution (no resize: the loader resizes and scales K); frame-folder JPEGs
+that need no crop are stored unchanged, everything else is encoded (JPEG q95 by default, or PNG).
+"""
+
+from __future__ import annotations
+
+import logging
+import tempfile
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from mmsf.data import wsvd_filters as filters
+from mmsf.data.wsvd_filters import FILTER_ORDER, CurationConfig
+from mmsf.data.wsvd_sources import Clip, find_sources, read_clip_list
+
+log = logging.getLogger(__name__)
+
+COMPARISON = {"resolution": ">=", "static_scene": ">=", "overlay": "<=", "blur": ">=",
+              "stereo_matches": ">=", "vertical": "<=", "distortion": "<=", "narrow_baseline": ">=",
+              "swapped": ">="}
+
+
+def sample_positions(num_frames: int, *, frame_sampling: int) -> list[int]:
+    """Positions (into a clip's frame list) of the frames kept by frame sampling."""
+    return list(range(0, num_frames, frame_sampling))
+
+
+def sequence_starts(num_sampled: int, *, clip_length: int, sequence_sampling: int) -> list[int]:
+    """Starts (into the sampled frames) of the sequences kept by sequence sampling."""
+    return list(range(0, num_sampled - clip_length + 1, sequence_sampling))
+
+
+def group_runs(starts: list[int], *, clip_length: int, sequence_sampling: int
+               ) -> list[tuple[int, int, list[int]]]:
+    """Stored runs ``(first, end, window offsets)`` over sampled frames: each run owns
+    ``max(1, (L - 1) // S)`` consecutive sequences, so every frame is stored at most twice."""
+    per_run = max(1, (clip_length - 1) // sequence_sampling)
+    runs = []
+    for i in range(0, len(starts), per_run):
+        owned = starts[i:i + per_run]
+        runs.append((owned[0], owned[-1] + clip_length, [s - owned[0] for s in owned]))
+    return runs
+
+
+def drive_name(clip: Clip) -> str:
+    """The shard "drive" of a clip: ``<video_id>_c<clip:04d>`` (no dots, so a valid key part)."""
+    return f"{clip.video_id}_c{clip.index:04d}"
+
+
+def assumed_intrinsics(*, width: int, height: int, focal_px: float) -> np.ndarray:
+    """The released WSVD loader's camera: f px, principal point at the image centre (W/2, H/2, as
+    released; not (W-1)/2)."""
+    return np.array([[focal_px, 0.0, width / 2], [0.0, focal_px, height / 2], [0.0, 0.0, 1.0]])
+
+
+@dataclass
+class ClipResult:
+    """One clip's verdict; ``measurements[filter] = (value, threshold)``."""
+
+    clip: Clip
+    sampled_frames: list[int]
+    kept: bool = False
+    dropped_by: str | None = None
+    measurements: dict[str, tuple[float | None, float]] = field(default_factory=dict)
+    crop: tuple[int, int, int, int] | None = None  # x0, y0, width, height in the source view
+    source_size: tuple[int, int] | None = None  # W, H of a source view
+    swapped: bool = False
+    runs: list[tuple[int, int, list[int]]] = field(default_factory=list)
+    thumbnail: np.ndarray | None = None  # small BGR picture for the contact sheet
+
+
+def _passes(name: str, value: float | None, threshold: float) -> bool:
+    if value is None:
+        return False
+    return value >= threshold if COMPARISON[name] == ">=" else value <= threshold
+
+
+def judge_clip(clip: Clip, frames: list, cfg: CurationConfig) -> ClipResult:
+    """Measure the analysed ``frames`` (``wsvd_sources.Frame``) of ``clip``; decide keep or drop."""
+    import cv2
+
+    result = ClipResult(clip, [])
+    lefts, rights = [f.left for f in frames], [f.right for f in frames]
+    h, w = lefts[0].shape[:2]
+    result.source_size = (w, h)
+    x0, y0, cw, ch = filters.black_border_box(lefts + rights, black_level=cfg.black_level,
+                                              max_fraction=cfg.max_border_fraction)
+    result.crop = (x0, y0, cw, ch)
+    lefts = [v[y0:y0 + ch, x0:x0 + cw] for v in lefts]
+    rights = [v[y0:y0 + ch, x0:x0 + cw] for v in rights]
+    greys = [filters.grey(v) for v in lefts]
+    m = result.measurements
+    # resolution: the smaller of the two ratios to the minimum, so one number says pass/fail
+    m["resolution"] = (min(cw / cfg.min_width, ch / cfg.min_height), 1.0)
+    m["static_scene"] = (filters.frame_change(greys), cfg.min_frame_change)
+    mask = filters.overlay_mask(greys, persistence=cfg.overlay_persistence, max_std=cfg.overlay_max_std)
+    m["overlay"] = (float(mask.mean()), cfg.max_overlay_fraction)
+    m["blur"] = (filters.sharpness(greys), cfg.min_sharpness)
+    matches = filters.match_stereo(lefts, rights, features=cfg.features, ratio=cfg.ratio_test,
+                                   ransac_threshold=cfg.ransac_threshold)
+    m["stereo_matches"] = (float(len(matches)), float(cfg.min_matches))
+    stereo = (filters.stereo_measurements(matches, width=cw, height=ch) if len(matches) >= cfg.min_matches
+              else dict.fromkeys(("vertical", "distortion", "narrow_baseline", "swapped")))
+    m["vertical"] = (stereo["vertical"], cfg.max_vertical_disparity)
+    m["distortion"] = (stereo["distortion"], cfg.max_border_residual)
+    m["narrow_baseline"] = (stereo["narrow_baseline"], cfg.min_disparity_range)
+    m["swapped"] = (stereo["swapped"], 0.0)
+    for name in FILTER_ORDER:
+        value, threshold = m[name]
+        if _passes(name, value, threshold):
+            continue
+        if name == "swapped" and cfg.swapped_action == "swap":
+            result.swapped = True
+            continue
+        result.dropped_by = name
+        break
+    result.kept = result.dropped_by is None
+    thumb = lefts[0]
+    scale = min(1.0, 180 / thumb.shape[1])  # the contact sheet's tile width
+    size = (max(1, round(thumb.shape[1] * scale)), max(1, round(thumb.shape[0] * scale)))
+    result.thumbnail = cv2.resize(thumb, size, interpolation=cv2.INTER_AREA)
+    return result
+
+
+def _encode(image: np.ndarray, cfg: CurationConfig, name: str) -> bytes:
+    import cv2
+
+    if cfg.image_format == "jpg":
+        ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
+    else:
+        ok, buf = cv2.imencode(".png", image, [cv2.IMWRITE_PNG_COMPRESSION, 3])
+    if not ok:
+        raise RuntimeError(f"{name}: {cfg.image_format} encoding failed")
+    return buf.tobytes()
+
+
+def curate_source(source, clips: list[Clip], cfg: CurationConfig, stage: Path) -> list[ClipResult]:
+    """Judge every clip of one video; write the stored frames of kept clips into ``stage``."""
+    results: list[ClipResult] = []
+    available = set(source.frame_indices())
+    for clip in clips:
+        missing = [f for f in clip.frames if f not in available]
+        if missing:
+            raise ValueError(f"{source.path}: clip {clip.index} lists frame {missing[0]}, which the video "
+                             f"does not have ({len(available)} frames)")
+        positions = sample_positions(len(clip.frames), frame_sampling=cfg.frame_sampling)
+        sampled = [clip.frames[p] for p in positions]
+        if len(sampled) < cfg.clip_length:
+            result = ClipResult(clip, sampled, dropped_by="too_short")
+            result.measurements["too_short"] = (float(len(sampled)), float(cfg.clip_length))
+            results.append(result)
+            continue
+        pick = np.unique(np.linspace(0, len(sampled) - 1, min(cfg.analysis_frames, len(sampled))).round())
+        analysed = list(source.read([sampled[int(i)] for i in pick]))
+        result = judge_clip(clip, analysed, cfg)
+        result.sampled_frames = sampled
+        if result.kept:
+            starts = sequence_starts(len(sampled), clip_length=cfg.clip_length,
+                                     sequence_sampling=cfg.sequence_sampling)
+            result.runs = group_runs(starts, clip_length=cfg.clip_length,
+                                     sequence_sampling=cfg.sequence_sampling)
+        results.append(result)
+    # one sequential read of every stored frame of the kept clips (videos cannot seek reliably)
+    wanted = sorted({f for r in results if r.kept for f in r.sampled_frames})
+    by_frame: dict[int, list[ClipResult]] = {}
+    for r in results:
+        if r.kept:
+            for f in r.sampled_frames:
+                by_frame.setdefault(f, []).append(r)
+    for frame in source.read(wanted):
+        for r in by_frame[frame.index]:
+            x0, y0, cw, ch = r.crop
+            full = r.crop == (0, 0, *r.source_size)
+            views = {"l": (frame.left, frame.left_bytes), "r": (frame.right, frame.right_bytes)}
+            if r.swapped:
+                views = {"l": views["r"], "r": views["l"]}
+            for view, (image, data) in views.items():
+                name = f"{source.path}: frame {frame.index} ({view})"
+                if not (full and data is not None and cfg.image_format == "jpg"):
+                    data = _encode(np.ascontiguousarray(image[y0:y0 + ch, x0:x0 + cw]), cfg, name)
+                (stage / f"{drive_name(r.clip)}_{frame.index:010d}_{view}").write_bytes(data)
+    return results
+
+
+def plan_samples(results: list[ClipResult], cfg: CurationConfig) -> list[dict]:
+    """One plan per stored run of every kept clip (key, frames, window offsets, calib, meta)."""
+    plans = []
+    for r in results:
+        if not r.kept:
+            continue
+        _, _, cw, ch = r.crop
+        k = assumed_intrinsics(width=cw, height=ch, focal_px=cfg.focal_px)
+        calib = {"k_left": k.tolist(), "k_right": k.tolist(), "baseline": cfg.baseline_m,
+                 "image_size": [cw, ch], "date": "wsvd"}
+        for first, end, offsets in r.runs:
+            frames = r.sampled_frames[first:end]
+            meta = {"drive": drive_name(r.clip), "video_id": r.clip.video_id, "clip": r.clip.index,
+                    "label": r.clip.label, "frames": frames, "window_starts": offsets,
+                    "clip_length": cfg.clip_length, "frame_sampling": cfg.frame_sampling,
+                    "sequence_sampling": cfg.sequence_sampling, "crop": list(r.crop),
+                    "views_swapped": r.swapped, "assumed_intrinsics": True, "assumed_baseline": True,
+                    "source": "wsvd"}
+            plans.append({"key": f"{drive_name(r.clip)}-{frames[0]:010d}", "calib": calib, "meta": meta})
+    return plans
+
+
+def curate_wsvd(*, out_dir: Path, report_path: Path, cfg: CurationConfig, videos: Path | None = None,
+                frames: Path | None = None, clip_list: Path | None = None, num_shards: int = 4, seed: int = 0,
+                progress: bool = True) -> dict:
+    """Curate the videos (or frame folders) into a shard set at ``out_dir``; write the report (JSON +
+    contact sheet PNG beside it). Returns the report. Raises RuntimeError when no clip survives."""
+    from tqdm import tqdm
+
+    from mmsf.data.shards import json_bytes, write_shard_set
+    from mmsf.data.wsvd_report import build_report, write_report
+
+    sources = find_sources(videos=videos, frames=frames)
+    listed = read_clip_list(clip_list) if clip_list is not None else None
+    if listed is not None:
+        unknown = sorted(set(listed) - {s.video_id for s in sources})
+        if unknown:
+            log.warning("%s: %d listed videos are not in the input (e.g. %s); skipped", clip_list,
+                        len(unknown), unknown[:3])
+        sources = [s for s in sources if s.video_id in listed]
+    out_dir, report_path = Path(out_dir), Path(report_path)
+    out_dir.parent.mkdir(parents=True, exist_ok=True)
+    results: list[ClipResult] = []
+    with tempfile.TemporaryDirectory(prefix=f".{out_dir.name}.frames-", dir=out_dir.parent) as tmp:
+        stage = Path(tmp)
+        for source in tqdm(sources, desc="curate-wsvd", unit="video", disable=not progress):
+            clips = (listed[source.video_id] if listed is not None
+                     else [Clip(source.video_id, 0, tuple(source.frame_indices()))])
+            results += curate_source(source, clips, cfg, stage)
+        plans = plan_samples(results, cfg)
+        report = build_report(results, cfg, num_samples=len(plans),
+                              inputs={"videos": None if videos is None else str(videos),
+                                      "frames": None if frames is None else str(frames),
+                                      "clips": None if clip_list is None else str(clip_list)})
+        write_report(report, results, report_path)
+        if not plans:
+            raise RuntimeError(f"no clip passed the filters; see {report_path} (and its .png sheet)")
+        ext = cfg.image_format
+
+        def make_sample(i: int) -> dict:
+            plan = plans[i]
+            sample = {"__key__": plan["key"], "calib.json": json_bytes(plan["calib"]),
+                      "meta.json": json_bytes(plan["meta"])}
+            drive = plan["meta"]["drive"]
+            for t, frame in enumerate(plan["meta"]["frames"]):
+                for view in ("l", "r"):
+                    sample[f"{view}{t}.{ext}"] = (stage / f"{drive}_{frame:010d}_{view}").read_bytes()
+            return sample
+
+        from mmsf.config import to_dict
+
+        extra = {"kind": "wsvd", "clip_length": cfg.clip_length, "image_format": ext, "config": to_dict(cfg),
+                 "videos": sorted({p["meta"]["video_id"] for p in plans}),
+                 "num_windows": sum(len(p["meta"]["window_starts"]) for p in plans)}
+        write_shard_set(out_dir=out_dir, keys=[p["key"] for p in plans], make_sample=make_sample,
+                        num_shards=num_shards, seed=seed, extra=extra, progress=progress)
+    return report
