@@ -1,23 +1,25 @@
 """Download throughput: mmsf's downloader vs a plain single-stream copy from the same loopback server.
 
-    .venv/bin/python bench/download.py [--mb 200] [--repeats 3]
+    .venv/bin/python bench/download.py [--mb 128] [--repeats 3] [--rates 100,200,400,800]
 
-Serves a generated zip (stored random members, ~``--mb`` MB) from tests/loopback_server.py on
-127.0.0.1 and times, alternately on the same server:
+Serves a generated zip (stored random members, ~``--mb`` MiB) from tests/loopback_server.py on
+127.0.0.1 and times, alternately on the same server (so machine load hits both alike):
 
 * plain: ``shutil.copyfileobj(urlopen(url), f)``;
-* mmsf:  ``download_archives`` — the same transfer plus inline sha256, the zip CRC test of every
-  member (a second pass over the file) and the final rename.
+* mmsf:  ``download_archives`` -- the same transfer plus inline sha256, the inline CRC-32 test of
+  every zip member with the central-directory cross-check, and the final rename.
 
-Two server settings: unpaced loopback (CPU-bound: on a 2-core machine the loopback copy runs at
-~1.4 GB/s, faster than sha256 itself, ~1.1 GB/s, so integrity work shows) and paced to ``--rate``
-MB/s like a fast network link (KITTI's S3 mirror delivers far less), where the checks overlap the
-transfer. Prints MB/s of each (median of the repeats) and the ratio mmsf / plain (target >= 0.8).
+Rows: the server paced to each of ``--rates`` MB/s (a network link; KITTI's S3 mirror delivers far
+less) and unpaced loopback. Unpaced, on a small machine that also runs the server, the plain copy
+can outrun sha256 itself, so that row also prints the *bound*: no downloader that must sha256 every
+byte can beat the in-memory sha256 rate of the same archive (measured in this run), i.e. a ratio of
+at most sha256 / plain. Each row: MB/s of plain and mmsf (median of the repeats), ratio (target 0.8).
 """
 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import importlib.util
 import io
 import os
@@ -83,27 +85,41 @@ def measure(server_module, data: bytes, *, rate: float | None, repeats: int) -> 
     return statistics.median(plain), statistics.median(ours)
 
 
+def sha256_rate(data: bytes, repeats: int) -> float:
+    """MB/s of hashlib.sha256 over the archive in memory (the ceiling of any verifying downloader)."""
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        hashlib.sha256(data).digest()
+        times.append(time.perf_counter() - start)
+    return len(data) / 1e6 / statistics.median(times)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--mb", type=int, default=200, help="archive size in MiB (default 200)")
+    parser.add_argument("--mb", type=int, default=128, help="archive size in MiB (default 128)")
     parser.add_argument("--repeats", type=int, default=3, help="timed runs of each (default 3)")
-    parser.add_argument("--rate", type=float, default=200.0,
-                        help="paced server speed in MB/s for the second setting (default 200; 0 skips it)")
+    parser.add_argument("--rates", default="100,200,400,800",
+                        help="paced server speeds in MB/s, comma-separated ('' for none)")
     args = parser.parse_args()
 
     data = make_archive(args.mb)
     size_mb = len(data) / 1e6
     server_module = load_loopback_server()
-    print(f"archive: {size_mb:.1f} MB zip, {args.repeats} runs each (median); mmsf includes inline sha256, "
-          f"the zip CRC test and the rename")
-    settings = [("loopback, unpaced", None)]
-    if args.rate:
-        settings.append((f"paced {args.rate:g} MB/s", args.rate * 1e6))
+    print(f"archive: {size_mb:.1f} MB zip, {args.repeats} runs each (median, alternating); mmsf includes "
+          f"inline sha256, the inline zip CRC test and the rename")
+    settings = [(f"paced {float(r):g} MB/s", float(r) * 1e6) for r in args.rates.split(",") if r.strip()]
+    settings.append(("unpaced loopback", None))
     for label, rate in settings:
         plain_s, ours_s = measure(server_module, data, rate=rate, repeats=args.repeats)
         plain_mbs, ours_mbs = size_mb / plain_s, size_mb / ours_s
-        print(f"{label:>20}: plain copyfileobj(urlopen) {plain_mbs:7.1f} MB/s | mmsf {ours_mbs:7.1f} MB/s | "
+        print(f"{label:>18}: plain {plain_mbs:7.1f} MB/s | mmsf {ours_mbs:7.1f} MB/s | "
               f"ratio {ours_mbs / plain_mbs:.2f} (target >= 0.8)")
+        if rate is None:
+            sha_mbs = sha256_rate(data, repeats=max(3, args.repeats))
+            print(f"{'bound':>18}: in-memory sha256 {sha_mbs:7.1f} MB/s on this machine -> no downloader "
+                  f"that hashes every byte exceeds ratio {min(1.0, sha_mbs / plain_mbs):.2f} here "
+                  f"(mmsf reaches {ours_mbs / sha_mbs:.2f} of that ceiling)")
 
 
 if __name__ == "__main__":

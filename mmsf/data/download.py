@@ -8,10 +8,13 @@ Folder written (``out_dir``)::
     out_dir/download_report.json    per archive: bytes, sha256, attempts, resumed, seconds (the "done" file)
 
 Checks per archive: body length against Content-Length / Content-Range and the manifest size, a
-CRC-32 test of every zip member (``ZipFile.testzip``), sha256 against the manifest or the recorded
-value. A failed check re-fetches once from scratch, then fails naming the archive. Transient
-network trouble (5xx, timeouts, resets, short bodies) is retried with exponential backoff,
-resuming from the bytes already on disk. Only the standard library speaks HTTP (no new dependency).
+CRC-32 test of every zip member (inline while the bytes stream in, see ``zip_stream``, then
+cross-checked against the central directory; ``ZipFile.testzip`` where the inline parser gives up),
+sha256 against the manifest or the recorded value. A failed check re-fetches once from scratch,
+then fails naming the archive. Transient network trouble (5xx, timeouts, resets, short bodies) is
+retried with exponential backoff, resuming from the bytes already on disk. A partial left by an
+earlier run is read back once through sha256 and the zip check before resuming. Only the standard
+library speaks HTTP (no new dependency).
 """
 
 from __future__ import annotations
@@ -34,14 +37,18 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from mmsf.data.manifest import ArchiveEntry, Sha256Record, file_sha256, local_path, resolve_url
+from mmsf.data.manifest import ArchiveEntry, Sha256Record, local_path, resolve_url
+from mmsf.data.zip_stream import ZipCorrupt, ZipStreamCheck
 from mmsf.utils.io import atomic_write_json, read_json
 
 log = logging.getLogger(__name__)
 
 REPORT_NAME = "download_report.json"
 PARTIAL_DIR = ".partial"
-CHUNK_BYTES = 1 << 20  # big reads: per-call overhead must not make us slower than a plain copy
+# Buffer size, measured (bench/download.py, 2 shared cores): 1 MiB beat 256 KiB and 4 MiB clearly;
+# the buffers in flight (4 MiB) stay in cache between recv, sha256, crc32 and write, 16 MiB do not.
+CHUNK_BYTES = 1 << 20
+NUM_BUFFERS = 4  # per archive in flight: reading one while the helper threads work on the others
 HTML_HINT = (
     "the server returned an HTML page (probably a login/registration page) instead of the archive; "
     "download the archive in a browser after logging in and put it in {out_dir}, "
@@ -82,52 +89,75 @@ def _looks_like_html(head: bytes) -> bool:
     return head.startswith(b"<!doctype") or head.startswith(b"<html")
 
 
-class _HashingWriter:
-    """Appends chunks to a file and hashes them on a helper thread.
+class _Pipeline:
+    """Hands filled buffers to two helper threads, in order: one hashes, one writes and CRC-checks.
 
-    Writing and sha256 (both release the GIL) overlap with the next network read, so hashing
-    inline costs no second pass over the file and little wall time.
+    sha256, zlib.crc32 and write() all release the GIL, so they run beside the next network read
+    (and beside each other) instead of after it; sha256, the slowest per byte, gets a thread of
+    its own. A buffer returns to the free pool once both threads are done with it; buffers are
+    preallocated and filled with readinto, so no bytes object is made per chunk.
     """
 
-    def __init__(self, fh, hasher, num_buffers: int = 4):
-        self._fh, self._hasher = fh, hasher
+    def __init__(self, *, fd: int, hasher, zipcheck: ZipStreamCheck | None):
+        self._fd, self._hasher, self._zipcheck = fd, hasher, zipcheck
         self._free: queue.Queue = queue.Queue()
-        for _ in range(num_buffers):
+        for _ in range(NUM_BUFFERS):
             self._free.put(bytearray(CHUNK_BYTES))
-        self._work: queue.Queue = queue.Queue()
-        self._error: BaseException | None = None
-        self._thread = threading.Thread(target=self._run, daemon=True)
-        self._thread.start()
+        self._lock = threading.Lock()
+        self._pending: dict[int, int] = {}  # id(buffer) -> helper threads still using it
+        self.error: BaseException | None = None
+        self._queues = [queue.Queue(), queue.Queue()]
+        self._threads = [threading.Thread(target=self._run, args=(q, fn), daemon=True)
+                         for q, fn in zip(self._queues, (self._hash, self._write))]
+        for thread in self._threads:
+            thread.start()
 
-    def _run(self) -> None:
-        while (item := self._work.get()) is not None:
+    def _hash(self, view) -> None:
+        self._hasher.update(view)
+
+    def _write(self, view) -> None:
+        if self._zipcheck is not None:
+            self._zipcheck.feed(view)  # in file order: this thread also does the writes
+        while view:  # os.write may write less than asked
+            view = view[os.write(self._fd, view):]
+
+    def _run(self, work: queue.Queue, fn) -> None:
+        while (item := work.get()) is not None:
             buf, n = item
             try:
-                if self._error is None:
-                    view = memoryview(buf)[:n]
-                    self._fh.write(view)
-                    self._hasher.update(view)
+                if self.error is None:
+                    fn(memoryview(buf)[:n])
             except BaseException as exc:  # surfaced to the reader thread in buffer()/close()
-                self._error = exc
-            self._free.put(buf)
+                self.error = exc
+            self.release(buf)
 
     def buffer(self) -> bytearray:
-        if self._error is not None:
-            raise self._error
+        if self.error is not None:
+            raise self.error
         return self._free.get()
 
     def submit(self, buf: bytearray, n: int) -> None:
-        self._work.put((buf, n))
+        with self._lock:
+            self._pending[id(buf)] = len(self._queues)
+        for work in self._queues:
+            work.put((buf, n))
 
     def release(self, buf: bytearray) -> None:
+        with self._lock:
+            left = self._pending.get(id(buf), 1) - 1
+            if left:
+                self._pending[id(buf)] = left
+                return
+            self._pending.pop(id(buf), None)
         self._free.put(buf)
 
     def close(self) -> None:
-        self._work.put(None)
-        self._thread.join()
-        self._fh.flush()
-        if self._error is not None:
-            raise self._error
+        for work in self._queues:
+            work.put(None)
+        for thread in self._threads:
+            thread.join()
+        if self.error is not None:
+            raise self.error
 
 
 class _Fetcher:
@@ -139,19 +169,26 @@ class _Fetcher:
         self.attempts = 0
         self.resumed = False
         self.total: int | None = None  # size announced by the source
-        self.hasher = hashlib.sha256()
-        self.hashed = 0
         self.counted = 0  # bytes shown on the progress bar for this archive
+        self._reset_state()
+
+    def _reset_state(self) -> None:
+        """Integrity state over zero bytes: sha256 and the inline zip CRC check (zips only)."""
+        self.hasher = hashlib.sha256()
+        self.zipcheck = ZipStreamCheck() if self.entry.name.lower().endswith(".zip") else None
+        self.hashed = 0  # bytes the state covers; -1 after a failure left it out of step with the disk
 
     def _sync_hasher(self) -> int:
-        """Make the hasher cover exactly the bytes on disk (re-hashing a partial from an earlier run)."""
+        """Make the state cover exactly the bytes on disk (re-scanning a partial from an earlier run).
+
+        On a resume within this run the state already covers the partial; a partial left by an
+        earlier run is read back once, through both sha256 and the zip check, so the CRC test
+        still covers every byte of the finished archive.
+        """
         size = self.part.stat().st_size if self.part.exists() else 0
         if size != self.hashed:
-            self.hasher, self.hashed = hashlib.sha256(), 0
-            with open(self.part, "rb") as fh:
-                while chunk := fh.read(CHUNK_BYTES):
-                    self.hasher.update(chunk)
-                    self.hashed += len(chunk)
+            self._reset_state()
+            self.hashed = scan_file(self.part, hasher=self.hasher, zipcheck=self.zipcheck)
         return size
 
     def _progress(self, on_disk: int) -> None:
@@ -160,7 +197,8 @@ class _Fetcher:
 
     def restart(self) -> None:
         self.part.unlink(missing_ok=True)
-        self.hasher, self.hashed, self.total = hashlib.sha256(), 0, None
+        self._reset_state()
+        self.total = None
         self._progress(0)
 
     def fetch(self) -> None:
@@ -257,8 +295,8 @@ class _Fetcher:
         received before a timeout or reset are kept; buffers are written 1 MiB at a time.
         """
         received, error = 0, None
-        with open(self.part, "ab" if offset else "wb") as fh:
-            writer = _HashingWriter(fh, self.hasher)
+        with open(self.part, "ab" if offset else "wb", buffering=0) as fh:
+            writer = _Pipeline(fd=fh.fileno(), hasher=self.hasher, zipcheck=self.zipcheck)
             try:
                 while error is None:
                     buf = writer.buffer()
@@ -283,24 +321,52 @@ class _Fetcher:
                     if eof:
                         break
             finally:
-                writer.close()
-                self.hashed = offset + received
+                try:
+                    writer.close()
+                finally:  # a failed write or hash leaves the state out of step: re-scan next time
+                    self.hashed = offset + received if writer.error is None else -1
         if error is not None:
             raise _Transient(error)
         if expected is not None and received < expected:
             raise _Transient(f"truncated body: {received} of {expected} bytes")
 
 
+def scan_file(path: Path, *, hasher, zipcheck: ZipStreamCheck | None) -> int:
+    """Feed the bytes of ``path`` through ``hasher`` (and ``zipcheck``) in one read; returns the length."""
+    buf = bytearray(CHUNK_BYTES)
+    view, total = memoryview(buf), 0
+    with open(path, "rb", buffering=0) as fh:
+        if hasattr(os, "posix_fadvise"):  # one front-to-back pass: let the kernel read ahead far
+            os.posix_fadvise(fh.fileno(), 0, 0, os.POSIX_FADV_SEQUENTIAL)
+        while n := fh.readinto(view):
+            hasher.update(view[:n])
+            if zipcheck is not None:
+                zipcheck.feed(view[:n])
+            total += n
+    return total
+
+
 def check_archive(path: Path, *, name: str, size: int | None, sha256: str, expected_sha: str | None,
-                  sha_source: str) -> None:
-    """Raise _Integrity when ``path`` (already hashed to ``sha256``) is not the expected archive."""
+                  sha_source: str, zipcheck: ZipStreamCheck | None = None) -> None:
+    """Raise _Integrity when ``path`` (already hashed to ``sha256``) is not the expected archive.
+
+    ``zipcheck``: the inline CRC check fed with exactly the bytes of ``path``; where it is absent
+    or inconclusive, the full ``ZipFile.testzip`` pass runs instead.
+    """
     actual = path.stat().st_size
     if size is not None and actual != size:
         raise _Integrity(f"size {actual} bytes, manifest says {size}")
     if name.lower().endswith(".zip"):
         try:
-            with zipfile.ZipFile(path) as zf:
-                bad = zf.testzip()
+            if zipcheck is not None and zipcheck.offset == actual and zipcheck.finish(path):
+                bad = None
+            else:
+                if zipcheck is not None and zipcheck.unsupported:
+                    log.info("%s: %s; running the full zip CRC test", name, zipcheck.unsupported)
+                with zipfile.ZipFile(path) as zf:
+                    bad = zf.testzip()
+        except ZipCorrupt as exc:
+            raise _Integrity(str(exc)) from None
         except (zipfile.BadZipFile, zlib.error, EOFError, OSError, ValueError) as exc:
             raise _Integrity(f"not a valid zip archive ({exc})") from None
         if bad is not None:
@@ -352,10 +418,14 @@ class _Downloader:
                 and prev.get("sha256") and expected in (None, prev["sha256"])
                 and (entry.size is None or entry.size == stat.st_size)):
             return {**prev, "attempts": 0, "resumed": False, "seconds": 0.0, "skipped": True}
-        sha = file_sha256(final)  # e.g. an archive the user downloaded in a browser and put here
+        # e.g. an archive the user downloaded in a browser and put here: one read for both checks
+        hasher = hashlib.sha256()
+        zipcheck = ZipStreamCheck() if entry.name.lower().endswith(".zip") else None
+        scan_file(final, hasher=hasher, zipcheck=zipcheck)
+        sha = hasher.hexdigest()
         try:
             check_archive(final, name=entry.name, size=entry.size, sha256=sha, expected_sha=expected,
-                          sha_source=source)
+                          sha_source=source, zipcheck=zipcheck)
         except _Integrity as exc:
             log.warning("%s: existing %s fails verification (%s); downloading it again",
                         entry.name, final, exc)
@@ -383,7 +453,7 @@ class _Downloader:
                     raise _Integrity(f"{part.stat().st_size} bytes on disk, "
                                      f"the source announced {fetcher.total}")
                 check_archive(part, name=entry.name, size=entry.size, sha256=sha, expected_sha=expected,
-                              sha_source=source)
+                              sha_source=source, zipcheck=fetcher.zipcheck)
                 break
             except _Integrity as exc:
                 if _looks_like_html(part.read_bytes()[:64]):
