@@ -14,7 +14,8 @@ sha256 against the manifest or the recorded value. A failed check re-fetches onc
 then fails naming the archive. Transient network trouble (5xx, timeouts, resets, short bodies) is
 retried with exponential backoff, resuming from the bytes already on disk. A partial left by an
 earlier run is read back once through sha256 and the zip check before resuming. Only the standard
-library speaks HTTP (no new dependency).
+library speaks HTTP (no new dependency). The byte streaming itself (buffers, sha256 and write + CRC
+on helper threads) lives in ``download_stream``.
 """
 
 from __future__ import annotations
@@ -23,9 +24,7 @@ import hashlib
 import http.client
 import logging
 import os
-import queue
 import re
-import threading
 import time
 import urllib.error
 import urllib.request
@@ -37,6 +36,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from mmsf.data.download_stream import Pipeline, scan_file
 from mmsf.data.manifest import ArchiveEntry, Sha256Record, local_path, resolve_url
 from mmsf.data.zip_stream import ZipCorrupt, ZipStreamCheck
 from mmsf.utils.io import atomic_write_json, read_json
@@ -45,10 +45,6 @@ log = logging.getLogger(__name__)
 
 REPORT_NAME = "download_report.json"
 PARTIAL_DIR = ".partial"
-# Buffer size, measured (bench/download.py, 2 shared cores): 1 MiB beat 256 KiB and 4 MiB clearly;
-# the buffers in flight (4 MiB) stay in cache between recv, sha256, crc32 and write, 16 MiB do not.
-CHUNK_BYTES = 1 << 20
-NUM_BUFFERS = 4  # per archive in flight: reading one while the helper threads work on the others
 HTML_HINT = (
     "the server returned an HTML page (probably a login/registration page) instead of the archive; "
     "download the archive in a browser after logging in and put it in {out_dir}, "
@@ -87,77 +83,6 @@ class _HtmlBody(Exception):
 def _looks_like_html(head: bytes) -> bool:
     head = head.lstrip()[:64].lower()
     return head.startswith(b"<!doctype") or head.startswith(b"<html")
-
-
-class _Pipeline:
-    """Hands filled buffers to two helper threads, in order: one hashes, one writes and CRC-checks.
-
-    sha256, zlib.crc32 and write() all release the GIL, so they run beside the next network read
-    (and beside each other) instead of after it; sha256, the slowest per byte, gets a thread of
-    its own. A buffer returns to the free pool once both threads are done with it; buffers are
-    preallocated and filled with readinto, so no bytes object is made per chunk.
-    """
-
-    def __init__(self, *, fd: int, hasher, zipcheck: ZipStreamCheck | None):
-        self._fd, self._hasher, self._zipcheck = fd, hasher, zipcheck
-        self._free: queue.Queue = queue.Queue()
-        for _ in range(NUM_BUFFERS):
-            self._free.put(bytearray(CHUNK_BYTES))
-        self._lock = threading.Lock()
-        self._pending: dict[int, int] = {}  # id(buffer) -> helper threads still using it
-        self.error: BaseException | None = None
-        self._queues = [queue.Queue(), queue.Queue()]
-        self._threads = [threading.Thread(target=self._run, args=(q, fn), daemon=True)
-                         for q, fn in zip(self._queues, (self._hash, self._write))]
-        for thread in self._threads:
-            thread.start()
-
-    def _hash(self, view) -> None:
-        self._hasher.update(view)
-
-    def _write(self, view) -> None:
-        if self._zipcheck is not None:
-            self._zipcheck.feed(view)  # in file order: this thread also does the writes
-        while view:  # os.write may write less than asked
-            view = view[os.write(self._fd, view):]
-
-    def _run(self, work: queue.Queue, fn) -> None:
-        while (item := work.get()) is not None:
-            buf, n = item
-            try:
-                if self.error is None:
-                    fn(memoryview(buf)[:n])
-            except BaseException as exc:  # surfaced to the reader thread in buffer()/close()
-                self.error = exc
-            self.release(buf)
-
-    def buffer(self) -> bytearray:
-        if self.error is not None:
-            raise self.error
-        return self._free.get()
-
-    def submit(self, buf: bytearray, n: int) -> None:
-        with self._lock:
-            self._pending[id(buf)] = len(self._queues)
-        for work in self._queues:
-            work.put((buf, n))
-
-    def release(self, buf: bytearray) -> None:
-        with self._lock:
-            left = self._pending.get(id(buf), 1) - 1
-            if left:
-                self._pending[id(buf)] = left
-                return
-            self._pending.pop(id(buf), None)
-        self._free.put(buf)
-
-    def close(self) -> None:
-        for work in self._queues:
-            work.put(None)
-        for thread in self._threads:
-            thread.join()
-        if self.error is not None:
-            raise self.error
 
 
 class _Fetcher:
@@ -296,7 +221,7 @@ class _Fetcher:
         """
         received, error = 0, None
         with open(self.part, "ab" if offset else "wb", buffering=0) as fh:
-            writer = _Pipeline(fd=fh.fileno(), hasher=self.hasher, zipcheck=self.zipcheck)
+            writer = Pipeline(fd=fh.fileno(), hasher=self.hasher, zipcheck=self.zipcheck)
             try:
                 while error is None:
                     buf = writer.buffer()
@@ -329,21 +254,6 @@ class _Fetcher:
             raise _Transient(error)
         if expected is not None and received < expected:
             raise _Transient(f"truncated body: {received} of {expected} bytes")
-
-
-def scan_file(path: Path, *, hasher, zipcheck: ZipStreamCheck | None) -> int:
-    """Feed the bytes of ``path`` through ``hasher`` (and ``zipcheck``) in one read; returns the length."""
-    buf = bytearray(CHUNK_BYTES)
-    view, total = memoryview(buf), 0
-    with open(path, "rb", buffering=0) as fh:
-        if hasattr(os, "posix_fadvise"):  # one front-to-back pass: let the kernel read ahead far
-            os.posix_fadvise(fh.fileno(), 0, 0, os.POSIX_FADV_SEQUENTIAL)
-        while n := fh.readinto(view):
-            hasher.update(view[:n])
-            if zipcheck is not None:
-                zipcheck.feed(view[:n])
-            total += n
-    return total
 
 
 def check_archive(path: Path, *, name: str, size: int | None, sha256: str, expected_sha: str | None,
