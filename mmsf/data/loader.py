@@ -1,9 +1,11 @@
 """WebDataset loader of stereo clips: shards -> decoded, augmented ``ClipBatch``es.
 
-Pipeline per worker (webdataset stages): seeded shard order (same on every rank) -> split by node
-(rank) -> split by worker -> tar expansion -> sample shuffle buffer -> decode with cv2 (16-bit GT
+Pipeline per worker: seeded shard order (same on every rank) -> split by node (rank) -> split by
+worker -> tar samples (``mmsf.data.shard_reader``: for local tars only the members a window needs are
+read; other urls are streamed by webdataset) -> sample shuffle buffer -> decode with cv2 (16-bit GT
 intact) and cut windows -> augmentation composed per clip (``mmsf.data.augment``) and rendered with
-OpenCV on uint8 straight into the float32 batch (in shared memory when in a worker) -> batches. With
+OpenCV on uint8 straight into the float32 batch (in recycled shared memory when in a worker, see
+``BufferPool``) -> batches. With
 ``resampled=True`` each (rank, worker) draws shards with replacement instead and ``epoch_samples``
 ends the epoch. All randomness comes from one generator per (seed, rank, worker, epoch).
 
@@ -31,7 +33,7 @@ from typing import Literal
 import numpy as np
 import torch
 
-from mmsf.data import augment
+from mmsf.data import augment, shard_reader
 from mmsf.data.augment import Clip, RenderedClip
 
 log = logging.getLogger(__name__)
@@ -251,6 +253,71 @@ def empty_frames(shape: tuple[int, ...]) -> torch.Tensor:
     return torch.empty(0, dtype=torch.float32).set_(storage, 0, shape)
 
 
+SLOTS_PER_WORKER = 6  # > prefetch_factor (2) + the batch being consumed + the one being filled
+
+
+class BufferPool:
+    """Recycled batch buffers of one worker, so each batch is written into memory that is already mapped.
+
+    Writing a batch into fresh shared memory costs more than rendering it: every 4 KiB page is
+    faulted in and zeroed by the kernel (~14 ms for one 28 MB full-resolution view, against ~2 ms to
+    write the same bytes into mapped pages). ``flags[slot]`` lives in shared memory: the worker sets
+    it to 1 when it hands a slot out, and the consumer (``ClipLoader``) sets it back to 0 once every
+    tensor of that batch is gone on its side (``torch.multiprocessing`` storage weak references),
+    so a buffer the user still holds, in a list or a view, is never written again. When every slot
+    is busy a fresh, untracked buffer is used: the pool never blocks.
+    """
+
+    def __init__(self, flags: torch.Tensor | None, shape: tuple[int, ...]):
+        self.flags, self.shape, self.buffers = flags, shape, []
+        self.reused = 0  # batches written into a recycled buffer
+
+    def acquire(self) -> tuple[int, torch.Tensor, torch.Tensor]:
+        """(slot or -1, left, right) buffers of ``shape``."""
+        if self.flags is not None:
+            for slot, pair in enumerate(self.buffers):
+                if int(self.flags[slot]) == 0:
+                    self.flags[slot] = 1
+                    self.reused += 1
+                    return slot, *pair
+            if len(self.buffers) < len(self.flags):
+                self.buffers.append((empty_frames(self.shape), empty_frames(self.shape)))
+                self.flags[len(self.buffers) - 1] = 1
+                return len(self.buffers) - 1, *self.buffers[-1]
+        return -1, empty_frames(self.shape), empty_frames(self.shape)
+
+
+class SlotTracker:
+    """Consumer side of ``BufferPool``: frees a (worker, slot) once its batch's tensors are all dead.
+
+    Only with worker processes: in-process, the pool's own references would keep every buffer alive
+    (there, fresh buffers are used, as the page-fault cost is the same either way for malloc'd memory
+    the allocator has returned to the kernel).
+    """
+
+    def __init__(self, num_workers: int):
+        self.flags = None
+        if num_workers:
+            self.flags = torch.zeros((num_workers, SLOTS_PER_WORKER), dtype=torch.uint8).share_memory_()
+        self.held: list[tuple[int, int, list]] = []
+
+    def hold(self, worker: int, slot: int, batch: ClipBatch) -> None:
+        from torch.multiprocessing.reductions import StorageWeakRef
+
+        if slot >= 0:
+            refs = [StorageWeakRef(t.untyped_storage()) for t in (batch.left, batch.right)]
+            self.held.append((worker, slot, refs))
+
+    def sweep(self) -> None:
+        still = []
+        for worker, slot, refs in self.held:
+            if all(ref.expired() for ref in refs):
+                self.flags[worker, slot] = 0
+            else:
+                still.append((worker, slot, refs))
+        self.held = still
+
+
 def process_clip(clip: Clip, cfg: LoaderConfig, gen: torch.Generator, *,
                  left: torch.Tensor | None = None, right: torch.Tensor | None = None) -> RenderedClip:
     """uint8 Clip -> float32 (T, 3, height, width) RGB in [0, 1]: crop, flip, scale-crop-resize,
@@ -341,18 +408,18 @@ class ClipDataset(torch.utils.data.IterableDataset):
         super().__init__()
         self.urls, self.cfg, self.rank, self.world_size = list(urls), cfg, rank, world_size
         self.epoch = 0
+        self.slot_flags: torch.Tensor | None = None  # (workers, SLOTS_PER_WORKER), set by ClipLoader
 
     def _shards(self, worker: int, num_workers: int, rng: random.Random):
         cfg = self.cfg
         if cfg.resampled:  # with replacement, independently per (rank, worker): no splitting needed
             while True:
-                yield {"url": rng.choice(self.urls)}
+                yield rng.choice(self.urls)
         urls = list(self.urls)
         if cfg.shardshuffle:  # the same permutation on every rank, so split_by_node partitions it
             random.Random(worker_seed(cfg.seed, self.epoch, 0x5EED)).shuffle(urls)
         urls = split_by_node(urls, rank=self.rank, world_size=self.world_size)
-        for url in split_by_worker(urls, worker=worker, num_workers=num_workers):
-            yield {"url": url}
+        yield from split_by_worker(urls, worker=worker, num_workers=num_workers)
 
     def __iter__(self):
         import webdataset as wds
@@ -364,24 +431,19 @@ class ClipDataset(torch.utils.data.IterableDataset):
         rng, gen = random.Random(seed), torch.Generator().manual_seed(seed)
         skipped: list[dict] = []
 
-        def on_tar_error(exn: Exception) -> bool:
-            url = next((a for a in exn.args if isinstance(a, str) and a in self.urls), "?")
+        def on_tar_error(exn: Exception, url: str) -> None:
             if cfg.strict:
-                raise RuntimeError(f"{url}: unreadable shard ({exn.args[0]!r})") from exn
-            skipped.append({"url": url, "key": None, "reason": f"unreadable shard: {exn.args[0]!r}"})
-            return True
+                raise RuntimeError(f"{url}: unreadable shard ({exn!r})") from exn
+            skipped.append({"url": url, "key": None, "reason": f"unreadable shard: {exn!r}"})
 
-        from webdataset.tariterators import group_by_keys, tar_file_expander, url_opener
-
-        # a 4 MiB read buffer: tarfile streams members in 10 KiB records
-        streams = url_opener(self._shards(worker, num_workers, rng), handler=on_tar_error, bufsize=4 << 20)
-        samples = group_by_keys(tar_file_expander(streams, handler=on_tar_error), handler=on_tar_error)
+        samples = shard_reader.iter_samples(self._shards(worker, num_workers, rng), on_error=on_tar_error)
         if cfg.shuffle_buffer > 1:
             samples = wds.filters._shuffle(samples, bufsize=cfg.shuffle_buffer,
                                            initial=max(1, cfg.shuffle_buffer // 2), rng=rng)
         batch_shape = (cfg.batch_size, cfg.frames, 3, cfg.height, cfg.width)
+        pool = BufferPool(None if self.slot_flags is None else self.slot_flags[worker], batch_shape)
         pending: list[tuple[RenderedClip, str, tuple[int, ...]]] = []
-        left = right = None
+        slot, left, right = -1, None, None
         for sample in samples:
             key, url = sample.get("__key__", "?"), sample.get("__url__", "?")
             try:
@@ -392,12 +454,13 @@ class ClipDataset(torch.utils.data.IterableDataset):
                 skipped.append({"url": url, "key": key, "reason": str(exc)})
                 continue
             for clip, frames in decoded:
-                if not pending:  # each batch gets fresh buffers: the consumer may still hold the last
-                    left, right = empty_frames(batch_shape), empty_frames(batch_shape)
+                if not pending:  # buffers no consumer holds any more (see BufferPool)
+                    slot, left, right = pool.acquire()
                 i = len(pending)
                 pending.append((process_clip(clip, cfg, gen, left=left[i], right=right[i]), key, frames))
                 if len(pending) == cfg.batch_size:
-                    yield {"batch": collate(pending, left=left, right=right), "skipped": skipped}
+                    yield {"batch": collate(pending, left=left, right=right), "skipped": skipped,
+                           "worker": worker, "slot": slot, "reused": pool.reused}
                     pending, skipped = [], []
         if pending or skipped:
             n = len(pending)  # a last, partial batch: copied into buffers of its own size (once an epoch)
@@ -407,7 +470,9 @@ class ClipDataset(torch.utils.data.IterableDataset):
                 part[0].copy_(left[:n])
                 part[1].copy_(right[:n])
                 batch = collate(pending, left=part[0], right=part[1])
-            yield {"batch": batch, "skipped": skipped}
+                if slot >= 0:
+                    self.slot_flags[worker, slot] = 0  # never handed out
+            yield {"batch": batch, "skipped": skipped, "worker": worker, "slot": -1, "reused": pool.reused}
 
 
 class ClipLoader:
@@ -430,14 +495,20 @@ class ClipLoader:
 
         cfg = self.cfg
         self.dataset.epoch = self.epoch
+        tracker = SlotTracker(cfg.num_workers)
+        self.dataset.slot_flags = tracker.flags
         self.stats = {"epoch": self.epoch, "clips": 0, "batches": 0, "skipped": 0, "skipped_keys": [],
-                      "errors": []}
+                      "errors": [], "recycled_batches": 0}
+        reused: dict[int, int] = {}
         limit = None if cfg.epoch_samples is None else -(-cfg.epoch_samples // cfg.batch_size)
         loader = wds.WebLoader(self.dataset, batch_size=None, num_workers=cfg.num_workers,
                                prefetch_factor=2 if cfg.num_workers else None, persistent_workers=False,
                                worker_init_fn=init_worker if cfg.num_workers else None)
         try:
             for item in loader:
+                tracker.sweep()
+                reused[item["worker"]] = item["reused"]
+                self.stats["recycled_batches"] = sum(reused.values())
                 for record in item["skipped"]:
                     self.stats["skipped"] += 1
                     self.stats["errors"].append(record)
@@ -447,7 +518,11 @@ class ClipLoader:
                     continue
                 self.stats["batches"] += 1
                 self.stats["clips"] += len(item["batch"].keys)
-                yield item["batch"]
+                batch = item["batch"]
+                tracker.hold(item["worker"], item["slot"], batch)
+                del item
+                yield batch
+                del batch
                 if limit is not None and self.stats["batches"] >= limit:
                     break
         finally:

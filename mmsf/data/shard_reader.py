@@ -1,0 +1,154 @@
+"""Read WebDataset tars as samples whose fields are loaded on demand.
+
+For a local tar (a path or a ``file:`` url) only the member *headers* are read while iterating; a
+field's bytes are read with one ``os.pread`` when the consumer asks for it. The loader stores
+8-frame runs and cuts one 5-frame window from each, so it reads 10 of 16 images, with one copy
+each, instead of streaming every member through tarfile's 10 KiB records; and a sample waiting in
+a shuffle buffer costs a few hundred bytes instead of ~17 MB. Other urls (``http://``, ``pipe:``,
+object stores) are streamed by webdataset as usual and yield plain dicts.
+
+Grouping follows webdataset exactly (``webdataset.tariterators.base_plus_ext``, suffixes lowercased,
+consecutive members with the same key form a sample), so both readers give the same samples.
+"""
+
+from __future__ import annotations
+
+import os
+import tarfile
+from collections.abc import Callable, Iterator, Mapping
+from urllib.parse import urlparse
+
+
+class TruncatedMember(ValueError):
+    """A member's data runs past the end of the tar."""
+
+
+class _TarFile:
+    """An open tar; closed when the last sample that reads from it is gone."""
+
+    def __init__(self, path: str):
+        self.path = path
+        self.fd = os.open(path, os.O_RDONLY)
+        self.size = os.fstat(self.fd).st_size
+
+    def read(self, offset: int, size: int, name: str) -> bytes:
+        data = os.pread(self.fd, size, offset)
+        if len(data) != size:
+            raise TruncatedMember(f"{name}: member truncated ({len(data)} of {size} bytes in the tar)")
+        return data
+
+    def __del__(self):
+        if getattr(self, "fd", None) is not None:
+            os.close(self.fd)
+            self.fd = None
+
+
+class LazySample(Mapping):
+    """``{"__key__", "__url__", field -> bytes}``; a field's bytes are read when first accessed."""
+
+    def __init__(self, tar: _TarFile, key: str, url: str):
+        self._tar, self._members = tar, {}
+        self._values: dict[str, object] = {"__key__": key, "__url__": url}
+
+    def _add(self, field: str, offset: int, size: int) -> None:
+        self._members[field] = (offset, size)
+
+    def __getitem__(self, name: str):
+        if name in self._values:
+            return self._values[name]
+        if name not in self._members:
+            raise KeyError(name)
+        offset, size = self._members[name]
+        return self._tar.read(offset, size, f"{self._values['__key__']}.{name}")
+
+    def __iter__(self):
+        yield from self._values
+        yield from self._members
+
+    def __len__(self) -> int:
+        return len(self._values) + len(self._members)
+
+    def __contains__(self, name) -> bool:
+        return name in self._values or name in self._members
+
+
+def local_path(url: str) -> str | None:
+    """The file behind ``url`` when it is a local path or a ``file:`` url, else None."""
+    parsed = urlparse(url)
+    if parsed.scheme == "file":
+        return parsed.path
+    if parsed.scheme == "" or (len(parsed.scheme) == 1 and os.name == "nt"):
+        return url
+    return None
+
+
+def local_samples(url: str) -> Iterator[LazySample]:
+    """Samples of a local tar, headers only; raises ``tarfile.ReadError`` / ``OSError`` on a bad tar."""
+    from webdataset.tariterators import base_plus_ext
+
+    tar = _TarFile(local_path(url))
+    current: LazySample | None = None
+    with tarfile.open(fileobj=_HeaderReader(tar), mode="r:") as archive:
+        for member in archive:
+            if not member.isreg():
+                continue
+            prefix, suffix = base_plus_ext(member.name)
+            if prefix is None:
+                continue
+            if current is None or prefix != current["__key__"]:
+                if current is not None:
+                    yield current
+                current = LazySample(tar, prefix, url)
+            current._add(suffix.lower(), member.offset_data, member.size)
+    if current is not None:
+        yield current
+
+
+class _HeaderReader:
+    """A minimal seekable file for ``tarfile`` on top of ``pread``: tarfile reads the 512-byte headers
+    and seeks over member data, so the data itself is never read here."""
+
+    def __init__(self, tar: _TarFile):
+        self.tar, self.pos = tar, 0
+
+    def read(self, size: int = -1) -> bytes:
+        if size is None or size < 0:
+            size = max(0, self.tar.size - self.pos)
+        data = os.pread(self.tar.fd, size, self.pos)
+        self.pos += len(data)
+        return data
+
+    def seek(self, offset: int, whence: int = 0) -> int:
+        self.pos = {0: offset, 1: self.pos + offset, 2: self.tar.size + offset}[whence]
+        return self.pos
+
+    def tell(self) -> int:
+        return self.pos
+
+
+def iter_samples(urls: Iterator[str], *, on_error: Callable[[Exception, str], None]) -> Iterator[Mapping]:
+    """Samples of each url in turn (lazy for local tars, streamed by webdataset otherwise).
+
+    ``on_error(exc, url)`` is called for an unreadable tar (it may raise); the samples read before
+    the error are kept, the rest of that tar is skipped.
+    """
+    for url in urls:
+        if local_path(url) is None:
+            yield from _streamed_samples(url, on_error=on_error)
+            continue
+        try:
+            yield from local_samples(url)
+        except (OSError, tarfile.TarError) as exc:
+            on_error(exc, url)
+
+
+def _streamed_samples(url: str, *, on_error: Callable[[Exception, str], None]) -> Iterator[dict]:
+    from webdataset.tariterators import group_by_keys, tar_file_expander, url_opener
+
+    def handler(exn: Exception) -> bool:
+        on_error(exn, url)
+        return True
+
+    # a 4 MiB read buffer: tarfile streams members in 10 KiB records
+    streams = url_opener([{"url": url}], handler=handler, bufsize=4 << 20)
+    yield from group_by_keys(tar_file_expander(streams, handler=handler), handler=handler)

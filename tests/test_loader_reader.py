@@ -1,0 +1,130 @@
+"""The lazy local tar reader and the recycled worker buffers, on real shards."""
+
+from __future__ import annotations
+
+import dataclasses
+import tarfile
+from pathlib import Path
+
+import pytest
+import torch
+import webdataset as wds
+from test_shard_fixtures import make_raw_tree, one_torch_thread, run_command, write_scene_list
+
+from mmsf.commands import shard as shard_command
+from mmsf.commands import split as split_command
+from mmsf.data import shard_reader
+from mmsf.data.loader import SLOTS_PER_WORKER, BufferPool, ClipBatch, LoaderConfig, SlotTracker, make_loader
+from mmsf.data.shards import shard_urls
+
+A, B, C = (f"2011_09_26_drive_000{i}_sync" for i in (1, 2, 3))
+
+single_thread = pytest.fixture(autouse=True)(one_torch_thread)
+
+
+@pytest.fixture(scope="module")
+def shards(tmp_path_factory):
+    tmp = tmp_path_factory.mktemp("reader")
+    root = make_raw_tree(tmp / "raw", {A: 13, B: 9, C: 5})
+    split = tmp / "split.json"
+    run_command(split_command, ["--train", str(write_scene_list(tmp / "t.txt", [A, B])),
+                                "--val", str(write_scene_list(tmp / "v.txt", [C])), "--root", str(root),
+                                "--out", str(split)])
+    out = tmp / "shards"
+    run_command(shard_command, ["--split", str(split), "--subset", "train", "--root", str(root),
+                                "--out", str(out), "--shards", "2", "--no-progress"])
+    return out
+
+
+def test_lazy_samples_equal_plain_webdataset_samples(shards):
+    urls = shard_urls(shards)
+    plain = list(wds.WebDataset(urls, shardshuffle=False))
+    lazy = list(shard_reader.iter_samples(iter(urls), on_error=lambda exc, url: pytest.fail(f"{url}: {exc}")))
+    assert len(lazy) == len(plain) == 5
+    for ours, theirs in zip(lazy, plain):
+        assert set(ours) == set(theirs) - {"__local_path__"}
+        assert all(ours[k] == theirs[k] for k in ours)
+    file_urls = [f"file://{u}" for u in urls]
+    assert [s["__key__"] for s in shard_reader.iter_samples(iter(file_urls), on_error=pytest.fail)] == \
+        [s["__key__"] for s in plain]
+
+
+def test_only_the_fields_a_window_needs_are_read(shards, monkeypatch):
+    sizes = {}
+    read_bytes = []
+    real_read = shard_reader._TarFile.read
+
+    def counting_read(self, offset, size, name):
+        read_bytes.append(size)
+        return real_read(self, offset, size, name)
+
+    url = shard_urls(shards)[0]
+    with tarfile.open(url) as tar:
+        for m in tar.getmembers():
+            sizes[m.name] = m.size
+    monkeypatch.setattr(shard_reader._TarFile, "read", counting_read)
+    cfg = LoaderConfig(height=32, width=96, frames=5, windows="first", shardshuffle=False)
+    batches = list(make_loader([url], cfg))
+    assert batches
+    images = {n: s for n, s in sizes.items() if n.split(".")[1][0] in "lr"}
+    stored = len(images) / len(batches)  # l and r images per sample
+    assert stored > 10  # 8-frame runs: more frames are stored than a 5-frame window uses
+    assert len(read_bytes) == len(batches) * (10 + 2)  # 5 left + 5 right images, calib.json, meta.json
+    assert sum(read_bytes) < sum(sizes.values())
+
+
+def test_a_tar_cut_inside_a_member_is_an_unreadable_shard(shards, tmp_path):
+    data = Path(shard_urls(shards)[0]).read_bytes()
+    cut = tmp_path / "cut.tar"
+    cut.write_bytes(data[:5000])
+    errors = []
+    samples = list(shard_reader.iter_samples(iter([str(cut)]), on_error=lambda e, u: errors.append((e, u))))
+    assert samples == [] and len(errors) == 1 and errors[0][1] == str(cut)
+    missing = tmp_path / "missing.tar"
+    list(shard_reader.iter_samples(iter([str(missing)]), on_error=lambda e, u: errors.append((e, u))))
+    assert isinstance(errors[1][0], FileNotFoundError) and errors[1][1] == str(missing)
+
+
+def _batch(left, right) -> ClipBatch:
+    return ClipBatch(left=left, right=right, k_left=torch.eye(3)[None], k_right=torch.eye(3)[None],
+                     baseline=torch.ones(1), keys=["k"])
+
+
+def test_pool_reuses_a_slot_only_when_every_tensor_of_its_batch_is_gone():
+    # In a real run the consumer's tensors map the worker's shared memory separately; clones stand in
+    # for those mappings here (the pool keeps its own buffers alive, as a worker does).
+    tracker = SlotTracker(num_workers=1)
+    pool = BufferPool(tracker.flags[0], (1, 2, 3, 4, 5))
+    slot, left, right = pool.acquire()
+    mine = _batch(left.clone(), right.clone())
+    tracker.hold(0, slot, mine)
+    view = mine.left[0, 1]  # the user keeps a view of the batch
+    del mine
+    tracker.sweep()
+    second, left2, right2 = pool.acquire()
+    assert second != slot and int(tracker.flags[0, slot]) == 1
+    mine2 = _batch(left2.clone(), right2.clone())
+    tracker.hold(0, second, mine2)
+    del view
+    tracker.sweep()
+    assert int(tracker.flags[0, slot]) == 0 and int(tracker.flags[0, second]) == 1  # mine2 still alive
+    again, left3, _ = pool.acquire()
+    assert again == slot and left3.data_ptr() == left.data_ptr()
+    held = [pool.acquire() for _ in range(SLOTS_PER_WORKER)]
+    assert [s for s, _, _ in held][-1] == -1  # every slot busy: a fresh untracked buffer, never a wait
+
+
+def test_batches_the_user_keeps_are_never_overwritten_by_workers(shards):
+    cfg = LoaderConfig(height=24, width=64, windows="all", shardshuffle=False, num_workers=2)
+    kept, seen = [], {}
+    loader = make_loader(shard_urls(shards), cfg)
+    for i, batch in enumerate(loader):
+        seen[batch.keys[0], batch.frames[0]] = batch.left.clone()
+        if i % 3 == 0:
+            kept.append((batch, batch.left.clone(), batch.right.clone()))
+    assert len(seen) == 9 + 5
+    assert loader.stats["recycled_batches"] > 0  # some batches were written into recycled buffers
+    assert all(torch.equal(b.left, left) and torch.equal(b.right, right) for b, left, right in kept)
+    local = {(b.keys[0], b.frames[0]): b.left for b in make_loader(shard_urls(shards),
+                                                                    dataclasses.replace(cfg, num_workers=0))}
+    assert local.keys() == seen.keys() and all(torch.equal(local[k], seen[k]) for k in local)
