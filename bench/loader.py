@@ -7,13 +7,18 @@ per second (10 PNG decodes each):
   (a) bare: ``--workers`` processes each running ``cv2.imdecode`` on the 10 PNGs of a sample;
   (b) mmsf loader, ``--workers`` workers, decode only (full resolution, no augmentation);
   (c) mmsf loader, ``--workers`` workers, the training recipe (370x1224 crop, flip, scale-crop-resize
-      to 256x832, photometric).
-Rates are steady state: timing starts at the first sample (worker start-up excluded in all three).
+      to 256x832, photometric);
+each of (b), (c) with float32 output (the default: frames in [0, 1]) and with uint8 output (levels +
+per-channel tables, normalised on the training device by ``ClipBatch.normalised``).
+Rates are steady state: timing starts at the first sample (worker start-up excluded in all).
+A second ratio compares CPU seconds per sample (all processes; fixed costs removed with a 2-sample
+run), which stays meaningful when other work shares the cores and the rates do not.
 """
 
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import multiprocessing as mp
 import os
 import sys
@@ -34,39 +39,54 @@ from mmsf.data.shards import shard_urls, write_raw_shards  # noqa: E402
 from mmsf.data.splits import Split, write_split  # noqa: E402
 
 
-def _decode_worker(args) -> tuple[float, float]:
+def _decode_worker(args) -> tuple[float, float, float]:
     pngs, repeats = args
     cv2.setNumThreads(1)
     for data in pngs:  # warm-up
         cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    start = time.perf_counter()
+    start, cpu = time.perf_counter(), time.process_time()
     for _ in range(repeats):
         for data in pngs:
             cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
-    return start, time.perf_counter()
+    return start, time.perf_counter(), (time.process_time() - cpu) / repeats
 
 
-def bare_rate(pngs: list[bytes], samples: int, workers: int) -> float:
+def bare_rate(pngs: list[bytes], samples: int, workers: int) -> tuple[float, float]:
+    """(samples/s, CPU s per sample)."""
     per_worker = -(-samples // workers)
     with mp.get_context("spawn").Pool(workers) as pool:
         spans = pool.map(_decode_worker, [(pngs, per_worker)] * workers)
-    return per_worker * workers / (max(e for _, e in spans) - min(s for s, _ in spans))
+    rate = per_worker * workers / (max(e for _, e, _ in spans) - min(s for s, _, _ in spans))
+    return rate, float(np.mean([c for _, _, c in spans]))
 
 
-def loader_rate(urls: list[str], cfg: LoaderConfig) -> float:
+def _cpu_seconds() -> float:
+    t = os.times()
+    return t.user + t.system + t.children_user + t.children_system  # workers count once joined
+
+
+def loader_rate(urls: list[str], cfg: LoaderConfig) -> tuple[float, float]:
+    """(samples/s, CPU s per sample) of the loader: main process and its (joined) workers."""
     start, count = None, 0
+    cpu = _cpu_seconds()
     for batch in make_loader(urls, cfg):
         if start is None:
             start = time.perf_counter()
             continue
         count += len(batch.keys)
-    return count / (time.perf_counter() - start)
+    rate = count / (time.perf_counter() - start)
+    cpu = _cpu_seconds() - cpu
+    fixed = _cpu_seconds()
+    for _ in make_loader(urls, dataclasses.replace(cfg, epoch_samples=2)):
+        pass
+    fixed = _cpu_seconds() - fixed
+    return rate, (cpu - fixed) / (cfg.epoch_samples - 2)
 
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--frames", type=int, default=16, help="frames of the one benchmark drive")
-    parser.add_argument("--samples", type=int, default=24, help="5-frame stereo samples timed per method")
+    parser.add_argument("--samples", type=int, default=40, help="5-frame stereo samples timed per method")
     parser.add_argument("--workers", type=int, default=2)
     args = parser.parse_args()
     with tempfile.TemporaryDirectory(dir=os.environ.get("BENCH_DIR")) as tmp:
@@ -84,14 +104,16 @@ def main() -> None:
                       shuffle_buffer=0)
         decode_cfg = LoaderConfig(height=375, width=1242, augment=False, **common)
         train_cfg = LoaderConfig(height=256, width=832, crop_hw=(370, 1224), augment=True, **common)
-        bare = bare_rate(pngs, args.samples, args.workers)
-        decode = loader_rate(urls, decode_cfg)
-        train = loader_rate(urls, train_cfg)
+        bare, bare_cpu = bare_rate(pngs, args.samples, args.workers)
+        rows = [(f"{name}, {output} output", loader_rate(urls, dataclasses.replace(cfg, output=output)))
+                for name, cfg in (("decode only", decode_cfg), ("training augment", train_cfg))
+                for output in ("float32", "uint8")]
     print(f"{args.workers} processes, 5-frame stereo samples (10 PNGs of 375x1242, "
-          f"{sum(map(len, pngs)) / 10 / 1e6:.2f} MB each) per second:")
-    print(f"  bare cv2.imdecode:                {bare:6.2f} samples/s")
-    print(f"  mmsf loader, decode only:         {decode:6.2f} samples/s   ratio {decode / bare:.2f}x")
-    print(f"  mmsf loader, training augment:    {train:6.2f} samples/s   ratio {train / bare:.2f}x")
+          f"{sum(map(len, pngs)) / 10 / 1e6:.2f} MB each); target ratio >= 0.8:")
+    print(f"  {'bare cv2.imdecode':34s} {bare:6.2f} samples/s{'':14s}{bare_cpu * 1e3:6.1f} ms CPU/sample")
+    for name, (rate, cpu) in rows:
+        print(f"  {'mmsf loader, ' + name:34s} {rate:6.2f} samples/s ratio {rate / bare:.2f}x   "
+              f"{cpu * 1e3:6.1f} ms CPU/sample ratio {bare_cpu / cpu:.2f}x")
 
 
 if __name__ == "__main__":

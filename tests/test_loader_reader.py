@@ -128,3 +128,20 @@ def test_batches_the_user_keeps_are_never_overwritten_by_workers(shards):
     local = {(b.keys[0], b.frames[0]): b.left for b in make_loader(shard_urls(shards),
                                                                     dataclasses.replace(cfg, num_workers=0))}
     assert local.keys() == seen.keys() and all(torch.equal(local[k], seen[k]) for k in local)
+
+
+@pytest.mark.parametrize("num_workers", [0, 2])
+def test_uint8_output_normalised_on_the_device_equals_the_float_output(shards, num_workers):
+    cfg = LoaderConfig(height=24, width=64, crop_hw=(30, 90), augment=True, photometric_p=1.0, batch_size=2,
+                       shuffle_buffer=3, seed=5, windows="all", shardshuffle=False, num_workers=num_workers)
+    floats = list(make_loader(shard_urls(shards), cfg))
+    levels = list(make_loader(shard_urls(shards), dataclasses.replace(cfg, output="uint8")))
+    assert len(floats) == len(levels) > 3
+    for f, u in zip(floats, levels):
+        assert u.left.dtype == torch.uint8 and u.tables.shape == (len(u.keys), 3, 256)
+        assert f.tables is None and f.normalised() is f
+        n = u.to("cpu").normalised()
+        assert n.tables is None and n.left.dtype == torch.float32 and n.keys == f.keys
+        assert torch.equal(n.left, f.left) and torch.equal(n.right, f.right)  # bit-identical
+        assert torch.equal(n.k_left, f.k_left)
+    assert any(not torch.equal(u.tables[0], u.tables[1]) for u in levels)  # per-clip photometric draws

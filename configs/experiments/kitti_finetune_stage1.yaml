@@ -19,6 +19,7 @@ kitti_data:
   shuffle_buffer: 32         # per worker; a raw KITTI sample is ~14 MB (16 PNGs), shards already mix drives
   batch_size: 1
   num_workers: 4
+  output: uint8           # workers hand over uint8 + tables; normalised on the GPU
   resampled: true
   epoch_samples: 160
   strict: false
@@ -38,6 +39,7 @@ raw_data:
   shuffle_buffer: 32         # per worker; a raw KITTI sample is ~14 MB (16 PNGs), shards already mix drives
   batch_size: 1
   num_workers: 4
+  output: uint8           # workers hand over uint8 + tables; normalised on the GPU
   resampled: true
   epoch_samples: 7495
   strict: false
@@ -56,6 +58,7 @@ val_data:                 # the 40 held-out KITTI 2015 ids: resize only
   shuffle_buffer: 0
   batch_size: 1
   num_workers: 4
+  output: uint8           # workers hand over uint8 + tables; normalised on the GPU
   resampled: false
   epoch_samples: null
   strict: true

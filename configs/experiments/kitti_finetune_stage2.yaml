@@ -19,6 +19,7 @@ kitti_data:
   shuffle_buffer: 32         # per worker; a raw KITTI sample is ~14 MB (16 PNGs), shards already mix drives
   batch_size: 1
   num_workers: 4
+  output: uint8           # workers hand over uint8 + tables; normalised on the GPU
   resampled: true
   epoch_samples: 200
   strict: false
@@ -38,6 +39,7 @@ raw_data:
   shuffle_buffer: 32         # per worker; a raw KITTI sample is ~14 MB (16 PNGs), shards already mix drives
   batch_size: 1
   num_workers: 4
+  output: uint8           # workers hand over uint8 + tables; normalised on the GPU
   resampled: true
   epoch_samples: 7495
   strict: false

@@ -17,9 +17,10 @@ train_data:               # mmsf.data.loader.LoaderConfig
   scale_range: [0.93, 1.0]
   max_translation: 0.07
   flip_p: 0.5
-  shuffle_buffer: 32         # per worker; a raw KITTI sample is ~14 MB (16 PNGs), shards already mix drives
+  shuffle_buffer: 32         # per worker; a waiting sample is only its tar offsets (lazy reader)
   batch_size: 1           # the paper: one clip per iteration
   num_workers: 8
+  output: uint8           # workers hand over uint8 + tables; normalised on the GPU
   resampled: true         # endless shard resampling: every DDP rank steps equally
   epoch_samples: 6330     # one data epoch = 6,330 clips (the released sampler's epoch)
   strict: false           # skip (and count) undecodable clips
@@ -38,6 +39,7 @@ val_data:                 # the 7 validation drives: resize only, one pass
   shuffle_buffer: 0
   batch_size: 1
   num_workers: 4
+  output: uint8           # workers hand over uint8 + tables; normalised on the GPU
   resampled: false
   epoch_samples: null
   strict: true

@@ -164,7 +164,8 @@ def photometric(clip: Clip, *, gamma: float, brightness: float, colour: torch.Te
 
 @dataclass
 class RenderedClip:
-    """A rendered clip: left/right ``(T, 3, H, W)`` float32 RGB in [0, 1]; K ``(3, 3)`` float64."""
+    """A rendered clip: left/right ``(T, 3, H, W)`` RGB, float32 in [0, 1] or uint8 levels still to be
+    mapped through ``tables`` ``(3, 256)`` float32 (see ``render``); K ``(3, 3)`` float64."""
 
     left: torch.Tensor
     right: torch.Tensor
@@ -173,6 +174,7 @@ class RenderedClip:
     baseline: float
     gt: dict[str, torch.Tensor] | None = None
     k_gt: torch.Tensor | None = None
+    tables: torch.Tensor | None = None
 
 
 def _integer_shift(m: np.ndarray) -> tuple[int, int] | None:
@@ -182,23 +184,29 @@ def _integer_shift(m: np.ndarray) -> tuple[int, int] | None:
     return None
 
 
-def render(clip: Clip, *, left: torch.Tensor | None = None,
-           right: torch.Tensor | None = None) -> RenderedClip:
-    """Resample and normalise every frame into ``left`` / ``right`` ``(T, 3, H, W)`` float32 (new if None).
+def render(clip: Clip, *, left: torch.Tensor | None = None, right: torch.Tensor | None = None,
+           dtype: torch.dtype = torch.float32) -> RenderedClip:
+    """Resample every frame into ``left`` / ``right`` ``(T, 3, H, W)`` of ``dtype`` (new if None).
 
-    The buffers may live in shared memory (the loader's worker batches); they are written once.
+    float32: the RGB planes are written through the per-channel tables (photometric and /255) in
+    the same pass. uint8: the resampled RGB levels are written as they are and the tables travel
+    with the clip (``RenderedClip.tables``), to be applied later on the device that trains
+    (``mmsf.data.loader.ClipBatch.normalised``): a quarter of the bytes to move, and the same
+    float values in the end. The buffers may live in shared memory (the loader's worker batches).
     """
     import cv2
 
     (h, w), t = clip.hw, len(clip.left)
     tables = np.broadcast_to(NORMALISE, (3, 256)) if clip.tables is None else clip.tables
     luts = [np.ascontiguousarray(tables[c], dtype=np.float32).reshape(1, 256) for c in range(3)]
+    if dtype not in (torch.float32, torch.uint8):
+        raise ValueError(f"render writes float32 or uint8 frames, not {dtype}")
     outputs = []
     for frames, out in ((clip.left, left), (clip.right, right)):
         if out is None:
-            out = torch.empty((t, 3, h, w), dtype=torch.float32)
-        if tuple(out.shape) != (t, 3, h, w) or out.dtype != torch.float32 or not out.is_contiguous():
-            raise ValueError(f"render buffer must be contiguous float32 {(t, 3, h, w)}, got "
+            out = torch.empty((t, 3, h, w), dtype=dtype)
+        if tuple(out.shape) != (t, 3, h, w) or out.dtype != dtype or not out.is_contiguous():
+            raise ValueError(f"render buffer must be contiguous {dtype} {(t, 3, h, w)}, got "
                              f"{out.dtype} {tuple(out.shape)}")
         planes_out = out.numpy()
         shift = _integer_shift(clip.to_source)
@@ -209,6 +217,10 @@ def render(clip: Clip, *, left: torch.Tensor | None = None,
                 img = cv2.warpAffine(frame, clip.to_source[:2], (w, h),
                                      flags=cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP,
                                      borderMode=cv2.BORDER_REPLICATE)
+            if dtype == torch.uint8:  # BGR (H, W, 3) -> RGB planes, one pass, in place
+                dst = [planes_out[i, c] for c in range(3)]
+                cv2.mixChannels([img], dst, [0, 2, 1, 1, 2, 0])
+                continue
             bgr = cv2.split(img)
             for c in range(3):  # RGB output channel c is BGR plane 2 - c
                 dst = planes_out[i, c]
@@ -217,9 +229,10 @@ def render(clip: Clip, *, left: torch.Tensor | None = None,
                     dst[...] = res
         outputs.append(out)
     k_gt = None if clip.k_gt is None else torch.from_numpy(np.asarray(clip.k_gt, dtype=np.float64))
+    out_tables = None if dtype == torch.float32 else torch.from_numpy(np.stack([lut[0] for lut in luts]))
     return RenderedClip(outputs[0], outputs[1], torch.from_numpy(np.asarray(clip.k_left, dtype=np.float64)),
                         torch.from_numpy(np.asarray(clip.k_right, dtype=np.float64)), clip.baseline,
-                        clip.gt, k_gt)
+                        clip.gt, k_gt, out_tables)
 
 
 def _uniform(gen: torch.Generator, low: float, high: float, size: int = 1) -> torch.Tensor:

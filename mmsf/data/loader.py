@@ -65,6 +65,7 @@ class LoaderConfig:
     windows: Literal["auto", "random", "first", "all"] = "auto"
     shardshuffle: bool = True  # shuffle the shard order per epoch (same order on every rank)
     exact_intrinsics: bool = True  # False: the released conventions (cx' = W - cx, scale W'/w)
+    output: Literal["float32", "uint8"] = "float32"  # uint8: normalise on the device (ClipBatch.normalised)
     rank: int | None = None  # None: torch.distributed, else env RANK, else 0
     world_size: int | None = None  # None: torch.distributed, else env WORLD_SIZE, else 1
 
@@ -75,6 +76,8 @@ class LoaderConfig:
             raise ValueError("num_workers and shuffle_buffer must be >= 0")
         if not 0 < self.scale_range[0] <= self.scale_range[1] <= 1:
             raise ValueError(f"scale_range must satisfy 0 < lo <= hi <= 1, got {self.scale_range}")
+        if self.output not in ("float32", "uint8"):
+            raise ValueError(f"output must be float32 or uint8, got {self.output!r}")
         if self.epoch_samples is not None and self.epoch_samples < 1:
             raise ValueError(f"epoch_samples must be >= 1 or null, got {self.epoch_samples}")
         for name in ("photometric_p", "flip_p", "max_translation"):
@@ -113,7 +116,12 @@ class KittiGT:
 
 @dataclass
 class ClipBatch:
-    """left/right ``(B, T, 3, H, W)`` in [0, 1]; k_* ``(B, 3, 3)`` valid at (H, W); baseline ``(B,)`` m."""
+    """left/right ``(B, T, 3, H, W)`` float32 in [0, 1]; k_* ``(B, 3, 3)`` valid at (H, W); baseline (B,) m.
+
+    With ``LoaderConfig.output="uint8"`` left/right hold uint8 RGB levels and ``tables`` ``(B, 3, 256)``
+    the float value of each level per channel (photometric augmentation and /255 composed); call
+    ``normalised()`` (after ``to(device)``) for the float32 frames.
+    """
 
     left: torch.Tensor
     right: torch.Tensor
@@ -123,10 +131,27 @@ class ClipBatch:
     keys: list[str]
     gt: KittiGT | None = None
     frames: list[tuple[int, ...]] = field(default_factory=list)  # source frame indices per clip
+    tables: torch.Tensor | None = None  # (B, 3, 256) float32 for uint8 frames, else None
 
     def to(self, device) -> ClipBatch:
         out = _to(self, device)
         return dataclasses.replace(out, gt=None if self.gt is None else self.gt.to(device))
+
+    def normalised(self) -> ClipBatch:
+        """The batch with float32 frames in [0, 1], computed where the frames are (a float batch as is).
+
+        Exactly the values the float32 loader output has: both apply the same table to the same level.
+        """
+        if self.tables is None:
+            return self
+        b, t = self.left.shape[:2]
+        offset = (torch.arange(b * 3, device=self.left.device) * 256).view(b, 1, 3, 1, 1)
+        flat = self.tables.reshape(-1)
+
+        def lookup(frames: torch.Tensor) -> torch.Tensor:
+            return flat[frames.long() + offset]
+
+        return dataclasses.replace(self, left=lookup(self.left), right=lookup(self.right), tables=None)
 
 
 class SampleError(ValueError):
@@ -242,15 +267,15 @@ def decode_sample(sample: dict, cfg: LoaderConfig, rng: random.Random) -> list[t
     return clips
 
 
-def empty_frames(shape: tuple[int, ...]) -> torch.Tensor:
-    """Uninitialised float32 tensor; inside a DataLoader worker it lives in shared memory, so the
+def empty_frames(shape: tuple[int, ...], dtype: torch.dtype = torch.float32) -> torch.Tensor:
+    """Uninitialised tensor; inside a DataLoader worker it lives in shared memory, so the
     batch reaches the main process as a file descriptor instead of being copied (as torch's
     ``default_collate`` does in workers). Full-resolution clips are ~56 MB of float32."""
     if torch.utils.data.get_worker_info() is None:
-        return torch.empty(shape, dtype=torch.float32)
+        return torch.empty(shape, dtype=dtype)
     numel = int(np.prod(shape))
-    storage = torch.UntypedStorage._new_shared(numel * 4)
-    return torch.empty(0, dtype=torch.float32).set_(storage, 0, shape)
+    storage = torch.UntypedStorage._new_shared(numel * dtype.itemsize)
+    return torch.empty(0, dtype=dtype).set_(storage, 0, shape)
 
 
 SLOTS_PER_WORKER = 6  # > prefetch_factor (2) + the batch being consumed + the one being filled
@@ -268,8 +293,8 @@ class BufferPool:
     is busy a fresh, untracked buffer is used: the pool never blocks.
     """
 
-    def __init__(self, flags: torch.Tensor | None, shape: tuple[int, ...]):
-        self.flags, self.shape, self.buffers = flags, shape, []
+    def __init__(self, flags: torch.Tensor | None, shape: tuple[int, ...], dtype=torch.float32):
+        self.flags, self.shape, self.dtype, self.buffers = flags, shape, dtype, []
         self.reused = 0  # batches written into a recycled buffer
 
     def acquire(self) -> tuple[int, torch.Tensor, torch.Tensor]:
@@ -281,10 +306,13 @@ class BufferPool:
                     self.reused += 1
                     return slot, *pair
             if len(self.buffers) < len(self.flags):
-                self.buffers.append((empty_frames(self.shape), empty_frames(self.shape)))
+                self.buffers.append(self._fresh())
                 self.flags[len(self.buffers) - 1] = 1
                 return len(self.buffers) - 1, *self.buffers[-1]
-        return -1, empty_frames(self.shape), empty_frames(self.shape)
+        return -1, *self._fresh()
+
+    def _fresh(self) -> tuple[torch.Tensor, torch.Tensor]:
+        return empty_frames(self.shape, self.dtype), empty_frames(self.shape, self.dtype)
 
 
 class SlotTracker:
@@ -335,7 +363,8 @@ def process_clip(clip: Clip, cfg: LoaderConfig, gen: torch.Generator, *,
                                                 max_translation=cfg.max_translation, gen=gen, exact=exact)
         if float(torch.rand(1, generator=gen)) < cfg.photometric_p:
             clip = augment.random_photometric(clip, gen=gen)
-    return augment.render(clip, left=left, right=right)
+    dtype = torch.uint8 if cfg.output == "uint8" else torch.float32
+    return augment.render(clip, left=left, right=right, dtype=dtype)
 
 
 def collate(items: list[tuple[RenderedClip, str, tuple[int, ...]]], *,
@@ -360,7 +389,8 @@ def collate(items: list[tuple[RenderedClip, str, tuple[int, ...]]], *,
         k_left=torch.stack([c.k_left for c in clips]).float(),
         k_right=torch.stack([c.k_right for c in clips]).float(),
         baseline=torch.tensor([c.baseline for c in clips], dtype=torch.float32),
-        keys=[k for _, k, _ in items], gt=gt, frames=[f for _, _, f in items])
+        keys=[k for _, k, _ in items], gt=gt, frames=[f for _, _, f in items],
+        tables=None if clips[0].tables is None else torch.stack([c.tables for c in clips]))
 
 
 def init_worker(worker_id: int) -> None:
@@ -441,7 +471,8 @@ class ClipDataset(torch.utils.data.IterableDataset):
             samples = wds.filters._shuffle(samples, bufsize=cfg.shuffle_buffer,
                                            initial=max(1, cfg.shuffle_buffer // 2), rng=rng)
         batch_shape = (cfg.batch_size, cfg.frames, 3, cfg.height, cfg.width)
-        pool = BufferPool(None if self.slot_flags is None else self.slot_flags[worker], batch_shape)
+        dtype = torch.uint8 if cfg.output == "uint8" else torch.float32
+        pool = BufferPool(None if self.slot_flags is None else self.slot_flags[worker], batch_shape, dtype)
         pending: list[tuple[RenderedClip, str, tuple[int, ...]]] = []
         slot, left, right = -1, None, None
         for sample in samples:
@@ -466,7 +497,7 @@ class ClipDataset(torch.utils.data.IterableDataset):
             n = len(pending)  # a last, partial batch: copied into buffers of its own size (once an epoch)
             batch = None
             if pending:
-                part = (empty_frames((n, *batch_shape[1:])), empty_frames((n, *batch_shape[1:])))
+                part = [empty_frames((n, *batch_shape[1:]), dtype) for _ in range(2)]
                 part[0].copy_(left[:n])
                 part[1].copy_(right[:n])
                 batch = collate(pending, left=part[0], right=part[1])

@@ -281,7 +281,7 @@ def fit(run: Run) -> Path:
     meter = Meter()  # loss parts averaged over the log interval
     try:
         while run.state.step < run.stop_step:
-            batch = next(run.streams[run.state.step % len(run.streams)]).to(info.device)
+            batch = next(run.streams[run.state.step % len(run.streams)]).to(info.device).normalised()
             lr = run.optimizer.param_groups[0]["lr"]  # the rate of this update (logged)
             values, output, applied = train_step(run, batch)
             skips = _check_skips(0 if applied else skips + 1, step=run.state.step, keys=batch.keys)

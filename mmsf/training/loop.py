@@ -73,7 +73,7 @@ def mean_over_clips(
         for batch in make_loader(urls, loader_config):
             if max_clips is not None and clips >= max_clips:
                 break
-            for name, (value, count) in clip_sums(batch.to(info.device)).items():
+            for name, (value, count) in clip_sums(batch.to(info.device).normalised()).items():
                 sums[name] = sums.get(name, 0.0) + float(value)
                 sums[f"{name}/count"] = sums.get(f"{name}/count", 0.0) + float(count)
             clips += 1
