@@ -173,3 +173,119 @@ def test_prefetch_keeps_order_and_reraises():
     early = prefetch(iter(range(100)), depth=1)
     assert next(early) == 0
     early.close()  # a consumer that stops early does not leave the producer thread blocked
+
+
+def expected_samples(root):
+    """Each sample of a raw shard set rebuilt from the source tree alone (not through the writer)."""
+    from mmsf.data.kitti_raw import parse_calib_cam_to_cam
+    from mmsf.data.shards import calib_record, json_bytes
+
+    samples = {}
+    for drive, num_frames in FRAMES.items():
+        calib = parse_calib_cam_to_cam(root / "2011_09_26" / "calib_cam_to_cam.txt")
+        for first, end, starts in clip_runs(num_frames, 5):
+            key = f"{drive}-{first:010d}"
+            sample = {"__key__": key, "calib.json": json_bytes(calib_record(calib, "2011_09_26"))}
+            for t, frame in enumerate(range(first, end)):
+                for view, camera in (("l", 2), ("r", 3)):
+                    path = root / "2011_09_26" / drive / f"image_0{camera}" / "data" / f"{frame:010d}.png"
+                    sample[f"{view}{t}.png"] = path.read_bytes()
+            sample["meta.json"] = json_bytes({
+                "drive": drive, "date": "2011_09_26", "frames": list(range(first, end)),
+                "window_starts": list(starts), "clip_length": 5, "source": "kitti_raw"})
+            samples[key] = sample
+    return samples
+
+
+def test_every_tar_equals_webdataset_tarwriter_output_and_parallelism_changes_no_byte(data, monkeypatch):
+    from webdataset import TarWriter
+
+    import mmsf.data.shards as shards
+    from mmsf.data.shards import TAR_MTIME, TAR_USER
+
+    tmp, root, _ = data
+    out = shard(data, tmp / "ref")
+    index = read_index(out)
+    expected = expected_samples(root)
+    for entry in index["shards"]:
+        with open(tmp / "ref.tar", "wb") as fh:
+            writer = TarWriter(fh, user=TAR_USER, group=TAR_USER, encoder=False, mtime=TAR_MTIME,
+                               compress=False)
+            for key in entry["samples"]:
+                writer.write(expected[key])
+            writer.close()
+        reference = (tmp / "ref.tar").read_bytes()
+        assert (out / entry["name"]).read_bytes() == reference, entry["name"]
+        assert entry["sha256"] == hashlib.sha256(reference).hexdigest() and entry["bytes"] == len(reference)
+    for parallel in (1, 3):  # one shard at a time, or every shard at once: the same bytes
+        monkeypatch.setattr(shards, "PARALLEL_SHARDS", parallel)
+        other = shard(data, tmp / f"parallel{parallel}")
+        assert (other / "index.json").read_bytes() == (out / "index.json").read_bytes()
+        for entry in index["shards"]:
+            assert (other / entry["name"]).read_bytes() == (out / entry["name"]).read_bytes()
+
+
+def test_mapped_frames_and_an_empty_frame(data, tmp_path):
+    from mmsf.data.shards import FrameSource, map_frame
+
+    _, root, split = data
+    path = root / "2011_09_26" / A / "image_02" / "data" / "0000000003.png"
+    assert bytes(map_frame(path)) == path.read_bytes()
+    with pytest.raises(FileNotFoundError, match="nope.png: frame not found"):
+        map_frame(tmp_path / "nope.png")
+    (tmp_path / "empty.png").write_bytes(b"")
+    assert map_frame(tmp_path / "empty.png") == b""
+    with pytest.raises(ValueError, match="empty.png: empty image file"):
+        FrameSource(image_format="png", verify="crc").read(tmp_path / "empty.png", (96, 32))
+    broken = make_raw_tree(tmp_path / "raw", {**FRAMES, D: 6})
+    (broken / "2011_09_26" / B / "image_02" / "data" / "0000000002.png").write_bytes(b"")
+    args = ["--split", str(split), "--subset", "train", "--root", str(broken), "--out", str(tmp_path / "o"),
+            "--shards", "3", "--no-progress"]
+    with pytest.raises(ValueError, match=f"{B}/image_02/data/0000000002.png: empty image file"):
+        run_command(shard_command, args)
+    assert not (tmp_path / "o").exists() and not list(tmp_path.glob(".o.*"))
+
+
+def test_fast_member_header_equals_tarfile_header():
+    import random
+    import string
+
+    from mmsf.data.shards import _tarfile_member_header, tar_member_header
+
+    rng = random.Random(0)
+    cases = [(name, size) for name in ("x", "a" * 100, "a" * 101, "é.png", "k-0000000000.l0.png", "a/b c.png")
+             for size in (0, 1, 511, 512, 1 << 20, 8**11 - 1, 8**11)]
+    alphabet = string.ascii_letters + string.digits + "._-/ "
+    for _ in range(500):  # names around the 100-byte USTAR limit, sizes around the 8 GiB one
+        name = "".join(rng.choice(alphabet) for _ in range(rng.randint(1, 110)))
+        cases.append((name, rng.choice([rng.randint(0, 1 << 24), rng.randint(8**11 - 3, 8**11 + 3)])))
+    for name, size in cases:
+        assert tar_member_header(name, size) == _tarfile_member_header(name, size), (name, size)
+
+
+def test_a_failing_shard_stops_the_others_and_its_own_error_surfaces(tmp_path, monkeypatch):
+    import threading
+    import time
+
+    import mmsf.data.shards as shards
+
+    monkeypatch.setattr(shards, "PARALLEL_SHARDS", 2)
+    keys = [f"k-{i:03d}" for i in range(40)]
+    order = shards.assign_shards(len(keys), 4, 0)
+    bad = order[1][2]  # the third sample of shard 1, written while shard 0 is in flight
+    calls, lock = [], threading.Lock()
+
+    def make_sample(i):
+        with lock:
+            calls.append(i)
+        if i == bad:
+            raise ValueError(f"frame {i}.png: corrupted PNG")
+        time.sleep(0.05)
+        return {"__key__": keys[i], "x.bin": bytes(100)}
+
+    with pytest.raises(ValueError, match=f"frame {bad}.png: corrupted PNG"):
+        shards.write_shard_set(out_dir=tmp_path / "set", keys=keys, make_sample=make_sample, num_shards=4,
+                               seed=0, extra={}, progress=False)
+    assert not (tmp_path / "set").exists() and list(tmp_path.iterdir()) == []
+    assert not set(calls) & set(order[2] + order[3])  # never started
+    assert len(set(calls) & set(order[0])) < len(order[0])  # stopped early (it needs 0.5 s alone)

@@ -8,10 +8,15 @@ A shard set is a directory::
 
 Determinism: same samples and seed give byte-identical tars. Members are written by webdataset's
 ``TarWriter`` (USTAR, fixed mtime, uid/gid 0, fixed user/group names, mode 0444), fields of a sample in
-sorted order, samples in a seeded permutation order (``write_tar`` writes the same bytes directly,
-hashing in a second thread while the next sample is read in a third). Samples are spread over the
-shards round-robin along one seeded permutation of all samples, so every shard mixes drives and a
-small shuffle buffer suffices. The set is written into a temporary sibling directory and renamed into place.
+sorted order, samples in a seeded permutation order. Samples are spread over the shards round-robin
+along one seeded permutation of all samples, so every shard mixes drives and a small shuffle buffer
+suffices. The set is written into a temporary sibling directory and renamed into place.
+
+Speed (bench/shard.py): ``write_tar`` writes the same bytes as ``TarWriter`` directly (patched USTAR
+headers, one write per member) and hashes what it writes in a second thread; raw frames are memory
+maps of the source files (no copy before the CRC walk, the write and the sha256); the next sample is
+read in a third thread; ``PARALLEL_SHARDS`` shards are written at once (one sha256 stream runs on one
+core); each tar is flushed to disk as it grows. None of this changes a byte of the output.
 """
 
 from __future__ import annotations
@@ -20,6 +25,7 @@ import contextlib
 import hashlib
 import json
 import logging
+import mmap
 import os
 import queue
 import shutil
@@ -28,7 +34,7 @@ import tarfile
 import threading
 import zlib
 from collections.abc import Callable, Iterable, Iterator
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from pathlib import Path
 
 import numpy as np
@@ -44,11 +50,20 @@ INDEX_NAME = "index.json"
 TAR_MTIME = 946684800.0
 TAR_USER = "mmsf"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+# Shards written at once by ``write_shard_set``: one stream (reader, writer and sha256 threads) keeps
+# up to ~1.5 cores busy; 2 streams on the 2-core dev machine were 10-30 % faster than 1 (bench/shard.py).
+# More cores get more streams (untested beyond 2 cores; the disk caps it eventually, hence at most 8).
+PARALLEL_SHARDS = max(2, min(8, (os.cpu_count() or 2) // 2))
 
 
 def json_bytes(obj) -> bytes:
     """Canonical JSON bytes (sorted keys, no whitespace variation) for tar members."""
     return json.dumps(obj, sort_keys=True, separators=(",", ":")).encode("utf-8")
+
+
+def is_png(data) -> bool:
+    """Whether ``data`` (bytes or any buffer, e.g. a memory map) starts with the PNG signature."""
+    return bytes(memoryview(data)[: len(PNG_SIGNATURE)]) == PNG_SIGNATURE
 
 
 def png_size(data: bytes, name: str, *, bit_depth: int | None = 8) -> tuple[int, int]:
@@ -57,24 +72,25 @@ def png_size(data: bytes, name: str, *, bit_depth: int | None = 8) -> tuple[int,
     Catches truncated, corrupted and non-PNG files at byte-copy speed (CRC-32 runs at GB/s), so the
     shard writer can keep the original bytes without decoding them.
     """
-    if not data.startswith(PNG_SIGNATURE):
-        raise ValueError(f"{name}: not a PNG file (bad signature)")
-    pos, size, seen_end = len(PNG_SIGNATURE), None, False
     view = memoryview(data)
-    while pos < len(data):
-        if pos + 12 > len(data):
+    if not is_png(view):
+        raise ValueError(f"{name}: not a PNG file (bad signature)")
+    pos, size, seen_end, total = len(PNG_SIGNATURE), None, False, len(view)
+    # encoders write IDAT in 8 KiB chunks (~130 per KITTI frame): keep the per-chunk Python work small
+    unpack_from, crc32 = struct.unpack_from, zlib.crc32
+    while pos < total:
+        if pos + 12 > total:
             raise ValueError(f"{name}: truncated PNG (incomplete chunk at byte {pos})")
-        length, ctype = struct.unpack(">I4s", view[pos : pos + 8])
+        length, ctype = unpack_from(">I4s", view, pos)
         end = pos + 12 + length
-        if end > len(data):
+        if end > total:
             raise ValueError(f"{name}: truncated PNG (chunk {ctype!r} runs past the end of the file)")
-        (crc,) = struct.unpack(">I", view[end - 4 : end])
-        if zlib.crc32(view[pos + 4 : end - 4]) != crc:
+        if crc32(view[pos + 4 : end - 4]) != unpack_from(">I", view, end - 4)[0]:
             raise ValueError(f"{name}: corrupted PNG (CRC mismatch in chunk {ctype!r} at byte {pos})")
         if size is None:
             if ctype != b"IHDR" or length < 13:
                 raise ValueError(f"{name}: PNG does not start with an IHDR chunk")
-            w, h, depth = struct.unpack(">IIB", view[pos + 8 : pos + 17])
+            w, h, depth = unpack_from(">IIB", view, pos + 8)
             if bit_depth is not None and depth != bit_depth:
                 raise ValueError(f"{name}: expected a {bit_depth}-bit image, got bit depth {depth}")
             size = (w, h)
@@ -155,13 +171,71 @@ class _HashingSink:
         self._thread.join()
 
 
-def tar_member_header(name: str, size: int) -> bytes:
-    """The header webdataset's ``TarWriter(user=group=TAR_USER, mtime=TAR_MTIME)`` writes for a member:
-    tarfile's default format (PAX; plain USTAR for short ASCII names), mode 0444, uid/gid 0."""
+class _Writeback:
+    """Flushes a file being written to disk every ``STEP`` bytes, from a thread.
+
+    Without it the kernel keeps a shard's pages dirty until the final fsync, which then waits for the
+    whole tar (a quarter of the bench's wall time); flushing as it goes overlaps the disk with the
+    CPU work (sha256, CRC walk) and keeps the dirty page cache small on multi-GB shards.
+    """
+
+    STEP = 32 << 20
+
+    def __init__(self, fd: int):
+        self._fd, self._wake, self._done, self._error = fd, threading.Event(), False, None
+        self._thread = threading.Thread(target=self._run, name="shard-writeback", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        datasync = getattr(os, "fdatasync", os.fsync)  # macOS has no fdatasync
+        while True:
+            self._wake.wait()
+            self._wake.clear()
+            if self._done:
+                return
+            try:
+                datasync(self._fd)
+            except OSError as exc:  # raised by close(); the caller's final fsync would fail as well
+                self._error = exc
+                return
+
+    def kick(self) -> None:
+        self._wake.set()
+
+    def close(self) -> None:
+        self._done = True
+        self._wake.set()
+        self._thread.join()
+        if self._error is not None:
+            raise self._error
+
+
+def _tarfile_member_header(name: str, size: int) -> bytes:
     info = tarfile.TarInfo(name)
     info.size, info.mtime, info.mode = size, TAR_MTIME, 0o444
     info.uname = info.gname = TAR_USER
     return info.tobuf(tarfile.DEFAULT_FORMAT, tarfile.ENCODING, "surrogateescape")
+
+
+# tarfile's header for a short ASCII name: a constant PAX block (the float mtime is recorded as
+# "mtime=946684800.0", as webdataset's TarWriter does) + a USTAR block in which only the name, size and
+# checksum fields vary. Patching those is ~15x cheaper than tobuf (which was 3 % of the writer's CPU);
+# test_shard_raw pins the result to tobuf's.
+_TEMPLATE = _tarfile_member_header("x", 0)
+_PAX_PREFIX, _USTAR_TEMPLATE = _TEMPLATE[: -tarfile.BLOCKSIZE], _TEMPLATE[-tarfile.BLOCKSIZE :]
+
+
+def tar_member_header(name: str, size: int) -> bytes:
+    """The header webdataset's ``TarWriter(user=group=TAR_USER, mtime=TAR_MTIME)`` writes for a member:
+    tarfile's default format (PAX), mode 0444, uid/gid 0."""
+    if not name.isascii() or not 0 < len(name) <= tarfile.LENGTH_NAME or not 0 <= size < 8**11:
+        return _tarfile_member_header(name, size)  # PAX path/size records: leave them to tarfile
+    block = bytearray(_USTAR_TEMPLATE)
+    block[: tarfile.LENGTH_NAME] = name.encode("ascii").ljust(tarfile.LENGTH_NAME, tarfile.NUL)
+    block[124:136] = b"%011o\0" % size
+    block[148:156] = b" " * 8  # the checksum counts its own field as spaces
+    block[148:155] = b"%06o\0" % sum(block)
+    return _PAX_PREFIX + block
 
 
 def write_tar(path: Path, samples: Iterable[dict], *, sync: bool = True) -> tuple[int, str]:
@@ -169,11 +243,13 @@ def write_tar(path: Path, samples: Iterable[dict], *, sync: bool = True) -> tupl
 
     Byte-identical to webdataset's ``TarWriter`` (fields of a sample in sorted order, keys starting
     with "_" dropped, 512-byte blocks, two zero blocks, padded to 10 KiB records), written directly:
-    tarfile's stream mode copies every member through 10 KiB records. ``sync``: fsync before returning.
+    tarfile's stream mode copies every member through 10 KiB records. ``sync``: flush to disk as the
+    tar grows (``_Writeback``) and fsync before returning.
     """
-    offset = 0
+    offset = flushed = 0
     with open(path, "wb", buffering=0) as fh:
         sink = _HashingSink(fh)
+        writeback = _Writeback(fh.fileno()) if sync else None
         try:
             for sample in samples:
                 if "__key__" not in sample:
@@ -193,12 +269,18 @@ def write_tar(path: Path, samples: Iterable[dict], *, sync: bool = True) -> tupl
                     if pad:
                         sink.write(tarfile.NUL * pad)
                     offset += len(header) + size + pad
+                if writeback is not None and offset - flushed >= writeback.STEP:
+                    writeback.kick()
+                    flushed = offset
             offset += 2 * tarfile.BLOCKSIZE
             sink.write(tarfile.NUL * (2 * tarfile.BLOCKSIZE + (-offset % tarfile.RECORDSIZE)))
             digest = sink.finish()
         except BaseException:
             sink.abandon()
             raise
+        finally:
+            if writeback is not None:
+                writeback.close()
         if sync:
             os.fsync(fh.fileno())
     return sink.bytes, digest
@@ -270,6 +352,10 @@ def staging_dir(out_dir: Path):
     shutil.rmtree(old, ignore_errors=True)
 
 
+class _Cancelled(Exception):
+    """Raised inside a shard still being written once another shard has failed."""
+
+
 def write_shard_set(
     *,
     out_dir: Path,
@@ -283,7 +369,8 @@ def write_shard_set(
     """Write ``len(keys)`` samples (``make_sample(i)`` -> the sample dict of ``keys[i]``) as a shard set.
 
     ``num_shards`` is lowered to the number of samples when there are fewer (an empty shard would
-    starve a DDP rank); ``extra`` goes into index.json. Returns the index.
+    starve a DDP rank); ``extra`` goes into index.json. Returns the index. ``make_sample`` is called
+    from ``PARALLEL_SHARDS`` threads at once (different samples), so it must not keep unguarded state.
     """
     from tqdm import tqdm
 
@@ -299,27 +386,46 @@ def write_shard_set(
         log.warning("%s: %d shards requested for %d samples; writing %d shards", out_dir, num_shards,
                     len(keys), len(keys))
     groups = assign_shards(len(keys), min(num_shards, len(keys)), seed)
-    entries, syncs = [], []
+    stop, bar_lock = threading.Event(), threading.Lock()
     bar = tqdm(total=len(keys), desc=f"shard {out_dir.name}", unit="clip", disable=not progress)
-    with staging_dir(out_dir) as tmp, ThreadPoolExecutor(1) as syncer, bar:
-        for j, group in enumerate(groups):
-            name = SHARD_PATTERN % j
 
-            def samples(group=group):
-                for i in group:
-                    sample = make_sample(i)
-                    if sample["__key__"] != keys[i]:
-                        raise RuntimeError(f"sample {i}: key {sample['__key__']} != {keys[i]}")
-                    yield sample
+    def write_one(j: int, tmp: Path) -> dict:
+        name = SHARD_PATTERN % j
+
+        def samples():
+            for i in groups[j]:
+                if stop.is_set():
+                    raise _Cancelled
+                sample = make_sample(i)
+                if sample["__key__"] != keys[i]:
+                    raise RuntimeError(f"sample {i}: key {sample['__key__']} != {keys[i]}")
+                yield sample
+                with bar_lock:  # updated from several shards' reader threads
                     bar.update(1)
 
-            # the fsync of this shard runs in a thread while the next one is written
-            size, digest = write_tar(tmp / name, prefetch(samples()), sync=False)
-            syncs.append(syncer.submit(fsync_path, tmp / name))
-            entries.append({"name": name, "samples": [keys[i] for i in group], "num_samples": len(group),
-                            "bytes": size, "sha256": digest})
-        for job in syncs:  # every tar is durable before the index names it
-            job.result()
+        # fsync before the shard counts as written: every tar is durable before the index names it
+        size, digest = write_tar(tmp / name, prefetch(samples()), sync=True)
+        return {"name": name, "samples": [keys[i] for i in groups[j]], "num_samples": len(groups[j]),
+                "bytes": size, "sha256": digest}
+
+    with staging_dir(out_dir) as tmp, bar:
+        # Several shards in flight: the sha256 of one tar stream runs on one core at a time, so a
+        # second stream (its own reader, writer and hasher threads) keeps the other core busy, and
+        # one shard's fsync overlaps the others' writing. Each tar's bytes do not depend on timing.
+        with ThreadPoolExecutor(PARALLEL_SHARDS, thread_name_prefix="shard-writer") as pool:
+            futures = [pool.submit(write_one, j, tmp) for j in range(len(groups))]
+            try:
+                wait(futures, return_when=FIRST_EXCEPTION)
+            finally:  # on the first failure (or an interrupt) the shards still running stop early
+                if not all(f.done() and f.exception() is None for f in futures):
+                    stop.set()
+                    for future in futures:
+                        future.cancel()
+        failed = [f.exception() for f in futures if not f.cancelled() and f.exception() is not None]
+        real = [exc for exc in failed if not isinstance(exc, _Cancelled)]
+        if failed:
+            raise (real or failed)[0]  # the lowest-numbered shard's own error, not a cancellation
+        entries = [f.result() for f in futures]
         index = {"format": FORMAT, **extra, "num_samples": len(keys), "num_shards": len(entries),
                  "requested_shards": num_shards, "seed": seed, "shards": entries}
         atomic_write_json(tmp / INDEX_NAME, index)
@@ -426,7 +532,7 @@ class FrameSource:
     def _check(self, path: Path, data: bytes, image_size: tuple[int, int]) -> None:
         from mmsf.data.kitti_raw import decode_image
 
-        if self.verify == "decode" or not data.startswith(PNG_SIGNATURE):
+        if self.verify == "decode" or not is_png(data):
             img = decode_image(data, str(path))
             size = (img.shape[1], img.shape[0])
         else:
@@ -435,11 +541,11 @@ class FrameSource:
             raise ValueError(f"{path}: image is {size[0]}x{size[1]}, calibration says "
                              f"{image_size[0]}x{image_size[1]}")
 
-    def read(self, path: Path, image_size: tuple[int, int]) -> tuple[bytes, str]:
-        """(bytes to store, extension) of one frame."""
+    def read(self, path: Path, image_size: tuple[int, int]) -> tuple[bytes | memoryview, str]:
+        """(bytes to store (a read-only memory map, see ``map_frame``), extension) of one frame."""
         if self.image_format == "jpg" and path.suffix.lower() == ".png":
-            return _read_bytes(self.jpeg_dir / jpeg_name(path)), "jpg"
-        data = _read_bytes(path)
+            return map_frame(self.jpeg_dir / jpeg_name(path)), "jpg"
+        data = map_frame(path)
         ext = "jpg" if path.suffix.lower() in (".jpg", ".jpeg") else "png"
         if ext == "jpg" and self.image_format == "png":
             raise ValueError(f"{path}: source frame is a JPEG; use --image-format jpg to store JPEG frames")
@@ -454,6 +560,30 @@ def _read_bytes(path: Path) -> bytes:
         return path.read_bytes()
     except FileNotFoundError:
         raise FileNotFoundError(f"{path}: frame not found") from None
+
+
+def map_frame(path: Path) -> bytes | memoryview:
+    """The bytes of a frame file as a read-only memory map (empty files as ``b""``).
+
+    Why not ``read_bytes``: the CRC walk, the tar write and the sha256 then all read the page cache
+    directly, without copying every frame (twice: each is stored twice) into freshly allocated memory;
+    that copy and its page faults were a fifth of the writer's CPU time. The map lives as long as the
+    returned view (CPython frees it when the sample is written and hashed). Inputs must not be
+    truncated while the writer runs (a mapped page past the new end raises SIGBUS); a file that is
+    already truncated is an ordinary short buffer that the PNG check reports with its path.
+    """
+    if os.name != "posix":
+        return _read_bytes(path)
+    try:
+        fh = open(path, "rb")  # noqa: SIM115 (closed right after mapping; the map keeps no descriptor)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: frame not found") from None
+    with fh:
+        if os.fstat(fh.fileno()).st_size == 0:
+            return b""  # an empty file cannot be mapped
+        # MAP_POPULATE builds the page table in one go instead of one fault per 4 KiB page
+        flags = mmap.MAP_SHARED | getattr(mmap, "MAP_POPULATE", 0)
+        return memoryview(mmap.mmap(fh.fileno(), 0, flags=flags, prot=mmap.PROT_READ))
 
 
 def jpeg_name(path: Path) -> str:
