@@ -8,10 +8,8 @@ import logging
 import pytest
 import torch
 import webdataset as wds
-from test_shard_fixtures import make_raw_tree, one_torch_thread, run_command, write_scene_list
+from test_shard_fixtures import make_train_shards, one_torch_thread
 
-from mmsf.commands import shard as shard_command
-from mmsf.commands import split as split_command
 from mmsf.data.loader import LoaderConfig, make_loader
 from mmsf.data.shards import shard_urls, write_tar
 
@@ -25,16 +23,7 @@ single_thread = pytest.fixture(autouse=True)(one_torch_thread)
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("loader")
-    root = make_raw_tree(tmp / "raw", {**FRAMES, C: 5})
-    split = tmp / "split.json"
-    run_command(split_command, ["--train", str(write_scene_list(tmp / "t.txt", [A, B])),
-                                "--val", str(write_scene_list(tmp / "v.txt", [C])), "--root", str(root),
-                                "--out", str(split)])
-    out = tmp / "shards"
-    run_command(shard_command, ["--split", str(split), "--subset", "train", "--root", str(root),
-                                "--out", str(out), "--shards", "4", "--no-progress"])
-    return out
+    return make_train_shards(tmp_path_factory.mktemp("loader"), train=FRAMES, val={C: 5}, num_shards=4)
 
 
 def identity(batch, i=0, t=0) -> tuple[int, int, int]:

@@ -9,10 +9,8 @@ from pathlib import Path
 import pytest
 import torch
 import webdataset as wds
-from test_shard_fixtures import make_raw_tree, one_torch_thread, run_command, write_scene_list
+from test_shard_fixtures import make_train_shards, one_torch_thread
 
-from mmsf.commands import shard as shard_command
-from mmsf.commands import split as split_command
 from mmsf.data import shard_reader
 from mmsf.data.loader import SLOTS_PER_WORKER, BufferPool, ClipBatch, LoaderConfig, SlotTracker, make_loader
 from mmsf.data.shards import shard_urls
@@ -24,16 +22,7 @@ single_thread = pytest.fixture(autouse=True)(one_torch_thread)
 
 @pytest.fixture(scope="module")
 def shards(tmp_path_factory):
-    tmp = tmp_path_factory.mktemp("reader")
-    root = make_raw_tree(tmp / "raw", {A: 13, B: 9, C: 5})
-    split = tmp / "split.json"
-    run_command(split_command, ["--train", str(write_scene_list(tmp / "t.txt", [A, B])),
-                                "--val", str(write_scene_list(tmp / "v.txt", [C])), "--root", str(root),
-                                "--out", str(split)])
-    out = tmp / "shards"
-    run_command(shard_command, ["--split", str(split), "--subset", "train", "--root", str(root),
-                                "--out", str(out), "--shards", "2", "--no-progress"])
-    return out
+    return make_train_shards(tmp_path_factory.mktemp("reader"), train={A: 13, B: 9}, val={C: 5}, num_shards=2)
 
 
 def test_lazy_samples_equal_plain_webdataset_samples(shards):

@@ -102,3 +102,20 @@ def one_torch_thread():
     torch.set_num_threads(1)
     yield
     torch.set_num_threads(old)
+
+
+def make_train_shards(tmp: Path, *, train: dict[str, int], val: dict[str, int], num_shards: int) -> Path:
+    """A raw tree, a split (``train`` / ``val`` drive -> frame count) and the train subset's shard set
+    made by the real ``mmsf split`` and ``mmsf shard`` commands; returns the shard folder."""
+    from mmsf.commands import shard as shard_command
+    from mmsf.commands import split as split_command
+
+    root = make_raw_tree(tmp / "raw", {**train, **val})
+    split = tmp / "split.json"
+    run_command(split_command, ["--train", str(write_scene_list(tmp / "t.txt", list(train))),
+                                "--val", str(write_scene_list(tmp / "v.txt", list(val))), "--root", str(root),
+                                "--out", str(split)])
+    out = tmp / "shards"
+    run_command(shard_command, ["--split", str(split), "--subset", "train", "--root", str(root),
+                                "--out", str(out), "--shards", str(num_shards), "--no-progress"])
+    return out
