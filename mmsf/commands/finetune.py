@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from mmsf.commands.train import add_run_arguments, apply_run_arguments
+from mmsf.commands.train import add_run_arguments, apply_run_arguments, settle_run_directory
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -43,6 +43,7 @@ def run(args: argparse.Namespace) -> int:
     config = load_config(args.config, FinetuneConfig)
     info = init_distributed(device_choice=args.device)
     try:
+        settle_run_directory(args, config=config, info=info)
         final = finetune(
             config=config,
             init=args.init,

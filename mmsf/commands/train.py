@@ -21,6 +21,15 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         help="continue from OUT/checkpoints/latest.ckpt (start at step 0 if OUT has none yet)",
     )
     parser.add_argument(
+        "--on-config-change",
+        choices=("error", "restart"),
+        default="error",
+        help="with --resume, when OUT's latest checkpoint was written under a different experiment config: "
+        "error = refuse, naming the keys that differ; restart = move the old run (checkpoints/, "
+        "config.yaml, train_log.jsonl, tensorboard/, ranks/, final.ckpt) to OUT/stale/<UTC time>-step<N>/ "
+        "and start at step 0",
+    )
+    parser.add_argument(
         "--device",
         choices=("auto", "cpu", "cuda"),
         default="auto",
@@ -69,6 +78,14 @@ def apply_run_arguments(args: argparse.Namespace) -> None:
         torch.set_num_threads(args.threads)
 
 
+def settle_run_directory(args: argparse.Namespace, *, config, info) -> None:
+    """Apply --on-config-change to OUT before a resume (call on every rank, before training starts)."""
+    if args.resume:
+        from mmsf.training.fit import settle_config_change
+
+        settle_config_change(args.out, config=config, info=info, on_config_change=args.on_config_change)
+
+
 def run(args: argparse.Namespace) -> int:
     from mmsf.config import load_config
     from mmsf.training.config import ExperimentConfig
@@ -79,6 +96,7 @@ def run(args: argparse.Namespace) -> int:
     config = load_config(args.config, ExperimentConfig)
     info = init_distributed(device_choice=args.device)
     try:
+        settle_run_directory(args, config=config, info=info)
         final = train(
             config=config,
             out_dir=args.out,

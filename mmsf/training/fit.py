@@ -1,5 +1,6 @@
 """The optimisation loop shared by self-supervised training and fine-tuning.
 
+``settle_config_change`` (before a resume) moves a run made under another config aside when asked to;
 ``start`` makes the optimizer and the per-iteration schedule and restores ``latest`` when resuming;
 ``fit`` runs ``train_step`` until the stop step, logging, validating, checkpointing on the way, and
 writes ``final.ckpt`` last. What differs between training and fine-tuning (the step module, the
@@ -10,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import datetime
 import hashlib
 import logging
 import math
@@ -24,7 +26,7 @@ from mmsf.models.checkpoint import read_checkpoint
 from mmsf.training import state as ckpt
 from mmsf.training.config import OptimizerConfig, RunConfig, ScheduleConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects, all_reduce_mean, barrier
-from mmsf.training.logging import Meter, RunLogger, prediction_pictures
+from mmsf.training.logging import TRAIN_LOG, Meter, RunLogger, prediction_pictures
 from mmsf.training.schedule import build_scheduler, detach_disparity_at
 from mmsf.training.streams import DataStream
 from mmsf.utils.io import atomic_write_json
@@ -32,6 +34,13 @@ from mmsf.utils.io import atomic_write_json
 log = logging.getLogger(__name__)
 
 MAX_CONSECUTIVE_SKIPS = 10  # non-finite gradients this many steps in a row: the run has diverged
+CONFIG_CHANGE_POLICIES = ("error", "restart")
+CHECKPOINTS = "checkpoints"
+STALE = "stale"
+# What a run writes into its directory (here, state.py, logging.py). checkpoints/ comes last: it is what
+# makes the run resumable, so a crash part-way through moving leaves it in place and the next start
+# detects the change again and moves the rest.
+RUN_FILES = (ckpt.FINAL, "config.yaml", TRAIN_LOG, "tensorboard", "ranks", CHECKPOINTS)
 
 
 def autocast(device: torch.device, enabled: bool):
@@ -66,7 +75,7 @@ def state_hash(model: nn.Module) -> str:
 
 def prepare_out_dir(out_dir: Path, *, resume: bool, info: DistInfo) -> None:
     """Refuse to overwrite an existing run unless resuming."""
-    existing = [p for p in (out_dir / "checkpoints" / ckpt.LATEST, out_dir / ckpt.FINAL) if p.exists()]
+    existing = [p for p in (out_dir / CHECKPOINTS / ckpt.LATEST, out_dir / ckpt.FINAL) if p.exists()]
     if existing and not resume:
         raise ValueError(
             f"{out_dir}: already holds a run ({existing[0].name}); pass --resume to continue it "
@@ -75,6 +84,78 @@ def prepare_out_dir(out_dir: Path, *, resume: bool, info: DistInfo) -> None:
     if info.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
     barrier(info)
+
+
+def move_stale_run(out_dir: Path, *, step: int) -> Path:
+    """Rename the run files of ``out_dir`` into ``out_dir/stale/<UTC time>-step<step>/``; -> that folder.
+
+    Renames only (same filesystem, nothing copied or deleted); files of ``out_dir`` that are not in
+    ``RUN_FILES`` stay where they are.
+    """
+    stamp = datetime.datetime.now(datetime.UTC).strftime("%Y%m%dT%H%M%SZ")
+    (out_dir / STALE).mkdir(exist_ok=True)
+    dest, attempt = out_dir / STALE / f"{stamp}-step{step}", 1
+    while True:
+        try:
+            dest.mkdir()
+            break
+        except FileExistsError:  # two restarts within one second
+            attempt += 1
+            dest = out_dir / STALE / f"{stamp}-step{step}-{attempt}"
+    for name in RUN_FILES:
+        if (out_dir / name).exists():
+            (out_dir / name).rename(dest / name)
+    return dest
+
+
+def _retire_changed_run(out_dir: Path, *, config_dict: dict) -> str | None:
+    """Move the run aside if its resume checkpoint was written under another config; -> where, or None."""
+    found = ckpt.find_resume_checkpoint(out_dir / CHECKPOINTS)
+    if found is None:
+        return None
+    path, payload = found
+    diffs = ckpt.checkpoint_config_differences(payload, path, config=config_dict)
+    if not diffs:
+        return None
+    step = int(ckpt.checkpoint_extra(payload, path)["step"])
+    dest = move_stale_run(out_dir, step=step)
+    log.warning(
+        "%s: the experiment config differs from the checkpoint's (%s): the old run (step %d) was moved to "
+        "%s; starting again at step 0",
+        path,
+        "; ".join(diffs),
+        step,
+        dest,
+    )
+    return str(dest)
+
+
+def settle_config_change(out_dir: Path, *, config, info: DistInfo, on_config_change: str) -> Path | None:
+    """Before a resume: what to do when ``out_dir``'s checkpoint was written under a different config.
+
+    ``error``: nothing here (``start`` refuses the resume, naming the keys). ``restart``: the whole old
+    run is moved to ``out_dir/stale/<UTC time>-step<N>/`` so that ``start`` finds no checkpoint and
+    begins at step 0. Call on every rank: rank 0 alone reads and moves, the others get its outcome
+    (also its failure, so that no rank is left waiting). Returns the stale folder, or None.
+    """
+    if on_config_change not in CONFIG_CHANGE_POLICIES:
+        raise ValueError(
+            f"--on-config-change must be one of {', '.join(CONFIG_CHANGE_POLICIES)}, got {on_config_change!r}"
+        )
+    if on_config_change == "error":
+        return None
+    outcome, error = None, None
+    if info.is_main:
+        try:
+            outcome = {"moved": _retire_changed_run(out_dir, config_dict=to_dict(config))}
+        except Exception as exc:  # handed to the other ranks below, then raised here
+            outcome, error = {"error": f"{type(exc).__name__}: {exc}"}, exc
+    outcome = all_gather_objects(outcome, info=info)[0]
+    if error is not None:
+        raise error
+    if "error" in outcome:
+        raise RuntimeError(f"rank 0 could not check {out_dir} for a config change: {outcome['error']}")
+    return None if outcome["moved"] is None else Path(outcome["moved"])
 
 
 def init_weights(model: nn.Module, init: Path) -> None:
@@ -136,7 +217,7 @@ def start(
     scheduler = build_scheduler(optimizer, milestones=schedule.milestones, gamma=schedule.gamma)
     config_dict = to_dict(config)
     state = ckpt.TrainingState()
-    found = ckpt.find_resume_checkpoint(out_dir / "checkpoints") if resume else None
+    found = ckpt.find_resume_checkpoint(out_dir / CHECKPOINTS) if resume else None
     if found is not None:
         path, payload = found
         state = ckpt.restore_training(
@@ -160,7 +241,7 @@ def start(
             stream.load_state_dict(positions[stream.name])
         log.info("resumed from %s at step %d", path, state.step)
     elif resume:
-        log.info("%s: no checkpoint yet; starting at step 0", out_dir / "checkpoints")
+        log.info("%s: no checkpoint yet; starting at step 0", out_dir / CHECKPOINTS)
     if info.is_main:  # only now: a resume with a different config must not overwrite the run's config.yaml
         save_config(config, out_dir / "config.yaml")
     if info.distributed:
@@ -235,7 +316,7 @@ def _validate(run: Run, logger: RunLogger) -> None:
         run.state.best_value, run.state.best_step = value, run.state.step
         if run.info.is_main:
             ckpt.save_weights(
-                run.out_dir / "checkpoints" / ckpt.BEST,
+                run.out_dir / CHECKPOINTS / ckpt.BEST,
                 model=run.model,
                 kind="best",
                 step=run.state.step,
@@ -251,7 +332,7 @@ def _save_latest(run: Run, logger: RunLogger) -> None:
     logger.flush()
     if run.info.is_main:
         ckpt.save_latest(
-            run.out_dir / "checkpoints",
+            run.out_dir / CHECKPOINTS,
             model=run.model,
             optimizer=run.optimizer,
             scheduler=run.scheduler,

@@ -195,6 +195,11 @@ def config_differences(saved: dict, current: dict, prefix: str = "") -> list[str
     return diffs
 
 
+def checkpoint_config_differences(payload: dict, path: Path, *, config: dict) -> list[str]:
+    """``config_differences`` between the config a checkpoint was written under and ``config``."""
+    return config_differences(_listify(checkpoint_extra(payload, path)["config"]), _listify(config))
+
+
 def restore_training(
     payload: dict,
     path: Path,
@@ -207,7 +212,7 @@ def restore_training(
 ) -> TrainingState:
     """Load a ``latest`` payload into model/optimizer/scheduler/RNG; refuse a different config."""
     extra = checkpoint_extra(payload, path)
-    diffs = config_differences(_listify(extra["config"]), _listify(config))
+    diffs = checkpoint_config_differences(payload, path, config=config)
     if diffs:
         raise ValueError(f"{path}: the experiment config differs from the checkpoint's: {'; '.join(diffs)}")
     model.load_state_dict(payload["state_dict"])

@@ -2,7 +2,10 @@
 #
 # Both commands always get --resume: a retried or rerun job continues from its latest checkpoint
 # (DIR/checkpoints/, deliberately not an output, so Snakemake never deletes it) instead of restarting.
-# So --forcerun train continues the same run; to train again from scratch, delete DIR first.
+# So --forcerun train continues the same run. --on-config-change restart: when the experiment YAML was
+# edited (Snakemake reruns the stage), the run made under the old config is moved to
+# DIR/stale/<UTC time>-step<N>/ and training starts again at step 0; to restart an unchanged config
+# from scratch, delete DIR first.
 
 
 rule train:
@@ -27,8 +30,8 @@ rule train:
         gpu=config["train"]["gpus"],
     shell:
         "{params.launch} train --config {input.experiment:q} --out {params.out:q} --threads {threads}"
-        " --train-shards {params.train:q} --val-shards {params.val:q} --resume {params.max_steps}"
-        " > {log:q} 2>&1"
+        " --train-shards {params.train:q} --val-shards {params.val:q} --resume --on-config-change restart"
+        " {params.max_steps} > {log:q} 2>&1"
 
 
 rule finetune:
@@ -53,4 +56,4 @@ rule finetune:
     shell:
         "{params.launch} finetune --config {input.experiment:q} --init {input.init:q} --out {params.out:q}"
         " --threads {threads} --kitti-shards {params.kitti:q} --raw-shards {params.raw:q} {params.val}"
-        " --resume {params.max_steps} > {log:q} 2>&1"
+        " --resume --on-config-change restart {params.max_steps} > {log:q} 2>&1"
