@@ -138,7 +138,7 @@ def test_corrupt_and_missing_frames_are_named(data, tmp_path):
 def test_write_tar_is_byte_identical_to_webdataset_tarwriter(tmp_path):
     from webdataset import TarWriter
 
-    from mmsf.data.shards import TAR_MTIME, TAR_USER, write_tar
+    from mmsf.data.tar_writer import TAR_MTIME, TAR_USER, write_tar
 
     rng = np.random.default_rng(0)
     samples = [{"__key__": "a-0000000000", "l0.png": rng.bytes(70_000), "meta.json": b"{}",
@@ -160,7 +160,7 @@ def test_write_tar_is_byte_identical_to_webdataset_tarwriter(tmp_path):
 
 
 def test_prefetch_keeps_order_and_reraises():
-    from mmsf.data.shards import prefetch
+    from mmsf.data.tar_writer import prefetch
 
     assert list(prefetch(iter(range(50)))) == list(range(50))
 
@@ -200,8 +200,8 @@ def expected_samples(root):
 def test_every_tar_equals_webdataset_tarwriter_output_and_parallelism_changes_no_byte(data, monkeypatch):
     from webdataset import TarWriter
 
-    import mmsf.data.shards as shards
-    from mmsf.data.shards import TAR_MTIME, TAR_USER
+    import mmsf.data.tar_writer as tar_writer
+    from mmsf.data.tar_writer import TAR_MTIME, TAR_USER
 
     tmp, root, _ = data
     out = shard(data, tmp / "ref")
@@ -218,7 +218,7 @@ def test_every_tar_equals_webdataset_tarwriter_output_and_parallelism_changes_no
         assert (out / entry["name"]).read_bytes() == reference, entry["name"]
         assert entry["sha256"] == hashlib.sha256(reference).hexdigest() and entry["bytes"] == len(reference)
     for parallel in (1, 3):  # one shard at a time, or every shard at once: the same bytes
-        monkeypatch.setattr(shards, "PARALLEL_SHARDS", parallel)
+        monkeypatch.setattr(tar_writer, "PARALLEL_SHARDS", parallel)
         other = shard(data, tmp / f"parallel{parallel}")
         assert (other / "index.json").read_bytes() == (out / "index.json").read_bytes()
         for entry in index["shards"]:
@@ -250,7 +250,7 @@ def test_fast_member_header_equals_tarfile_header():
     import random
     import string
 
-    from mmsf.data.shards import _tarfile_member_header, tar_member_header
+    from mmsf.data.tar_writer import _tarfile_member_header, tar_member_header
 
     rng = random.Random(0)
     cases = [(name, size) for name in ("x", "a" * 100, "a" * 101, "é.png", "k-0000000000.l0.png", "a/b c.png")
@@ -268,8 +268,9 @@ def test_a_failing_shard_stops_the_others_and_its_own_error_surfaces(tmp_path, m
     import time
 
     import mmsf.data.shards as shards
+    import mmsf.data.tar_writer as tar_writer
 
-    monkeypatch.setattr(shards, "PARALLEL_SHARDS", 2)
+    monkeypatch.setattr(tar_writer, "PARALLEL_SHARDS", 2)
     keys = [f"k-{i:03d}" for i in range(40)]
     order = shards.assign_shards(len(keys), 4, 0)
     bad = order[1][2]  # the third sample of shard 1, written while shard 0 is in flight
