@@ -12,6 +12,7 @@ Command modules must import cheaply at top level (no torch, no cv2): heavy impor
 from __future__ import annotations
 
 import argparse
+import contextlib
 import faulthandler
 import importlib
 import logging
@@ -57,7 +58,8 @@ def build_parser() -> argparse.ArgumentParser:
 def main(argv: list[str] | None = None) -> int:
     # A fatal signal (e.g. SIGBUS when a memory-mapped input frame is truncated while `mmsf shard`
     # runs, see mmsf.data.tar_writer.map_frame) prints the Python stack instead of just "Bus error".
-    faulthandler.enable()
+    with contextlib.suppress(AttributeError, OSError):  # stderr without a file descriptor (captured)
+        faulthandler.enable()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
