@@ -41,17 +41,22 @@ def test_lazy_samples_equal_plain_webdataset_samples(shards):
 def test_only_the_fields_a_window_needs_are_read(shards, monkeypatch):
     sizes = {}
     read_bytes = []
-    real_read = shard_reader._TarFile.read
+    real_read, real_view = shard_reader._TarFile.read, shard_reader._TarFile.view
 
     def counting_read(self, offset, size, name):
         read_bytes.append(size)
         return real_read(self, offset, size, name)
+
+    def counting_view(self, offset, size, name):
+        read_bytes.append(size)
+        return real_view(self, offset, size, name)
 
     url = shard_urls(shards)[0]
     with tarfile.open(url) as tar:
         for m in tar.getmembers():
             sizes[m.name] = m.size
     monkeypatch.setattr(shard_reader._TarFile, "read", counting_read)
+    monkeypatch.setattr(shard_reader._TarFile, "view", counting_view)
     cfg = LoaderConfig(height=32, width=96, frames=5, windows="first", shardshuffle=False)
     batches = list(make_loader([url], cfg))
     assert batches
@@ -134,3 +139,19 @@ def test_uint8_output_normalised_on_the_device_equals_the_float_output(shards, n
         assert torch.equal(n.left, f.left) and torch.equal(n.right, f.right)  # bit-identical
         assert torch.equal(n.k_left, f.k_left)
     assert any(not torch.equal(u.tables[0], u.tables[1]) for u in levels)  # per-clip photometric draws
+
+
+def test_views_equal_reads_and_a_member_past_the_end_is_named(shards, tmp_path):
+    url = shard_urls(shards)[0]
+    sample = next(shard_reader.local_samples(url))
+    names = [n for n in sample if not n.startswith("__")]
+    assert all(bytes(sample.view(n)) == sample[n] for n in names)
+    # a tar cut inside the last sample's last member: headers parse, the member is past the end
+    data = Path(url).read_bytes()
+    with tarfile.open(url) as tar:
+        last = tar.getmembers()[-1]
+    cut = tmp_path / "cut.tar"
+    cut.write_bytes(data[: last.offset_data + last.size // 2])
+    tar_file = shard_reader._TarFile(str(cut))
+    with pytest.raises(shard_reader.TruncatedMember, match=r"k\.field: member truncated"):
+        tar_file.view(last.offset_data, last.size, "k.field")

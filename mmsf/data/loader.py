@@ -170,10 +170,14 @@ def _json(sample: dict, name: str) -> dict:
     return value
 
 
-def _field(sample: dict, stem: str) -> tuple[str, bytes]:
+def _field(sample: dict, stem: str) -> tuple[str, bytes | memoryview]:
+    """(field name, its bytes) of an image; a lazy local sample hands out a view, not a copy."""
     for ext in ("png", "jpg"):
-        if f"{stem}.{ext}" in sample:
-            return f"{stem}.{ext}", sample[f"{stem}.{ext}"]
+        name = f"{stem}.{ext}"
+        if name in sample:
+            if isinstance(sample, shard_reader.LazySample):
+                return name, sample.view(name)
+            return name, sample[name]
     raise SampleError(f"missing field {stem}.png / {stem}.jpg")
 
 
@@ -479,7 +483,7 @@ class ClipDataset(torch.utils.data.IterableDataset):
             key, url = sample.get("__key__", "?"), sample.get("__url__", "?")
             try:
                 decoded = decode_sample(sample, cfg, rng)
-            except SampleError as exc:
+            except (SampleError, shard_reader.TruncatedMember) as exc:
                 if cfg.strict:
                     raise ValueError(f"{url}: sample {key}: {exc}") from None
                 skipped.append({"url": url, "key": key, "reason": str(exc)})

@@ -1,7 +1,9 @@
 """Read WebDataset tars as samples whose fields are loaded on demand.
 
 For a local tar (a path or a ``file:`` url) only the member *headers* are read while iterating; a
-field's bytes are read with one ``os.pread`` when the consumer asks for it. The loader stores
+field's bytes are read with one ``os.pread`` when the consumer asks for it (``sample[name]``), or
+handed out as a view of the memory-mapped tar (``sample.view(name)``: no copy; the loader decodes
+images from it). The loader stores
 8-frame runs and cuts one 5-frame window from each, so it reads 10 of 16 images, with one copy
 each, instead of streaming every member through tarfile's 10 KiB records; and a sample waiting in
 a shuffle buffer costs a few hundred bytes instead of ~17 MB. Other urls (``http://``, ``pipe:``,
@@ -13,6 +15,7 @@ consecutive members with the same key form a sample), so both readers give the s
 
 from __future__ import annotations
 
+import mmap
 import os
 import tarfile
 from collections.abc import Callable, Iterator, Mapping
@@ -24,18 +27,35 @@ class TruncatedMember(ValueError):
 
 
 class _TarFile:
-    """An open tar; closed when the last sample that reads from it is gone."""
+    """An open tar; closed when the last sample (and view) that reads from it is gone."""
 
     def __init__(self, path: str):
         self.path = path
         self.fd = os.open(path, os.O_RDONLY)
         self.size = os.fstat(self.fd).st_size
+        self._map: mmap.mmap | None = None
 
     def read(self, offset: int, size: int, name: str) -> bytes:
         data = os.pread(self.fd, size, offset)
         if len(data) != size:
             raise TruncatedMember(f"{name}: member truncated ({len(data)} of {size} bytes in the tar)")
         return data
+
+    def view(self, offset: int, size: int, name: str) -> memoryview:
+        """The member's bytes in the page cache, without a copy (read-only memory map of the tar).
+
+        The range is checked against the file size first, so a tar that is already truncated is an
+        error naming the member; one truncated *while* it is read raises SIGBUS (tars are written
+        once and renamed into place, so only an outside process can do that).
+        """
+        if offset + size > self.size:
+            raise TruncatedMember(f"{name}: member truncated ({max(0, self.size - offset)} of {size} bytes "
+                                  f"in the tar)")
+        if size == 0:
+            return memoryview(b"")
+        if self._map is None:
+            self._map = mmap.mmap(self.fd, 0, prot=mmap.PROT_READ)
+        return memoryview(self._map)[offset:offset + size]
 
     def __del__(self):
         if getattr(self, "fd", None) is not None:
@@ -60,6 +80,13 @@ class LazySample(Mapping):
             raise KeyError(name)
         offset, size = self._members[name]
         return self._tar.read(offset, size, f"{self._values['__key__']}.{name}")
+
+    def view(self, name: str) -> memoryview:
+        """A field's bytes without a copy (see ``_TarFile.view``); for decoders that take a buffer."""
+        if name not in self._members:
+            raise KeyError(name)
+        offset, size = self._members[name]
+        return self._tar.view(offset, size, f"{self._values['__key__']}.{name}")
 
     def __iter__(self):
         yield from self._values
