@@ -88,7 +88,7 @@ def contact_sheet(results: list, *, columns: int = 6) -> np.ndarray:
     """BGR uint8 picture: a tile per clip (thumbnail, green/red frame, id, reason)."""
     import cv2
 
-    tile_w, thumb_h, text_h, pad = 180, 120, 46, 6
+    tile_w, thumb_h, text_h, pad = 180, 120, 58, 6  # text: id, filter, up to 2 lines of value
     rows = max(1, -(-len(results) // columns))
     cols = min(columns, max(1, len(results)))
     sheet = np.full((rows * (thumb_h + text_h + 2 * pad), cols * (tile_w + 2 * pad), 3), 255, np.uint8)
@@ -106,10 +106,24 @@ def contact_sheet(results: list, *, columns: int = 6) -> np.ndarray:
         cv2.putText(sheet, label[:28], (x, y + thumb_h + 13), cv2.FONT_HERSHEY_SIMPLEX, 0.4, (0, 0, 0), 1,
                     cv2.LINE_AA)
         head, _, tail = reason(r).partition(": ")  # "<filter>" / "<value> (needs ...)"
-        for j, line in enumerate((head, tail)):
-            cv2.putText(sheet, line[:36], (x, y + thumb_h + 27 + 13 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
+        for j, line in enumerate([head, *_wrap(tail, width=tile_w, scale=0.33)][:3]):
+            cv2.putText(sheet, line, (x, y + thumb_h + 27 + 13 * j), cv2.FONT_HERSHEY_SIMPLEX, 0.33,
                         colour, 1, cv2.LINE_AA)
     return sheet
+
+
+def _wrap(text: str, *, width: int, scale: float) -> list[str]:
+    """Greedy word wrap of ``text`` to lines at most ``width`` px wide in HERSHEY_SIMPLEX at ``scale``."""
+    import cv2
+
+    lines: list[str] = []
+    for word in text.split():
+        candidate = f"{lines[-1]} {word}" if lines else word
+        if lines and cv2.getTextSize(candidate, cv2.FONT_HERSHEY_SIMPLEX, scale, 1)[0][0] <= width:
+            lines[-1] = candidate
+        else:
+            lines.append(word)
+    return lines
 
 
 def sheet_path(report_path: Path) -> Path:
