@@ -76,6 +76,9 @@ wsvd:
   # Number of tars, and the seed of the permutation that spreads samples over them.
   shards: 2
   seed: 0
+  # Videos curated at once (worker processes, the rule's threads; Snakemake caps it at --cores);
+  # the output is byte-identical for any value.
+  jobs: 2
   # `mmsf synth-wsvd` (source synthetic): 2 clean videos + one per defect.
   synthetic: {seed: 0, frames: 28, height: 64, width: 96}
 

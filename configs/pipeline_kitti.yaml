@@ -69,6 +69,9 @@ wsvd:
   config: null
   shards: 64
   seed: 0
+  # Videos curated at once (worker processes, the rule's threads; Snakemake caps it at --cores);
+  # the output is byte-identical for any value.
+  jobs: 2
   # Unused unless source is synthetic (the schema wants the section).
   synthetic: {seed: 0, frames: 28, height: 64, width: 96}
 

@@ -24,6 +24,7 @@ wsvd:
   config: configs/curation/wsvd_synthetic.yaml
   shards: 1
   seed: 0
+  jobs: 1
   synthetic: {seed: 0, frames: 20, height: 64, width: 96}
 train: {experiment: configs/experiments/synthetic_selfsup.yaml, gpus: 0, threads: 1, max_steps: 2}
 finetune:

@@ -4,6 +4,7 @@ the kept clips as WebDataset shards in the raw-KITTI sample schema, with a repor
 Filters (thresholds in a YAML of ``mmsf.data.wsvd_filters.CurationConfig`` keys, --config): resolution,
 static scene, burnt-in text/watermarks, blur, stereo matches, vertical disparity, lens distortion,
 narrow baseline, swapped views; black borders are cropped. Every 4th frame, every 2nd sequence.
+--jobs N analyses N videos at once (one worker process per video), with byte-identical output.
 """
 
 from __future__ import annotations
@@ -29,6 +30,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="YAML of filter thresholds / sampling / assumed camera (default: built-in)")
     parser.add_argument("--shards", type=int, default=4, help="number of tars (default 4)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sample-to-shard permutation")
+    parser.add_argument("--jobs", type=int, default=1,
+                        help="videos analysed at once in worker processes (default 1; 0 = all cores); the "
+                             "output is byte-identical for any value")
     parser.add_argument("--save-config", type=Path, default=None, help="write the resolved config here")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
@@ -41,13 +45,15 @@ def run(args: argparse.Namespace) -> int:
 
     if args.shards < 1:
         raise ValueError(f"--shards must be >= 1, got {args.shards}")
+    if args.jobs < 0:
+        raise ValueError(f"--jobs must be >= 0 (0 = all cores), got {args.jobs}")
     cfg = load_config(args.config, CurationConfig) if args.config is not None else CurationConfig()
     if args.save_config is not None:
         save_config(cfg, args.save_config)
     try:
         report = curate_wsvd(out_dir=args.out, report_path=args.report, cfg=cfg, videos=args.videos,
                              frames=args.frames, clip_list=args.clips, num_shards=args.shards, seed=args.seed,
-                             progress=not args.no_progress)
+                             jobs=args.jobs, progress=not args.no_progress)
     except RuntimeError:
         from mmsf.utils.io import read_json
 

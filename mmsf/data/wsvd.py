@@ -17,11 +17,20 @@ of the cropped image (letterbox bars are padding, not part of the picture the le
 0.54 m baseline; meta.json says so (``assumed_intrinsics``, ``assumed_baseline``). Frames are stored
 at their cropped video resolution (no resize: the loader resizes and scales K); frame-folder JPEGs
 that need no crop are stored unchanged, everything else is encoded (JPEG q95 by default, or PNG).
+
+Videos are analysed one per task (``jobs`` > 1: a spawn-context process pool; fork is unsafe once cv2's
+thread pool or tqdm's monitor thread exists in the parent), so each video file is decoded by one worker.
+Every worker writes only its own videos' frame files; the results are put back in input order before
+anything is written, and OpenCV runs single-threaded for every ``jobs`` (SIFT gathers keypoints from
+per-thread buffers, so their order, and with it RANSAC's pick, could depend on the thread count):
+the shards, index.json, report and contact sheet are byte-identical for any ``jobs``.
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -153,10 +162,15 @@ def _encode(image: np.ndarray, cfg: CurationConfig, name: str) -> bytes:
     return buf.tobytes()
 
 
-def curate_source(source, clips: list[Clip], cfg: CurationConfig, stage: Path) -> list[ClipResult]:
-    """Judge every clip of one video; write the stored frames of kept clips into ``stage``."""
+def curate_source(source, clips: list[Clip] | None, cfg: CurationConfig, stage: Path) -> list[ClipResult]:
+    """Judge every clip of one video (``clips`` None: the whole video is one clip); write the stored
+    frames of kept clips into ``stage`` (file names start with the clip's drive name, so videos never
+    share a file)."""
     results: list[ClipResult] = []
-    available = set(source.frame_indices())
+    indices = source.frame_indices()
+    available = set(indices)
+    if clips is None:
+        clips = [Clip(source.video_id, 0, tuple(indices))]
     for clip in clips:
         missing = [f for f in clip.frames if f not in available]
         if missing:
@@ -201,6 +215,101 @@ def curate_source(source, clips: list[Clip], cfg: CurationConfig, stage: Path) -
     return results
 
 
+def resolve_jobs(jobs: int) -> int:
+    """Worker processes for ``jobs`` (0 = every core this process may run on)."""
+    if jobs < 0:
+        raise ValueError(f"jobs must be >= 0 (0 = all cores), got {jobs}")
+    if jobs > 0:
+        return jobs
+    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
+
+
+def _init_worker() -> None:
+    import cv2
+
+    cv2.setNumThreads(1)  # one video per process already fills the cores; see the module docstring
+
+
+@contextlib.contextmanager
+def _single_threaded_cv2():
+    """cv2 with one thread inside (as the pool's workers), the caller's setting restored after."""
+    import cv2
+
+    before = cv2.getNumThreads()
+    cv2.setNumThreads(1)
+    try:
+        yield
+    finally:
+        cv2.setNumThreads(before)
+
+
+def _named(source, exc: BaseException) -> BaseException:
+    """``exc`` if its message names the video, else the same kind of error (RuntimeError for kinds the
+    CLI does not report) prefixed with the video's path."""
+    where = str(source.path)
+    if where in str(exc):
+        return exc
+    kind = type(exc) if type(exc) in (ValueError, FileNotFoundError, RuntimeError) else RuntimeError
+    return kind(f"{where}: {type(exc).__name__}: {exc}")
+
+
+def _source_size(source) -> int:
+    try:
+        return source.path.stat().st_size if source.path.is_file() else 0
+    except OSError:
+        return 0
+
+
+def analyse_sources(tasks: list[tuple], cfg: CurationConfig, stage: Path, *, jobs: int = 1,
+                    progress: bool = True) -> list[ClipResult]:
+    """``curate_source`` for every ``(source, clips)`` task, ``jobs`` videos at once; the results in task
+    order whatever order the workers finish in. An error of any video is raised naming its file."""
+    from tqdm import tqdm
+
+    per_video: list[list[ClipResult] | None] = [None] * len(tasks)
+    workers = min(resolve_jobs(jobs), len(tasks))
+    with tqdm(total=len(tasks), desc="curate-wsvd", unit="video", disable=not progress) as bar:
+        if workers <= 1:
+            with _single_threaded_cv2():
+                for i, (source, clips) in enumerate(tasks):
+                    try:
+                        per_video[i] = curate_source(source, clips, cfg, stage)
+                    except Exception as exc:
+                        named = _named(source, exc)
+                        if named is exc:
+                            raise
+                        raise named from exc
+                    bar.update()
+        else:
+            import multiprocessing
+            from concurrent.futures import ProcessPoolExecutor, as_completed
+            from concurrent.futures.process import BrokenProcessPool
+
+            pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
+                                       initializer=_init_worker)
+            try:
+                # largest files first, so a long video does not start last (load balance only)
+                order = sorted(range(len(tasks)), key=lambda i: -_source_size(tasks[i][0]))
+                futures = {pool.submit(curate_source, *tasks[i], cfg, stage): i for i in order}
+                for future in as_completed(futures):
+                    source = tasks[futures[future]][0]
+                    try:
+                        per_video[futures[future]] = future.result()
+                    except BrokenProcessPool as exc:
+                        raise RuntimeError(f"{source.path}: a curate-wsvd worker process died (crash or out "
+                                           f"of memory) while this or another of the {workers} videos in "
+                                           f"progress was analysed; rerun with jobs 1 to tell which") from exc
+                    except Exception as exc:
+                        named = _named(source, exc)
+                        if named is exc:
+                            raise
+                        raise named from exc
+                    bar.update()
+            finally:
+                pool.shutdown(wait=True, cancel_futures=True)
+    return [r for results in per_video for r in results]
+
+
 def plan_samples(results: list[ClipResult], cfg: CurationConfig) -> list[dict]:
     """One plan per stored run of every kept clip (key, frames, window offsets, calib, meta)."""
     plans = []
@@ -225,11 +334,10 @@ def plan_samples(results: list[ClipResult], cfg: CurationConfig) -> list[dict]:
 
 def curate_wsvd(*, out_dir: Path, report_path: Path, cfg: CurationConfig, videos: Path | None = None,
                 frames: Path | None = None, clip_list: Path | None = None, num_shards: int = 4, seed: int = 0,
-                progress: bool = True) -> dict:
-    """Curate the videos (or frame folders) into a shard set at ``out_dir``; write the report (JSON +
-    contact sheet PNG beside it). Returns the report. Raises RuntimeError when no clip survives."""
-    from tqdm import tqdm
-
+                jobs: int = 1, progress: bool = True) -> dict:
+    """Curate the videos (or frame folders) into a shard set at ``out_dir``, ``jobs`` videos at once (0 =
+    all cores); write the report (JSON + contact sheet PNG beside it). Returns the report. Raises
+    RuntimeError when no clip survives."""
     from mmsf.data.shards import json_bytes, write_shard_set
     from mmsf.data.wsvd_report import build_report, write_report
 
@@ -241,15 +349,13 @@ def curate_wsvd(*, out_dir: Path, report_path: Path, cfg: CurationConfig, videos
             log.warning("%s: %d listed videos are not in the input (e.g. %s); skipped", clip_list,
                         len(unknown), unknown[:3])
         sources = [s for s in sources if s.video_id in listed]
+    resolve_jobs(jobs)  # a bad value fails before any work
     out_dir, report_path = Path(out_dir), Path(report_path)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    results: list[ClipResult] = []
     with tempfile.TemporaryDirectory(prefix=f".{out_dir.name}.frames-", dir=out_dir.parent) as tmp:
         stage = Path(tmp)
-        for source in tqdm(sources, desc="curate-wsvd", unit="video", disable=not progress):
-            clips = (listed[source.video_id] if listed is not None
-                     else [Clip(source.video_id, 0, tuple(source.frame_indices()))])
-            results += curate_source(source, clips, cfg, stage)
+        tasks = [(s, listed[s.video_id] if listed is not None else None) for s in sources]
+        results = analyse_sources(tasks, cfg, stage, jobs=jobs, progress=progress)
         plans = plan_samples(results, cfg)
         report = build_report(results, cfg, num_samples=len(plans),
                               inputs={"videos": None if videos is None else str(videos),

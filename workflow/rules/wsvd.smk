@@ -35,8 +35,10 @@ rule curate_wsvd:
         log_file("curate_wsvd.log"),
     conda:
         MMSF_ENV
-    threads: 1
+    # one worker process per video at once (Snakemake lowers it to --cores); output independent of it
+    threads: WSVD["jobs"]
     shell:
         "python -m mmsf curate-wsvd {params.source} {params.options} --out {params.out:q}"
-        " --report {output.report:q} --shards {params.shards} --seed {params.seed} --no-progress"
+        " --report {output.report:q} --shards {params.shards} --seed {params.seed} --jobs {threads}"
+        " --no-progress"
         " > {log:q} 2>&1"

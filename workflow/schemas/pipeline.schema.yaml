@@ -104,7 +104,7 @@ properties:
       R/shards/wsvd, the report R/reports/curate_wsvd.json (+ .png contact sheet)
     type: object
     additionalProperties: false
-    required: [enabled, source, path, clips, config, shards, seed, synthetic]
+    required: [enabled, source, path, clips, config, shards, seed, jobs, synthetic]
     properties:
       enabled: {type: boolean}
       source:
@@ -126,6 +126,10 @@ properties:
         minLength: 1
       shards: {type: integer, minimum: 1}
       seed: {type: integer, minimum: 0}
+      jobs:
+        description: videos curated at once (`mmsf curate-wsvd --jobs`, the rule's threads); the output is
+          byte-identical for any value
+        $ref: "#/$defs/threads"
       synthetic:
         description: arguments of `mmsf synth-wsvd` (source synthetic)
         type: object
