@@ -31,7 +31,7 @@ def test_matches_brute_force():
 
 def test_gemm_blocks_wide_maps_exactly():
     g = torch.Generator().manual_seed(1)
-    f1 = torch.randn(1, 3, 4, 75, generator=g, dtype=torch.float64)  # 3 blocks, the last partial
+    f1 = torch.randn(1, 3, 4, 75, generator=g, dtype=torch.float64)  # 10 column blocks of 8, the last partial
     f2 = torch.randn(1, 3, 4, 75, generator=g, dtype=torch.float64)
     torch.testing.assert_close(cost_volume(f1, f2, method="gemm"), cost_volume(f1, f2, method="shifts"))
 

@@ -34,7 +34,11 @@ class ConvLSTMCell(nn.Module):
         return x, self.cell_init(x)
 
     def forward(self, x: torch.Tensor, h: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
-        i, f, o, g = torch.split(self.gates(torch.cat([x, h], 1)), self.hidden_channels, dim=1)
-        c_next = torch.sigmoid(f) * c + torch.sigmoid(i) * F.leaky_relu(g, LEAKY_SLOPE)
-        h_next = torch.sigmoid(o) * F.leaky_relu(c_next, LEAKY_SLOPE)
+        gates = self.gates(torch.cat([x, h], 1))
+        n = self.hidden_channels
+        # i, f, o are adjacent: one sigmoid for the three gates.
+        i, f, o = torch.sigmoid(gates[:, : 3 * n]).split(n, dim=1)
+        g = gates[:, 3 * n:]
+        c_next = f * c + i * F.leaky_relu(g, LEAKY_SLOPE)
+        h_next = o * F.leaky_relu(c_next, LEAKY_SLOPE)
         return h_next, c_next

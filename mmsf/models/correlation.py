@@ -18,12 +18,17 @@ def normalize_features(features: list[torch.Tensor]) -> list[torch.Tensor]:
 
     Mean and (unbiased, torch's default) variance are taken over (C, H, W), as in UFlow and the released
     code. Statistics are computed in float32 so that bf16 autocast does not degrade them.
+
+    The variance is the two-pass sum of squared deviations (as accurate as ``torch.var_mean``'s Welford
+    update, equal to float32 rounding, and ~4x faster on CPU); the deviations are needed anyway.
     """
     out = []
     for f in features:
         x = at_least_float32(f)
-        var, mean = torch.var_mean(x, dim=(1, 2, 3), keepdim=True)
-        out.append(((x - mean) / torch.sqrt(var + NORM_EPS)).to(f.dtype))
+        dims = (1, 2, 3)
+        centered = x - x.mean(dim=dims, keepdim=True)
+        var = centered.square().sum(dim=dims, keepdim=True) / (x[0].numel() - 1)
+        out.append((centered / torch.sqrt(var + NORM_EPS)).to(f.dtype))
     return out
 
 
@@ -39,8 +44,8 @@ def cost_volume(
     ``method="shifts"`` is the plain loop over the (2r+1)^2 shifts of a zero-padded ``feat2`` (the released
     ``compute_cost_volume``; memory-bound). ``"gemm"`` (default, same values) computes, per row shift dy and
     per block of ``GEMM_BLOCK`` columns, all column pairs of the block with one batched matrix product and
-    keeps the 2r+1 diagonals: a few times more multiply-adds, but at GEMM speed; 2-4x faster forward and
-    3-10x faster backward on CPU than the shift loop.
+    keeps the 2r+1 diagonals: (block + 2r) / (2r + 1) times the multiply-adds (1.8x with blocks of 8),
+    but at GEMM speed; 2-4x faster forward and 3-10x faster backward on CPU than the shift loop.
     """
     if feat1.shape != feat2.shape or feat1.ndim != 4:
         raise ValueError(f"cost_volume needs two equal (B, C, H, W) maps, got {tuple(feat1.shape)} "
@@ -52,7 +57,9 @@ def cost_volume(
     raise ValueError(f"cost_volume method must be gemm or shifts, got {method!r}")
 
 
-GEMM_BLOCK = 32
+# Columns per GEMM block: 8 (8 x 16 pairs per block at r = 4) measured 1.3-1.5x faster than 32 on CPU at
+# the 1/8 and 1/4 levels (less wasted work off the band), equal at the coarse levels.
+GEMM_BLOCK = 8
 
 
 def _cost_volume_shifts(feat1: torch.Tensor, feat2: torch.Tensor, r: int) -> torch.Tensor:
@@ -73,7 +80,10 @@ def _cost_volume_gemm(feat1: torch.Tensor, feat2: torch.Tensor, r: int) -> torch
     wp = num_blocks * block
     # Rows lead so that the row window of each dy is one contiguous batch for matmul (no copy):
     # f1[y, b, k, i, :] = feat1 at column k*block + i; f2[y', b, k, :, j] = feat2 at column k*block + j - r.
-    f1 = F.pad(feat1 / c, (0, wp - w)).reshape(b, c, h, num_blocks, block).permute(2, 0, 3, 4, 1).contiguous()
+    f1 = feat1 / c
+    if wp != w:  # F.pad copies even when there is nothing to pad
+        f1 = F.pad(f1, (0, wp - w))
+    f1 = f1.reshape(b, c, h, num_blocks, block).permute(2, 0, 3, 4, 1).contiguous()
     f2 = F.pad(feat2, (r, r + wp - w, r, r)).unfold(3, block + 2 * r, block)
     f2 = f2.permute(2, 0, 3, 1, 4).contiguous()
     out = []

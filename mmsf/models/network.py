@@ -46,11 +46,32 @@ def _cat(*xs: torch.Tensor) -> torch.Tensor:
     return torch.cat(xs, dim=0)
 
 
-def _channels(inputs: list[torch.Tensor]) -> torch.Tensor:
-    """Concatenate decoder inputs along channels in the features' dtype (under autocast the float32
-    estimates would otherwise promote the whole input to float32)."""
-    dtype = inputs[0].dtype
-    return torch.cat([x.to(dtype) for x in inputs], dim=1)
+def _like_features(x: torch.Tensor) -> torch.memory_format:
+    channels_last = (x.ndim == 4 and not x.is_contiguous()
+                     and x.is_contiguous(memory_format=torch.channels_last))
+    return torch.channels_last if channels_last else torch.contiguous_format
+
+
+def _pair_channels(pieces: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
+    """Decoder input ``(2B, sum C, h, w)``: rows ``:B`` hold the channel-concatenated first elements
+    (forward direction), rows ``B:`` the second ones (backward).
+
+    In the first piece's dtype (under autocast the float32 estimates would otherwise promote the whole
+    input to float32) and memory format. Written into one preallocated buffer: no direction-stacked copy
+    of each piece is materialised first (autograd records the slice copies).
+    """
+    first = pieces[0][0]
+    b, (h, w) = first.shape[0], first.shape[-2:]
+    total = sum(f.shape[1] for f, _ in pieces)
+    out = torch.empty(2 * b, total, h, w, dtype=first.dtype, device=first.device,
+                      memory_format=_like_features(first))
+    start = 0
+    for forward, backward in pieces:
+        stop = start + forward.shape[1]
+        out[:b, start:stop] = forward
+        out[b:, start:stop] = backward
+        start = stop
+    return out
 
 
 class _SceneFlowBase(nn.Module):
@@ -99,7 +120,8 @@ class _SceneFlowBase(nn.Module):
 
     def _encode(self, frames: torch.Tensor, intrinsics: torch.Tensor):
         """Encode every frame once. Returns per decoding level (coarsest first) the features
-        ``(B, T, C, h, w)`` and intrinsics at that level, and the output sizes (finest first)."""
+        ``(B, T, C, h, w)``, their normalized version (``normalize_features``, per frame) and intrinsics at
+        that level, and the output sizes (finest first)."""
         b, t, _, h, w = frames.shape
         pyramid = self.encoder(frames.reshape(b * t, *frames.shape[2:]))
         num_levels = len(self.decoders)
@@ -110,14 +132,20 @@ class _SceneFlowBase(nn.Module):
         # Each level's output is upsampled x4 to the size of the pyramid level two steps finer (facts §1.8).
         finer = [tuple(f.shape[-2:]) for f in pyramid[::-1]]
         out_sizes = [(h, w), *finer[: num_levels - 1]]
-        return feats, ks, out_sizes
+        # The normalization is per sample, so each frame's normalized features are computed once here
+        # rather than again in every triplet/pair that uses the frame.
+        normalized = [n.reshape(b, t, *n.shape[1:])
+                      for n in normalize_features([f for f in pyramid[:num_levels]])]
+        return feats, normalized, ks, out_sizes
 
     def _upsample(self, per_level: list[torch.Tensor], out_sizes) -> list[torch.Tensor]:
         """Per-level maps (coarsest first) -> finest-first list at the output sizes."""
         return [resize_as(x, size) for x, size in zip(per_level[::-1], out_sizes)]
 
     def _correlate(self, feat1: torch.Tensor, feat2: torch.Tensor) -> torch.Tensor:
-        return F.leaky_relu(cost_volume(feat1, feat2, max_displacement=self.max_displacement), LEAKY_SLOPE)
+        # In place on the fresh volume (LeakyReLU's backward works from its result).
+        volume = cost_volume(feat1, feat2, max_displacement=self.max_displacement)
+        return F.leaky_relu(volume, LEAKY_SLOPE, inplace=True)
 
     def _disparity(self, logit: torch.Tensor) -> torch.Tensor:
         return torch.sigmoid(at_least_float32(logit)) * self.disparity_scale
@@ -146,49 +174,59 @@ class MultiFrameSceneFlow(_SceneFlowBase):
     def forward(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> SceneFlowOutput:
         """``frames (B, T, 3, H, W)`` in [0, 1], ``intrinsics (B, 3, 3)`` at (H, W) -> T-2 steps."""
         self._check_inputs(frames, intrinsics)
-        feats, ks, out_sizes = self._encode(frames, intrinsics)
+        feats, normalized, ks, out_sizes = self._encode(frames, intrinsics)
         k_full = at_least_float32(intrinsics)
+        b = frames.shape[0]
         state = None
         steps_f, steps_b, steps_d = [], [], []
         for t in range(frames.shape[1] - 2):
             triplet = [(f[:, t], f[:, t + 1], f[:, t + 2]) for f in feats]
-            sf_f, sf_b, disp, levels = self._triplet(triplet, ks, k_full, state)
-            sf_f, sf_b, disp = (self._upsample(x, out_sizes) for x in (sf_f, sf_b, disp))
-            steps_f.append(sf_f)
-            steps_b.append(sf_b)
+            triplet_n = [(n[:, t], n[:, t + 1], n[:, t + 2]) for n in normalized]
+            sf, disp, levels = self._triplet(triplet, triplet_n, ks, k_full, state)
+            # Both directions are upsampled in one call, then split (interpolation is per sample).
+            sf, disp = self._upsample(sf, out_sizes), self._upsample(disp, out_sizes)
+            steps_f.append([x[:b] for x in sf])
+            steps_b.append([x[b:] for x in sf])
             steps_d.append(disp)
             if self.recurrent:
-                state = _StepState(levels=levels, sceneflow=sf_f[0], disparity=disp[0])
+                state = _StepState(levels=levels, sceneflow=sf[0][:b], disparity=disp[0])
         return SceneFlowOutput(disparity=_stack(steps_d), sceneflow_forward=_stack(steps_f),
                                sceneflow_backward=_stack(steps_b))
 
-    def _triplet(self, triplet, ks, k_full, state: _StepState | None):
-        """Decode one triplet; both directions travel batched as (2B, ...) = (forward, backward)."""
+    def _triplet(self, triplet, triplet_n, ks, k_full, state: _StepState | None):
+        """Decode one triplet; both directions travel batched as (2B, ...) = (forward, backward).
+
+        ``triplet``: per level (x0, x1, x2) encoder features; ``triplet_n``: the same normalized.
+        Returns per level (coarsest first) the scene flow ``(2B, 3, h, w)`` (forward; backward),
+        the disparity ``(B, 1, h, w)`` and the recurrent states.
+        """
         flow_full = None
         if state is not None and any(d.recurrent and d.propagation.mode == "forward" for d in self.decoders):
             # The splatting flow is detached (released); the splat metric keeps its gradient.
             flow_full = sceneflow_to_optical_flow(state.sceneflow.detach(), state.disparity.detach(), k_full,
                                                   baseline=self.baseline)
-        out_f, out_b, out_d, levels = [], [], [], []
+        out_sf, out_d, levels = [], [], []
         sf = disp = feat = None  # estimates of the previous (coarser) level
-        for lvl, (x0, x1, x2) in enumerate(triplet):
+        for lvl, ((x0, x1, x2), (x0n, x1n, x2n)) in enumerate(zip(triplet, triplet_n)):
             b, size = x1.shape[0], tuple(x1.shape[-2:])
             if lvl == 0:
-                warped = _cat(x2, x0)
+                warped_n = _cat(x2n, x0n)  # nothing to warp: the frames' own normalized features
             else:
                 sf, disp = resize_as(sf, size), resize_as(disp, size)
                 feat = resize_as(self.upconvs[lvl - 1](feat), size)
                 warped = warp_by_sceneflow(_cat(x2, x0), sf, _cat(disp, disp), _cat(ks[lvl], ks[lvl]),
                                            baseline=self.baseline)
-            normalized = normalize_features([_cat(x0, x1, warped)])[0]
-            x0n, x1n, warped_n = normalized[:b], normalized[b:2 * b], normalized[2 * b:]
+                (warped_n,) = normalize_features([warped])
             corr = self._correlate(_cat(x1n, x1n), warped_n)  # (corr_f; corr_b)
-            swapped = _cat(corr[b:], corr[:b])
+            corr_f, corr_b = corr[:b], corr[b:]
+            pieces = [(x1, x1)]
             if lvl == 0:
-                inputs = [_cat(x1, x1), corr, swapped]
+                pieces += [(corr_f, corr_b), (corr_b, corr_f)]
             else:
                 # forward: corr_f, corr_b, sf_f, -sf_b; backward: corr_b, corr_f, sf_b, -sf_f (facts §1.4)
-                inputs = [_cat(x1, x1), feat, corr, swapped, sf, -_cat(sf[b:], sf[:b]), _cat(disp, disp)]
+                sf_f, sf_b = sf[:b], sf[b:]
+                pieces += [(feat[:b], feat[b:]), (corr_f, corr_b), (corr_b, corr_f), (sf_f, sf_b),
+                           (-sf_b, -sf_f), (disp, disp)]
             decoder = self.decoders[lvl]
             align = None
             if decoder.recurrent and state is not None:
@@ -197,16 +235,15 @@ class MultiFrameSceneFlow(_SceneFlowBase):
                     feature_curr=x1n, sceneflow_backward=sf[b:], disparity=disp, intrinsics=ks[lvl],
                     baseline=self.baseline)
             prev = state.levels[lvl] if state is not None else None
-            feat, res, logit, cell = self._decode_pair(decoder, _channels(inputs), align, prev)
+            feat, res, logit, cell = self._decode_pair(decoder, _pair_channels(pieces), align, prev)
             # Estimates stay float32 under autocast: they feed geometry and the losses.
             res = at_least_float32(res)
             sf = res if lvl == 0 else sf + res
             disp = self._disparity((logit[:b] + logit[b:]) / 2)
-            out_f.append(sf[:b])
-            out_b.append(sf[b:])
+            out_sf.append(sf)
             out_d.append(disp)
             levels.append(_LevelState(hidden=feat, cell=cell) if decoder.recurrent else None)
-        return out_f, out_b, out_d, levels
+        return out_sf, out_d, levels
 
     def _decode_pair(self, decoder: SceneFlowDecoder, x: torch.Tensor, align, prev: _LevelState | None):
         """Run the level's decoder on ``x (2B, ...)`` = (forward; backward) inputs; outputs batched alike."""
@@ -241,33 +278,37 @@ class TwoFrameSceneFlow(_SceneFlowBase):
     def forward(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> SceneFlowOutput:
         """``frames (B, T, 3, H, W)`` in [0, 1], ``intrinsics (B, 3, 3)`` -> T-1 pair steps."""
         self._check_inputs(frames, intrinsics)
-        feats, ks, out_sizes = self._encode(frames, intrinsics)
+        feats, normalized, ks, out_sizes = self._encode(frames, intrinsics)
         steps = [[], [], [], []]
         for t in range(frames.shape[1] - 1):
-            per_level = self._pair([(f[:, t], f[:, t + 1]) for f in feats], ks)
+            per_level = self._pair([(f[:, t], f[:, t + 1]) for f in feats],
+                                   [(n[:, t], n[:, t + 1]) for n in normalized], ks)
             for acc, maps in zip(steps, per_level):
                 acc.append(self._upsample(maps, out_sizes))
         sf_f, sf_b, disp, disp_next = (_stack(s) for s in steps)
         return SceneFlowOutput(disparity=disp, sceneflow_forward=sf_f, sceneflow_backward=sf_b,
                                disparity_next=disp_next)
 
-    def _pair(self, pair, ks):
-        """Decode one pair; both directions travel batched as (2B, ...) = (forward, backward)."""
+    def _pair(self, pair, pair_n, ks):
+        """Decode one pair; both directions travel batched as (2B, ...) = (forward, backward).
+        ``pair``: per level the encoder features (xa, xb); ``pair_n``: the same normalized."""
         out = [[], [], [], []]
         sf = disp = feat = None  # estimates of the previous (coarser) level
-        for lvl, (xa, xb) in enumerate(pair):
+        for lvl, ((xa, xb), (xan, xbn)) in enumerate(zip(pair, pair_n)):
             b, size = xa.shape[0], tuple(xa.shape[-2:])
-            ref, target = _cat(xa, xb), _cat(xb, xa)
             if lvl == 0:
-                warped = target
+                warped_n = _cat(xbn, xan)  # nothing to warp: the frames' own normalized features
             else:
                 sf, disp = resize_as(sf, size), resize_as(disp, size)
                 feat = resize_as(self.upconvs[lvl - 1](feat), size)
-                warped = warp_by_sceneflow(target, sf, disp, _cat(ks[lvl], ks[lvl]), baseline=self.baseline)
-            ref_n, warped_n = normalize_features([_cat(ref, warped)])[0].split(2 * b)
-            corr = self._correlate(ref_n, warped_n)
-            inputs = [ref, corr] if lvl == 0 else [ref, feat, corr, sf, disp]
-            feat, res, logit, _ = self.decoders[lvl](_channels(inputs))
+                warped = warp_by_sceneflow(_cat(xb, xa), sf, disp, _cat(ks[lvl], ks[lvl]),
+                                           baseline=self.baseline)
+                (warped_n,) = normalize_features([warped])
+            corr = self._correlate(_cat(xan, xbn), warped_n)
+            # Channel order: ref, corr (level 0); ref, feat, corr, sf, disp (finer levels).
+            inputs = [corr] if lvl == 0 else [feat, corr, sf, disp]
+            halves = [(xa, xb), *((x[:b], x[b:]) for x in inputs)]
+            feat, res, logit, _ = self.decoders[lvl](_pair_channels(halves))
             # Estimates stay float32 under autocast: they feed geometry and the losses.
             res = at_least_float32(res)
             sf = res if lvl == 0 else sf + res

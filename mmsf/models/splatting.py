@@ -4,11 +4,14 @@ Replaces the released CuPy kernels (which have no CPU path) with ``scatter_add``
 indices: every source pixel adds its value, weighted bilinearly, to the 4 integer pixels around its target
 ``(x + u, y + v)``. Contributions to pixels outside the image are dropped, those inside kept (exactly the
 kernel's border rule). ``scatter_add``'s backward is a gather, far cheaper than ``index_add``'s here.
+The targets (indices, weights) of a flow are computed once (``splat_targets``) and can serve every map
+splatted along it (the state propagation splats a ones-map, features and states along the same flow).
 Autograd gives gradients for the input, the metric and the flow (through the bilinear weights).
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Literal
 
 import torch
@@ -19,31 +22,68 @@ from mmsf.models.layers import at_least_float32
 SplatMode = Literal["summation", "average", "softmax"]
 
 
-def _splat_sum(values: torch.Tensor, flow: torch.Tensor) -> torch.Tensor:
-    """Summation splatting of ``values (B, C, H, W)`` along ``flow (B, 2, H, W)`` (pixels; u = x, v = y)."""
-    b, c, h, w = values.shape
+@dataclass(frozen=True)
+class SplatTargets:
+    """Where every source pixel of a ``(B, *, H, W)`` map lands along one flow, computed once and reused by
+    every map splatted along it: the flat indices of its 4 integer target pixels, corners outer (dx, dy =
+    (0, 0), (1, 0), (0, 1), (1, 1)), pixels inner, and their bilinear weights (0 for corners outside the
+    image, whose index is then 0)."""
+
+    index: torch.Tensor  # (B, 1, 4 H W) int64
+    weight: torch.Tensor  # (B, 1, 4 H W)
+    height: int
+    width: int
+
+    def reweighted(self, per_pixel: torch.Tensor) -> SplatTargets:
+        """Targets whose contributions are also scaled by ``per_pixel (B, 1, H, W)`` (of the source)."""
+        b, hw = per_pixel.shape[0], self.height * self.width
+        weight = self.weight.reshape(b, 1, 4, hw) * per_pixel.reshape(b, 1, 1, hw).to(self.weight.dtype)
+        return SplatTargets(index=self.index, weight=weight.reshape(b, 1, 4 * hw), height=self.height,
+                            width=self.width)
+
+    def splat(self, values: torch.Tensor) -> torch.Tensor:
+        """Summation splatting of ``values (B, C, H, W)`` (in the weights' dtype) -> ``(B, C, H, W)``."""
+        b, c = values.shape[:2]
+        hw = self.height * self.width
+        src = values.reshape(b, c, 1, hw) * self.weight.reshape(b, 1, 4, hw)
+        # One scatter for the 4 corners, in place on fresh zeros (the out-of-place variant copies ``out``).
+        out = values.new_zeros(b, c, hw)
+        out.scatter_add_(2, self.index.expand(b, c, 4 * hw), src.reshape(b, c, 4 * hw))
+        return out.reshape(b, c, self.height, self.width)
+
+    def total(self) -> torch.Tensor:
+        """The splatted weights ``(B, 1, H, W)``: ``splat`` of a ones-map, without building one."""
+        b = self.weight.shape[0]
+        out = self.weight.new_zeros(b, 1, self.height * self.width)
+        out.scatter_add_(2, self.index, self.weight)
+        return out.reshape(b, 1, self.height, self.width)
+
+
+def splat_targets(flow: torch.Tensor) -> SplatTargets:
+    """``SplatTargets`` of ``flow (B, 2, H, W)`` in pixels (u = x, v = y); weights in ``flow.dtype``."""
+    b, _, h, w = flow.shape
     grid = pixel_grid(h, w, device=flow.device, dtype=flow.dtype)
     target = grid + flow
     tx, ty = target[:, 0], target[:, 1]
     x0, y0 = torch.floor(tx), torch.floor(ty)
     fx, fy = tx - x0, ty - y0
-    src = values.reshape(b, c, h * w)
-    out = values.new_zeros(b, c, h * w)
-    for ox, oy, weight in (
-        (0, 0, (1 - fx) * (1 - fy)),
-        (1, 0, fx * (1 - fy)),
-        (0, 1, (1 - fx) * fy),
-        (1, 1, fx * fy),
-    ):
-        xi, yi = x0 + ox, y0 + oy
-        # Comparisons on float coordinates also reject NaN/inf targets.
-        inside = (xi >= 0) & (xi <= w - 1) & (yi >= 0) & (yi <= h - 1)
-        flat = torch.where(inside, yi * w + xi, torch.zeros_like(xi))
-        index = flat.long().reshape(b, 1, h * w)
-        weight = torch.where(inside, weight, torch.zeros_like(weight)).reshape(b, 1, h * w)
-        # In place on the fresh zeros: the out-of-place variant would copy ``out`` four times.
-        out.scatter_add_(2, index.expand(b, c, h * w), src * weight.to(src.dtype))
-    return out.reshape(b, c, h, w)
+    xi = torch.stack([x0, x0 + 1, x0, x0 + 1], 1)
+    yi = torch.stack([y0, y0, y0 + 1, y0 + 1], 1)
+    weight = torch.stack([(1 - fx) * (1 - fy), fx * (1 - fy), (1 - fx) * fy, fx * fy], 1)
+    # Comparisons on float coordinates also reject NaN/inf targets.
+    inside = (xi >= 0) & (xi <= w - 1) & (yi >= 0) & (yi <= h - 1)
+    index = torch.where(inside, yi * w + xi, torch.zeros_like(xi)).long()
+    weight = torch.where(inside, weight, torch.zeros_like(weight))
+    return SplatTargets(index=index.reshape(b, 1, 4 * h * w), weight=weight.reshape(b, 1, 4 * h * w),
+                        height=h, width=w)
+
+
+def softmax_weights(targets: SplatTargets, metric: torch.Tensor, *, eps: float = 1e-7):
+    """Softmax splatting along ``targets`` with ``metric (B, 1, H, W)``: returns the reweighted targets
+    and the normaliser ``sum exp(metric) + eps`` ``(B, 1, H, W)``; the softmax splat of ``x`` is
+    ``targets.splat(x) / normaliser``."""
+    weighted = targets.reweighted(torch.exp(metric.to(targets.weight.dtype)))
+    return weighted, weighted.total() + eps
 
 
 def softsplat(
@@ -70,19 +110,16 @@ def softsplat(
     if input.shape[0] != flow.shape[0] or input.shape[-2:] != flow.shape[-2:]:
         raise ValueError(f"softsplat: input {tuple(input.shape)} and flow {tuple(flow.shape)} disagree")
     x = at_least_float32(input)
-    flow = flow.to(x.dtype)
+    targets = splat_targets(flow.to(x.dtype))
     if mode == "summation":
-        return _splat_sum(x, flow).to(input.dtype)
+        return targets.splat(x).to(input.dtype)
     if mode == "average":
-        x = torch.cat([x, torch.ones_like(x[:, :1])], 1)
-    elif mode == "softmax":
+        return (targets.splat(x) / (targets.total() + eps)).to(input.dtype)
+    if mode == "softmax":
         if metric is None or metric.shape != (x.shape[0], 1, *x.shape[-2:]):
             got = None if metric is None else tuple(metric.shape)
             raise ValueError(f"softsplat softmax mode needs metric (B, 1, H, W), got {got}")
-        weight = torch.exp(metric.to(x.dtype))
-        x = torch.cat([x * weight, weight], 1)
-    else:
-        raise ValueError(f"softsplat mode must be summation, average or softmax, got {mode!r}")
-    out = _splat_sum(x, flow)
-    return (out[:, :-1] / (out[:, -1:] + eps)).to(input.dtype)
-
+        # exp(metric) scales the bilinear weights (one channel) instead of the input (all channels).
+        weighted, normaliser = softmax_weights(targets, metric, eps=eps)
+        return (weighted.splat(x) / normaliser).to(input.dtype)
+    raise ValueError(f"softsplat mode must be summation, average or softmax, got {mode!r}")

@@ -20,7 +20,7 @@ from torch import nn
 
 from mmsf import geometry
 from mmsf.models.layers import ConvAct, at_least_float32, resize_as
-from mmsf.models.splatting import softsplat
+from mmsf.models.splatting import SplatTargets, softmax_weights, splat_targets
 
 # The released projection clamps pixel coordinates to +-1.5 W (both axes use the width).
 PROJECTION_CLAMP = 1.5
@@ -92,9 +92,8 @@ class Alignment:
     """What one level needs to bring a previous state into the current frame (built by ``prepare``)."""
 
     mode: PropagationMode
-    flow: torch.Tensor | None = None  # forward: splat flow at the level (B, 2, h, w)
-    metric: torch.Tensor | None = None  # forward: softmax-splat metric (B, 1, h, w)
-    mask: torch.Tensor | None = None  # forward: validity x reset mask (B, 1, h, w)
+    targets: SplatTargets | None = None  # forward: softmax-splat targets (flow and metric) at the level
+    scale: torch.Tensor | None = None  # forward: validity x reset mask / softmax normaliser (B, 1, h, w)
     sceneflow: torch.Tensor | None = None  # backward: current backward scene flow at the level
     disparity: torch.Tensor | None = None  # backward: current disparity at the level
     intrinsics: torch.Tensor | None = None  # backward: intrinsics at the level
@@ -107,8 +106,9 @@ class Alignment:
         if self.mode == "backward":
             return warp_by_sceneflow(state, self.sceneflow, self.disparity, self.intrinsics,
                                      baseline=self.baseline)
-        warped = softsplat(state, self.flow, mode="softmax", metric=self.metric)
-        return warped * self.mask.to(warped.dtype)
+        # Softmax splat (sum / normaliser) and mask in one multiply; the splat runs in at least float32.
+        warped = self.targets.splat(at_least_float32(state)) * self.scale.to(self.targets.weight.dtype)
+        return warped.to(state.dtype)
 
 
 class StatePropagation(nn.Module):
@@ -191,7 +191,10 @@ class StatePropagation(nn.Module):
             flow = flow * factor.reshape(1, 2, 1, 1)
         disp = resize_as(disparity_prev_full, size)
         metric = self.metric_scale * (disp - self.metric_offset)
-        mass = softsplat(torch.ones_like(flow[:, :1]), flow, mode="summation")
+        # One set of splat targets for the ones-map, the features and the states (same flow, same metric).
+        targets = splat_targets(at_least_float32(flow))
+        mass = targets.total()
+        weighted, normaliser = softmax_weights(targets, metric)
         received = (mass > self.disocclusion_threshold).float()
         if self.reset_scope == "batch":
             keep = received.sum() >= received.numel() * self.min_valid_fraction
@@ -199,11 +202,13 @@ class StatePropagation(nn.Module):
             keep = received.sum(dim=(1, 2, 3), keepdim=True) >= size[0] * size[1] * self.min_valid_fraction
         mask = keep.float().expand_as(received)
         if self.validity_mode != "none":
-            mask = mask * self._validity(feature_prev, feature_curr, flow, metric)
-        return Alignment(mode="forward", flow=flow, metric=metric, mask=mask)
+            mask = mask * self._validity(feature_prev, feature_curr, weighted, normaliser)
+        return Alignment(mode="forward", targets=weighted, scale=mask / normaliser)
 
-    def _validity(self, feature_prev, feature_curr, flow, metric) -> torch.Tensor:
-        warped = at_least_float32(softsplat(feature_prev, flow, mode="softmax", metric=metric))
+    def _validity(self, feature_prev, feature_curr, weighted: SplatTargets, normaliser) -> torch.Tensor:
+        # The softmax splat of the previous features, rounded to their dtype as a stand-alone splat is.
+        warped = (weighted.splat(at_least_float32(feature_prev)) / normaliser).to(feature_prev.dtype)
+        warped = at_least_float32(warped)
         curr = feature_curr.to(warped.dtype)
         score = (warped * curr).sum(dim=1, keepdim=True)
         if self.validity_mode == "learned":
