@@ -34,6 +34,7 @@ import os
 import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import NoReturn
 
 import numpy as np
 
@@ -243,14 +244,14 @@ def _single_threaded_cv2():
         cv2.setNumThreads(before)
 
 
-def _named(source, exc: BaseException) -> BaseException:
-    """``exc`` if its message names the video, else the same kind of error (RuntimeError for kinds the
-    CLI does not report) prefixed with the video's path."""
+def _raise_named(source, exc: Exception) -> NoReturn:
+    """Raise ``exc`` if its message names the video, else the same kind of error (RuntimeError for
+    kinds the CLI does not report) prefixed with the video's path, chained to ``exc``."""
     where = str(source.path)
     if where in str(exc):
-        return exc
+        raise exc
     kind = type(exc) if type(exc) in (ValueError, FileNotFoundError, RuntimeError) else RuntimeError
-    return kind(f"{where}: {type(exc).__name__}: {exc}")
+    raise kind(f"{where}: {type(exc).__name__}: {exc}") from exc
 
 
 def _source_size(source) -> int:
@@ -275,10 +276,7 @@ def analyse_sources(tasks: list[tuple], cfg: CurationConfig, stage: Path, *, job
                     try:
                         per_video[i] = curate_source(source, clips, cfg, stage)
                     except Exception as exc:
-                        named = _named(source, exc)
-                        if named is exc:
-                            raise
-                        raise named from exc
+                        _raise_named(source, exc)
                     bar.update()
         else:
             import multiprocessing
@@ -300,10 +298,7 @@ def analyse_sources(tasks: list[tuple], cfg: CurationConfig, stage: Path, *, job
                                            f"of memory) while this or another of the {workers} videos in "
                                            f"progress was analysed; rerun with jobs 1 to tell which") from exc
                     except Exception as exc:
-                        named = _named(source, exc)
-                        if named is exc:
-                            raise
-                        raise named from exc
+                        _raise_named(source, exc)
                     bar.update()
             finally:
                 pool.shutdown(wait=True, cancel_futures=True)
