@@ -229,7 +229,7 @@ def render(clip: Clip, *, left: torch.Tensor | None = None, right: torch.Tensor 
                     dst[...] = res
         outputs.append(out)
     k_gt = None if clip.k_gt is None else torch.from_numpy(np.asarray(clip.k_gt, dtype=np.float64))
-    out_tables = None if dtype == torch.float32 else torch.from_numpy(np.stack([lut[0] for lut in luts]))
+    out_tables = None if dtype == torch.float32 else torch.from_numpy(np.array(tables, dtype=np.float32))
     return RenderedClip(outputs[0], outputs[1], torch.from_numpy(np.asarray(clip.k_left, dtype=np.float64)),
                         torch.from_numpy(np.asarray(clip.k_right, dtype=np.float64)), clip.baseline,
                         clip.gt, k_gt, out_tables)

@@ -4,8 +4,8 @@ Pipeline per worker: seeded shard order (same on every rank) -> split by node (r
 worker -> tar samples (``mmsf.data.shard_reader``: for local tars only the members a window needs are
 read; other urls are streamed by webdataset) -> sample shuffle buffer -> decode with cv2 (16-bit GT
 intact) and cut windows -> augmentation composed per clip (``mmsf.data.augment``) and rendered with
-OpenCV on uint8 straight into the float32 batch (in recycled shared memory when in a worker, see
-``BufferPool``) -> batches. With
+OpenCV on uint8 straight into the batch (float32, or uint8 + tables with ``output="uint8"``; in
+recycled shared memory when in a worker, see ``BufferPool``) -> batches. With
 ``resampled=True`` each (rank, worker) draws shards with replacement instead and ``epoch_samples``
 ends the epoch. All randomness comes from one generator per (seed, rank, worker, epoch).
 
