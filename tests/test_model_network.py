@@ -100,6 +100,8 @@ def test_recurrence_carries_information_across_triplets():
         torch.manual_seed(0)
         model = build_model(preset).eval()
         with torch.no_grad():
+            for dec in model.decoders:  # modest motions, so that states are splatted rather than reset
+                dec.sceneflow_head[-1].conv.weight.mul_(0.02)
             a = model(frames, k).disparity[0][:, 1]
             b = model(changed, k).disparity[0][:, 1]
         assert (not torch.allclose(a, b)) == depends, preset

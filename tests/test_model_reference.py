@@ -99,11 +99,11 @@ def reference_forward(model, frames, k):
             hf = prev[2][lvl] if prev is not None else None
             hb = prev[3][lvl] if prev is not None else None
             if lvl == 0:
-                xo_f, sf_f, d_f = decode(dec, lvl, torch.cat([x1, c_f, c_b], 1), None, cells, key_f, context)
-                xo_b, sf_b, d_b = decode(dec, lvl, torch.cat([x1, c_b, c_f], 1), None, cells, key_b, context)
+                xo_f, sf_f, d_f = decode(dec, lvl, torch.cat([x1n, c_f, c_b], 1), None, cells, key_f, context)
+                xo_b, sf_b, d_b = decode(dec, lvl, torch.cat([x1n, c_b, c_f], 1), None, cells, key_b, context)
             else:
-                in_f = torch.cat([x1, xo_f, c_f, c_b, sf_f, -sf_b, dp], 1)
-                in_b = torch.cat([x1, xo_b, c_b, c_f, sf_b, -sf_f, dp], 1)
+                in_f = torch.cat([x1n, xo_f, c_f, c_b, sf_f, -sf_b, dp], 1)
+                in_b = torch.cat([x1n, xo_b, c_b, c_f, sf_b, -sf_f, dp], 1)
                 xo_f, r_f, d_f = decode(dec, lvl, in_f, hf, cells, key_f, context)
                 xo_b, r_b, d_b = decode(dec, lvl, in_b, hb, cells, key_b, context)
                 sf_f, sf_b = sf_f + r_f, sf_b + r_b

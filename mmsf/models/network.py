@@ -219,7 +219,9 @@ class MultiFrameSceneFlow(_SceneFlowBase):
                 (warped_n,) = normalize_features([warped])
             corr = self._correlate(_cat(x1n, x1n), warped_n)  # (corr_f; corr_b)
             corr_f, corr_b = corr[:b], corr[b:]
-            pieces = [(x1, x1)]
+            # The released run_multi reassigns x1 to its normalized version before building the decoder
+            # input (models/model_monosceneflow.py, run_multi), so the decoder sees normalized features.
+            pieces = [(x1n, x1n)]
             if lvl == 0:
                 pieces += [(corr_f, corr_b), (corr_b, corr_f)]
             else:
@@ -307,7 +309,8 @@ class TwoFrameSceneFlow(_SceneFlowBase):
             corr = self._correlate(_cat(xan, xbn), warped_n)
             # Channel order: ref, corr (level 0); ref, feat, corr, sf, disp (finer levels).
             inputs = [corr] if lvl == 0 else [feat, corr, sf, disp]
-            halves = [(xa, xb), *((x[:b], x[b:]) for x in inputs)]
+            # Normalized reference features, as in the multi-frame decoder (released run_multi).
+            halves = [(xan, xbn), *((x[:b], x[b:]) for x in inputs)]
             feat, res, logit, _ = self.decoders[lvl](_pair_channels(halves))
             # Estimates stay float32 under autocast: they feed geometry and the losses.
             res = at_least_float32(res)
