@@ -64,7 +64,7 @@ val_data:                 # the 40 held-out KITTI 2015 ids: resize only
   strict: true
   seed: 0
 
-loss:                     # mmsf.losses.SelfSupLossConfig (facts 3.1)
+loss:                     # mmsf.losses.SelfSupLossConfig (paper Sec. 3.3; released losses.py)
   photometric: occ_census
   occlusion: disocclusion
   scale_weights: [4.0, 2.0, 1.0, 1.0]

@@ -47,7 +47,7 @@ raw_data:
 
 val_data: null
 
-loss:                     # mmsf.losses.SelfSupLossConfig (facts 3.1)
+loss:                     # mmsf.losses.SelfSupLossConfig (paper Sec. 3.3; released losses.py)
   photometric: occ_census
   occlusion: disocclusion
   scale_weights: [4.0, 2.0, 1.0, 1.0]

@@ -45,7 +45,7 @@ val_data:                 # the 7 validation drives: resize only, one pass
   strict: true
   seed: 0
 
-loss:                     # mmsf.losses.SelfSupLossConfig (facts 3.1)
+loss:                     # mmsf.losses.SelfSupLossConfig (paper Sec. 3.3; released losses.py)
   photometric: occ_census
   occlusion: disocclusion
   scale_weights: [4.0, 2.0, 1.0, 1.0]

@@ -10,6 +10,7 @@
 """
 
 from mmsf.losses.finetune import FinetuneLossConfig, finetune_loss
-from mmsf.losses.selfsup import SelfSupLossConfig, max_balance, selfsup_loss
+from mmsf.losses.selfsup import RELEASED_SELFSUP_LOSS, SelfSupLossConfig, max_balance, selfsup_loss
 
-__all__ = ["FinetuneLossConfig", "SelfSupLossConfig", "finetune_loss", "max_balance", "selfsup_loss"]
+__all__ = ["RELEASED_SELFSUP_LOSS", "FinetuneLossConfig", "SelfSupLossConfig", "finetune_loss", "max_balance",
+           "selfsup_loss"]

@@ -35,7 +35,7 @@ from mmsf.losses.census import census_loss, masked_mean, occlusion_aware_census_
 from mmsf.losses.occlusion import OCCLUSION_MASKS, stereo_disocclusion_mask
 from mmsf.losses.photometric import brightness_ssim_loss
 from mmsf.losses.smoothness import edge_aware_smoothness
-from mmsf.losses.warp import reconstruct, warp_right_to_left
+from mmsf.losses.warp import VALID_SAMPLE_TOL, reconstruct, warp_right_to_left
 
 PHOTOMETRIC_LOSSES: dict[str, Callable[..., torch.Tensor]] = {
     "occ_census": occlusion_aware_census_loss,
@@ -78,6 +78,22 @@ class SelfSupLossConfig:
     # flow and points the wrong way). Masked by stereo visibility and by staying inside the image (no
     # disocclusion mask exists for them: the flow from the outer frame is not estimated).
     outer_flow_weight: float = 0.0
+    # The released loss's two sampling conventions (losses.py ``_apply_disparity``, utils/sceneflow_util.py
+    # ``reconstructImg`` / ``reconstructPts``). Ours: the right image is sampled at u - d * W (the pixel
+    # disparity the depth conversion uses) and a reconstruction is kept where the sampled ones-map is
+    # >= 1 - 1e-4. Released: u - d * (W - 1), and >= 1.0 exactly, which drops interior pixels whose four
+    # bilinear weights round to 1 - 1ulp (README "Deviations"). ``RELEASED_SELFSUP_LOSS`` sets both.
+    released_disparity_warp: bool = False
+    inside_tolerance: float = 1e-4
+
+    def __post_init__(self) -> None:
+        if not 0.0 <= self.inside_tolerance < 1.0:
+            raise ValueError(f"loss.inside_tolerance must be in [0, 1), got {self.inside_tolerance}")
+
+
+RELEASED_SELFSUP_LOSS = SelfSupLossConfig(official_border_propagation=True, released_disparity_warp=True,
+                                          inside_tolerance=0.0)
+"""The released ``Loss_SceneFlow_SelfSup_Multi`` (losses.py) exactly: border leak, d * (W - 1), exact test."""
 
 
 def max_balance(terms: Sequence[torch.Tensor]) -> torch.Tensor:
@@ -148,6 +164,7 @@ def disparity_terms(
     photometric: Callable[..., torch.Tensor],
     beta: float,
     border: int,
+    released_shift: bool = False,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Photometric and smoothness terms of the disparity loss at one scale.
 
@@ -159,8 +176,8 @@ def disparity_terms(
     marking everything occluded.
     """
     visible = stereo_disocclusion_mask(disparity_right=disparity_right)
-    photo = photometric(image=left, reconstructed=warp_right_to_left(right, disparity), mask=visible,
-                        border=border)
+    reconstructed = warp_right_to_left(right, disparity, released_shift=released_shift)
+    photo = photometric(image=left, reconstructed=reconstructed, mask=visible, border=border)
     smooth = edge_aware_smoothness(field=disparity, image=left, beta=beta)
     return photo, smooth, visible
 
@@ -182,14 +199,17 @@ def sceneflow_terms(
     beta: float,
     border: int,
     propagate_border: Callable[[torch.Tensor, int], torch.Tensor],
+    inside_tolerance: float = VALID_SAMPLE_TOL,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Photometric, 3D point and 3D smoothness terms of the scene-flow loss at one scale.
 
     images ``(P, 3, H, W)``; disparities ``(P, 1, H, W)`` (fraction of width); sf ``(P, 3, H, W)`` metres;
     visible_* stereo visibility ``(P, 1, H, W)`` bool; k ``(P, 3, 3)`` valid at (H, W); baseline ``(P,)``.
     Returns (photo, point, smooth), each summed over both directions; smooth not yet divided by 2^s.
+    ``inside_tolerance``: see ``warp.reconstruct`` (0 = the released exact inside test).
     """
     h, w = image_src.shape[-2:]
+    tol = inside_tolerance
     fx = k[:, 0, 0]
     points_src = backproject(disp_to_depth(disparity_src * w, fx, baseline), k)
     points_tgt = backproject(disp_to_depth(disparity_tgt * w, fx, baseline), k)
@@ -201,15 +221,15 @@ def sceneflow_terms(
     visible_f = occlusion(flow_ab=flow_f, flow_ba=flow_b) & visible_src.bool()
     visible_b = occlusion(flow_ab=flow_b, flow_ba=flow_f) & visible_tgt.bool()
 
-    photo = photometric(image=image_src, reconstructed=reconstruct(image_tgt, coord_f), mask=visible_f,
+    photo = photometric(image=image_src, reconstructed=reconstruct(image_tgt, coord_f, tol), mask=visible_f,
                         border=border) + photometric(
-        image=image_tgt, reconstructed=reconstruct(image_src, coord_b), mask=visible_b, border=border)
+        image=image_tgt, reconstructed=reconstruct(image_src, coord_b, tol), mask=visible_b, border=border)
 
     visible_f, visible_b = propagate_border(visible_f, border), propagate_border(visible_b, border)
     norm_src = points_src.norm(dim=1, keepdim=True)
     norm_tgt = points_tgt.norm(dim=1, keepdim=True)
-    dist_f = (moved_src - reconstruct(points_tgt, coord_f)).norm(dim=1, keepdim=True)
-    dist_b = (moved_tgt - reconstruct(points_src, coord_b)).norm(dim=1, keepdim=True)
+    dist_f = (moved_src - reconstruct(points_tgt, coord_f, tol)).norm(dim=1, keepdim=True)
+    dist_b = (moved_tgt - reconstruct(points_src, coord_b, tol)).norm(dim=1, keepdim=True)
     point = masked_mean(dist_f / (norm_src + POINT_NORM_EPS), visible_f) + masked_mean(
         dist_b / (norm_tgt + POINT_NORM_EPS), visible_b)
 
@@ -355,7 +375,7 @@ def selfsup_loss(
         images_l, images_r = _resize(left_c, (hs, ws)), _resize(right_c, (hs, ws))
         photo_d, smooth_d, visible = disparity_terms(
             left=images_l, right=images_r, disparity=_flat(disp), disparity_right=_flat(disps_r[s]),
-            photometric=photometric, beta=beta, border=border)
+            photometric=photometric, beta=beta, border=border, released_shift=config.released_disparity_warp)
         smooth_d = smooth_d / 2**s
         dp_total = dp_total + weight * (photo_d + config.disp_smooth_weight * smooth_d)
 
@@ -370,7 +390,7 @@ def selfsup_loss(
             sf_backward=_steps(output.sceneflow_backward[s], layout.sf_backward),
             visible_src=_steps(visible, layout.src), visible_tgt=_steps(visible, layout.tgt),
             k=k_s, baseline=baseline_pairs, photometric=photometric, occlusion=occlusion, beta=beta,
-            border=border, propagate_border=propagate)
+            border=border, propagate_border=propagate, inside_tolerance=config.inside_tolerance)
         smooth_f = smooth_f / 2**s
         sf_total = sf_total + weight * (photo_f + config.point_weight * point_f
                                         + config.sf_smooth_weight * smooth_f)

@@ -7,7 +7,8 @@
   validity is a fixed cosine-similarity threshold (0.5) instead of the released 1x1 conv, which never
   trains (its hard threshold blocks all gradients) and so keeps or drops pixels by the sign of a random
   weight; the disocclusion reset counts per sample instead of over the batch; the never-used level-0
-  LSTM / cell-init / validity weights are not created.
+  LSTM / cell-init / validity weights are not created; flipped runs (the right view in training, flip
+  post-processing) mirror the principal point exactly (cx' = W - 1 - cx, released: W - cx).
 * ``official`` — every quirk of the released code, weight-compatible with its checkpoints
   (``mmsf import-official``); 7,536,920 parameters.
 * ``constant`` — not a network: the reference predictor (``disparity=<fraction of width>``, zero
@@ -52,12 +53,13 @@ _PAPER = {
     "splat_metric_scale": 20.0,  # softmax-splat metric = 20 * (disparity - 0.4)
     "splat_metric_offset": 0.4,
     "keep_unused_lstm": False,  # create the never-used level-0 LSTM (released: True)
+    "released_flip_intrinsics": False,  # flipped runs mirror cx to W - cx (released) instead of W - 1 - cx
 }
 
 PRESETS: dict[str, dict[str, Any]] = {
     "mmsf": dict(_PAPER),
     "official": dict(_PAPER, validity="learned", scale_splat_flow=False, shared_cell_state=True,
-                     reset_scope="batch", keep_unused_lstm=True),
+                     reset_scope="batch", keep_unused_lstm=True, released_flip_intrinsics=True),
     "baseline_2frame": dict(_PAPER, frames_per_step=2, lstm=False),
     "three_frame_no_lstm": dict(_PAPER, lstm=False),
     "lstm_no_warp": dict(_PAPER, propagation="none", validity="none"),
@@ -127,7 +129,8 @@ def build_model(preset: str = "mmsf", **overrides: Any) -> nn.Module:
     feature = v["trunk_channels"][-1]
     upconvs = nn.ModuleList(UpConv(feature, feature) for _ in range(v["num_levels"] - 1))
     common = dict(encoder=encoder, decoders=decoders, upconvs=upconvs, max_displacement=v["max_displacement"],
-                  disparity_scale=v["disparity_scale"], baseline=v["baseline"])
+                  disparity_scale=v["disparity_scale"], baseline=v["baseline"],
+                  released_flip_intrinsics=v["released_flip_intrinsics"])
     if v["frames_per_step"] == 2:
         model = TwoFrameSceneFlow(**common)
     else:

@@ -86,6 +86,7 @@ class _SceneFlowBase(nn.Module):
         max_displacement: int = 4,
         disparity_scale: float = 0.3,
         baseline: float = geometry.KITTI_BASELINE,
+        released_flip_intrinsics: bool = False,
     ) -> None:
         super().__init__()
         if len(upconvs) != len(decoders) - 1:
@@ -99,6 +100,9 @@ class _SceneFlowBase(nn.Module):
         self.max_displacement = max_displacement
         self.disparity_scale = disparity_scale
         self.baseline = baseline
+        # Read by ``postprocess.flipped_forward``: the principal point of a mirrored image (cx' = W - cx as
+        # released in augmentations.py / the flip intrinsics, else the exact W - 1 - cx).
+        self.released_flip_intrinsics = released_flip_intrinsics
 
     def _check_inputs(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> None:
         if not isinstance(frames, torch.Tensor) or frames.ndim != 5 or frames.shape[2] != 3:

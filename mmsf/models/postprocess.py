@@ -1,8 +1,9 @@
 """Horizontal-flip runs and Monodepth flip post-processing (facts §2.3-2.4, §5.1).
 
-``flipped_forward`` runs the model on mirrored frames with mirrored intrinsics (cx' = W - cx, released
-convention) and mirrors the results back (scene flow x negated). It gives the right-view disparity in
-training (pass the right frames and right intrinsics) and the second half of ``flip_postprocess``.
+``flipped_forward`` runs the model on mirrored frames with mirrored intrinsics (cx' = W - 1 - cx, or
+W - cx as released for a model built with ``released_flip_intrinsics``) and mirrors the results back
+(scene flow x negated). It gives the right-view disparity in training (pass the right frames and right
+intrinsics) and the second half of ``flip_postprocess``.
 
 ``flip_postprocess`` blends the two runs as Monodepth does: with the normalized column g in [0, 1],
 m_L = 1 - clamp(20 (g - 0.05), 0, 1) and m_R its mirror,
@@ -22,8 +23,9 @@ from mmsf.models.outputs import SceneFlowOutput
 def flipped_forward(model: nn.Module, frames: torch.Tensor, intrinsics: torch.Tensor) -> SceneFlowOutput:
     """Run ``model`` on horizontally flipped ``frames (B, T, 3, H, W)``; results mirrored back."""
     # Mirroring column u to W-1-u maps cx to W-1-cx (the loader's exact convention); the released code
-    # uses W-cx, a 1 px principal-point error (README "Deviations").
-    out = model(geometry.flip_image(frames), geometry.flip_intrinsics(intrinsics, frames.shape[-1] - 1))
+    # uses W-cx, a 1 px principal-point error (README "Deviations"), which the ``official`` preset keeps.
+    width = frames.shape[-1] if getattr(model, "released_flip_intrinsics", False) else frames.shape[-1] - 1
+    out = model(geometry.flip_image(frames), geometry.flip_intrinsics(intrinsics, width))
     return out.map(geometry.flip_image, geometry.flip_sceneflow)
 
 
