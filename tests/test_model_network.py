@@ -36,10 +36,23 @@ def test_mmsf_drops_only_the_dead_level0_lstm_and_validity_convs():
     assert n == 7_536_920 - (663_936 + 83_040 + 2) - 3 * 2
 
 
+# Parameters of the released network that never receive a gradient: the level-0 LSTM, cell-init and
+# validity convs exist but are never used, and the 1x1 validity conv of every level sits behind a hard
+# threshold (models/modules_sceneflow.py, featprop_softsplat).
+OFFICIAL_DEAD = {f"decoders.0.{m}.conv.{p}" for m in ("lstm.cell_init", "lstm.gates", "propagation.validity")
+                 for p in ("weight", "bias")} | {
+    f"decoders.{lvl}.propagation.validity.conv.{p}" for lvl in (1, 2, 3) for p in ("weight", "bias")}
+
+
 @pytest.mark.parametrize("preset", sorted(PRESETS))
 def test_every_preset_runs_forward_and_backward(preset):
     torch.manual_seed(0)
     model = build_model(preset)
+    with torch.no_grad():
+        for dec in model.decoders:  # modest motions: states are splatted, so every path runs
+            dec.sceneflow_head[-1].conv.weight.mul_(0.02)
+            if dec.propagation is not None and dec.propagation.validity is not None:
+                dec.propagation.validity.conv.weight.abs_()  # the released validity test keeps pixels
     two = preset == "baseline_2frame"
     frames, k = make_inputs(b=2, t=3 if two else 4)
     out = model(frames, k)
@@ -54,8 +67,9 @@ def test_every_preset_runs_forward_and_backward(preset):
     assert (out.disparity_next is not None) == two
     loss = sum(x.square().mean() for x in out.disparity + out.sceneflow_forward + out.sceneflow_backward)
     loss.backward()
-    grads = [p.grad for p in model.parameters()]
-    assert all(g is not None and torch.isfinite(g).all() for g in grads[:10])
+    dead = {name for name, p in model.named_parameters()
+            if p.grad is None or not torch.isfinite(p.grad).all() or not p.grad.abs().max() > 0}
+    assert dead == (OFFICIAL_DEAD if preset == "official" else set())
     assert model.spec == {"preset": preset, "overrides": {}}
 
 
@@ -131,9 +145,14 @@ def test_bfloat16_autocast_and_channels_last():
             low = model(frames, k)
         cl = model.to(memory_format=torch.channels_last)(frames, k)
     assert all(torch.isfinite(d.float()).all() for d in low.disparity + low.sceneflow_forward)
-    assert (low.disparity[0].float() - ref.disparity[0]).abs().mean() < 0.02
-    torch.testing.assert_close(cl.disparity[0], ref.disparity[0], atol=1e-4, rtol=1e-4)
-    torch.testing.assert_close(cl.sceneflow_forward[0], ref.sceneflow_forward[0], atol=1e-3, rtol=1e-3)
+    # Measured (CPU, this seed): mean |bf16 - fp32| 4.8e-4 on the disparity (a constant map at the mean
+    # would be 1.9e-2 off) and 1.5 % of the mean |scene flow|; channels_last differs by float rounding
+    # only (7e-7 disparity, 2e-5 m of 3.2 m scene flow).
+    assert (low.disparity[0].float() - ref.disparity[0]).abs().mean() < 2e-3
+    sf_err = (low.sceneflow_forward[0].float() - ref.sceneflow_forward[0]).abs().mean()
+    assert sf_err < 0.05 * ref.sceneflow_forward[0].abs().mean()
+    torch.testing.assert_close(cl.disparity[0], ref.disparity[0], atol=1e-5, rtol=0.0)
+    torch.testing.assert_close(cl.sceneflow_forward[0], ref.sceneflow_forward[0], atol=1e-4, rtol=1e-5)
 
 
 class RecordingDecoder(torch.nn.Module):
