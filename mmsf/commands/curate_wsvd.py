@@ -23,7 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clips", type=Path, default=None,
                         help="clip list: our JSON manifest or a released WSVD *_clip_frame_ids.pkl "
                              "(default: each whole video is one clip)")
-    parser.add_argument("--out", required=True, type=Path, help="shard set directory (replaced atomically)")
+    parser.add_argument("--out", required=True, type=Path,
+                        help="shard set directory (replaced atomically; an existing folder only if it "
+                             "holds nothing but an mmsf shard set)")
     parser.add_argument("--report", required=True, type=Path,
                         help="JSON report of every clip; the contact sheet goes beside it as .png")
     parser.add_argument("--config", type=Path, default=None,

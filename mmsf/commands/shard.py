@@ -17,7 +17,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--subset", required=True, choices=("train", "val", "all"),
                         help="which drives to shard (all = val + train, the raw clips of fine-tuning)")
     parser.add_argument("--root", required=True, type=Path, help="KITTI raw tree (ROOT/<date>/<drive>/...)")
-    parser.add_argument("--out", required=True, type=Path, help="shard set directory (replaced atomically)")
+    parser.add_argument("--out", required=True, type=Path,
+                        help="shard set directory (replaced atomically; an existing folder only if it "
+                             "holds nothing but an mmsf shard set)")
     parser.add_argument("--shards", type=int, default=8,
                         help="number of tars; use at least ranks x loader workers (default 8)")
     parser.add_argument("--image-format", choices=("png", "jpg"), default="png",

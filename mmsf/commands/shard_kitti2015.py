@@ -15,7 +15,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-scenes", type=int, default=200,
                         help="training scenes the set holds "
                              "(KITTI 2015: 200; a smaller synthetic set: its size)")
-    parser.add_argument("--out", required=True, type=Path, help="shard set directory (replaced atomically)")
+    parser.add_argument("--out", required=True, type=Path,
+                        help="shard set directory (replaced atomically; an existing folder only if it "
+                             "holds nothing but an mmsf shard set)")
     parser.add_argument("--shards", type=int, default=8, help="number of tars (default 8)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sample-to-shard permutation")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")

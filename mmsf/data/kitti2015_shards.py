@@ -16,7 +16,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mmsf.data.shards import calib_record, json_bytes, png_size, write_shard_set
+from mmsf.data.shards import calib_record, json_bytes, png_size, prepare_out_dir, write_shard_set
 
 FRAMES = (7, 8, 9, 10, 11)
 # KITTI 2015 ships no date; the image width identifies it (facts §1.10, as the released code does).
@@ -97,6 +97,7 @@ def write_kitti2015_shards(*, root: Path, ids: str, out_dir: Path, num_shards: i
         if not (root / sub / "training").is_dir():
             raise FileNotFoundError(
                 f"{root / sub / 'training'}: folder missing (extract {sub}.zip into {root})")
+    prepare_out_dir(out_dir)
     keys = [f"kitti2015-{i:06d}" for i in selected]
     extra = {"kind": "kitti2015", "ids": ids, "kitti_ids": selected, "clip_length": len(FRAMES),
              "image_format": "png", "config": {"shards": num_shards, "seed": seed}}

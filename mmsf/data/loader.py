@@ -23,6 +23,7 @@ naming the shard and the key.
 from __future__ import annotations
 
 import dataclasses
+import functools
 import json
 import logging
 import os
@@ -61,6 +62,10 @@ class LoaderConfig:
     resampled: bool = False  # draw shards with replacement (infinite; use epoch_samples)
     epoch_samples: int | None = None  # clips per epoch on this rank (rounded up to whole batches)
     strict: bool = False  # raise on a corrupt sample instead of skipping it
+    # non-strict: the epoch fails once more than this share of the samples read were corrupt (judged at
+    # the end of an epoch, and mid-epoch once BAD_CHECK_MIN samples were read); 1.0 = only when none of
+    # them was readable (a resampled epoch would otherwise spin forever on unreadable tars)
+    max_bad_fraction: float = 1.0
     seed: int = 0
     windows: Literal["auto", "random", "first", "all"] = "auto"
     shardshuffle: bool = True  # shuffle the shard order per epoch (same order on every rank)
@@ -80,6 +85,10 @@ class LoaderConfig:
             raise ValueError(f"output must be float32 or uint8, got {self.output!r}")
         if self.epoch_samples is not None and self.epoch_samples < 1:
             raise ValueError(f"epoch_samples must be >= 1 or null, got {self.epoch_samples}")
+        if not 0 < self.max_bad_fraction <= 1:
+            raise ValueError(f"max_bad_fraction must lie in (0, 1], got {self.max_bad_fraction}")
+        if self.crop_hw is not None and min(self.crop_hw) < 2:
+            raise ValueError(f"crop_hw must be at least 2 x 2, got {self.crop_hw}")
         for name in ("photometric_p", "flip_p", "max_translation"):
             if not 0 <= getattr(self, name) <= 1:
                 raise ValueError(f"{name} must lie in [0, 1], got {getattr(self, name)}")
@@ -156,6 +165,15 @@ class ClipBatch:
 
 class SampleError(ValueError):
     """A corrupt or incomplete sample (skipped unless strict)."""
+
+
+class LoaderError(ValueError):
+    """The loader cannot go on: a corrupt sample or tar in strict mode, or too many of them otherwise.
+    The message names the shard (and the sample) and the problem."""
+
+
+SKIP_REPORT = 1  # a worker hands out its skip records once it has this many (see ClipDataset)
+BAD_CHECK_MIN = 100  # samples read in an epoch before the share of corrupt ones is judged mid-epoch
 
 
 def _json(sample: dict, name: str) -> dict:
@@ -397,13 +415,35 @@ def collate(items: list[tuple[RenderedClip, str, tuple[int, ...]]], *,
         tables=None if clips[0].tables is None else torch.stack([c.tables for c in clips]))
 
 
-def init_worker(worker_id: int) -> None:
-    """One torch thread per DataLoader worker: the workers already occupy the cores.
+def init_worker(worker_id: int, parent_pid: int | None = None) -> None:
+    """One torch thread per DataLoader worker: the workers already occupy the cores; and the worker dies
+    with its parent.
 
     Not ``cv2.setNumThreads(1)``: in a forked worker whose parent already ran OpenCV's thread pool it
     deadlocks (it waits for the parent's pool threads, which do not exist in the child).
+    Parent death: the DataLoader's own watchdog only runs between two items, so a worker busy inside
+    one item outlived a killed trainer; on Linux the kernel now sends it SIGKILL (PR_SET_PDEATHSIG).
     """
     torch.set_num_threads(1)
+    die_with_parent(parent_pid)
+
+
+def die_with_parent(parent_pid: int | None) -> None:
+    """Linux: have the kernel SIGKILL this process when its parent exits (no-op elsewhere)."""
+    import sys
+
+    if not sys.platform.startswith("linux"):
+        return
+    import ctypes
+    import signal
+
+    pr_set_pdeathsig = 1
+    try:
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
+    except (OSError, AttributeError):  # no prctl in this libc: the DataLoader's watchdog remains
+        return
+    if parent_pid is not None and os.getppid() != parent_pid:  # the parent died before prctl
+        os._exit(1)
 
 
 def resolve_rank(cfg: LoaderConfig) -> tuple[int, int]:
@@ -456,6 +496,15 @@ class ClipDataset(torch.utils.data.IterableDataset):
         yield from split_by_worker(urls, worker=worker, num_workers=num_workers)
 
     def __iter__(self):
+        """The pipeline; a strict-mode error is handed to the consumer as an item (``{"fatal": message}``)
+        rather than raised, so that the user sees the file and the problem instead of the worker's traceback
+        wrapped by the DataLoader."""
+        try:
+            yield from self._pipeline()
+        except LoaderError as exc:
+            yield {"fatal": str(exc)}
+
+    def _pipeline(self):
         import webdataset as wds
 
         cfg = self.cfg
@@ -467,10 +516,11 @@ class ClipDataset(torch.utils.data.IterableDataset):
 
         def on_tar_error(exn: Exception, url: str) -> None:
             if cfg.strict:
-                raise RuntimeError(f"{url}: unreadable shard ({exn!r})") from exn
+                raise LoaderError(f"{url}: unreadable shard ({exn})") from exn
             skipped.append({"url": url, "key": None, "reason": f"unreadable shard: {exn!r}"})
 
-        samples = shard_reader.iter_samples(self._shards(worker, num_workers, rng), on_error=on_tar_error)
+        samples = shard_reader.iter_samples(self._shards(worker, num_workers, rng), on_error=on_tar_error,
+                                            mark_errors=True)
         if cfg.shuffle_buffer > 1:
             samples = wds.filters._shuffle(samples, bufsize=cfg.shuffle_buffer,
                                            initial=max(1, cfg.shuffle_buffer // 2), rng=rng)
@@ -479,15 +529,24 @@ class ClipDataset(torch.utils.data.IterableDataset):
         pool = BufferPool(None if self.slot_flags is None else self.slot_flags[worker], batch_shape, dtype)
         pending: list[tuple[RenderedClip, str, tuple[int, ...]]] = []
         slot, left, right = -1, None, None
+        good = 0  # samples decoded since the last item handed out
         for sample in samples:
-            key, url = sample.get("__key__", "?"), sample.get("__url__", "?")
-            try:
-                decoded = decode_sample(sample, cfg, rng)
-            except (SampleError, shard_reader.TruncatedMember) as exc:
-                if cfg.strict:
-                    raise ValueError(f"{url}: sample {key}: {exc}") from None
-                skipped.append({"url": url, "key": key, "reason": str(exc)})
-                continue
+            decoded = []
+            if sample is not None:  # None: iter_samples' mark after an unreadable tar
+                key, url = sample.get("__key__", "?"), sample.get("__url__", "?")
+                try:
+                    decoded = decode_sample(sample, cfg, rng)
+                    good += 1
+                except (SampleError, shard_reader.MemberError) as exc:
+                    if cfg.strict:
+                        raise LoaderError(f"{url}: sample {key}: {exc}") from None
+                    skipped.append({"url": url, "key": key, "reason": str(exc)})
+            if len(skipped) >= SKIP_REPORT:
+                # handed out at once, so that the consumer can stop an epoch of unreadable samples (a
+                # resampled one would never end) and the records do not pile up in the worker
+                yield {"batch": None, "skipped": skipped, "good": good, "worker": worker, "slot": -1,
+                       "reused": pool.reused}
+                skipped, good = [], 0
             for clip, frames in decoded:
                 if not pending:  # buffers no consumer holds any more (see BufferPool)
                     slot, left, right = pool.acquire()
@@ -495,8 +554,8 @@ class ClipDataset(torch.utils.data.IterableDataset):
                 pending.append((process_clip(clip, cfg, gen, left=left[i], right=right[i]), key, frames))
                 if len(pending) == cfg.batch_size:
                     yield {"batch": collate(pending, left=left, right=right), "skipped": skipped,
-                           "worker": worker, "slot": slot, "reused": pool.reused}
-                    pending, skipped = [], []
+                           "good": good, "worker": worker, "slot": slot, "reused": pool.reused}
+                    pending, skipped, good = [], [], 0
         if pending or skipped:
             n = len(pending)  # a last, partial batch: copied into buffers of its own size (once an epoch)
             batch = None
@@ -507,7 +566,8 @@ class ClipDataset(torch.utils.data.IterableDataset):
                 batch = collate(pending, left=part[0], right=part[1])
                 if slot >= 0:
                     self.slot_flags[worker, slot] = 0  # never handed out
-            yield {"batch": batch, "skipped": skipped, "worker": worker, "slot": -1, "reused": pool.reused}
+            yield {"batch": batch, "skipped": skipped, "good": good, "worker": worker, "slot": -1,
+                   "reused": pool.reused}
 
 
 class ClipLoader:
@@ -533,15 +593,19 @@ class ClipLoader:
         tracker = SlotTracker(cfg.num_workers)
         self.dataset.slot_flags = tracker.flags
         self.stats = {"epoch": self.epoch, "clips": 0, "batches": 0, "skipped": 0, "skipped_keys": [],
-                      "errors": [], "recycled_batches": 0}
+                      "errors": [], "recycled_batches": 0, "good_samples": 0}
         reused: dict[int, int] = {}
         limit = None if cfg.epoch_samples is None else -(-cfg.epoch_samples // cfg.batch_size)
         loader = wds.WebLoader(self.dataset, batch_size=None, num_workers=cfg.num_workers,
                                prefetch_factor=2 if cfg.num_workers else None, persistent_workers=False,
-                               worker_init_fn=init_worker if cfg.num_workers else None)
+                               worker_init_fn=(functools.partial(init_worker, parent_pid=os.getpid())
+                                               if cfg.num_workers else None))
         try:
             for item in loader:
+                if "fatal" in item:
+                    raise LoaderError(item["fatal"])
                 tracker.sweep()
+                self.stats["good_samples"] += item["good"]
                 reused[item["worker"]] = item["reused"]
                 self.stats["recycled_batches"] = sum(reused.values())
                 for record in item["skipped"]:
@@ -550,6 +614,7 @@ class ClipLoader:
                     if record["key"] is not None:
                         self.stats["skipped_keys"].append(record["key"])
                 if item["batch"] is None:
+                    self._check_bad(final=False)
                     continue
                 self.stats["batches"] += 1
                 self.stats["clips"] += len(item["batch"].keys)
@@ -560,9 +625,22 @@ class ClipLoader:
                 del batch
                 if limit is not None and self.stats["batches"] >= limit:
                     break
+            self._check_bad(final=True)
         finally:
             self._report()
             self.epoch += 1
+
+    def _check_bad(self, *, final: bool) -> None:
+        """Raise ``LoaderError`` when too many of this epoch's samples were corrupt (``max_bad_fraction``)."""
+        s, fraction = self.stats, self.cfg.max_bad_fraction
+        bad, seen = s["skipped"], s["skipped"] + s["good_samples"]
+        if not bad or (not final and seen < BAD_CHECK_MIN):
+            return
+        if s["good_samples"] == 0 or bad > fraction * seen:
+            examples = "; ".join(f"{e['url']}:{e['key']}: {e['reason']}" for e in s["errors"][:3])
+            raise LoaderError(f"loader epoch {s['epoch']} (rank {self.rank}): {bad} of {seen} samples read "
+                              f"were corrupt or unreadable (more than max_bad_fraction {fraction:g}"
+                              f"{'; none was readable' if not s['good_samples'] else ''}), e.g. {examples}")
 
     def _report(self) -> None:
         s = self.stats

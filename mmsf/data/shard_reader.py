@@ -9,31 +9,95 @@ each, instead of streaming every member through tarfile's 10 KiB records; and a 
 a shuffle buffer costs a few hundred bytes instead of ~17 MB. Other urls (``http://``, ``pipe:``,
 object stores) are streamed by webdataset as usual and yield plain dicts.
 
+Integrity: a local tar beside an ``index.json`` that records it (``mmsf.data.shards``) is checked
+against it: its size when it is opened (a truncated or grown tar is an unreadable shard) and the
+CRC-32 of each member when that member is read (``CorruptMember``), so exactly the bytes a consumer
+uses are verified, at ~0.3 ms per MB. Indexes without ``member_crc32`` (older shard sets) and
+streamed urls are read unchecked.
+
 Grouping follows webdataset exactly (``webdataset.tariterators.base_plus_ext``, suffixes lowercased,
 consecutive members with the same key form a sample), so both readers give the same samples.
 """
 
 from __future__ import annotations
 
+import json
 import mmap
 import os
 import tarfile
+import zlib
 from collections.abc import Callable, Iterator, Mapping
 from urllib.parse import urlparse
 
 
-class TruncatedMember(ValueError):
+class MemberError(ValueError):
+    """A member of a tar cannot be used (base of the two below)."""
+
+
+class TruncatedMember(MemberError):
     """A member's data runs past the end of the tar."""
+
+
+class CorruptMember(MemberError):
+    """A member's bytes differ from what the shard index recorded, or the index does not list it."""
+
+
+INDEX_NAME = "index.json"  # as mmsf.data.shards.INDEX_NAME (not imported: shards imports numpy etc.)
+_index_cache: dict[str, tuple[tuple[int, int], dict]] = {}
+
+
+def recorded_entry(tar_path: str) -> dict | None:
+    """The ``index.json`` entry of ``tar_path`` (the index beside it), or None when there is no index.
+
+    Cached per process while the index file is unchanged. An index that exists but cannot be read,
+    or does not list the tar, is an error (ValueError naming both).
+    """
+    folder, name = os.path.split(os.path.abspath(tar_path))
+    index_path = os.path.join(folder, INDEX_NAME)
+    try:
+        st = os.stat(index_path)
+    except FileNotFoundError:
+        return None
+    stamp = (st.st_mtime_ns, st.st_size)
+    cached = _index_cache.get(index_path)
+    if cached is None or cached[0] != stamp:
+        try:
+            with open(index_path, encoding="utf-8") as fh:
+                index = json.load(fh)
+            entries = {e["name"]: e for e in index["shards"]}
+        except (OSError, ValueError, KeyError, TypeError) as exc:
+            raise ValueError(f"{index_path}: unreadable shard index ({exc!r})") from None
+        cached = _index_cache[index_path] = (stamp, entries)
+    if name not in cached[1]:
+        raise ValueError(f"{tar_path}: not listed in {index_path}")
+    return cached[1][name]
 
 
 class _TarFile:
     """An open tar; closed when the last sample (and view) that reads from it is gone."""
 
-    def __init__(self, path: str):
+    def __init__(self, path: str, *, verify: bool = True):
         self.path = path
+        entry = recorded_entry(path) if verify else None
         self.fd = os.open(path, os.O_RDONLY)
         self.size = os.fstat(self.fd).st_size
         self._map: mmap.mmap | None = None
+        # member name -> CRC-32 recorded by the writer; None: nothing recorded, nothing checked
+        self.crc32: dict[str, int] | None = None if entry is None else entry.get("member_crc32")
+        if entry is not None and entry.get("bytes") is not None and entry["bytes"] != self.size:
+            raise tarfile.ReadError(f"{path}: {self.size} bytes, {INDEX_NAME} records {entry['bytes']} "
+                                    f"(truncated or changed after it was written)")
+
+    def check(self, name: str, data) -> None:
+        """Raise ``CorruptMember`` unless ``data`` has the CRC-32 recorded for member ``name``."""
+        if self.crc32 is None:
+            return
+        expected = self.crc32.get(name)
+        if expected is None:
+            raise CorruptMember(f"{name}: member not recorded in the shard's {INDEX_NAME} ({self.path})")
+        if zlib.crc32(data) != expected:
+            raise CorruptMember(f"{name}: bytes differ from those recorded in {INDEX_NAME} (CRC-32 mismatch; "
+                                f"the tar {self.path} was changed or damaged after it was written)")
 
     def read(self, offset: int, size: int, name: str) -> bytes:
         data = os.pread(self.fd, size, offset)
@@ -67,11 +131,12 @@ class LazySample(Mapping):
     """``{"__key__", "__url__", field -> bytes}``; a field's bytes are read when first accessed."""
 
     def __init__(self, tar: _TarFile, key: str, url: str):
-        self._tar, self._members = tar, {}
+        self._tar, self._members, self._names = tar, {}, {}
         self._values: dict[str, object] = {"__key__": key, "__url__": url}
 
-    def _add(self, field: str, offset: int, size: int) -> None:
+    def _add(self, field: str, offset: int, size: int, member: str) -> None:
         self._members[field] = (offset, size)
+        self._names[field] = member  # the tar member's own name (the field is lowercased)
 
     def __getitem__(self, name: str):
         if name in self._values:
@@ -79,14 +144,19 @@ class LazySample(Mapping):
         if name not in self._members:
             raise KeyError(name)
         offset, size = self._members[name]
-        return self._tar.read(offset, size, f"{self._values['__key__']}.{name}")
+        member = f"{self._values['__key__']}.{name}"
+        data = self._tar.read(offset, size, member)
+        self._tar.check(self._names[name], data)
+        return data
 
     def view(self, name: str) -> memoryview:
         """A field's bytes without a copy (see ``_TarFile.view``); for decoders that take a buffer."""
         if name not in self._members:
             raise KeyError(name)
         offset, size = self._members[name]
-        return self._tar.view(offset, size, f"{self._values['__key__']}.{name}")
+        data = self._tar.view(offset, size, f"{self._values['__key__']}.{name}")
+        self._tar.check(self._names[name], data)
+        return data
 
     def __iter__(self):
         yield from self._values
@@ -109,11 +179,12 @@ def local_path(url: str) -> str | None:
     return None
 
 
-def local_samples(url: str) -> Iterator[LazySample]:
-    """Samples of a local tar, headers only; raises ``tarfile.ReadError`` / ``OSError`` on a bad tar."""
+def local_samples(url: str, *, verify: bool = True) -> Iterator[LazySample]:
+    """Samples of a local tar, headers only; raises ``tarfile.ReadError`` / ``OSError`` on a bad tar
+    (``ValueError`` on an unreadable index). ``verify``: check against the index (module docstring)."""
     from webdataset.tariterators import base_plus_ext
 
-    tar = _TarFile(local_path(url))
+    tar = _TarFile(local_path(url), verify=verify)
     current: LazySample | None = None
     with tarfile.open(fileobj=_HeaderReader(tar), mode="r:") as archive:
         for member in archive:
@@ -126,7 +197,7 @@ def local_samples(url: str) -> Iterator[LazySample]:
                 if current is not None:
                     yield current
                 current = LazySample(tar, prefix, url)
-            current._add(suffix.lower(), member.offset_data, member.size)
+            current._add(suffix.lower(), member.offset_data, member.size, member.name)
     if current is not None:
         yield current
 
@@ -153,20 +224,31 @@ class _HeaderReader:
         return self.pos
 
 
-def iter_samples(urls: Iterator[str], *, on_error: Callable[[Exception, str], None]) -> Iterator[Mapping]:
+def iter_samples(urls: Iterator[str], *, on_error: Callable[[Exception, str], None],
+                 mark_errors: bool = False) -> Iterator[Mapping | None]:
     """Samples of each url in turn (lazy for local tars, streamed by webdataset otherwise).
 
     ``on_error(exc, url)`` is called for an unreadable tar (it may raise); the samples read before
-    the error are kept, the rest of that tar is skipped.
+    the error are kept, the rest of that tar is skipped. ``mark_errors``: yield None after each such
+    error, so that a consumer of an endless url stream where no tar is readable gets control back.
     """
+    errors: list[Exception] = []
+
+    def noted(exc: Exception, url: str) -> None:
+        errors.append(exc)
+        on_error(exc, url)
+
     for url in urls:
+        errors.clear()
         if local_path(url) is None:
-            yield from _streamed_samples(url, on_error=on_error)
-            continue
-        try:
-            yield from local_samples(url)
-        except (OSError, tarfile.TarError) as exc:
-            on_error(exc, url)
+            yield from _streamed_samples(url, on_error=noted)
+        else:
+            try:
+                yield from local_samples(url)
+            except (OSError, tarfile.TarError, ValueError) as exc:
+                noted(exc, url)
+        if errors and mark_errors:
+            yield None
 
 
 def _streamed_samples(url: str, *, on_error: Callable[[Exception, str], None]) -> Iterator[dict]:

@@ -4,7 +4,12 @@ A shard set is a directory::
 
     DIR/shard-000000.tar ... shard-NNNNNN.tar
     DIR/index.json   {"format": "mmsf-shards-v1", "shards": [{"name", "samples": [keys], "num_samples",
-                      "bytes", "sha256"}], "num_samples", "num_shards", ...writer-specific fields}
+                      "bytes", "sha256", "member_crc32": {"<key>.<field>": crc}}], "num_samples",
+                      "num_shards", ...writer-specific fields}
+
+Integrity on read: the lazy reader (``mmsf.data.shard_reader``) checks a tar's size against ``bytes``
+when it opens it and the CRC-32 of every member it reads against ``member_crc32`` (indexes written
+before that field existed are read unchecked). ``verify_shards`` re-hashes whole tars (sha256).
 
 Determinism: same samples and seed give byte-identical tars. The tars are written by
 ``mmsf.data.tar_writer`` (byte-identical to webdataset's ``TarWriter``: USTAR/PAX, fixed mtime, uid/gid
@@ -32,7 +37,10 @@ import numpy as np
 from mmsf.data.tar_writer import (  # noqa: F401
     TAR_MTIME,
     TAR_USER,
+    check_replaceable,
     map_frame,
+    remove_stale_scratch,
+    scratch_name,
     staging_dir,
     write_tar,
     write_tars,
@@ -45,6 +53,13 @@ FORMAT = "mmsf-shards-v1"
 SHARD_PATTERN = "shard-%06d.tar"
 INDEX_NAME = "index.json"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def prepare_out_dir(out_dir: Path) -> None:
+    """Before a shard set is written to ``out_dir``: remove scratch folders of killed earlier runs and
+    refuse an ``out_dir`` that holds anything but a shard set (``tar_writer.check_replaceable``)."""
+    remove_stale_scratch(Path(out_dir))
+    check_replaceable(Path(out_dir), index_name=INDEX_NAME, index_format=FORMAT)
 
 
 def json_bytes(obj) -> bytes:
@@ -139,12 +154,14 @@ def write_shard_set(
             raise RuntimeError(f"sample {i}: key {sample['__key__']} != {keys[i]}")
         return sample
 
-    with staging_dir(out_dir) as tmp:
+    with staging_dir(out_dir, index_name=INDEX_NAME, index_format=FORMAT) as tmp:
+        crcs: list[dict[str, int]] = []
         written = write_tars(directory=tmp, groups=groups, make_sample=checked_sample,
-                             name_pattern=SHARD_PATTERN, desc=f"shard {out_dir.name}", progress=progress)
+                             name_pattern=SHARD_PATTERN, desc=f"shard {out_dir.name}", progress=progress,
+                             member_crc32=crcs)
         entries = [{"name": SHARD_PATTERN % j, "samples": [keys[i] for i in group], "num_samples": len(group),
-                    "bytes": size, "sha256": digest}
-                   for j, (group, (size, digest)) in enumerate(zip(groups, written, strict=True))]
+                    "bytes": size, "sha256": digest, "member_crc32": crc}
+                   for j, (group, (size, digest), crc) in enumerate(zip(groups, written, crcs, strict=True))]
         index = {"format": FORMAT, **extra, "num_samples": len(keys), "num_shards": len(entries),
                  "requested_shards": num_shards, "seed": seed, "shards": entries}
         atomic_write_json(tmp / INDEX_NAME, index)
@@ -352,11 +369,13 @@ def write_raw_shards(
     root, out_dir = Path(root), Path(out_dir)
     if not 1 <= jpeg_quality <= 100:
         raise ValueError(f"JPEG quality must be in 1..100, got {jpeg_quality}")
+    prepare_out_dir(out_dir)
     plans = plan_raw_samples(split=split, subset=subset, root=root, clip_length=clip_length)
     dates = sorted({p["date"] for p in plans})
     calibs = {d: parse_calib_cam_to_cam(root / d / "calib_cam_to_cam.txt") for d in dates}
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix=f".{out_dir.name}.jpeg-", dir=out_dir.parent) as jpeg_dir:
+    jpeg_prefix = scratch_name(out_dir, "jpeg") + "-"
+    with tempfile.TemporaryDirectory(prefix=jpeg_prefix, dir=out_dir.parent) as jpeg_dir:
         source = FrameSource(image_format=image_format, verify=verify, jpeg_dir=Path(jpeg_dir))
         if image_format == "jpg":
             # Transcode each frame once (it is stored twice); JPEG sources are kept as they are.

@@ -26,15 +26,21 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
+import logging
 import mmap
 import os
 import queue
+import re
 import shutil
 import tarfile
 import threading
+import zlib
 from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from pathlib import Path
+
+log = logging.getLogger(__name__)
 
 # 2000-01-01T00:00:00Z: any fixed value makes the tars reproducible; 0 upsets some tar tools.
 TAR_MTIME = 946684800.0
@@ -206,11 +212,15 @@ def tar_member_header(name: str, size: int) -> bytes:
     return _PAX_PREFIX + block
 
 
-def write_tar(path: Path, samples: Iterable[dict], *, sync: bool = True) -> tuple[int, str]:
+def write_tar(path: Path, samples: Iterable[dict], *, sync: bool = True,
+              member_crc32: dict[str, int] | None = None) -> tuple[int, str]:
     """Write ``samples`` (dicts of ``__key__`` + ``field -> bytes``) into one tar; return (bytes, sha256).
 
     Byte-identical to webdataset's ``TarWriter`` (see the module docstring), written directly.
     ``sync``: flush to disk as the tar grows (``_Writeback``) and fsync before returning.
+    ``member_crc32``: filled with the CRC-32 of every member's data (``"<key>.<field>" -> crc``), which
+    the index records so that the reader can check exactly the members it reads (3.7 GB/s here, ~4x
+    cheaper than sha256; it catches every burst error up to 32 bits, i.e. any flipped digit).
     """
     offset = flushed = 0
     with open(path, "wb", buffering=0) as fh:
@@ -228,6 +238,8 @@ def write_tar(path: Path, samples: Iterable[dict], *, sync: bool = True) -> tupl
                     if not isinstance(data, (bytes, bytearray, memoryview)):
                         raise ValueError(f"{key}.{name} doesn't map to bytes ({type(data)})")
                     size = memoryview(data).nbytes
+                    if member_crc32 is not None:
+                        member_crc32[f"{key}.{name}"] = zlib.crc32(data)
                     header = tar_member_header(f"{key}.{name}", size)  # > 512 bytes for long names
                     sink.write(header)
                     sink.write(data)
@@ -288,21 +300,106 @@ def prefetch(items: Iterable, depth: int = 2) -> Iterator:
         thread.join()
 
 
+# Names a shard set's folder may hold: what ``write_shard_set`` writes (the tars and index.json).
+_OWN_NAME = re.compile(r"^shard-\d{6}\.tar$")
+# Siblings a writer of ``out_dir`` creates while it runs: ``.<out>.<kind>-<pid>[-<random>]``.
+_SCRATCH_KINDS = ("tmp", "old", "jpeg", "frames")
+
+
+def _pid_alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    except PermissionError:  # someone else's process: alive
+        return True
+    return True
+
+
+def scratch_name(out_dir: Path, kind: str) -> str:
+    """The name (prefix) of this process's scratch sibling of ``out_dir`` (see ``remove_stale_scratch``)."""
+    if kind not in _SCRATCH_KINDS:
+        raise ValueError(f"unknown scratch kind {kind!r}")
+    return f".{Path(out_dir).name}.{kind}-{os.getpid()}"
+
+
+def remove_stale_scratch(out_dir: Path) -> list[Path]:
+    """Remove the scratch siblings of ``out_dir`` (``.<name>.tmp-<pid>`` ...) whose process is gone.
+
+    A killed writer (SIGKILL, power loss) cannot clean up after itself; the next run does. Folders of
+    a process that is still running (or whose pid was reused) are left alone. Returns what was removed.
+    """
+    out_dir = Path(out_dir)
+    pattern = re.compile(rf"^\.{re.escape(out_dir.name)}\.(?:{'|'.join(_SCRATCH_KINDS)})-(\d+)(?:-.*)?$")
+    removed = []
+    if not out_dir.parent.is_dir():
+        return removed
+    for entry in out_dir.parent.iterdir():
+        m = pattern.match(entry.name)
+        if m is None or int(m.group(1)) == os.getpid() or _pid_alive(int(m.group(1))):
+            continue
+        if entry.is_dir() and not entry.is_symlink():
+            shutil.rmtree(entry, ignore_errors=True)
+        else:
+            entry.unlink(missing_ok=True)
+        log.warning("%s: removed the scratch folder of an earlier run (process %s is gone)", entry,
+                    m.group(1))
+        removed.append(entry)
+    return removed
+
+
+def check_replaceable(out_dir: Path, *, index_name: str, index_format: str) -> None:
+    """Raise unless ``out_dir`` is absent, empty, or a shard set this writer made (so replacing it loses
+    nothing the user put there): only ``shard-NNNNNN.tar`` files and an ``index_name`` of ``index_format``.
+
+    A folder holding tars but no index is accepted: Snakemake deletes a rule's declared output (the
+    index) before it reruns the rule.
+    """
+    out_dir = Path(out_dir)
+    hint = "remove it yourself if it can go, or choose another --out"
+    if not out_dir.exists() and not out_dir.is_symlink():
+        return
+    if out_dir.is_symlink() or not out_dir.is_dir():
+        raise FileExistsError(f"{out_dir}: exists and is not a folder; refusing to replace it ({hint})")
+    foreign = []
+    for entry in sorted(out_dir.iterdir()):
+        if entry.name == index_name and entry.is_file() and not entry.is_symlink():
+            try:
+                index = json.loads(entry.read_text(encoding="utf-8"))
+            except (OSError, ValueError):
+                index = None
+            if not isinstance(index, dict) or index.get("format") != index_format:
+                raise FileExistsError(f"{entry}: not an index written by mmsf ({index_format!r} expected); "
+                                      f"refusing to replace {out_dir} ({hint})")
+        elif not (_OWN_NAME.match(entry.name) and entry.is_file() and not entry.is_symlink()):
+            foreign.append(entry.name)
+    if foreign:
+        raise FileExistsError(f"{out_dir}: holds {len(foreign)} file(s) that are not part of an mmsf shard "
+                              f"set (e.g. {foreign[:3]}); refusing to replace it ({hint})")
+
+
 @contextlib.contextmanager
-def staging_dir(out_dir: Path):
-    """A temporary sibling of ``out_dir``; on success it replaces ``out_dir`` (old set removed)."""
+def staging_dir(out_dir: Path, *, index_name: str, index_format: str):
+    """A temporary sibling of ``out_dir``; on success it replaces ``out_dir`` (old set removed).
+
+    Only a folder this writer made may be replaced (``check_replaceable``, checked on entry and again
+    just before the swap); scratch folders of killed earlier runs are removed first.
+    """
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    tmp = out_dir.parent / f".{out_dir.name}.tmp-{os.getpid()}"
+    remove_stale_scratch(out_dir)
+    check_replaceable(out_dir, index_name=index_name, index_format=index_format)
+    tmp = out_dir.parent / scratch_name(out_dir, "tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
         yield tmp
+        check_replaceable(out_dir, index_name=index_name, index_format=index_format)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise
-    old = out_dir.parent / f".{out_dir.name}.old-{os.getpid()}"
+    old = out_dir.parent / scratch_name(out_dir, "old")
     if out_dir.exists():
         os.replace(out_dir, old)
     os.replace(tmp, out_dir)
@@ -321,16 +418,20 @@ def write_tars(
     name_pattern: str,
     desc: str,
     progress: bool = True,
+    member_crc32: list[dict[str, int]] | None = None,
 ) -> list[tuple[int, str]]:
     """Write tar ``j`` (``directory / (name_pattern % j)``) from ``make_sample(i)`` for ``i`` in
     ``groups[j]``, in order, ``PARALLEL_SHARDS`` tars at once; return (bytes, sha256) per tar.
 
     Every tar is fsynced before this returns. ``make_sample`` is called from several threads at once
     (different samples), so it must not keep unguarded state. The first failure stops the other tars
-    early and is raised (the lowest-numbered tar's own error, not a cancellation).
+    early and is raised (the lowest-numbered tar's own error, not a cancellation). ``member_crc32``: a
+    list that receives one ``{member: crc32}`` per tar (see ``write_tar``).
     """
     from tqdm import tqdm
 
+    if member_crc32 is not None:
+        member_crc32[:] = [{} for _ in groups]
     stop, bar_lock = threading.Event(), threading.Lock()
     bar = tqdm(total=sum(map(len, groups)), desc=desc, unit="clip", disable=not progress)
 
@@ -343,7 +444,9 @@ def write_tars(
                 with bar_lock:  # updated from several tars' reader threads
                     bar.update(1)
 
-        return write_tar(Path(directory) / (name_pattern % j), prefetch(samples()), sync=True)
+        crcs = None if member_crc32 is None else member_crc32[j]
+        return write_tar(Path(directory) / (name_pattern % j), prefetch(samples()), sync=True,
+                         member_crc32=crcs)
 
     # Several tars in flight: the sha256 of one tar stream runs on one core at a time, so a second
     # stream (its own reader, writer and hasher threads) keeps the other core busy, and one tar's

@@ -333,7 +333,7 @@ def curate_wsvd(*, out_dir: Path, report_path: Path, cfg: CurationConfig, videos
     """Curate the videos (or frame folders) into a shard set at ``out_dir``, ``jobs`` videos at once (0 =
     all cores); write the report (JSON + contact sheet PNG beside it). Returns the report. Raises
     RuntimeError when no clip survives."""
-    from mmsf.data.shards import json_bytes, write_shard_set
+    from mmsf.data.shards import json_bytes, prepare_out_dir, scratch_name, write_shard_set
     from mmsf.data.wsvd_report import build_report, write_report
 
     sources = find_sources(videos=videos, frames=frames)
@@ -347,7 +347,8 @@ def curate_wsvd(*, out_dir: Path, report_path: Path, cfg: CurationConfig, videos
     resolve_jobs(jobs)  # a bad value fails before any work
     out_dir, report_path = Path(out_dir), Path(report_path)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(prefix=f".{out_dir.name}.frames-", dir=out_dir.parent) as tmp:
+    prepare_out_dir(out_dir)  # before the analysis, which takes a while
+    with tempfile.TemporaryDirectory(prefix=scratch_name(out_dir, "frames") + "-", dir=out_dir.parent) as tmp:
         stage = Path(tmp)
         tasks = [(s, listed[s.video_id] if listed is not None else None) for s in sources]
         results = analyse_sources(tasks, cfg, stage, jobs=jobs, progress=progress)
