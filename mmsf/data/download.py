@@ -6,6 +6,7 @@ Folder written (``out_dir``)::
     out_dir/.partial/<name>.part    bytes received so far (resumed with an HTTP Range request)
     out_dir/sha256.tsv              name<TAB>sha256 recorded on the first good download, enforced after
     out_dir/download_report.json    per archive: bytes, sha256, attempts, resumed, seconds (the "done" file)
+    out_dir/.lock                   held (fcntl.flock) by the one run that writes here; a second waits
 
 Checks per archive: body length against Content-Length / Content-Range and the manifest size, a
 CRC-32 test of every zip member (inline while the bytes stream in, see ``zip_stream``, then
@@ -20,6 +21,7 @@ on helper threads) lives in ``download_stream``.
 
 from __future__ import annotations
 
+import contextlib
 import hashlib
 import http.client
 import logging
@@ -45,6 +47,7 @@ log = logging.getLogger(__name__)
 
 REPORT_NAME = "download_report.json"
 PARTIAL_DIR = ".partial"
+LOCK_NAME = ".lock"
 HTML_HINT = (
     "the server returned an HTML page (probably a login/registration page) instead of the archive; "
     "download the archive in a browser after logging in and put it in {out_dir}, "
@@ -381,6 +384,36 @@ class _Downloader:
                 "seconds": round(time.perf_counter() - start, 3), "skipped": False, "url": url}
 
 
+@contextlib.contextmanager
+def folder_lock(out_dir: Path):
+    """Hold an exclusive lock on ``out_dir`` (``fcntl.flock`` of ``out_dir/.lock``) for the block.
+
+    Two downloads into one folder at once used to write the same ``.partial/<name>.part`` and rename
+    it while the other was still appending (a corrupt archive under its final name). A second run now
+    waits here, then finds the first run's archives verified. The kernel drops the lock when the
+    holder dies, so a killed run never leaves the folder locked.
+    """
+    import fcntl
+
+    with open(out_dir / LOCK_NAME, "a+") as fh:
+        try:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            fh.seek(0)
+            holder = fh.read().strip() or "?"
+            log.warning("%s: another mmsf download (pid %s) is writing here; waiting for it to finish",
+                        out_dir, holder)
+            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
+        fh.seek(0)
+        fh.truncate()
+        fh.write(f"{os.getpid()}\n")
+        fh.flush()
+        try:
+            yield
+        finally:
+            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+
+
 def download_archives(*, entries: list[ArchiveEntry], out_dir: str | Path, base_url: str | None = None,
                       options: DownloadOptions = DownloadOptions()) -> dict:
     """Download (or verify already present) ``entries`` into ``out_dir``; return the report.
@@ -390,6 +423,12 @@ def download_archives(*, entries: list[ArchiveEntry], out_dir: str | Path, base_
     """
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
+    with folder_lock(out_dir):
+        return _download_locked(entries=entries, out_dir=out_dir, base_url=base_url, options=options)
+
+
+def _download_locked(*, entries: list[ArchiveEntry], out_dir: Path, base_url: str | None,
+                     options: DownloadOptions) -> dict:
     known = [e.size for e in entries]
     total = sum(known) if all(s is not None for s in known) else None
     start = time.perf_counter()
