@@ -13,6 +13,7 @@ dict[str, X] and nested dataclasses.
 from __future__ import annotations
 
 import dataclasses
+import math
 import os
 import types
 from pathlib import Path
@@ -83,6 +84,8 @@ def _coerce(value: Any, tp: Any, where: str) -> Any:
     if tp is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise ConfigError(f"{where}: expected a number, got {value!r}")
+        if not math.isfinite(value):  # YAML's .inf / .nan: no setting of ours means them
+            raise ConfigError(f"{where}: expected a finite number, got {value!r}")
         return float(value)
     if tp is str:
         if not isinstance(value, str):
@@ -121,17 +124,42 @@ def from_dict(cls: type[T], data: dict, source: str = "<dict>") -> T:
         raise ConfigError(f"{source}: {exc}") from None
 
 
-def load_config(path: str | os.PathLike, cls: type[T]) -> T:
-    """Load a frozen dataclass ``cls`` from the YAML file ``path`` (strict: see module docstring)."""
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """yaml.SafeLoader that refuses a key given twice in one mapping (PyYAML keeps the last silently)."""
+
+    def construct_mapping(self, node, deep=False):
+        seen: dict = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            try:
+                first = seen.setdefault(key, key_node.start_mark.line + 1)
+            except TypeError:  # an unhashable key: construct_mapping reports it
+                continue
+            if first != key_node.start_mark.line + 1:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"duplicate key {key!r} (first on line {first})", key_node.start_mark)
+        return super().construct_mapping(node, deep=deep)
+
+
+def read_yaml(path: str | os.PathLike):
+    """Parse a YAML file strictly: UTF-8 only, no duplicate keys; errors name the file (ConfigError)."""
     path = Path(path)
     try:
-        text = path.read_text(encoding="utf-8")
+        text = path.read_bytes().decode("utf-8")
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset "
+                          f"{exc.start}); save the file as UTF-8") from None
     try:
-        data = yaml.safe_load(text)
+        return yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader subclass
     except yaml.YAMLError as exc:
         raise ConfigError(f"{path}: invalid YAML ({exc})") from None
+
+
+def load_config(path: str | os.PathLike, cls: type[T]) -> T:
+    """Load a frozen dataclass ``cls`` from the YAML file ``path`` (strict: see module docstring)."""
+    data = read_yaml(path)
     return from_dict(cls, data if data is not None else {}, str(path))
 
 
@@ -166,6 +194,7 @@ __all__ = [
     "dump_config",
     "from_dict",
     "load_config",
+    "read_yaml",
     "replace",
     "save_config",
     "to_dict",

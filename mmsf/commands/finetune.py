@@ -33,6 +33,18 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
+def check_trainable(init: Path) -> None:
+    """Refuse an ``--init`` checkpoint whose model has no trainable weights (the constant baseline), which
+    would otherwise fail deep inside the optimizer ("empty parameter list")."""
+    from mmsf.models import load_checkpoint
+
+    model = load_checkpoint(init, map_location="cpu")
+    if not any(p.requires_grad for p in model.parameters()):
+        raise ValueError(f"{init}: its model ({type(model).__name__}) has no trainable weights, so there is "
+                         "nothing to fine-tune; pass a network checkpoint (mmsf train, or make-baseline "
+                         "--kind untrained)")
+
+
 def run(args: argparse.Namespace) -> int:
     from mmsf.config import load_config
     from mmsf.training.config import FinetuneConfig
@@ -41,6 +53,7 @@ def run(args: argparse.Namespace) -> int:
 
     apply_run_arguments(args)
     config = load_config(args.config, FinetuneConfig)
+    check_trainable(args.init)
     info = init_distributed(device_choice=args.device)
     try:
         settle_run_directory(args, config=config, info=info)

@@ -13,6 +13,9 @@ Pure numpy functions, shared by ``mmsf kitti-eval`` (PNG folders of any method) 
 * missing estimates are filled by the devkit background interpolation before scoring; ``*_result``
   counts only pixels whose estimate was originally valid; density = valid estimates / GT pixels
   (for SF the disp_0 estimate's validity decides, as in the devkit).
+* a non-finite estimate (NaN, inf: a diverged network) is an outlier wherever GT is valid, never
+  correct (comparisons with NaN are false, so the plain test would count it as a hit); the pixels are
+  counted (``frame_counts(...)["non_finite"]``, the summary's ``non_finite_estimates``).
 * counts are pooled over images (sum of outliers / sum of pixels), never a mean of per-image rates;
   an empty pixel set gives 0.
 """
@@ -63,6 +66,8 @@ class FrameEstimate:
 
     disp_0, disp_1: (H, W) px; flow: (H, W, 2) [u, v] px; ``*_valid``: (H, W) bool (dense methods:
     all True). ``disp_1`` is the disparity at t+1 warped into frame 10, as the benchmark expects.
+    A NaN or inf value is an outlier even where it is flagged invalid: the devkit's formats cannot
+    hold one, so it only comes from a diverged network, and interpolating over it would score it.
     """
 
     disp_0: np.ndarray
@@ -76,21 +81,27 @@ class FrameEstimate:
 def disparity_outliers(*, gt: np.ndarray, estimate: np.ndarray) -> np.ndarray:
     """Devkit disparity outlier test. gt, estimate: (H, W) px -> (H, W) bool (garbage where gt invalid)."""
     gt32 = gt.astype(np.float32)
-    err = np.abs(gt32 - estimate.astype(np.float32))
+    est32 = estimate.astype(np.float32)
+    with np.errstate(invalid="ignore", over="ignore"):
+        err = np.abs(gt32 - est32)
     with np.errstate(divide="ignore", invalid="ignore"):
         rel = err / np.abs(gt32)
-    return (err.astype(np.float64) > ABS_THRESH) & (rel.astype(np.float64) > REL_THRESH)
+    outliers = (err.astype(np.float64) > ABS_THRESH) & (rel.astype(np.float64) > REL_THRESH)
+    return outliers | ~np.isfinite(est32)
 
 
 def flow_outliers(*, gt: np.ndarray, estimate: np.ndarray) -> np.ndarray:
     """Devkit flow outlier test. gt, estimate: (H, W, 2) px -> (H, W) bool."""
     gt32 = gt.astype(np.float32)
-    diff = gt32 - estimate.astype(np.float32)
-    dist = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1])
+    est32 = estimate.astype(np.float32)
+    with np.errstate(invalid="ignore", over="ignore"):
+        diff = gt32 - est32
+        dist = np.sqrt(diff[..., 0] * diff[..., 0] + diff[..., 1] * diff[..., 1])
     mag = np.sqrt(gt32[..., 0] * gt32[..., 0] + gt32[..., 1] * gt32[..., 1])
     with np.errstate(divide="ignore", invalid="ignore"):
         rel = dist / mag
-    return (dist.astype(np.float64) > ABS_THRESH) & (rel.astype(np.float64) > REL_THRESH)
+    outliers = (dist.astype(np.float64) > ABS_THRESH) & (rel.astype(np.float64) > REL_THRESH)
+    return outliers | ~np.isfinite(est32).all(axis=-1)
 
 
 def region_counts(
@@ -117,7 +128,9 @@ def region_counts(
 def frame_counts(*, gt: FrameGT, estimate: FrameEstimate) -> dict[str, dict[str, np.ndarray]]:
     """Devkit counts of one image.
 
-    Returns: ``{"occ"|"noc": {"D1"|"D2"|"Fl"|"SF": (3, 4) int64}}`` (see ``region_counts``).
+    Returns: ``{"occ"|"noc": {"D1"|"D2"|"Fl"|"SF": (3, 4) int64}}`` (see ``region_counts``), plus
+    ``"non_finite": {"disp_0"|"disp_1"|"flow": int}``, the estimate's non-finite pixels (counted as
+    outliers where GT is valid).
     """
     shape = gt.shape
     for name in ("disp_0", "disp_1", "flow"):
@@ -128,14 +141,15 @@ def frame_counts(*, gt: FrameGT, estimate: FrameEstimate) -> dict[str, dict[str,
     disp_0 = interpolate_disparity(estimate.disp_0, estimate.disp_0_valid)
     disp_1 = interpolate_disparity(estimate.disp_1, estimate.disp_1_valid)
     flow, _ = interpolate_flow(estimate.flow, estimate.flow_valid)
-    result: dict[str, dict[str, np.ndarray]] = {}
+    bad = _non_finite_masks(estimate)
+    result: dict[str, dict] = {"non_finite": {name: int(np.count_nonzero(m)) for name, m in bad.items()}}
     for split in GT_SPLITS:
         d0_gt, d0_valid = getattr(gt, f"disp_{split}_0"), getattr(gt, f"disp_{split}_0_valid")
         d1_gt, d1_valid = getattr(gt, f"disp_{split}_1"), getattr(gt, f"disp_{split}_1_valid")
         fl_gt, fl_valid = getattr(gt, f"flow_{split}"), getattr(gt, f"flow_{split}_valid")
-        d1_out = disparity_outliers(gt=d0_gt, estimate=disp_0)
-        d2_out = disparity_outliers(gt=d1_gt, estimate=disp_1)
-        fl_out = flow_outliers(gt=fl_gt, estimate=flow)
+        d1_out = disparity_outliers(gt=d0_gt, estimate=disp_0) | bad["disp_0"]
+        d2_out = disparity_outliers(gt=d1_gt, estimate=disp_1) | bad["disp_1"]
+        fl_out = flow_outliers(gt=fl_gt, estimate=flow) | bad["flow"]
         sf_valid = d0_valid & d1_valid & fl_valid
         result[split] = {
             "D1": region_counts(
@@ -158,6 +172,19 @@ def frame_counts(*, gt: FrameGT, estimate: FrameEstimate) -> dict[str, dict[str,
     return result
 
 
+def non_finite_pixels(estimate: FrameEstimate) -> dict[str, int]:
+    """Pixels of each estimate map that hold NaN or inf (a flow pixel counts once)."""
+    return {name: int(np.count_nonzero(mask)) for name, mask in _non_finite_masks(estimate).items()}
+
+
+def _non_finite_masks(estimate: FrameEstimate) -> dict[str, np.ndarray]:
+    return {
+        "disp_0": ~np.isfinite(estimate.disp_0),
+        "disp_1": ~np.isfinite(estimate.disp_1),
+        "flow": ~np.isfinite(estimate.flow).all(axis=-1),
+    }
+
+
 def _rate(errors: int, pixels: int) -> float:
     return 100.0 * float(errors) / float(max(pixels, 1))
 
@@ -168,12 +195,18 @@ class DevkitAccumulator:
     def __init__(self) -> None:
         self.counts = {s: {m: np.zeros((3, 4), dtype=np.int64) for m in METRICS} for s in GT_SPLITS}
         self.num_images = 0
+        self.non_finite = {"disp_0": 0, "disp_1": 0, "flow": 0}
+        self.non_finite_images = 0
 
     def add(self, counts: dict[str, dict[str, np.ndarray]]) -> None:
         for split in GT_SPLITS:
             for metric in METRICS:
                 self.counts[split][metric] += counts[split][metric]
         self.num_images += 1
+        bad = counts.get("non_finite", {})
+        for name in self.non_finite:
+            self.non_finite[name] += int(bad.get(name, 0))
+        self.non_finite_images += int(any(bad.values()))
 
     def summary(self) -> dict:
         """``{"occ"|"noc"|"occ_result"|"noc_result": {metric: {bg, fg, all}}, "density", "num_images",
@@ -190,6 +223,8 @@ class DevkitAccumulator:
         out["density"] = density["occ"]["SF"]  # the leaderboard's density column (scene flow, all pixels)
         out["density_per_metric"] = density
         out["num_images"] = self.num_images
+        # NaN / inf estimate pixels (each one scored as an outlier) and the images that had any
+        out["non_finite_estimates"] = {**self.non_finite, "images": self.non_finite_images}
         out["counts"] = {
             s: {
                 m: {
@@ -210,6 +245,11 @@ def format_table(summary: dict) -> str:
     for split in ("occ", "noc", "occ_result", "noc_result"):
         row = "".join(f"{summary[split][m][r]:10.2f}" for m in METRICS for r in REGIONS)
         lines.append(f"{split:14s}{row}")
+    bad = summary.get("non_finite_estimates", {})
+    if any(bad.get(name) for name in ("disp_0", "disp_1", "flow")):
+        lines.append(f"WARNING: non-finite (NaN/inf) estimates in {bad['images']} of {summary['num_images']} "
+                     f"images (disp_0 {bad['disp_0']}, disp_1 {bad['disp_1']}, flow {bad['flow']} pixels), "
+                     "each scored as an outlier")
     return "\n".join(lines)
 
 

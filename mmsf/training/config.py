@@ -7,6 +7,8 @@ Hyperparameters live here; run-level values (shard directories, output directory
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -32,6 +34,14 @@ class OptimizerConfig:
     eps: float = 1e-8
     weight_decay: float = 0.0
 
+    def __post_init__(self) -> None:
+        _require(self.lr, "lr", positive=True)
+        _require(self.eps, "eps", positive=True)
+        _require(self.weight_decay, "weight_decay")
+        for i, beta in enumerate(self.betas):
+            if not (math.isfinite(beta) and 0 <= beta < 1):
+                raise ValueError(f"betas[{i}] must lie in [0, 1), got {beta}")
+
 
 @dataclass(frozen=True)
 class ScheduleConfig:
@@ -43,6 +53,9 @@ class ScheduleConfig:
 
     def __post_init__(self) -> None:
         check_milestones(milestones=self.milestones, total_steps=self.total_steps, where="")
+        if not (math.isfinite(self.gamma) and 0 < self.gamma <= 1):
+            raise ValueError(f"gamma must lie in (0, 1] (the rate is multiplied by it at each milestone), "
+                             f"got {self.gamma}")
 
 
 @dataclass(frozen=True)
@@ -65,6 +78,39 @@ class RunConfig:
         for name in ("val_interval", "image_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"run.{name} must be >= 0, got {getattr(self, name)}")
+        if self.val_clips is not None and self.val_clips < 1:
+            raise ValueError(f"run.val_clips must be >= 1 or null, got {self.val_clips}")
+
+
+def _require(value: float, name: str, *, positive: bool = False) -> None:
+    """A finite number, > 0 (``positive``) or >= 0; the error names the key."""
+    ok = math.isfinite(value) and (value > 0 if positive else value >= 0)
+    if not ok:
+        raise ValueError(f"{name} must be a finite number {'> 0' if positive else '>= 0'}, got {value}")
+
+
+def check_loss_numbers(loss, where: str) -> None:
+    """Every weight of a loss config (``*_weight``, ``scale_weights``) finite and >= 0 (one scale > 0),
+    and its other numbers in range; the error names ``where.<key>``."""
+    for f in dataclasses.fields(loss):
+        value = getattr(loss, f.name)
+        if f.name == "scale_weights":
+            for i, w in enumerate(value):
+                _require(w, f"{where}.scale_weights[{i}]")
+            if not any(w > 0 for w in value):
+                raise ValueError(f"{where}.scale_weights: at least one scale needs a weight > 0, got {value}")
+        elif f.name.endswith("_weight") or f.name in ("smooth_beta", "census_border"):
+            _require(value, f"{where}.{f.name}")
+        elif f.name == "baseline":
+            _require(value, f"{where}.baseline", positive=True)
+
+
+def _check_experiment(cfg) -> None:
+    if cfg.detach_steps < 0:
+        raise ValueError(f"detach_steps must be >= 0, got {cfg.detach_steps}")
+    check_loss_numbers(cfg.loss, "loss")
+    if hasattr(cfg, "finetune_loss"):
+        check_loss_numbers(cfg.finetune_loss, "finetune_loss")
 
 
 @dataclass(frozen=True)
@@ -79,6 +125,9 @@ class ExperimentConfig:
     schedule: ScheduleConfig
     detach_steps: int  # the sf loss sees a detached disparity for steps < detach_steps (paper: 2 epochs)
     run: RunConfig
+
+    def __post_init__(self) -> None:
+        _check_experiment(self)
 
 
 @dataclass(frozen=True)
@@ -97,3 +146,6 @@ class FinetuneConfig:
     schedule: ScheduleConfig
     detach_steps: int  # 0 in the recipe: fine-tuning starts from a trained disparity decoder
     run: RunConfig
+
+    def __post_init__(self) -> None:
+        _check_experiment(self)

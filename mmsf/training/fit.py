@@ -277,19 +277,35 @@ def train_step(run: Run, batch) -> tuple[dict[str, float], object, bool]:
     # Gradients are identical on all ranks after DDP's all-reduce, so every rank takes the same decision.
     grads = [p.grad for p in run.model.parameters() if p.grad is not None]
     finite = bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()) if grads else True
+    finite = finite and bool(torch.isfinite(total.detach()))  # a non-finite loss is skipped the same way
     if finite:
         run.optimizer.step()
+        _check_weights(run)
     run.scheduler.step()
     values = {"total": float(total.detach()), **{k: float(v.detach()) for k, v in parts.items()}}
     return values, output, finite
 
 
+def _check_weights(run: Run) -> None:
+    """Abort when an update made a weight non-finite (finite gradients, but e.g. an infinite learning
+    rate): nothing after it can be right, and no checkpoint must be written from such weights."""
+    params = list(run.model.parameters())
+    if not params or bool(torch.stack([torch.isfinite(p.detach()).all() for p in params]).all()):
+        return
+    bad = [name for name, p in run.model.named_parameters() if not bool(torch.isfinite(p.detach()).all())]
+    lr = run.optimizer.param_groups[0]["lr"]
+    raise RuntimeError(f"step {run.state.step}: the optimizer update made {len(bad)} weight tensors "
+                       f"non-finite (e.g. {bad[0]}) at learning rate {lr:g}; training stopped, no checkpoint "
+                       f"written from them (check optimizer.lr and the schedule)")
+
+
 def _check_skips(skips: int, *, step: int, keys: list[str]) -> int:
     """Count consecutive skipped updates; too many in a row means the run has diverged."""
     if skips:
-        log.warning("step %d: non-finite gradients (clips %s); update skipped", step, keys)
+        log.warning("step %d: non-finite loss or gradients (clips %s); update skipped", step, keys)
     if skips >= MAX_CONSECUTIVE_SKIPS:
-        raise RuntimeError(f"{skips} consecutive steps with non-finite gradients up to step {step}: diverged")
+        raise RuntimeError(f"{skips} consecutive steps with a non-finite loss or gradients up to step "
+                           f"{step}: diverged; training stopped")
     return skips
 
 
