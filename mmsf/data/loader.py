@@ -179,8 +179,9 @@ BAD_CHECK_MIN = 100  # samples read in an epoch before the share of corrupt ones
 def _json(sample: dict, name: str) -> dict:
     if name not in sample:
         raise SampleError(f"missing field {name}")
+    data = sample[name]  # a shard_reader.MemberError (truncated, changed) passes as it is
     try:
-        value = json.loads(sample[name])
+        value = json.loads(data)
     except (ValueError, UnicodeDecodeError) as exc:
         raise SampleError(f"bad JSON in {name} ({exc})") from None
     if not isinstance(value, dict):

@@ -94,10 +94,10 @@ class _TarFile:
             return
         expected = self.crc32.get(name)
         if expected is None:
-            raise CorruptMember(f"{name}: member not recorded in the shard's {INDEX_NAME} ({self.path})")
+            raise CorruptMember(f"{name}: member not recorded in the shard's {INDEX_NAME}")
         if zlib.crc32(data) != expected:
-            raise CorruptMember(f"{name}: bytes differ from those recorded in {INDEX_NAME} (CRC-32 mismatch; "
-                                f"the tar {self.path} was changed or damaged after it was written)")
+            raise CorruptMember(f"{name}: bytes differ from those recorded in {INDEX_NAME} (CRC-32 mismatch: "
+                                "the tar was changed or damaged after it was written)")
 
     def read(self, offset: int, size: int, name: str) -> bytes:
         data = os.pread(self.fd, size, offset)
