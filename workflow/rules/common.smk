@@ -19,6 +19,20 @@ import yaml
 from snakemake.utils import validate
 
 
+# A --configfile is the whole config: Snakemake would merge it over the Snakefile's default
+# (configs/pipeline.yaml), so that a section missing from the user's file silently came from the
+# synthetic recipe. With --configfile the default is dropped (as `--replace-workflow-config` does) and the
+# schema below names any missing section; --config KEY=VALUE still applies on top.
+if workflow.overwrite_configfiles:
+    import copy
+    import sys
+
+    config.clear()
+    config.update(copy.deepcopy(workflow.config_settings.overwrite_config))
+    print(f"mmsf: config from {', '.join(map(str, workflow.overwrite_configfiles))} alone"
+          f"{' + --config' if workflow.config_settings.config else ''} (configs/pipeline.yaml not merged in)",
+          file=sys.stderr)
+
 validate(config, schema="../schemas/pipeline.schema.yaml")
 
 SOURCE = config["data"]["source"]
@@ -38,6 +52,24 @@ MMSF_ENV = "../envs/mmsf.yaml"
 
 if len(set(FINETUNE_STAGES)) != len(FINETUNE_STAGES):
     raise ValueError(f"finetune.stages: stage names must be unique, got {FINETUNE_STAGES}")
+
+
+def check_recipes_fit_the_source():
+    """The shipped recipes are named for their world (configs/experiments/{synthetic,kitti}_*.yaml): one of
+    the other world is an error (e.g. KITTI data trained with the 600-step synthetic recipe). Experiments
+    of other names are the user's own and are not second-guessed."""
+    other = {"kitti": "synthetic_", "synthetic": "kitti_"}[SOURCE]
+    used = [("train.experiment", config["train"]["experiment"])]
+    used += [(f"finetune.stages[{i}].experiment", stage["experiment"])
+             for i, stage in enumerate(config["finetune"]["stages"])]
+    wrong = [f"{key}: {path}" for key, path in used if os.path.basename(path).startswith(other)]
+    if wrong:
+        raise ValueError(f"data.source is {SOURCE}, but these experiments are recipes for the "
+                         f"{other.rstrip('_')} world: {'; '.join(wrong)} (use configs/experiments/"
+                         f"{SOURCE}_*.yaml or an experiment of your own)")
+
+
+check_recipes_fit_the_source()
 
 
 wildcard_constraints:
