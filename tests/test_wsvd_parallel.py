@@ -56,7 +56,7 @@ def test_unreadable_video_in_a_worker_names_the_file(tmp_path_factory, tmp_path)
     with pytest.raises(ValueError, match=r"broken\.mp4"):
         wsvd.curate_wsvd(out_dir=tmp_path / "shards", report_path=tmp_path / "report.json",
                          cfg=wsvd.CurationConfig(min_width=64, min_height=40), videos=videos, jobs=2,
-                         progress=False)
+                         progress=False, strict=True)  # not strict: dropped (test_reliability_rough_edges)
     assert not (tmp_path / "shards").exists() and not (tmp_path / "report.json").exists()
 
 

@@ -36,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="videos analysed at once in worker processes (default 1; 0 = all cores); the "
                              "output is byte-identical for any value")
     parser.add_argument("--save-config", type=Path, default=None, help="write the resolved config here")
+    parser.add_argument("--strict", action="store_true",
+                        help="an unreadable video is an error (default: its clips are dropped as "
+                             "'unreadable', with the reason in the report)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -55,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         report = curate_wsvd(out_dir=args.out, report_path=args.report, cfg=cfg, videos=args.videos,
                              frames=args.frames, clip_list=args.clips, num_shards=args.shards, seed=args.seed,
-                             jobs=args.jobs, progress=not args.no_progress)
+                             jobs=args.jobs, progress=not args.no_progress, strict=args.strict)
     except RuntimeError:
         from mmsf.utils.io import read_json
 

@@ -43,8 +43,15 @@ _DRIVE_LETTER = re.compile(r"^[A-Za-z]:")
 
 
 def safe_members(zf: zipfile.ZipFile, archive: str) -> list[zipfile.ZipInfo]:
-    """All members of ``zf``, refusing unsafe ones: ValueError naming ``archive`` and the member."""
+    """All members of ``zf``, refusing unsafe ones: ValueError naming ``archive`` and the member.
+
+    Also refused: two members that land on the same path (a zip may hold one name twice; the second
+    would overwrite the first, or fail half-way with one of them moved into place) and a file whose
+    path is another member's folder.
+    """
     members = []
+    files: dict[str, str] = {}  # normalised path -> the member's name
+    folders: set[str] = set()
     for info in zf.infolist():
         name = info.filename
         parts = re.split(r"[/\\]", name)
@@ -60,8 +67,25 @@ def safe_members(zf: zipfile.ZipFile, archive: str) -> list[zipfile.ZipInfo]:
         elif stat.S_IFMT(mode) not in (0, stat.S_IFREG, stat.S_IFDIR):
             problem = f"a special file (mode {oct(mode)})"
         else:
-            members.append(info)
-            continue
+            rel = "/".join(p for p in parts if p not in ("", "."))
+            parents = ["/".join(rel.split("/")[:i]) for i in range(1, rel.count("/") + 1)]
+            clash = next((files[p] for p in parents if p in files), None)
+            if info.is_dir() or not rel:
+                folders.update([*parents, rel])
+                problem = None if rel not in files else f"a folder named like the file {files[rel]!r}"
+            elif rel in files:
+                problem = f"a second member at the same path as {files[rel]!r} (duplicate name)"
+            elif rel in folders:
+                problem = "a file at a path other members use as a folder"
+            else:
+                files[rel] = name
+                folders.update(parents)
+                problem = None
+            if problem is None and clash is not None:
+                problem = f"a path inside {clash!r}, which is a file"
+            if problem is None:
+                members.append(info)
+                continue
         raise ValueError(f"{archive}: refusing member {name!r}: {problem}")
     return members
 

@@ -125,6 +125,15 @@ def read_split(path: str | Path) -> Split:
     frames = data["frames"]
     if not isinstance(frames, dict) or not all(isinstance(v, int) for v in frames.values()):
         raise ValueError(f"{path}: 'frames' must map drive names to frame counts")
+    for key in SUBSETS:
+        twice = sorted({d for d in data[key] if data[key].count(d) > 1})
+        if twice:
+            raise ValueError(f"{path}: {key!r} lists drive(s) {twice} more than once")
+    for a, b in (("train", "val"), ("train", "excluded"), ("val", "excluded")):
+        shared = sorted(set(data[a]) & set(data[b]))
+        if shared:
+            raise ValueError(f"{path}: the {a} and {b} scenes overlap in {len(shared)} drive(s): {shared} "
+                             f"(a drive belongs to one list; re-run `mmsf split`)")
     missing = [d for d in [*data["train"], *data["val"]] if d not in frames]
     if missing:
         raise ValueError(f"{path}: no frame count for drive(s) {missing}")

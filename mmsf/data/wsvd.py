@@ -96,6 +96,7 @@ class ClipResult:
     swapped: bool = False
     runs: list[tuple[int, int, list[int]]] = field(default_factory=list)
     thumbnail: np.ndarray | None = None  # small BGR picture for the contact sheet
+    error: str | None = None  # why the video could not be read (dropped_by "unreadable")
 
 
 def _passes(name: str, value: float | None, threshold: float) -> bool:
@@ -254,6 +255,31 @@ def _raise_named(source, exc: Exception) -> NoReturn:
     raise kind(f"{where}: {type(exc).__name__}: {exc}") from exc
 
 
+def unreadable_results(source, clips: list[Clip] | None, exc: Exception) -> list[ClipResult]:
+    """The clips of a video that could not be read, each dropped as ``unreadable`` with the error."""
+    where = str(source.path)
+    message = str(exc) if where in str(exc) else f"{where}: {type(exc).__name__}: {exc}"
+    clips = clips if clips is not None else [Clip(source.video_id, 0, ())]
+    return [ClipResult(clip, [], dropped_by="unreadable", error=message) for clip in clips]
+
+
+def _video_failed(source, clips, exc: Exception, *, strict: bool) -> list[ClipResult]:
+    """strict: raise the error naming the video; else log it and drop the video's clips."""
+    if strict:
+        _raise_named(source, exc)
+    results = unreadable_results(source, clips, exc)
+    log.warning("%s: video dropped, it could not be read (%s); --strict makes this an error", source.path,
+                results[0].error)
+    return results
+
+
+def _read_errors() -> tuple[type[Exception], ...]:
+    """What an unreadable video raises (bad file, codec, missing frames); other errors are bugs."""
+    import cv2
+
+    return (ValueError, OSError, RuntimeError, cv2.error)
+
+
 def _source_size(source) -> int:
     try:
         return source.path.stat().st_size if source.path.is_file() else 0
@@ -262,10 +288,14 @@ def _source_size(source) -> int:
 
 
 def analyse_sources(tasks: list[tuple], cfg: CurationConfig, stage: Path, *, jobs: int = 1,
-                    progress: bool = True) -> list[ClipResult]:
+                    progress: bool = True, strict: bool = False) -> list[ClipResult]:
     """``curate_source`` for every ``(source, clips)`` task, ``jobs`` videos at once; the results in task
-    order whatever order the workers finish in. An error of any video is raised naming its file."""
+    order whatever order the workers finish in. A video that cannot be read (unopenable, undecodable
+    frames, frames missing) drops its clips as ``unreadable`` with the error, or with ``strict`` is
+    raised naming its file."""
     from tqdm import tqdm
+
+    read_errors = _read_errors()
 
     per_video: list[list[ClipResult] | None] = [None] * len(tasks)
     workers = min(resolve_jobs(jobs), len(tasks))
@@ -275,6 +305,8 @@ def analyse_sources(tasks: list[tuple], cfg: CurationConfig, stage: Path, *, job
                 for i, (source, clips) in enumerate(tasks):
                     try:
                         per_video[i] = curate_source(source, clips, cfg, stage)
+                    except read_errors as exc:
+                        per_video[i] = _video_failed(source, clips, exc, strict=strict)
                     except Exception as exc:
                         _raise_named(source, exc)
                     bar.update()
@@ -290,13 +322,15 @@ def analyse_sources(tasks: list[tuple], cfg: CurationConfig, stage: Path, *, job
                 order = sorted(range(len(tasks)), key=lambda i: -_source_size(tasks[i][0]))
                 futures = {pool.submit(curate_source, *tasks[i], cfg, stage): i for i in order}
                 for future in as_completed(futures):
-                    source = tasks[futures[future]][0]
+                    source, clips = tasks[futures[future]]
                     try:
                         per_video[futures[future]] = future.result()
                     except BrokenProcessPool as exc:
                         raise RuntimeError(f"{source.path}: a curate-wsvd worker process died (crash or out "
                                            f"of memory) while this or another of the {workers} videos in "
                                            f"progress was analysed; rerun with jobs 1 to tell which") from exc
+                    except read_errors as exc:
+                        per_video[futures[future]] = _video_failed(source, clips, exc, strict=strict)
                     except Exception as exc:
                         _raise_named(source, exc)
                     bar.update()
@@ -329,10 +363,11 @@ def plan_samples(results: list[ClipResult], cfg: CurationConfig) -> list[dict]:
 
 def curate_wsvd(*, out_dir: Path, report_path: Path, cfg: CurationConfig, videos: Path | None = None,
                 frames: Path | None = None, clip_list: Path | None = None, num_shards: int = 4, seed: int = 0,
-                jobs: int = 1, progress: bool = True) -> dict:
+                jobs: int = 1, progress: bool = True, strict: bool = False) -> dict:
     """Curate the videos (or frame folders) into a shard set at ``out_dir``, ``jobs`` videos at once (0 =
     all cores); write the report (JSON + contact sheet PNG beside it). Returns the report. Raises
-    RuntimeError when no clip survives."""
+    RuntimeError when no clip survives. An unreadable video is a dropped clip (reason in the report),
+    or with ``strict`` an error."""
     from mmsf.data.shards import json_bytes, prepare_out_dir, scratch_name, write_shard_set
     from mmsf.data.wsvd_report import build_report, write_report
 
@@ -351,7 +386,7 @@ def curate_wsvd(*, out_dir: Path, report_path: Path, cfg: CurationConfig, videos
     with tempfile.TemporaryDirectory(prefix=scratch_name(out_dir, "frames") + "-", dir=out_dir.parent) as tmp:
         stage = Path(tmp)
         tasks = [(s, listed[s.video_id] if listed is not None else None) for s in sources]
-        results = analyse_sources(tasks, cfg, stage, jobs=jobs, progress=progress)
+        results = analyse_sources(tasks, cfg, stage, jobs=jobs, progress=progress, strict=strict)
         plans = plan_samples(results, cfg)
         report = build_report(results, cfg, num_samples=len(plans),
                               inputs={"videos": None if videos is None else str(videos),

@@ -35,7 +35,8 @@ def clip_record(result) -> dict:
               "reason": reason(result), "measurements": measured, "crop": None if result.crop is None
               else list(result.crop), "source_size": None if result.source_size is None
               else list(result.source_size), "views_swapped": result.swapped,
-              "samples": len(result.runs), "windows": sum(len(w) for _, _, w in result.runs)}
+              "samples": len(result.runs), "windows": sum(len(w) for _, _, w in result.runs),
+              "error": result.error}
     return record
 
 
@@ -49,6 +50,8 @@ def reason(result) -> str:
             notes.append("views swapped")
         return "kept" + (f" ({', '.join(notes)})" if notes else "")
     name = result.dropped_by
+    if name == "unreadable":
+        return f"unreadable: {result.error}"
     value, threshold = result.measurements[name]
     if value is None:
         return f"{name}: not measurable (too few stereo matches)"
@@ -67,7 +70,8 @@ def build_report(results: list, cfg, *, num_samples: int, inputs: dict) -> dict:
             "num_videos": len({r.clip.video_id for r in results}), "num_clips": len(results),
             "kept_clips": sum(r.kept for r in results), "num_samples": num_samples,
             "num_windows": sum(c["windows"] for c in clips),
-            "dropped_by": {k: dropped[k] for k in ("too_short", *FILTER_ORDER) if dropped[k]},
+            "dropped_by": {k: dropped[k] for k in ("unreadable", "too_short", *FILTER_ORDER)
+                           if dropped[k]},
             "clips": clips}
 
 

@@ -88,6 +88,25 @@ def video_id_of(name: str) -> str:
     return str(name).split(".", 1)[0]
 
 
+def _pickled_clip(clip, where: str) -> dict:
+    """``{"frames": [...], "label": int}`` of one clip of a WSVD pickle, its shape checked (a 1-D array
+    of frame indices; a single row or column is accepted), the error naming ``where``."""
+    if not isinstance(clip, dict) or "frames" not in clip:
+        raise ValueError(f"{where}: expected a dict with 'frames', got {type(clip).__name__}")
+    frames = np.asarray(clip["frames"])
+    if frames.ndim == 2 and 1 in frames.shape:
+        frames = frames.ravel()
+    if frames.ndim != 1 or frames.dtype.kind not in "iu":
+        raise ValueError(f"{where}: 'frames' must be a 1-D array of frame indices, got shape "
+                         f"{frames.shape} of {frames.dtype}")
+    label = clip.get("label", 1)
+    if isinstance(label, np.generic):
+        label = label.item()
+    if isinstance(label, bool) or not isinstance(label, int):
+        raise ValueError(f"{where}: 'label' must be an integer, got {label!r}")
+    return {"frames": [int(f) for f in frames], "label": label}
+
+
 def read_clip_list(path: Path) -> dict[str, list[Clip]]:
     """Clips per video id from a JSON manifest (schema-checked) or a WSVD ``*.pkl`` clip pickle."""
     import jsonschema
@@ -101,8 +120,11 @@ def read_clip_list(path: Path) -> dict[str, list[Clip]]:
         for i, video in enumerate(raw):
             if not isinstance(video, dict) or "name" not in video or "clips" not in video:
                 raise ValueError(f"{path}: video {i} lacks 'name' / 'clips'")
-            clips = [{"frames": [int(f) for f in np.asarray(c["frames"]).ravel()],
-                      "label": int(c.get("label", 1))} for c in video["clips"]]
+            if not isinstance(video["name"], str) or not isinstance(video["clips"], list | tuple):
+                raise ValueError(f"{path}: video {i}: 'name' must be a string and 'clips' a list, got "
+                                 f"{type(video['name']).__name__} / {type(video['clips']).__name__}")
+            clips = [_pickled_clip(c, f"{path}: video {i} ({video['name']}) clip {j}")
+                     for j, c in enumerate(video["clips"])]
             records.append({"video_id": video_id_of(video["name"]), "clips": clips})
     else:
         try:
