@@ -146,3 +146,24 @@ def test_lock_is_released_when_the_holder_dies(tmp_path):
     with folder_lock(tmp_path):  # would block forever if the lock outlived its holder
         assert (tmp_path / ".lock").read_text() == f"{os.getpid()}\n"
 
+
+
+def test_shard_kitti2015_and_curate_wsvd_refuse_a_user_folder_too(tmp_path, tmp_path_factory):
+    from test_shard_fixtures import make_kitti2015_tree
+    from wsvd_fixtures import TEST_CONFIG, synthetic_set
+
+    from mmsf.data.kitti2015_shards import write_kitti2015_shards
+    from mmsf.data.wsvd import curate_wsvd
+
+    out = tmp_path / "U"
+    out.mkdir()
+    (out / "mine").write_text("x")
+    root = make_kitti2015_tree(tmp_path / "kitti", [0])
+    with pytest.raises(FileExistsError, match="refusing to replace it"):
+        write_kitti2015_shards(root=root, ids="all", kitti_ids=[0], out_dir=out, num_shards=1, progress=False)
+    data, _ = synthetic_set(tmp_path_factory)
+    with pytest.raises(FileExistsError, match="refusing to replace it"):  # before any video is analysed
+        curate_wsvd(out_dir=out, report_path=tmp_path / "report.json", cfg=TEST_CONFIG,
+                    videos=data / "videos", progress=False)
+    assert not (tmp_path / "report.json").exists()
+    assert sorted(p.name for p in out.iterdir()) == ["mine"]
