@@ -430,7 +430,11 @@ def init_worker(worker_id: int, parent_pid: int | None = None) -> None:
 
 
 def die_with_parent(parent_pid: int | None) -> None:
-    """Linux: have the kernel SIGKILL this process when its parent exits (no-op elsewhere)."""
+    """Linux: have the kernel SIGKILL this process when its parent exits (no-op elsewhere).
+
+    The kernel acts when the parent *thread* that started the process exits: DataLoader workers are
+    started by the thread that iterates the loader, so iterate it from a thread that outlives it.
+    """
     import sys
 
     if not sys.platform.startswith("linux"):
