@@ -37,3 +37,14 @@ def test_kitti_source_with_a_synthetic_recipe_is_refused(tmp_path):
     assert result.returncode != 0
     assert ("data.source is kitti, but these experiments are recipes for the synthetic world: "
             "train.experiment: configs/experiments/synthetic_selfsup.yaml") in output, output
+
+
+def test_duplicate_key_in_the_pipeline_config_is_an_error(tmp_path):
+    text = (CONFIGS / "pipeline_test.yaml").read_text()
+    text = text.replace("run_name: test\n", "run_name: test\nrun_name: x\n")
+    path = tmp_path / "dup.yaml"
+    path.write_text(text)
+    result = snakemake("-n", "--cores", "1", workdir=tmp_path, configfile=path)
+    output = result.stdout + result.stderr
+    assert result.returncode != 0
+    assert "dup.yaml:4: duplicate key 'run_name' (first on line 3)" in output, output

@@ -33,6 +33,30 @@ if workflow.overwrite_configfiles:
           f"{' + --config' if workflow.config_settings.config else ''} (configs/pipeline.yaml not merged in)",
           file=sys.stderr)
 
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """Snakemake's YAML reading keeps the last of two equal keys; a pipeline config must not have any."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            line = key_node.start_mark.line + 1
+            if isinstance(key, str) and seen.setdefault(key, line) != line:
+                raise ValueError(f"{self.name}:{line}: duplicate key {key!r} (first on line {seen[key]})")
+        return super().construct_mapping(node, deep=deep)
+
+
+for _path in workflow.overwrite_configfiles or workflow.configfiles:
+    with open(_path, encoding="utf-8") as _handle:
+        _loader = _UniqueKeyLoader(_handle)
+        _loader.name = str(_path)
+        try:
+            _loader.get_single_data()
+        finally:
+            _loader.dispose()
+
 validate(config, schema="../schemas/pipeline.schema.yaml")
 
 SOURCE = config["data"]["source"]
