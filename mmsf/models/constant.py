@@ -40,7 +40,8 @@ class ConstantSceneFlow(nn.Module):
         steps = t - self.frames_per_step + 1
         disp, sf = [], []
         for s in range(self.num_scales):
-            hs, ws = max(1, h >> s), max(1, w >> s)
+            # the encoder's stride-2 convolutions round up (ceil(h / 2) per level), so the scales do too
+            hs, ws = -(-h // (1 << s)), -(-w // (1 << s))
             disp.append(self.disparity.to(frames.dtype).expand(b, steps, 1, hs, ws).clone())
             sf.append(frames.new_zeros(b, steps, 3, hs, ws))
         return SceneFlowOutput(
