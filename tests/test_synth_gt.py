@@ -91,12 +91,24 @@ def test_noc_is_a_strict_subset_of_occ(world):
             assert occ.mean() > 0.5  # everything but sky and far backdrop carries GT
 
 
-def test_calib_matches_the_geometry_of_the_gt(world):
-    calib = parse_calib_cam_to_cam(k15.scene_paths(world, 0)["calib"])
+@pytest.mark.parametrize("idx", range(SCENES))
+def test_written_calib_explains_the_road_disparity(world, idx):
+    """Read back from the files alone: on the flat road (camera CAMERA_HEIGHT above it, no pitch or roll)
+    the written disparity of row v is fx b (v - cy) / (h fy) with fx, fy, cy and b of the written calib
+    file, whatever formula produced them; the road fills much of every picture."""
+    paths = k15.scene_paths(world, idx)
+    calib = parse_calib_cam_to_cam(paths["calib"])
     assert calib.image_size == (W, H)
-    assert calib.baseline == pytest.approx(0.54)
-    assert calib.k_left[0, 0] == pytest.approx(721.5377 * W / 1242)
     np.testing.assert_allclose(calib.k_left, calib.k_right)
+    fx, fy, cy = calib.k_left[0, 0], calib.k_left[1, 1], calib.k_left[1, 2]
+    disp, valid = k15.read_disp_png(paths["disp_occ_0"])
+    v = np.broadcast_to(np.arange(H, dtype=np.float64)[:, None], (H, W))
+    road = fx * calib.baseline * (v - cy) / (CAMERA_HEIGHT * fy)
+    on_road = valid & (v > cy) & (np.abs(disp - road) <= 1 / 256 + 1e-6)  # PNG quantisation: 1/256 px
+    assert on_road.mean() > 0.15, f"scene {idx}: {on_road.mean():.3f} of the pixels fit the calib's road"
+    # every bottom row is mostly road, so a wrong cy or fy would show up row by row
+    rows = on_road[int(cy) + 8 :].mean(axis=1)
+    assert np.median(rows) > 0.3, rows
 
 
 def _direct_gt(frames: int = 12):

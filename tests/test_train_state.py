@@ -49,9 +49,30 @@ def test_rng_round_trip():
     assert (random.random(), np.random.rand(), torch.rand(1).item()) == expected
 
 
+def _take_steps(model, optimizer, scheduler, steps):
+    """Real Adam updates (moments and step counts become non-trivial) and scheduler steps."""
+    for _ in range(steps):
+        optimizer.zero_grad()
+        sum((p.float() ** 2).sum() for p in model.parameters()).backward()
+        optimizer.step()
+        scheduler.step()
+
+
+def _assert_same_optimizer_state(a: dict, b: dict):
+    assert a["param_groups"] == b["param_groups"]
+    assert a["state"].keys() == b["state"].keys() and len(a["state"]) > 0
+    for index, state in a["state"].items():
+        assert state.keys() == b["state"][index].keys()
+        for name, value in state.items():
+            other = b["state"][index][name]
+            assert torch.equal(torch.as_tensor(value), torch.as_tensor(other)), (index, name)
+
+
 def test_latest_rotation_and_restore(tmp_path):
     model, optimizer, scheduler = _parts()
+    _take_steps(model, optimizer, scheduler, 2)
     _save(tmp_path, model, optimizer, scheduler, step=3)
+    _take_steps(model, optimizer, scheduler, 1)  # past the milestone: lr halved
     assert not (tmp_path / ckpt.LATEST_PREV).exists()
     _save(tmp_path, model, optimizer, scheduler, step=6)
     assert (tmp_path / ckpt.LATEST_PREV).exists()
@@ -68,6 +89,15 @@ def test_latest_rotation_and_restore(tmp_path):
         device=torch.device("cpu"),
     )
     assert restored.step == 6 and restored.best_value == 1.5 and restored.data[0]["train"]["consumed"] == 6
+    for a, b in zip(model.state_dict().values(), fresh.state_dict().values()):
+        assert torch.equal(a, b)
+    # Adam's moments and step counts, and the schedule's position, come back too
+    _assert_same_optimizer_state(optimizer.state_dict(), fresh_opt.state_dict())
+    assert fresh_sched.state_dict() == scheduler.state_dict() and fresh_sched.last_epoch == 3
+    assert fresh_opt.param_groups[0]["lr"] == pytest.approx(5e-4)
+    # and they continue identically: one more update from each gives the same weights
+    _take_steps(model, optimizer, scheduler, 1)
+    _take_steps(fresh, fresh_opt, fresh_sched, 1)
     for a, b in zip(model.state_dict().values(), fresh.state_dict().values()):
         assert torch.equal(a, b)
     assert "code_version" in ckpt.checkpoint_extra(payload, path)
