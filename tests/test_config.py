@@ -62,5 +62,5 @@ def test_atomic_writes_get_normal_permissions(tmp_path):
     finally:
         os.umask(mask)
     mode = stat.S_IMODE((tmp_path / "x.txt").stat().st_mode)
-    assert mode & 0o044, f"artifact not readable by group/others: {oct(mode)}"
+    assert mode == 0o644, f"artifact should be rw-r--r-- under umask 022, got {oct(mode)}"
     assert not list(tmp_path.glob(".x.txt.*")), "temporary file left behind"

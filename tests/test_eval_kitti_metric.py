@@ -301,14 +301,13 @@ def test_format_errors_name_the_file(tmp_path):
 
 
 def test_real_cli_prints_table(tmp_path, capsys):
-    for name in ("evaluate", "export_kitti", "infer"):
-        importlib.import_module(f"mmsf.commands.{name}")
     cli = importlib.import_module("mmsf.cli")
-    try:
-        parser = cli.build_parser()
-    except ModuleNotFoundError as exc:  # other engineers' commands not written yet
-        pytest.skip(f"mmsf CLI incomplete: {exc}")
-    assert parser is not None
+    # every command of the pipeline table is reachable through the real parser
+    for name in ("evaluate", "export-kitti", "kitti-eval", "infer", "make-baseline", "synth-wsvd"):
+        with pytest.raises(SystemExit) as exit_info:
+            cli.build_parser().parse_args([name, "--help"])
+        assert exit_info.value.code == 0
+        assert f"usage: mmsf {name}" in capsys.readouterr().out
     gt_root, pred_root = tmp_path / "gt", tmp_path / "pred"
     image_a(gt_root, pred_root)
     out = tmp_path / "m.json"

@@ -135,14 +135,23 @@ def test_strict_mode_names_shard_and_key(corrupt_shard):
 
 
 def test_truncated_tar_is_reported(shards, tmp_path):
+    import tarfile
     from pathlib import Path
 
     data = Path(shard_urls(shards)[0]).read_bytes()
     path = tmp_path / "cut.tar"
     path.write_bytes(data[: len(data) // 2 + 100])
+    # the samples before the cut are read whole; the cut one ends the shard, counted once as skipped
+    with tarfile.open(shard_urls(shards)[0]) as tar:
+        members = tar.getmembers()
+    cut = len(data) // 2 + 100
+    key_of = [m.name.split(".", 1)[0] for m in members]
+    straddling = next(k for k, m in zip(key_of, members) if m.offset_data + m.size > cut)
+    complete = sorted(set(key_of[: key_of.index(straddling)]))
     loader = make_loader([str(path)], PLAIN)
-    list(loader)
-    assert loader.stats["skipped"] >= 1
+    read = {key for batch in loader for key in batch.keys}
+    assert loader.stats["skipped"] == 1
+    assert sorted(read) == complete and straddling not in read
     with pytest.raises((ValueError, RuntimeError), match="cut.tar"):
         list(make_loader([str(path)], dataclasses.replace(PLAIN, strict=True)))
 

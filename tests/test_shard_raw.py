@@ -131,7 +131,7 @@ def test_corrupt_and_missing_frames_are_named(data, tmp_path):
         data_bytes[40] ^= 0xFF
         png_size(bytes(data_bytes) + b"\0" * 30, "x.png")
     target.unlink()
-    with pytest.raises(ValueError, match="image_03 has 9 frames but image_03|image_02 has 9 frames"):
+    with pytest.raises(ValueError, match=rf"{C}: image_02 has 9 frames but image_03 has 8"):
         run_command(shard_command, args)
 
 

@@ -74,8 +74,13 @@ def test_error_without_the_path_gets_it(tmp_path_factory, tmp_path, monkeypatch)
                          jobs=1, progress=False)
 
 
-def test_jobs_values(tmp_path):
-    assert resolve_jobs(3) == 3 and resolve_jobs(0) >= 1
+def test_jobs_values(tmp_path, monkeypatch):
+    import os
+
+    assert resolve_jobs(3) == 3
+    monkeypatch.setattr(os, "sched_getaffinity", lambda pid: {0, 2, 5}, raising=False)
+    assert resolve_jobs(0) == 3  # 0 = the cores this process may run on, not os.cpu_count()
+    monkeypatch.undo()
     with pytest.raises(ValueError, match="jobs must be >= 0"):
         resolve_jobs(-1)
     with pytest.raises(ValueError, match="--jobs must be >= 0"):
