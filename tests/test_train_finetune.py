@@ -6,6 +6,7 @@ import pytest
 import torch
 from train_fixtures import (
     TINY_MODEL,
+    conv_dtype_spy,
     read_log,
     run_command,
     tiny_finetune_config,
@@ -152,3 +153,25 @@ def test_finetune_val_shards_need_val_data(tmp_path, data):
     config.write_text(yaml.safe_dump(cfg))
     with pytest.raises(ValueError, match="val_data: null"):
         _finetune(config, tmp_path / "run", data)
+
+
+def test_finetune_bf16_autocast_covers_every_training_pass(tmp_path, data, monkeypatch):
+    import mmsf.training.finetune as finetune
+
+    calls = conv_dtype_spy(monkeypatch, finetune)
+    finals = {}
+    for amp in (True, False):
+        config = tiny_finetune_config(tmp_path / f"ft-{amp}.yaml", total_steps=3, amp=amp, val_interval=2)
+        calls.clear()
+        assert _finetune(config, tmp_path / f"run-{amp}", data, "--max-steps", "2") == 0
+        # KITTI step: left, right-view and flipped-left passes; raw step: left and right-view passes
+        training = [dtype for is_training, dtype in calls if is_training]
+        assert len(training) == 5 and set(training) == {torch.bfloat16 if amp else torch.float32}, calls
+        # SF-all validation scores the float32 prediction either way (2 val clips, flip post-processed)
+        assert [dtype for is_training, dtype in calls if not is_training] == [torch.float32] * 4
+        finals[amp] = read_checkpoint(tmp_path / f"run-{amp}" / "final.ckpt")["state_dict"]
+    logs = {amp: read_log(tmp_path / f"run-{amp}" / "train_log.jsonl") for amp in finals}
+    first = {amp: next(r for r in log if r["event"] == "train") for amp, log in logs.items()}
+    assert first[True]["total"] != first[False]["total"]
+    assert first[True]["total"] == pytest.approx(first[False]["total"], rel=0.05)
+    assert any(not torch.equal(v, finals[False][k]) for k, v in finals[True].items())

@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-from train_fixtures import read_log, run_command, tiny_selfsup_config, write_raw_shards
+from train_fixtures import conv_dtype_spy, read_log, run_command, tiny_selfsup_config, write_raw_shards
 
 from mmsf.config import load_config
 from mmsf.models import load_checkpoint, read_checkpoint
@@ -150,16 +150,34 @@ def test_resume_refuses_a_changed_experiment(tmp_path, shards):
     )
 
 
-def test_bf16_autocast_and_channels_last_paths(tmp_path, shards):
+def test_bf16_autocast_and_channels_last_paths(tmp_path, shards, monkeypatch):
+    import mmsf.training.loop as loop
+
     # On by default only with CUDA; forced on here to run the same code path on CPU.
-    config = tiny_selfsup_config(
-        tmp_path / "exp.yaml", total_steps=2, milestones=(1,), amp=True, channels_last=True
-    )
-    assert _train(config, tmp_path / "run", shards) == 0
-    log = read_log(tmp_path / "run" / "train_log.jsonl")
-    assert all(torch.isfinite(torch.tensor(r["total"])) for r in log if r["event"] in ("train", "val"))
-    final = read_checkpoint(tmp_path / "run" / "final.ckpt")
+    calls = conv_dtype_spy(monkeypatch, loop)
+    runs = {}
+    for amp in (True, False):
+        config = tiny_selfsup_config(
+            tmp_path / f"exp-{amp}.yaml", total_steps=2, milestones=(1,), amp=amp, channels_last=amp,
+            val_interval=2,
+        )
+        calls.clear()
+        assert _train(config, tmp_path / f"run-{amp}", shards) == 0
+        training = {dtype for is_training, dtype in calls if is_training}
+        # every training forward (left pass and the flipped right-view pass) runs in bf16 or none does;
+        # validation runs under the same autocast as training
+        assert training == ({torch.bfloat16} if amp else {torch.float32}), (amp, calls)
+        assert {dtype for is_training, dtype in calls if not is_training} == training  # validation
+        runs[amp] = read_log(tmp_path / f"run-{amp}" / "train_log.jsonl")
+    train = {amp: [r["total"] for r in log if r["event"] == "train"] for amp, log in runs.items()}
+    assert all(torch.isfinite(torch.tensor(v)).all() for v in train.values())
+    # the same first step (same weights, same clip): bf16 rounding moves the loss, but only a little
+    assert train[True][0] != train[False][0]
+    assert train[True][0] == pytest.approx(train[False][0], rel=0.05)
+    final = read_checkpoint(tmp_path / "run-True" / "final.ckpt")
     assert all(v.dtype == torch.float32 for v in final["state_dict"].values() if v.is_floating_point())
+    reference = read_checkpoint(tmp_path / "run-False" / "final.ckpt")["state_dict"]
+    assert any(not torch.equal(v, reference[k]) for k, v in final["state_dict"].items())
 
 
 def test_detach_window_reaches_the_loss(tmp_path, shards, monkeypatch):

@@ -168,3 +168,22 @@ def read_log(path: Path) -> list[dict]:
     import json
 
     return [json.loads(line) for line in path.read_text().splitlines()]
+
+
+def conv_dtype_spy(monkeypatch, module):
+    """Record (training?, output dtype) of the first convolution of every model ``module.build_model``
+    makes or ``module.load_checkpoint`` loads: bf16 outputs mean the forward ran under autocast."""
+    from torch import nn
+
+    calls = []
+
+    def spy(model):
+        conv = next(m for m in model.modules() if isinstance(m, nn.Conv2d))
+        conv.register_forward_hook(lambda m, args, out: calls.append((m.training, out.dtype)))
+        return model
+
+    for name in ("build_model", "load_checkpoint"):
+        if hasattr(module, name):
+            real = getattr(module, name)
+            monkeypatch.setattr(module, name, lambda *a, _real=real, **k: spy(_real(*a, **k)))
+    return calls
