@@ -265,11 +265,22 @@ def test_fast_member_header_equals_tarfile_header():
 
 def test_a_failing_shard_stops_the_others_and_its_own_error_surfaces(tmp_path, monkeypatch):
     import threading
-    import time
+    import types
 
     import mmsf.data.shards as shards
     import mmsf.data.tar_writer as tar_writer
 
+    # The writer's stop flag is the first Event tar_writer makes in write_shard_set; recording it lets the
+    # samples wait for it instead of sleeping, so the order of events does not depend on the load.
+    events = []
+
+    class RecordedEvent(threading.Event):
+        def __init__(self):
+            super().__init__()
+            events.append(self)
+
+    monkeypatch.setattr(tar_writer, "threading", types.SimpleNamespace(
+        Event=RecordedEvent, Lock=threading.Lock, Thread=threading.Thread))
     monkeypatch.setattr(tar_writer, "PARALLEL_SHARDS", 2)
     keys = [f"k-{i:03d}" for i in range(40)]
     order = shards.assign_shards(len(keys), 4, 0)
@@ -281,12 +292,17 @@ def test_a_failing_shard_stops_the_others_and_its_own_error_surfaces(tmp_path, m
             calls.append(i)
         if i == bad:
             raise ValueError(f"frame {i}.png: corrupted PNG")
-        time.sleep(0.05)
+        if i not in order[1] and i != order[0][0]:
+            # shard 0 from its second sample on (and any other tar) is held until the writer stops
+            assert events[0].wait(timeout=300), "the writer never raised its stop flag"
         return {"__key__": keys[i], "x.bin": bytes(100)}
 
     with pytest.raises(ValueError, match=f"frame {bad}.png: corrupted PNG"):
         shards.write_shard_set(out_dir=tmp_path / "set", keys=keys, make_sample=make_sample, num_shards=4,
                                seed=0, extra={}, progress=False)
     assert not (tmp_path / "set").exists() and list(tmp_path.iterdir()) == []
-    assert not set(calls) & set(order[2] + order[3])  # never started
-    assert len(set(calls) & set(order[0])) < len(order[0])  # stopped early (it needs 0.5 s alone)
+    called = set(calls)
+    assert called & set(order[1]) == set(order[1][:3])  # shard 1 up to its failure
+    assert called & set(order[0]) == set(order[0][:2])  # shard 0 stopped at its first sample after it
+    # the freed worker may pick up shard 2 before the flag is up: it then asks for one sample at most
+    assert called & set(order[2]) <= {order[2][0]} and not called & set(order[3])

@@ -8,7 +8,6 @@ import shutil
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -40,27 +39,36 @@ def _train_steps(out: Path) -> list[int]:
 
 
 def _kill_during_training(config, out, shards) -> None:
+    """Start training in a child process that stops right after logging step 5 (after the checkpoints
+    of steps 2 and 4, latest + latest.prev) and says so on stdout; then kill -9 it there. The parent
+    waits for that line (or for the child's end), not for a deadline."""
     code = (
-        f"import sys; sys.path.insert(0, {str(TESTS)!r}); from train_fixtures import run_command; "
-        "raise SystemExit(run_command('train', sys.argv[1:]))"
+        f"import sys, threading; sys.path.insert(0, {str(TESTS)!r}); from train_fixtures import run_command\n"
+        "from mmsf.training.logging import RunLogger\n"
+        "real = RunLogger.event\n"
+        "def event(self, kind, step, **fields):\n"
+        "    real(self, kind, step, **fields)\n"
+        "    if kind == 'train' and step == 5:\n"
+        "        print('paused at step 5', flush=True)\n"
+        "        threading.Event().wait()  # until the parent's SIGKILL\n"
+        "RunLogger.event = event\n"
+        "raise SystemExit(run_command('train', sys.argv[1:]))\n"
     )
     env = {**os.environ, "OMP_NUM_THREADS": "1"}
     proc = subprocess.Popen(
         [sys.executable, "-c", code, *_args(config, out, shards)],
         env=env,
-        stdout=subprocess.DEVNULL,
+        stdout=subprocess.PIPE,
         stderr=subprocess.DEVNULL,
+        text=True,
     )
-    deadline = time.monotonic() + 120
     try:
-        # after the checkpoints of steps 2 and 4 (latest + latest.prev), in the middle of training
-        while max(_train_steps(out), default=0) < 5:
-            assert proc.poll() is None, "training ended before it could be killed"
-            assert time.monotonic() < deadline, "training did not reach step 5"
-            time.sleep(0.02)
+        line = proc.stdout.readline()  # blocks until the child pauses, or returns "" when it exits
+        assert line == "paused at step 5\n", f"training ended before it could be killed: {line!r}"
     finally:
         proc.send_signal(signal.SIGKILL)
         proc.wait()
+        proc.stdout.close()
     assert proc.returncode == -signal.SIGKILL
 
 
@@ -78,7 +86,7 @@ def test_kill_resume_corrupt(tmp_path):
     assert not (killed / "final.ckpt").exists()
     last_logged = max(_train_steps(killed))
     saved = read_checkpoint(killed / "checkpoints" / "latest.ckpt")["step"]
-    assert 0 <= last_logged - saved <= CKPT_INTERVAL
+    assert (last_logged, saved) == (5, 4)  # at most CKPT_INTERVAL steps lost
     previous = read_checkpoint(killed / "checkpoints" / "latest.prev.ckpt")["step"]
     assert previous == saved - CKPT_INTERVAL
 
