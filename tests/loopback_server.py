@@ -12,8 +12,9 @@ correctly. Faults:
 * ``"500"``       HTTP 500.
 * ``"cut"``       half of the body, then the connection is reset (RST).
 * ``"truncate"``  Content-Length announces the full body, half is sent, then a clean close (FIN).
-* ``"stall"``     sleeps ``stall_seconds`` before answering (longer than the client timeout).
-* ``"stall_body"`` sends the headers and a quarter of the body, then sleeps ``stall_seconds``.
+* ``"stall"``     answers only when the server stops (or after ``stall_seconds``): the client times out
+  however slow the machine is.
+* ``"stall_body"`` sends the headers and a quarter of the body, then stalls the same way.
 * ``"flip"``      the body with one byte (in the middle of the file) inverted.
 * ``"html"``      a 200 ``text/html`` login page.
 * ``"html_octet"`` the login page sent as ``application/octet-stream`` (only the body tells).
@@ -60,7 +61,7 @@ class _Handler(BaseHTTPRequestHandler):
             self.send_error(500, "injected failure")
             return
         if fault == "stall":
-            time.sleep(owner.stall_seconds)
+            owner.released.wait(owner.stall_seconds)
         if fault in ("html", "html_octet"):
             ctype = "text/html; charset=utf-8" if fault == "html" else "application/octet-stream"
             self._headers(200, len(LOGIN_PAGE), ctype)
@@ -108,7 +109,8 @@ class _Handler(BaseHTTPRequestHandler):
             return
         if fault == "stall_body":
             self.wfile.write(body[: len(body) // 4])
-            time.sleep(self.server.owner.stall_seconds)
+            self.wfile.flush()
+            self.server.owner.released.wait(self.server.owner.stall_seconds)
             return
         rate = self.server.owner.rate_bytes_per_s
         start = time.perf_counter()
@@ -131,11 +133,12 @@ class _Server(ThreadingHTTPServer):
 class LoopbackServer:
     """Serves ``files`` (name -> bytes) on 127.0.0.1:<free port> from a background thread."""
 
-    def __init__(self, *, stall_seconds: float = 1.5, rate_bytes_per_s: float | None = None):
+    def __init__(self, *, stall_seconds: float = 300.0, rate_bytes_per_s: float | None = None):
         self.files: dict[str, bytes] = {}
         self.faults: dict[str, collections.deque] = {}
         self.requests: list[tuple[str, str | None, str | None]] = []
-        self.stall_seconds = stall_seconds
+        self.stall_seconds = stall_seconds  # a safety cap only: stop() releases every stalled request
+        self.released = threading.Event()
         self.rate_bytes_per_s = rate_bytes_per_s  # None: as fast as loopback goes
         self._lock = threading.Lock()
         self._server: _Server | None = None
@@ -163,6 +166,7 @@ class LoopbackServer:
         return self.base_url + name
 
     def start(self) -> LoopbackServer:
+        self.released.clear()
         self._server = _Server(("127.0.0.1", 0), _Handler)
         self._server.owner = self
         self._thread = threading.Thread(target=self._server.serve_forever, kwargs={"poll_interval": 0.05},
@@ -171,6 +175,7 @@ class LoopbackServer:
         return self
 
     def stop(self) -> None:
+        self.released.set()
         if self._server is not None:
             self._server.shutdown()
             self._server.server_close()

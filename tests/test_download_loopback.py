@@ -17,7 +17,10 @@ from mmsf.commands import download as download_cmd
 from mmsf.data.download import DownloadError, DownloadOptions, download_archives
 from mmsf.data.manifest import ArchiveEntry
 
-FAST = DownloadOptions(jobs=4, retries=3, timeout=0.5, backoff=0.01, progress=False)
+# Stalled requests never answer before the client gives up, so this only needs to exceed what a
+# healthy loopback request can take on a loaded machine (each stall fault costs this much).
+STALL_TIMEOUT = 2.0
+FAST = DownloadOptions(jobs=4, retries=3, timeout=STALL_TIMEOUT, backoff=0.01, progress=False)
 
 
 def make_zip(seed: int, frames: int = 3) -> bytes:
@@ -44,7 +47,7 @@ def entry(name: str, url: str | None = None, *, size=None, sha256=None) -> Archi
 
 @pytest.fixture
 def server():
-    with LoopbackServer(stall_seconds=1.0) as s:
+    with LoopbackServer() as s:
         yield s
 
 
@@ -214,8 +217,8 @@ def test_cli(server, tmp_path, capsys):
     manifest.write_text("name\turl\tsize\tsha256\n" + "".join(
         f"{n}\tdir/../{n}\t{len(b)}\t{sha(b)}\n" for n, b in blobs.items()))
     out = tmp_path / "dl"
-    argv = ["--manifest", str(manifest), "--out", str(out), "--base-url", server.base_url, "--timeout", "0.5",
-            "--backoff", "0.01", "--no-progress"]
+    argv = ["--manifest", str(manifest), "--out", str(out), "--base-url", server.base_url,
+            "--timeout", str(STALL_TIMEOUT), "--backoff", "0.01", "--no-progress"]
     assert run_cli(argv + ["--only", "y.zip"]) == 0
     assert (out / "y.zip").exists() and not (out / "x.zip").exists()
     assert run_cli(argv + ["--jobs", "2"]) == 0

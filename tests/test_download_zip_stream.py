@@ -14,7 +14,10 @@ from mmsf.data.download import DownloadError, DownloadOptions, download_archives
 from mmsf.data.manifest import ArchiveEntry
 from mmsf.data.zip_stream import ZipCorrupt, ZipStreamCheck
 
-FAST = DownloadOptions(jobs=1, retries=3, timeout=0.5, backoff=0.01, progress=False)
+# Stalled requests never answer before the client gives up, so this only needs to exceed what a
+# healthy loopback request can take on a loaded machine (each stall fault costs this much).
+STALL_TIMEOUT = 2.0
+FAST = DownloadOptions(jobs=1, retries=3, timeout=STALL_TIMEOUT, backoff=0.01, progress=False)
 MEMBERS = [("a/noise.bin", os.urandom(50_000)), ("b/empty.txt", b""), ("c/text.txt", b"scene flow " * 9000),
            ("d/\u00e9t\u00e9.txt", b"utf-8 name"), ("e/dir/", b"")]
 
@@ -104,7 +107,7 @@ def test_unfollowable_zip_is_inconclusive(tmp_path):
 
 @pytest.fixture
 def server():
-    with LoopbackServer(stall_seconds=1.0) as s:
+    with LoopbackServer() as s:
         yield s
 
 
