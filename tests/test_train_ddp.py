@@ -36,6 +36,34 @@ def _torchrun(tmp_path: Path, *args: str) -> subprocess.CompletedProcess:
     )
 
 
+def _single_process_validation(config: Path, checkpoint: Path, val: Path) -> dict[str, float]:
+    """The validation of `mmsf train` (mean self-supervised loss per clip) over every clip of ``val``,
+    in this process alone."""
+    import dataclasses
+
+    import torch
+
+    from mmsf.config import load_config
+    from mmsf.data.shards import shard_urls
+    from mmsf.models import load_checkpoint
+    from mmsf.training.config import ExperimentConfig
+    from mmsf.training.distributed import DistInfo
+    from mmsf.training.loop import SelfSupStep, mean_over_clips
+
+    cfg = load_config(config, ExperimentConfig)
+    model = load_checkpoint(checkpoint).eval()
+    step = SelfSupStep(model, loss_config=cfg.loss, amp=False)
+    info = DistInfo(rank=0, local_rank=0, world_size=1, device=torch.device("cpu"))
+    loader = dataclasses.replace(cfg.val_data, rank=0, world_size=1)
+
+    def clip_sums(batch):
+        total, parts, _ = step.selfsup(batch, detach_disparity=False)
+        return {name: (float(v), 1) for name, v in {"total": total, **parts}.items()}
+
+    with torch.no_grad():
+        return mean_over_clips(shard_urls(val), loader, clip_sums, max_clips=None, info=info)
+
+
 def test_two_rank_training(tmp_path):
     train = write_raw_shards(tmp_path / "train", num_clips=8, num_shards=4)
     val = write_raw_shards(tmp_path / "val", num_clips=4, num_shards=2, offset=50)
@@ -68,7 +96,13 @@ def test_two_rank_training(tmp_path):
     assert log[0]["event"] == "start" and log[0]["world_size"] == 2
     assert [r["step"] for r in log if r["event"] == "train"] == [1, 2, 3]
     val_records = [r for r in log if r["event"] == "val"]
-    assert len(val_records) == 1 and val_records[0]["total"] > 0  # reduced over both ranks' shards
+    assert len(val_records) == 1 and val_records[0]["step"] == 3
+    # reduced over both ranks' shards: the same numbers as one process validating all 4 clips with the
+    # weights of step 3 (validation ran after the last update, so they are final.ckpt's)
+    single = _single_process_validation(config, out / "final.ckpt", val)
+    assert single.keys() <= val_records[0].keys()
+    for name, value in single.items():
+        assert val_records[0][name] == pytest.approx(value, rel=1e-5, abs=1e-7), name
     assert read_checkpoint(out / "final.ckpt")["step"] == 3
 
     # what torchrun does after a failure: all workers start again with --resume and continue from latest
