@@ -96,3 +96,20 @@ def test_loader_crops_gt_like_images_without_resizing(shards):
 def test_missing_folder_is_named(tmp_path):
     with pytest.raises(FileNotFoundError, match="data_scene_flow/training: folder missing"):
         run_command(command, ["--root", str(tmp_path), "--out", str(tmp_path / "o"), "--no-progress"])
+
+
+def test_command_shards_the_declared_scene_count(tmp_path, capsys):
+    root = make_kitti2015_tree(tmp_path / "kitti", [0, 1, 2])
+    out = tmp_path / "shards"
+    argv = ["--root", str(root), "--ids", "all", "--num-scenes", "3", "--out", str(out), "--no-progress"]
+    with pytest.raises(ValueError, match="--shards must be >= 1, got 0"):
+        run_command(command, [*argv, "--shards", "0"])
+    assert not out.exists()
+    assert run_command(command, [*argv, "--shards", "2"]) == 0
+    assert "3 scenes in 2 shards" in capsys.readouterr().out
+    index = read_index(out)
+    assert index["kitti_ids"] == [0, 1, 2] and index["num_shards"] == 2
+    keys = sorted(s["__key__"] for s in wds.WebDataset(shard_urls(out), shardshuffle=False))
+    assert keys == [f"kitti2015-{i:06d}" for i in range(3)]
+    with pytest.raises(FileNotFoundError, match="000003"):  # a declared scene that is missing
+        run_command(command, [*argv[:5], "4", *argv[6:], "--shards", "2"])

@@ -306,3 +306,59 @@ def test_a_failing_shard_stops_the_others_and_its_own_error_surfaces(tmp_path, m
     assert called & set(order[0]) == set(order[0][:2])  # shard 0 stopped at its first sample after it
     # the freed worker may pick up shard 2 before the flag is up: it then asks for one sample at most
     assert called & set(order[2]) <= {order[2][0]} and not called & set(order[3])
+
+
+def _undecodable_png(data: bytes) -> bytes:
+    """The PNG with two bytes of its compressed image data inverted and every chunk CRC recomputed: the
+    structure and CRC check passes it, only a decode finds the damage."""
+    import struct
+    import zlib
+
+    out, pos = bytearray(data[:8]), 8
+    while pos < len(data):
+        (length,) = struct.unpack(">I", data[pos : pos + 4])
+        kind, body = data[pos + 4 : pos + 8], bytearray(data[pos + 8 : pos + 8 + length])
+        if kind == b"IDAT":
+            body[length // 2] ^= 0xFF
+            body[length // 2 + 1] ^= 0xFF
+        out += struct.pack(">I", length) + kind + body + struct.pack(">I", zlib.crc32(kind + body))
+        pos += 12 + length
+    return bytes(out)
+
+
+def test_verify_decode_finds_damage_the_crc_check_cannot(data, tmp_path):
+    _, _, split = data
+    root = make_raw_tree(tmp_path / "raw", {**FRAMES, D: 6})
+    target = root / "2011_09_26" / B / "image_02" / "data" / "0000000003.png"
+    target.write_bytes(_undecodable_png(target.read_bytes()))
+    args = ["--split", str(split), "--subset", "train", "--root", str(root), "--shards", "2", "--no-progress"]
+    assert run_command(shard_command, [*args, "--out", str(tmp_path / "crc")]) == 0  # stored as it is
+    with pytest.raises(ValueError, match=rf"{B}/image_02/data/0000000003.png: cannot decode"):
+        run_command(shard_command, [*args, "--out", str(tmp_path / "decode"), "--verify", "decode"])
+    assert not (tmp_path / "decode").exists()
+
+
+def test_clip_length_sets_the_stored_runs_and_windows(data):
+    tmp = data[0]
+    out = shard(data, tmp / "l3", "--clip-length", "3")
+    index = read_index(out)
+    # every 3-frame window of the 13-, 5- and 9-frame drives: 11 + 3 + 7
+    assert index["num_windows"] == 21
+    windows = set()
+    for sample in wds.WebDataset(shard_urls(out), shardshuffle=False):
+        meta = json.loads(sample["meta.json"])
+        stored = sorted(k for k in sample if k.startswith("l") and k.endswith(".png"))
+        assert len(stored) == len(meta["frames"]) <= 4  # runs of 2 (L - 1) frames
+        assert meta["frames"] == list(range(meta["frames"][0], meta["frames"][0] + len(stored)))
+        for start in meta["window_starts"]:
+            assert start + 3 <= len(stored)
+            windows.add((meta["drive"], meta["frames"][start]))
+    assert windows == {(d, f) for d, n in FRAMES.items() for f in range(n - 2)}
+
+
+def test_fewer_than_one_shard_is_refused(data, tmp_path):
+    _, root, split = data
+    with pytest.raises(ValueError, match="--shards must be >= 1, got 0"):
+        run_command(shard_command, ["--split", str(split), "--subset", "train", "--root", str(root),
+                                    "--out", str(tmp_path / "o"), "--shards", "0", "--no-progress"])
+    assert not (tmp_path / "o").exists()
