@@ -204,3 +204,44 @@ def test_bad_run_flags(tmp_path, shards, flag, value):
     with pytest.raises(ValueError, match=flag):
         _train(config, tmp_path / "run", shards, flag, value)
     assert not (tmp_path / "run").exists()
+
+
+@pytest.mark.filterwarnings("ignore:Detected call of `lr_scheduler.step\\(\\)` before")
+def test_non_finite_steps_in_a_row_abort_the_run(tmp_path, shards, monkeypatch):
+    import mmsf.training.fit as fit
+    import mmsf.training.loop as loop
+
+    assert fit.MAX_CONSECUTIVE_SKIPS == 10  # the rule; lowered below only to keep the run short
+    monkeypatch.setattr(fit, "MAX_CONSECUTIVE_SKIPS", 3)
+    real = loop.selfsup_loss
+
+    def poisoned(**kwargs):
+        total, parts = real(**kwargs)
+        return total * float("nan"), parts  # every gradient becomes NaN
+
+    monkeypatch.setattr(loop, "selfsup_loss", poisoned)
+    config = tiny_selfsup_config(
+        tmp_path / "exp.yaml", total_steps=6, milestones=(5,), ckpt_interval=2, val_interval=0
+    )
+    with pytest.raises(RuntimeError, match="3 consecutive steps with non-finite gradients"):
+        _train(config, tmp_path / "run", shards[:1] + (None,))
+    train = [r for r in read_log(tmp_path / "run" / "train_log.jsonl") if r["event"] == "train"]
+    assert [r["step"] for r in train] == [1, 2]  # two skips are tolerated, the third is not
+    assert all(r["skipped"] == 1.0 for r in train)
+    assert not (tmp_path / "run" / "final.ckpt").exists()
+    latest = read_checkpoint(tmp_path / "run" / "checkpoints" / "latest.ckpt")
+    assert latest["step"] == 2 and latest["optimizer"]["state"] == {}  # no update was ever applied
+
+
+def test_validation_without_clips_is_an_error(tmp_path, shards):
+    import tarfile
+
+    from mmsf.data.shards import read_index
+
+    empty = write_raw_shards(tmp_path / "empty", num_clips=1, num_shards=1)
+    for entry in read_index(empty)["shards"]:
+        with tarfile.open(empty / entry["name"], "w"):
+            pass  # a readable tar without a single clip
+    config = tiny_selfsup_config(tmp_path / "exp.yaml", total_steps=2, milestones=(1,), val_interval=1)
+    with pytest.raises(RuntimeError, match="validation yielded no clips"):
+        _train(config, tmp_path / "run", (shards[0], empty))
