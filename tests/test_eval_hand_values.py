@@ -199,10 +199,11 @@ class StepCodedModel(nn.Module):
 
     def __init__(self):
         super().__init__()
-        self.inputs = []
+        self.inputs, self.intrinsics = [], []
 
     def forward(self, frames, intrinsics):
         self.inputs.append(frames.detach().clone())
+        self.intrinsics.append(intrinsics.detach().clone())
         b, t, _, h, w = frames.shape
         steps = t - 2
         disp = torch.tensor(DISP[:steps], dtype=frames.dtype).view(1, steps, 1, 1, 1)
