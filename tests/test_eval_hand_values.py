@@ -307,6 +307,22 @@ def test_export_writes_the_constant_prediction_and_honours_max_samples(world, tm
     assert flow_valid.all() and np.abs(flow).max() <= 1 / 64
 
 
+@pytest.mark.parametrize("flip", [True, False])
+def test_export_flip_postprocessing_flag_reaches_the_model(world, tmp_path, monkeypatch, flip):
+    stub = StepCodedModel()
+    monkeypatch.setattr(session, "load_model", lambda checkpoint, device: (stub, {"config": {
+        "val_data": {"height": NET_HW[0], "width": NET_HW[1]}}}))
+    out = tmp_path / "sub"
+    argv = ["--checkpoint", str(world["ckpt"]), "--data", str(world["shards"]), "--device", "cpu", "--quiet",
+            "--out", str(out), "--max-samples", "1", *([] if flip else ["--no-flip-pp"])]
+    assert run_command(export_kitti, argv) == 0
+    assert json.loads((out / "export.json").read_text())["flip_postprocess"] is flip
+    assert len(stub.inputs) == (2 if flip else 1)  # the mirrored clip runs only with flip post-processing
+    idx = json.loads((out / "export.json").read_text())["kitti_ids"][0]
+    disp, _ = kitti2015.read_disp_png(out / "disp_0" / f"{idx:06d}_10.png")
+    assert np.allclose(disp, DISP[2] * GT_HW[1], atol=1 / 256)  # the last time step (centre frame 10)
+
+
 def _one_scene_set(world, out, keys):
     """A shard set whose samples are scene 0 under the given keys."""
     def sample(i):
