@@ -307,6 +307,30 @@ def test_export_writes_the_constant_prediction_and_honours_max_samples(world, tm
     assert flow_valid.all() and np.abs(flow).max() <= 1 / 64
 
 
+def test_kitti_eval_scores_the_exported_constant_like_the_hand_count(world, tmp_path):
+    """The exported PNGs, scored by kitti-eval against the tree's GT: D1 and Fl as counted by hand for
+    the disparity the PNG holds (12.34 px to 1/256 px) and zero flow."""
+    from mmsf.commands import kitti_eval
+
+    sub = tmp_path / "sub"
+    argv = ["--checkpoint", str(world["ckpt"]), "--data", str(world["shards"]), "--device", "cpu", "--quiet"]
+    assert run_command(export_kitti, [*argv, "--out", str(sub)]) == 0
+    disp, _ = kitti2015.read_disp_png(sub / "disp_0" / "000000_10.png")
+    assert np.ptp(disp) == 0 and abs(disp[0, 0] - CONSTANT * GT_HW[1]) <= 1 / 256
+    gt = world["root"] / "data_scene_flow" / "training"
+    assert run_command(kitti_eval, ["--gt", str(gt), "--pred", str(sub), "--out", str(tmp_path / "k.json"),
+                                    "--quiet"]) == 0
+    k = json.loads((tmp_path / "k.json").read_text())
+    t = expected_metrics(world["root"], IDS, disp_fraction=float(disp[0, 0]) / GT_HW[1], sf_z=0.0)
+    for split in ("occ", "noc"):
+        for metric in ("D1", "Fl"):
+            for region in ("all", "bg", "fg"):
+                name = f"{split}/{metric}/{region}"
+                got = k["counts"][split][metric][region]
+                assert got["pixels"] == t.c[f"{name}/n"], name
+                assert abs(got["errors"] - t.c[name]) <= t.c[f"{name}/ambiguous"], (name, got, t.c[name])
+
+
 @pytest.mark.parametrize("flip", [True, False])
 def test_export_flip_postprocessing_flag_reaches_the_model(world, tmp_path, monkeypatch, flip):
     stub = StepCodedModel()
