@@ -19,6 +19,7 @@ import logging
 import sys
 
 from mmsf import __version__
+from mmsf.utils.threads import set_passive_wait_policy
 
 # name -> (module under mmsf.commands, one-line help)
 COMMANDS: dict[str, tuple[str, str]] = {
@@ -60,6 +61,8 @@ def main(argv: list[str] | None = None) -> int:
     # runs, see mmsf.data.tar_writer.map_frame) prints the Python stack instead of just "Bus error".
     with contextlib.suppress(AttributeError, OSError):  # stderr without a file descriptor (captured)
         faulthandler.enable()
+    # Before any command imports torch: idle OpenMP threads sleep rather than spin (mmsf.utils.threads).
+    set_passive_wait_policy()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(

@@ -39,7 +39,7 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         "--threads",
         type=int,
         default=None,
-        help="torch CPU threads of this process (default: torch's choice); on a busy CPU, fewer is faster",
+        help="torch CPU threads of this process (default: the cores not busy with other work at start)",
     )
     parser.add_argument(
         "--max-steps",
@@ -70,12 +70,9 @@ def apply_run_arguments(args: argparse.Namespace) -> None:
     """Check the shared run-level flags and apply --threads."""
     if args.max_steps is not None and args.max_steps <= 0:
         raise ValueError(f"--max-steps must be positive, got {args.max_steps}")
-    if args.threads is not None:
-        if args.threads <= 0:
-            raise ValueError(f"--threads must be positive, got {args.threads}")
-        import torch
+    from mmsf.utils.threads import configure_cpu_threads
 
-        torch.set_num_threads(args.threads)
+    configure_cpu_threads(args.threads)
 
 
 def settle_run_directory(args: argparse.Namespace, *, config, info) -> None:

@@ -1,0 +1,79 @@
+"""CPU thread settings that degrade gracefully on a shared machine.
+
+PyTorch's CPU build runs its intra-op pool on OpenMP. With the default wait policy an idle OpenMP
+thread spins for a while before it sleeps, so two processes whose thread counts add up to more than
+the cores spend much of their time spinning against each other (a conv benchmark measured 72 ms
+alone and 470 ms beside two other 2-thread processes). ``OMP_WAIT_POLICY=PASSIVE`` makes waiting
+threads sleep at once; it must be in the environment before the OpenMP runtime loads (before
+``import torch``), which is why the ``mmsf`` command line sets it first thing.
+
+``free_cores`` estimates how many of this process's cores are not busy with other runnable tasks,
+sampling the kernel's count of running tasks a few times; ``configure_cpu_threads`` sizes torch's
+intra-op pool from it unless the user asked for a number.
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import time
+
+log = logging.getLogger(__name__)
+
+WAIT_POLICY_VARIABLE = "OMP_WAIT_POLICY"
+
+
+def set_passive_wait_policy() -> None:
+    """Make idle OpenMP threads sleep instead of spinning (kept if the user set the variable)."""
+    os.environ.setdefault(WAIT_POLICY_VARIABLE, "PASSIVE")
+
+
+def usable_cores() -> int:
+    """Cores this process may run on (its CPU affinity), at least 1."""
+    try:
+        return max(1, len(os.sched_getaffinity(0)))
+    except (AttributeError, OSError):
+        return max(1, os.cpu_count() or 1)
+
+
+def _running_tasks(stat_path: str) -> int | None:
+    try:
+        with open(stat_path, encoding="ascii") as f:
+            for line in f:
+                if line.startswith("procs_running "):
+                    return int(line.split()[1])
+    except (OSError, ValueError):
+        return None
+    return None
+
+
+def free_cores(*, samples: int = 5, interval_s: float = 0.05, stat_path: str = "/proc/stat") -> int:
+    """Usable cores minus the other runnable tasks (median of ``samples`` readings), at least 1.
+
+    Without ``/proc/stat`` (not Linux) every usable core counts as free.
+    """
+    cores = usable_cores()
+    readings = []
+    for i in range(samples):
+        running = _running_tasks(stat_path)
+        if running is None:
+            return cores
+        readings.append(max(0, running - 1))  # this process's own thread is one of them
+        if i + 1 < samples:
+            time.sleep(interval_s)
+    busy = sorted(readings)[len(readings) // 2]
+    return max(1, min(cores, cores - busy))
+
+
+def configure_cpu_threads(requested: int | None) -> int:
+    """Set torch's intra-op thread count: ``requested`` or, if None, the free cores. Returns it."""
+    import torch
+
+    if requested is not None and requested <= 0:
+        raise ValueError(f"--threads must be positive, got {requested}")
+    threads = requested if requested is not None else free_cores()
+    torch.set_num_threads(threads)
+    if requested is None and threads < usable_cores():
+        log.info("CPU: %d of %d cores busy with other work; torch uses %d threads (--threads to override)",
+                 usable_cores() - threads, usable_cores(), threads)
+    return threads
