@@ -53,6 +53,9 @@ shard:
   train_shards: 8
   val_shards: 2
   kitti2015_shards: 2
+  # KITTI 2015 sets also hold multiview frames 12, 13, so that evaluate reports the 10 -> 11 GT from the
+  # middle and first time steps of clips 08..12 / 09..13 next to the benchmark's last step (diagnostics).
+  kitti2015_diagnostic_frames: true
   # Image bytes in the shards: png (as shipped) or jpg (re-encoded, ~5x smaller, as the released code).
   image_format: png
   # Seed of the permutation that spreads samples over shards.

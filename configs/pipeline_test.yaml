@@ -15,7 +15,8 @@ data:
     base_url: null
     local_archives: null
 download: {jobs: 2, retries: 1}
-shard: {train_shards: 1, val_shards: 1, kitti2015_shards: 1, image_format: png, seed: 0, threads: 1}
+shard: {train_shards: 1, val_shards: 1, kitti2015_shards: 1, kitti2015_diagnostic_frames: true, image_format: png,
+        seed: 0, threads: 1}
 wsvd:
   enabled: false
   source: synthetic

@@ -4,6 +4,8 @@ Metrics (all pooled over pixels of all images): the devkit's D1, D2, Fl, SF (bg/
 with *_result), flow EPE, depth errors (abs rel, sq rel, rmse on valid disp_occ_0; GT depth =
 fx * 0.54 / d, no cap, no median scaling), the temporal consistency of the supplementary (see
 ``mmsf.evaluation.temporal``) and the runtime per time step (median of synchronised runs).
+``diagnostics``: the same GT scored from the middle and first time steps of clips 08..12 and 09..13
+when the shards hold frames 12 and 13 (see ``mmsf.evaluation.evaluator``).
 """
 
 from __future__ import annotations
@@ -27,8 +29,13 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     add_model_arguments(parser)
     parser.add_argument("--out", required=True, help="metrics JSON to write (atomically)")
-    parser.add_argument("--pictures", default=None, help="folder for per-image PNGs (input, maps, errors)")
+    parser.add_argument("--pictures", default=None,
+                        help="folder for per-image PNGs (input, maps, KITTI devkit error maps)")
+    parser.add_argument("--num-pictures", type=int, default=None,
+                        help="write pictures of the first N images only (default: all)")
     parser.add_argument("--runtime-repeats", type=int, default=5, help="timed forward passes (0 = skip)")
+    parser.add_argument("--no-diagnostics", action="store_true",
+                        help="skip the middle / first time step diagnostics (shards with frames 07..13)")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -40,35 +47,37 @@ def run(args: argparse.Namespace) -> int:
     from mmsf.evaluation.metrics import format_table
     from mmsf.utils.io import atomic_write_json
 
+    if args.num_pictures is not None and args.num_pictures < 0:
+        raise ValueError(f"--num-pictures must be >= 0, got {args.num_pictures}")
     device = session.resolve_device(args.device)
     model, extra = session.load_model(args.checkpoint, device)
     hw = session.network_hw(extra, height=args.height, width=args.width, checkpoint=args.checkpoint)
-    batches, index_sha = session.kitti_batches(args.data, hw=hw, extra=extra, workers=args.workers)
-    acc = evaluator.EvaluationAccumulator()
-    runtime = None
-    seen = 0
-    progress = tqdm(desc="evaluate", unit="img", total=args.max_samples, disable=args.quiet)
-    for batch in batches:
-        batch = batch.to(device)
-        if runtime is None and args.runtime_repeats > 0:
-            runtime = evaluator.measure_step_runtime(
+    held = session.shard_frames(args.data)
+    diagnostics = not args.no_diagnostics and len(held) > evaluator.CLIP_LENGTH
+    batches, index_sha = session.kitti_batches(
+        args.data, hw=hw, extra=extra, workers=args.workers, frames=len(held) if diagnostics else 5
+    )
+    state = {"runtime": None, "pictures": 0}
+
+    def on_batch(batch) -> None:
+        if state["runtime"] is None and args.runtime_repeats > 0:
+            state["runtime"] = evaluator.measure_step_runtime(
                 model, batch, device=device, repeats=args.runtime_repeats
             )
-        for b, pred in enumerate(evaluator.predict_batch(model, batch, flip_pp=not args.no_flip_pp)):
-            gt = evaluator.frame_gt(batch.gt, b)
-            acc.add(gt=gt, pred=pred, fx=float(batch.gt.k[b, 0, 0]))
-            if args.pictures:
-                evaluator.save_pictures(
-                    Path(args.pictures) / f"{pred.key}.png", batch=batch, b=b, gt=gt, pred=pred
-                )
-            seen += 1
-            progress.update(1)
-            if args.max_samples is not None and seen >= args.max_samples:
-                break
-        if args.max_samples is not None and seen >= args.max_samples:
-            break
+
+    def on_prediction(batch, b, gt, pred) -> None:
+        if args.pictures and (args.num_pictures is None or state["pictures"] < args.num_pictures):
+            path = Path(args.pictures) / f"{pred.key}.png"
+            evaluator.save_pictures(path, batch=batch, b=b, gt=gt, pred=pred)
+            state["pictures"] += 1
+
+    progress = tqdm(desc="evaluate", unit="img", total=args.max_samples, disable=args.quiet)
+    acc = evaluator.evaluate_model(
+        model, batches, device=device, flip_pp=not args.no_flip_pp, max_samples=args.max_samples,
+        diagnostics=diagnostics, on_batch=on_batch, on_prediction=on_prediction, progress=progress,
+    )
     progress.close()
-    if seen == 0:
+    if acc.devkit.num_images == 0:
         raise ValueError(f"{args.data}: no samples evaluated (empty shard set?)")
     summary = acc.summary()
     summary.update(
@@ -81,7 +90,7 @@ def run(args: argparse.Namespace) -> int:
             "model_spec": getattr(model, "spec", None),
             "input_hw": list(hw),
             "flip_postprocess": not args.no_flip_pp,
-            "runtime": runtime,
+            "runtime": state["runtime"],
         }
     )
     atomic_write_json(args.out, summary)
@@ -92,4 +101,5 @@ def run(args: argparse.Namespace) -> int:
             f"EPE occ {summary['EPE']['occ']:.3f} px | abs rel {d['abs_rel']:.4f} sq rel {d['sq_rel']:.4f} "
             f"rmse {d['rmse']:.3f} m | temporal AEPE {tc if tc is None else round(tc, 4)} m"
         )
+        print(evaluator.format_diagnostics(summary["diagnostics"]))
     return 0

@@ -18,6 +18,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, type=Path, help="shard set directory (replaced atomically)")
     parser.add_argument("--shards", type=int, default=8, help="number of tars (default 8)")
     parser.add_argument("--seed", type=int, default=0, help="seed of the sample-to-shard permutation")
+    parser.add_argument("--diagnostic-frames", action="store_true",
+                        help="also store multiview frames 12 and 13, so that `mmsf evaluate` scores the "
+                             "10 -> 11 GT from the middle and first time steps too (diagnostics)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -28,7 +31,7 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--shards must be >= 1, got {args.shards}")
     index = write_kitti2015_shards(root=args.root, ids=args.ids, out_dir=args.out, num_shards=args.shards,
                                    seed=args.seed, progress=not args.no_progress,
-                                   num_scenes=args.num_scenes)
+                                   num_scenes=args.num_scenes, diagnostic_frames=args.diagnostic_frames)
     total = sum(s["bytes"] for s in index["shards"])
     print(f"shard-kitti2015: {index['num_samples']} scenes in {index['num_shards']} shards, "
           f"{total / 1e6:.1f} MB -> {args.out}")

@@ -10,6 +10,12 @@ Sample ``kitti2015-%06d``: ``l0..l4.png`` / ``r0..r4.png`` = multiview frames 07
 benchmark pair, so the 5-frame window ends on it), the GT maps as their original 16-bit PNG bytes
 (decode with cv2 ``IMREAD_UNCHANGED``; PIL-based decoders destroy them), ``calib.json`` and
 ``meta.json`` (with ``kitti_id``).
+
+With ``diagnostic_frames=True`` the sample also stores multiview frames 12 and 13 (``l5, l6``,
+``r5, r6``): the benchmark window 07..11 stays the only owned one (training and fine-tuning read it
+as before), and ``meta.json`` ``long_window: 7`` lets ``mmsf evaluate`` read 07..13 in one window to
+score the same GT pair 10 -> 11 from the middle step of clip 08..12 and the first step of clip
+09..13 (``mmsf.evaluation.evaluator``'s diagnostics).
 """
 
 from __future__ import annotations
@@ -19,6 +25,8 @@ from pathlib import Path
 from mmsf.data.shards import calib_record, json_bytes, png_size, write_shard_set
 
 FRAMES = (7, 8, 9, 10, 11)
+# The benchmark window plus the two frames after it (see the module docstring).
+DIAGNOSTIC_FRAMES = (7, 8, 9, 10, 11, 12, 13)
 # KITTI 2015 ships no date; the image width identifies it (facts §1.10, as the released code does).
 DATE_BY_WIDTH = {1242: "2011_09_26", 1224: "2011_09_28", 1238: "2011_09_29", 1226: "2011_09_30",
                  1241: "2011_10_03"}
@@ -50,8 +58,9 @@ def _read(path: Path) -> bytes:
         raise FileNotFoundError(f"{path}: file not found") from None
 
 
-def make_kitti2015_sample(root: Path, idx: int) -> dict:
-    """The shard sample of training scene ``idx``; every file is checked (structure + CRCs, sizes)."""
+def make_kitti2015_sample(root: Path, idx: int, *, frames: tuple[int, ...] = FRAMES) -> dict:
+    """The shard sample of training scene ``idx`` (multiview ``frames``: ``FRAMES`` or
+    ``DIAGNOSTIC_FRAMES``); every file is checked (structure + CRCs, sizes)."""
     from mmsf.data.kitti2015 import GT_NAMES, multiview_image_path, scene_paths
     from mmsf.data.kitti_raw import parse_calib_cam_to_cam
 
@@ -60,7 +69,7 @@ def make_kitti2015_sample(root: Path, idx: int) -> dict:
     sample = {"__key__": f"kitti2015-{idx:06d}"}
     size = None
     for view, camera in (("l", 2), ("r", 3)):
-        for t, frame in enumerate(FRAMES):
+        for t, frame in enumerate(frames):
             path = multiview_image_path(root, idx, camera, frame)
             data = _read(path)
             got = png_size(data, str(path))
@@ -81,16 +90,19 @@ def make_kitti2015_sample(root: Path, idx: int) -> dict:
         calib = type(calib)(calib.k_left, calib.k_right, calib.baseline, tuple(size), calib.source)
     date = DATE_BY_WIDTH.get(size[0], "unknown")
     sample["calib.json"] = json_bytes(calib_record(calib, date))
-    sample["meta.json"] = json_bytes({"drive": "kitti2015", "date": date, "frames": list(FRAMES),
-                                      "window_starts": [0], "clip_length": len(FRAMES),
-                                      "source": "kitti2015", "kitti_id": idx})
+    meta = {"drive": "kitti2015", "date": date, "frames": list(frames), "window_starts": [0],
+            "clip_length": len(FRAMES), "source": "kitti2015", "kitti_id": idx}
+    if len(frames) > len(FRAMES):
+        meta["long_window"] = len(frames)
+    sample["meta.json"] = json_bytes(meta)
     return sample
 
 
 def write_kitti2015_shards(*, root: Path, ids: str, out_dir: Path, num_shards: int = 8, seed: int = 0,
                            progress: bool = True, kitti_ids: list[int] | None = None,
-                           num_scenes: int = 200) -> dict:
-    """Shard the KITTI 2015 training scenes of ``ids`` (or exactly ``kitti_ids``); returns the index."""
+                           num_scenes: int = 200, diagnostic_frames: bool = False) -> dict:
+    """Shard the KITTI 2015 training scenes of ``ids`` (or exactly ``kitti_ids``); returns the index.
+    ``diagnostic_frames``: store frames 12 and 13 too (see the module docstring)."""
     root, out_dir = Path(root), Path(out_dir)
     selected = select_ids(ids, num_scenes) if kitti_ids is None else sorted(int(i) for i in kitti_ids)
     for sub in ("data_scene_flow", "data_scene_flow_multiview", "data_scene_flow_calib"):
@@ -98,8 +110,11 @@ def write_kitti2015_shards(*, root: Path, ids: str, out_dir: Path, num_shards: i
             raise FileNotFoundError(
                 f"{root / sub / 'training'}: folder missing (extract {sub}.zip into {root})")
     keys = [f"kitti2015-{i:06d}" for i in selected]
+    frames = DIAGNOSTIC_FRAMES if diagnostic_frames else FRAMES
     extra = {"kind": "kitti2015", "ids": ids, "kitti_ids": selected, "clip_length": len(FRAMES),
              "image_format": "png", "config": {"shards": num_shards, "seed": seed}}
+    if diagnostic_frames:
+        extra["frames"] = list(frames)
     return write_shard_set(out_dir=out_dir, keys=keys,
-                           make_sample=lambda i: make_kitti2015_sample(root, selected[i]),
+                           make_sample=lambda i: make_kitti2015_sample(root, selected[i], frames=frames),
                            num_shards=num_shards, seed=seed, extra=extra, progress=progress)

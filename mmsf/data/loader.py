@@ -195,10 +195,16 @@ def window_starts(meta: dict, *, stored: int, frames: int, mode: str, rng: rando
     """Offsets into the stored run of the windows this sample yields (see the module docstring)."""
     clip_length = int(meta.get("clip_length", stored))
     owned = [int(s) for s in meta.get("window_starts", range(stored - clip_length + 1))]
-    if frames > clip_length:
+    # KITTI 2015 shards with the diagnostic frames (meta ``long_window``) may be read as longer
+    # windows that start where the owned one starts (frames 07..13; see mmsf.data.kitti2015_shards)
+    long_window = int(meta.get("long_window", clip_length))
+    if frames > max(clip_length, long_window):
         raise ValueError(f"the loader wants {frames}-frame windows but the shards hold {clip_length}-frame "
                          f"clips; re-shard with --clip-length {frames}")
-    starts = [s + clip_length - frames for s in owned if s + clip_length <= stored]
+    if frames > clip_length:
+        starts = [s for s in owned if s + frames <= stored]
+    else:
+        starts = [s + clip_length - frames for s in owned if s + clip_length <= stored]
     if not starts:
         raise SampleError(f"no complete window in {stored} stored frames")
     if mode == "random":

@@ -6,6 +6,14 @@ Monodepth flip post-processing unless disabled), the finest scale of the last tr
 by the GT width, scene flow is only resized (metric units), and the original, unscaled K valid at the
 GT resolution (``gt.k``) is used for depth (fx * 0.54 / (d + 1e-4), clamped to [1e-3, 80] m), for the
 optical flow (projection of the scene flow) and for the disparity at t+1 (the D2 rule).
+
+Diagnostics (not part of the benchmark): the released loss trains the inner flows of a clip only, not
+the last time step's forward flow (the "outer" flows of ``mmsf.losses.selfsup``), and the benchmark
+reads exactly that flow. When the
+shards also hold frames 12 and 13 (``mmsf shard-kitti2015 --diagnostic-frames``), the same GT pair
+10 -> 11 is also scored from the time step centred on frame 10 of clip 08..12 (the middle step) and
+of clip 09..13 (the first step), with the same devkit rules, plus the mean length of the predicted
+and GT flow and their mean cosine; ``summary()["diagnostics"]`` holds them by window.
 """
 
 from __future__ import annotations
@@ -97,17 +105,64 @@ def to_numpy_hwc(t: torch.Tensor) -> np.ndarray:
     return arr[0] if arr.shape[0] == 1 else np.ascontiguousarray(np.moveaxis(arr, 0, -1))
 
 
+BENCHMARK_WINDOW = (7, 8, 9, 10, 11)  # the released evaluation's clip; 10 -> 11 is the GT pair
+CLIP_LENGTH = len(BENCHMARK_WINDOW)
+GT_INDEX = 3  # frame 10 = the 4th stored frame (the shards store 07..11, or 07..13)
+# window name -> offset into the stored frames of the 5-frame clip whose step centred on frame 10 is scored
+DIAGNOSTIC_WINDOWS = {"window_07_11": 0, "window_08_12": 1, "window_09_13": 2}
+
+
+def window(batch, offset: int, length: int = CLIP_LENGTH):
+    """The ClipBatch cut to its ``length`` stored frames from ``offset`` on (the batch itself when that is
+    all of it); a batch too short for the window is an error naming its keys."""
+    import dataclasses
+
+    stored = batch.left.shape[1]
+    if offset + length > stored:
+        raise ValueError(f"batch {batch.keys}: {stored} frames do not hold a {length}-frame window at "
+                         f"offset {offset}")
+    if offset == 0 and length == stored:
+        return batch
+    cut = slice(offset, offset + length)
+    frames = [tuple(f)[cut] for f in batch.frames]
+    return dataclasses.replace(batch, left=batch.left[:, cut], right=batch.right[:, cut], frames=frames)
+
+
+def step_at(num_steps: int, *, index: int, length: int = CLIP_LENGTH) -> int:
+    """The time step whose reference (centre) frame is frame ``index`` of a ``length``-frame window.
+
+    A model on T frames gives T - 2 triplet steps (reference = window frame t + 1) or T - 1 pair steps
+    (reference = window frame t); in general the reference of step t is window frame
+    t + T - num_steps - 1.
+    """
+    t = index - (length - num_steps - 1)
+    if not 0 <= t < num_steps:
+        raise ValueError(f"no time step of the {num_steps} on a {length}-frame window is centred on its "
+                         f"frame {index}")
+    return t
+
+
 @torch.inference_mode()
-def predict_batch(model: torch.nn.Module, batch, *, flip_pp: bool = True) -> list[ClipPrediction]:
-    """Predict frame 10 of every sample of a KITTI 2015 ClipBatch (its ``gt`` gives size and K)."""
+def predict_batch(model: torch.nn.Module, batch, *, flip_pp: bool = True, offset: int = 0,
+                  with_step: bool = False):
+    """Predict frame 10 of every sample of a KITTI 2015 ClipBatch (its ``gt`` gives size and K).
+
+    The model runs on the 5-frame clip starting at stored frame ``offset`` (0: the benchmark clip
+    07..11, its last time step, as released); with ``offset`` 1 or 2 (shards with the diagnostic frames
+    07..13) the time step centred on frame 10 of clip 08..12 or 09..13 is taken.
+    ``with_step``: return (predictions, step, number of steps).
+    """
     if batch.gt is None:
         raise ValueError(f"batch {batch.keys}: no ground truth (not a KITTI 2015 shard set?)")
+    batch = window(batch, offset)
     out = run_model(model, batch.left, batch.k_left, flip_pp=flip_pp)
     disparity, sf_fwd = out.disparity[0], out.sceneflow_forward[0]  # (B, T', C, h, w)
+    steps = sf_fwd.shape[1]
+    step = steps - 1 if offset == 0 else step_at(steps, index=GT_INDEX - offset)
     gt_hw = tuple(batch.gt.disp_occ_0.shape[-2:])
     k = batch.gt.k.to(disparity.dtype)
-    cur = to_gt_resolution(disparity=disparity[:, -1], sceneflow=sf_fwd[:, -1], k=k, gt_hw=gt_hw)
-    prev = sf_fwd[:, -2] if sf_fwd.shape[1] >= 2 else None
+    cur = to_gt_resolution(disparity=disparity[:, step], sceneflow=sf_fwd[:, step], k=k, gt_hw=gt_hw)
+    prev = sf_fwd[:, step - 1] if step >= 1 else None
     prev = F.interpolate(prev, size=gt_hw, mode="bilinear", align_corners=True) if prev is not None else None
     preds = []
     for b, key in enumerate(batch.keys):
@@ -122,7 +177,33 @@ def predict_batch(model: torch.nn.Module, batch, *, flip_pp: bool = True) -> lis
                 sceneflow_previous=None if prev is None else to_numpy_hwc(prev[b]),
             )
         )
-    return preds
+    return (preds, step, steps) if with_step else preds
+
+
+def diagnostic_windows(batch) -> list[str]:
+    """Names of the ``DIAGNOSTIC_WINDOWS`` a batch holds (all three with frames 07..13, else the
+    benchmark's alone)."""
+    stored = batch.left.shape[1]
+    return [name for name, offset in DIAGNOSTIC_WINDOWS.items() if offset + CLIP_LENGTH <= stored]
+
+
+def flow_stats_sums(*, gt_flow: np.ndarray, gt_valid: np.ndarray, estimate: np.ndarray) -> dict:
+    """Sums over valid GT pixels of |estimate|, |gt| and the cosine between them (px, where both are
+    longer than 1e-6 px); for the diagnostics' "is the flow learnt at all" numbers."""
+    est = estimate[gt_valid].astype(np.float64)
+    ref = gt_flow[gt_valid].astype(np.float64)
+    est_len, ref_len = np.linalg.norm(est, axis=-1), np.linalg.norm(ref, axis=-1)
+    est_len = np.where(np.isfinite(est_len), est_len, 0.0)
+    both = (est_len > 1e-6) & (ref_len > 1e-6)
+    cos = (est[both] * ref[both]).sum(-1) / (est_len[both] * ref_len[both])
+    return {"pred_len": float(est_len.sum()), "gt_len": float(ref_len.sum()), "pixels": int(gt_valid.sum()),
+            "cos": float(cos.sum()), "cos_pixels": int(both.sum())}
+
+
+def flow_stats_summary(sums: dict) -> dict:
+    n, nc = max(sums["pixels"], 1), max(sums["cos_pixels"], 1)
+    return {"mean_pred_flow_px": sums["pred_len"] / n, "mean_gt_flow_px": sums["gt_len"] / n,
+            "mean_cosine": sums["cos"] / nc if sums["cos_pixels"] else None, "pixels": sums["pixels"]}
 
 
 def frame_gt(gt, b: int) -> metrics.FrameGT:
@@ -142,6 +223,20 @@ class EvaluationAccumulator:
         self.devkit = metrics.DevkitAccumulator()
         self.sums = {"epe_occ": [0.0, 0], "epe_noc": [0.0, 0], "tc": [0.0, 0]}
         self.depth = {"abs_rel": 0.0, "sq_rel": 0.0, "sq": 0.0, "count": 0}
+        # window name -> {"devkit", "flow", "step", "steps", "frames"} (see the module docstring)
+        self.diagnostics: dict[str, dict] = {}
+
+    def add_diagnostic(self, name: str, *, gt: metrics.FrameGT, pred: ClipPrediction, step: int, steps: int,
+                       frames: tuple[int, ...]) -> None:
+        """Count one image of a diagnostic window (devkit counts + flow length / cosine sums)."""
+        entry = self.diagnostics.setdefault(name, {
+            "devkit": metrics.DevkitAccumulator(),
+            "flow": {"pred_len": 0.0, "gt_len": 0.0, "pixels": 0, "cos": 0.0, "cos_pixels": 0},
+            "step": step, "steps": steps, "frames": list(frames)})
+        entry["devkit"].add(metrics.frame_counts(gt=gt, estimate=pred.estimate()))
+        for key, value in flow_stats_sums(gt_flow=gt.flow_occ, gt_valid=gt.flow_occ_valid,
+                                          estimate=pred.flow).items():
+            entry["flow"][key] += value
 
     def add(self, *, gt: metrics.FrameGT, pred: ClipPrediction, fx: float) -> dict:
         counts = metrics.frame_counts(gt=gt, estimate=pred.estimate())
@@ -189,7 +284,76 @@ class EvaluationAccumulator:
         }
         tc_sum, tc_n = self.sums["tc"]
         out["temporal_consistency"] = {"aepe_m": tc_sum / tc_n if tc_n else None, "pixels": tc_n}
+        out["diagnostics"] = self.diagnostics_summary()
         return out
+
+    def diagnostics_summary(self) -> dict | None:
+        """window name -> devkit summary (occ / noc D1, D2, Fl, SF) + flow length / cosine of the time step
+        centred on frame 10 of that window; None when no diagnostic window was scored."""
+        if not self.diagnostics:
+            return None
+        out = {}
+        for name, entry in self.diagnostics.items():
+            step, steps = entry["step"], entry["steps"]
+            position = "last" if step == steps - 1 else "first" if step == 0 else "middle"
+            devkit = entry["devkit"].summary()
+            out[name] = {"frames": entry["frames"], "time_step": step, "time_steps": steps,
+                         "position": position, "num_images": devkit["num_images"],
+                         **{split: devkit[split] for split in ("occ", "noc", "occ_result", "noc_result")},
+                         "flow_stats": flow_stats_summary(entry["flow"])}
+        return out
+
+
+def evaluate_model(model: torch.nn.Module, batches, *, device: torch.device, flip_pp: bool = True,
+                   max_samples: int | None = None, diagnostics: bool = True, on_batch=None,
+                   on_prediction=None, progress=None) -> EvaluationAccumulator:
+    """Score ``model`` on KITTI 2015 ClipBatches (``session.kitti_batches``): the benchmark clip 07..11 of
+    every sample and, when the batches hold frames 07..13 and ``diagnostics`` is on, the diagnostic
+    windows. ``on_batch(batch)`` sees each batch on the device first, ``on_prediction(batch, b, gt,
+    pred)`` each benchmark prediction; ``progress`` (a tqdm) is advanced per image."""
+    acc = EvaluationAccumulator()
+    seen = 0
+    for batch in batches:
+        if max_samples is not None and seen >= max_samples:
+            break
+        batch = batch.to(device)
+        if on_batch is not None:
+            on_batch(batch)
+        count = len(batch.keys) if max_samples is None else min(len(batch.keys), max_samples - seen)
+        gts = [frame_gt(batch.gt, b) for b in range(count)]
+        for b, pred in enumerate(predict_batch(model, batch, flip_pp=flip_pp)[:count]):
+            acc.add(gt=gts[b], pred=pred, fx=float(batch.gt.k[b, 0, 0]))
+            if on_prediction is not None:
+                on_prediction(batch, b, gts[b], pred)
+        if diagnostics:
+            for name in diagnostic_windows(batch):
+                offset = DIAGNOSTIC_WINDOWS[name]
+                preds, step, steps = predict_batch(model, batch, flip_pp=flip_pp, offset=offset,
+                                                   with_step=True)
+                held = batch.frames[0] if batch.frames else range(7, 7 + batch.left.shape[1])
+                frames = tuple(held)[offset:offset + CLIP_LENGTH]
+                for b, pred in enumerate(preds[:count]):
+                    acc.add_diagnostic(name, gt=gts[b], pred=pred, step=step, steps=steps, frames=frames)
+        seen += count
+        if progress is not None:
+            progress.update(count)
+    return acc
+
+
+def format_diagnostics(diagnostics: dict | None) -> str:
+    """One line per diagnostic window: occ D1 / Fl / SF (all) and the flow length / cosine."""
+    if not diagnostics:
+        return ("diagnostics: none (the shards hold frames 07..11 only; "
+                "see shard-kitti2015 --diagnostic-frames)")
+    lines = ["diagnostics, GT 10 -> 11 from the time step centred on frame 10 of each clip (occ, all, %):"]
+    for d in diagnostics.values():
+        f, occ = d["flow_stats"], d["occ"]
+        cos = "n/a" if f["mean_cosine"] is None else f"{f['mean_cosine']:.3f}"
+        lines.append(
+            f"  clip {d['frames'][0]:02d}..{d['frames'][-1]:02d} {d['position']:>6s} step: "
+            f"D1 {occ['D1']['all']:6.2f}  Fl {occ['Fl']['all']:6.2f}  SF {occ['SF']['all']:6.2f}"
+            f"  |flow| {f['mean_pred_flow_px']:.2f} px vs GT {f['mean_gt_flow_px']:.2f} px, cosine {cos}")
+    return "\n".join(lines)
 
 
 def measure_step_runtime(
@@ -198,6 +362,7 @@ def measure_step_runtime(
     """Runtime of the plain forward (no flip post-processing) on one clip, per time step (triplet)."""
     from mmsf.evaluation.runtime import measure_runtime
 
+    batch = window(batch, 0)
     frames, k = batch.left[:1], batch.k_left[:1]
     with torch.inference_mode():
         steps = model(frames, k).disparity[0].shape[1]
@@ -215,7 +380,7 @@ def save_pictures(path: Path, *, batch, b: int, gt: metrics.FrameGT, pred: ClipP
 
     from mmsf.viz import colors, figures
 
-    image = figures.to_uint8_image(batch.left[b, -2].float().cpu().numpy())
+    image = figures.to_uint8_image(window(batch, 0).left[b, -2].float().cpu().numpy())
     image = cv2.resize(image, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
     panels = [
         image,

@@ -80,10 +80,12 @@ def model_config_record(extra: dict) -> dict | None:
     return config if isinstance(config, dict) else None
 
 
-def kitti_batches(data_dir: str | Path, *, hw: tuple[int, int], extra: dict | None = None, workers: int = 0):
+def kitti_batches(data_dir: str | Path, *, hw: tuple[int, int], extra: dict | None = None, workers: int = 0,
+                  frames: int = 5):
     """One un-augmented, un-cropped pass over a KITTI 2015-style shard set in index order, batch size 1
     (image sizes vary), on this process alone (no rank split even under torchrun). The intrinsics
     convention (``exact_intrinsics``) follows the checkpoint's stored loader config when present.
+    ``frames``: 5 (07..11) or, for shards with the diagnostic frames (``shard_frames``), 7 (07..13).
 
     Returns (iterable of ClipBatch, sha256 of the set's index.json).
     """
@@ -99,7 +101,7 @@ def kitti_batches(data_dir: str | Path, *, hw: tuple[int, int], extra: dict | No
             exact = bool(config[section]["exact_intrinsics"])
             break
     cfg = LoaderConfig(
-        frames=5,
+        frames=frames,
         height=hw[0],
         width=hw[1],
         crop_hw=None,
@@ -118,3 +120,18 @@ def kitti_batches(data_dir: str | Path, *, hw: tuple[int, int], extra: dict | No
         world_size=1,
     )
     return make_loader(urls, cfg), file_sha256(data_dir / INDEX_NAME)
+
+
+def shard_frames(data_dir: str | Path) -> list[int]:
+    """The multiview frames a KITTI 2015 shard set holds, from its index.json (07..11 unless it was
+    written with ``--diagnostic-frames``)."""
+    import json
+
+    from mmsf.data.shards import INDEX_NAME
+
+    path = Path(data_dir) / INDEX_NAME
+    try:
+        index = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: shard index not found") from None
+    return [int(f) for f in index.get("frames", (7, 8, 9, 10, 11))]

@@ -38,6 +38,7 @@ rule shard_kitti2015:
         scenes=kitti2015_scenes(),
         shards=config["shard"]["kitti2015_shards"],
         seed=config["shard"]["seed"],
+        diagnostic="--diagnostic-frames" if config["shard"].get("kitti2015_diagnostic_frames") else "",
     log:
         log_file("shard_kitti2015", "{ids}.log"),
     conda:
@@ -46,4 +47,4 @@ rule shard_kitti2015:
     shell:
         "python -m mmsf shard-kitti2015 --root {params.root:q} --ids {wildcards.ids}"
         " --num-scenes {params.scenes} --out {params.out:q} --shards {params.shards}"
-        " --seed {params.seed} --no-progress > {log:q} 2>&1"
+        " --seed {params.seed} {params.diagnostic} --no-progress > {log:q} 2>&1"

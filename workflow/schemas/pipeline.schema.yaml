@@ -94,6 +94,9 @@ properties:
       train_shards: {type: integer, minimum: 1}
       val_shards: {type: integer, minimum: 1}
       kitti2015_shards: {type: integer, minimum: 1}
+      # KITTI 2015 sets also store multiview frames 12, 13: evaluate then scores the 10 -> 11 GT from the
+      # middle / first time steps of clips 08..12 / 09..13 too (metrics.json "diagnostics")
+      kitti2015_diagnostic_frames: {type: boolean, default: false}
       image_format: {type: string, enum: [png, jpg]}
       seed: {type: integer, minimum: 0}
       threads: {$ref: "#/$defs/threads"}
