@@ -34,6 +34,11 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--num-pictures", type=int, default=None,
                         help="write pictures of the first N images only (default: all)")
     parser.add_argument("--runtime-repeats", type=int, default=5, help="timed forward passes (0 = skip)")
+    parser.add_argument("--save-predictions", default=None, metavar="F.h5",
+                        help="write the full-precision estimates that were scored (disparity, "
+                             "disparity_next, depth, sceneflow, optical_flow at GT resolution, kitti_id) "
+                             "to this HDF5 file; "
+                             "`mmsf kitti-eval --pred F.h5` scores it")
     parser.add_argument("--no-diagnostics", action="store_true",
                         help="skip the middle / first time step diagnostics (shards with frames 07..13)")
 
@@ -57,7 +62,25 @@ def run(args: argparse.Namespace) -> int:
     batches, index_sha = session.kitti_batches(
         args.data, hw=hw, extra=extra, workers=args.workers, frames=len(held) if diagnostics else 5
     )
-    state = {"runtime": None, "pictures": 0}
+    state = {"runtime": None, "pictures": 0, "intrinsics": []}
+    writer = None
+    if args.save_predictions:
+        import mmsf
+        from mmsf.evaluation.h5io import PredictionWriter
+
+        writer = PredictionWriter(args.save_predictions, attrs={
+            "source": "mmsf evaluate",
+            "checkpoint": str(Path(args.checkpoint).resolve()),
+            "checkpoint_sha256": session.file_sha256(args.checkpoint),
+            "preset": (getattr(model, "spec", None) or {}).get("preset", "unknown"),
+            "mmsf_version": mmsf.__version__,
+            "network_hw": list(hw),
+            "baseline": 0.54,  # KITTI's, as the evaluation's depth (fx * 0.54 / d)
+            "flip_postprocess": not args.no_flip_pp,
+            "data": str(Path(args.data).resolve()),
+            "data_index_sha256": index_sha,
+            "rows": "one per KITTI 2015 image, frame 10 (estimates 10 -> 11) at the GT resolution",
+        })
 
     def on_batch(batch) -> None:
         if state["runtime"] is None and args.runtime_repeats > 0:
@@ -66,19 +89,34 @@ def run(args: argparse.Namespace) -> int:
             )
 
     def on_prediction(batch, b, gt, pred) -> None:
+        if writer is not None:
+            writer.append(evaluator.prediction_row(pred))
+            state["intrinsics"].append(batch.gt.k[b].double().cpu().numpy())
         if args.pictures and (args.num_pictures is None or state["pictures"] < args.num_pictures):
             path = Path(args.pictures) / f"{pred.key}.png"
             evaluator.save_pictures(path, batch=batch, b=b, gt=gt, pred=pred)
             state["pictures"] += 1
 
     progress = tqdm(desc="evaluate", unit="img", total=args.max_samples, disable=args.quiet)
-    acc = evaluator.evaluate_model(
-        model, batches, device=device, flip_pp=not args.no_flip_pp, max_samples=args.max_samples,
-        diagnostics=diagnostics, on_batch=on_batch, on_prediction=on_prediction, progress=progress,
-    )
-    progress.close()
-    if acc.devkit.num_images == 0:
-        raise ValueError(f"{args.data}: no samples evaluated (empty shard set?)")
+    try:
+        acc = evaluator.evaluate_model(
+            model, batches, device=device, flip_pp=not args.no_flip_pp, max_samples=args.max_samples,
+            diagnostics=diagnostics, on_batch=on_batch, on_prediction=on_prediction, progress=progress,
+        )
+        if acc.devkit.num_images == 0:
+            raise ValueError(f"{args.data}: no samples evaluated (empty shard set?)")
+        if writer is not None:
+            import numpy as np
+
+            # (N, 3, 3), row order: each image's K at its GT resolution (KITTI scenes differ)
+            writer.update_attrs({"intrinsics": np.stack(state["intrinsics"])})
+            writer.close()
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    finally:
+        progress.close()
     summary = acc.summary()
     summary.update(
         {
@@ -91,6 +129,7 @@ def run(args: argparse.Namespace) -> int:
             "input_hw": list(hw),
             "flip_postprocess": not args.no_flip_pp,
             "runtime": state["runtime"],
+            "predictions": str(Path(args.save_predictions).resolve()) if args.save_predictions else None,
         }
     )
     atomic_write_json(args.out, summary)

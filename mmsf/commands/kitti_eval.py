@@ -11,7 +11,9 @@ import argparse
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gt", required=True, help="KITTI 2015 training folder (disp_occ_0, ..., obj_map)")
-    parser.add_argument("--pred", required=True, help="folder with disp_0/, disp_1/, flow/ (%%06d_10.png)")
+    parser.add_argument("--pred", required=True,
+                        help="folder with disp_0/, disp_1/, flow/ (%%06d_10.png), or the .h5 file of "
+                             "mmsf evaluate --save-predictions (full precision)")
     parser.add_argument("--out", required=True, help="metrics JSON to write (atomically)")
     parser.add_argument("--ids", choices=("all", "train", "val"), default="all",
                         help="score every GT image (all: the devkit's rule) or only the train / val ids")

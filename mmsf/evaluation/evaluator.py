@@ -60,6 +60,20 @@ class ClipPrediction:
         )
 
 
+def prediction_row(pred: ClipPrediction) -> dict:
+    """One row of ``evaluate --save-predictions`` (``mmsf.evaluation.h5io`` layout): the float32 maps
+    exactly as scored, at GT resolution, plus the sample key and its KITTI id."""
+    return {
+        "disparity": pred.disp_0,
+        "disparity_next": pred.disp_1,
+        "depth": pred.depth,
+        "sceneflow": pred.sceneflow,
+        "optical_flow": pred.flow,
+        "frame_names": pred.key,
+        "kitti_id": kitti_id(pred.key),
+    }
+
+
 def kitti_id(key: str) -> int:
     """``kitti2015-000123`` -> 123 (error names the key)."""
     if not key.startswith(KITTI_KEY_PREFIX) or not key[len(KITTI_KEY_PREFIX) :].isdigit():

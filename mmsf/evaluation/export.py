@@ -12,6 +12,11 @@ Ground truth (``--gt``, a KITTI 2015 ``training`` folder)::
 
 Values are clipped before the uint16 cast (the released exporter cast first and wrapped negative or
 overflowing values around; see ``mmsf.data.kitti2015``'s encoders).
+
+``--pred`` may also be the HDF5 file of ``mmsf evaluate --save-predictions`` (``mmsf.evaluation.h5io``
+layout: ``disparity``, ``disparity_next``, ``optical_flow`` ... per row, ``kitti_id`` per row): the
+full-precision float32 estimates are scored, without the PNGs' 1/256 px and 1/64 px quantisation;
+NaN (non-finite) values count as missing, like an invalid PNG pixel.
 """
 
 from __future__ import annotations
@@ -116,16 +121,64 @@ def write_frame_estimate(out_dir: str | Path, idx: int, estimate: FrameEstimate)
     kitti2015.write_flow_png(out_dir / "flow" / name, estimate.flow, flow_valid)
 
 
+def is_predictions_file(pred: str | Path) -> bool:
+    """Whether ``--pred`` names an HDF5 predictions file rather than a submission folder."""
+    pred = Path(pred)
+    return pred.is_file() or pred.suffix.lower() in (".h5", ".hdf5")
+
+
+class H5Estimates:
+    """The rows of an ``mmsf evaluate --save-predictions`` file by KITTI id, as ``FrameEstimate``."""
+
+    REQUIRED = ("disparity", "disparity_next", "optical_flow", "kitti_id")
+
+    def __init__(self, path: str | Path):
+        from mmsf.evaluation.h5io import open_predictions
+
+        self.path = Path(path)
+        self.reader = open_predictions(self.path)
+        missing = [k for k in self.REQUIRED if k not in self.reader.keys]
+        if missing:
+            self.reader.close()
+            raise ValueError(f"{self.path}: not a saved evaluation (datasets {', '.join(missing)} missing; "
+                             "write it with mmsf evaluate --save-predictions)")
+        import h5py
+
+        with h5py.File(self.path, "r") as fh:
+            ids = [int(i) for i in fh["kitti_id"][:]]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"{self.path}: KITTI ids appear more than once")
+        self.rows = {idx: row for row, idx in enumerate(ids)}
+
+    def estimate(self, idx: int, *, shape: tuple[int, int]) -> FrameEstimate:
+        if idx not in self.rows:
+            raise FileNotFoundError(f"{self.path}: no prediction for KITTI id {idx:06d}")
+        frame = self.reader[self.rows[idx]]
+        disp_0, disp_1 = frame["disparity"].astype(np.float32), frame["disparity_next"].astype(np.float32)
+        flow = frame["optical_flow"].astype(np.float32)
+        if tuple(disp_0.shape) != tuple(shape):
+            raise ValueError(f"{self.path}: KITTI id {idx:06d} is {disp_0.shape[1]}x{disp_0.shape[0]} px, "
+                             f"its GT {shape[1]}x{shape[0]} px")
+        return FrameEstimate(disp_0=disp_0, disp_0_valid=np.isfinite(disp_0), disp_1=disp_1,
+                             disp_1_valid=np.isfinite(disp_1), flow=flow,
+                             flow_valid=np.isfinite(flow).all(axis=-1))
+
+    def close(self) -> None:
+        self.reader.close()
+
+
 def evaluate_folders(
     gt_dir: str | Path, pred_dir: str | Path, *, progress: bool = True, ids: str = "all"
 ) -> dict:
-    """Score a submission folder against the GT folder's images (``ids``: all of them, as the devkit,
-    or only the KITTI training ``train`` / held-out ``val`` ids among them); returns the pooled summary."""
+    """Score a submission folder (or an HDF5 predictions file, see the module docstring) against the GT
+    folder's images (``ids``: all of them, as the devkit, or only the KITTI training ``train`` /
+    held-out ``val`` ids among them); returns the pooled summary."""
     from tqdm import tqdm
 
     gt_dir = resolve_gt_dir(gt_dir)
     pred_dir = Path(pred_dir)
-    for d in SUBMISSION_DIRS:
+    h5 = H5Estimates(pred_dir) if is_predictions_file(pred_dir) else None
+    for d in SUBMISSION_DIRS if h5 is None else ():
         if not (pred_dir / d).is_dir():
             raise FileNotFoundError(
                 f"{pred_dir / d}: prediction folder missing (need {', '.join(SUBMISSION_DIRS)})"
@@ -137,7 +190,15 @@ def evaluate_folders(
     if not selected:
         raise ValueError(f"{gt_dir}: no GT image among the {ids!r} ids")
     acc = DevkitAccumulator()
-    for idx in tqdm(selected, desc="kitti-eval", unit="img", disable=not progress):
-        gt = read_frame_gt(gt_dir, idx)
-        acc.add(frame_counts(gt=gt, estimate=read_frame_estimate(pred_dir, idx, shape=gt.shape)))
+    try:
+        for idx in tqdm(selected, desc="kitti-eval", unit="img", disable=not progress):
+            gt = read_frame_gt(gt_dir, idx)
+            if h5 is None:
+                estimate = read_frame_estimate(pred_dir, idx, shape=gt.shape)
+            else:
+                estimate = h5.estimate(idx, shape=gt.shape)
+            acc.add(frame_counts(gt=gt, estimate=estimate))
+    finally:
+        if h5 is not None:
+            h5.close()
     return acc.summary()
