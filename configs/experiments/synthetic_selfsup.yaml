@@ -81,3 +81,8 @@ run:
   image_every: 100
   amp: null
   channels_last: null
+  # learning curve on the held-out KITTI 2015-style ids (the train rule passes --eval-shards): D1/Fl/SF
+  # at step 0 and every 100 steps -> train_log.jsonl, TensorBoard, learning_curve.png
+  eval_every: 100
+  eval_images: 8
+  eval_diagnostics: true

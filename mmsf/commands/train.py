@@ -59,6 +59,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         help="shard set of the validation clips (omit: no validation, no best.ckpt)",
     )
     parser.add_argument(
+        "--eval-shards",
+        type=Path,
+        default=None,
+        help="KITTI 2015-style shard set with GT for the learning curve (run.eval_every > 0): D1/Fl/SF "
+        "logged to TensorBoard and train_log.jsonl, OUT/learning_curve.png",
+    )
+    parser.add_argument(
         "--init",
         type=Path,
         default=None,
@@ -106,6 +113,7 @@ def run(args: argparse.Namespace) -> int:
             resume=args.resume,
             init=args.init,
             max_steps=args.max_steps,
+            eval_shards=args.eval_shards,
         )
     finally:
         shutdown_distributed()

@@ -57,12 +57,17 @@ class RunConfig:
     image_every: int = 1000  # disparity / flow pictures to TensorBoard (0 = never)
     amp: bool | None = None  # bf16 autocast; None = on with CUDA, off on CPU
     channels_last: bool | None = None  # None = on with CUDA, off on CPU
+    # learning curve (mmsf.training.learning_curve; needs `mmsf train --eval-shards`): the devkit
+    # metrics on the first eval_images KITTI 2015-style images at step 0 and every eval_every steps
+    eval_every: int = 0  # 0 = no learning curve
+    eval_images: int = 8
+    eval_diagnostics: bool = True  # also the middle / first steps when the shards hold frames 07..13
 
     def __post_init__(self) -> None:
-        for name in ("log_interval", "ckpt_interval"):
+        for name in ("log_interval", "ckpt_interval", "eval_images"):
             if getattr(self, name) <= 0:
                 raise ValueError(f"run.{name} must be positive, got {getattr(self, name)}")
-        for name in ("val_interval", "image_every"):
+        for name in ("val_interval", "image_every", "eval_every"):
             if getattr(self, name) < 0:
                 raise ValueError(f"run.{name} must be >= 0, got {getattr(self, name)}")
 

@@ -187,6 +187,8 @@ class Run:
     stop_step: int  # min(total_steps, --max-steps)
     config: dict  # the resolved experiment config
     state: ckpt.TrainingState
+    # mmsf.training.learning_curve.LearningCurve (or None): devkit metrics every run.eval_every steps
+    learning_curve: object | None = None
 
 
 def start(
@@ -205,6 +207,7 @@ def start(
     config,
     resume: bool,
     max_steps: int | None,
+    learning_curve=None,
 ) -> Run:
     """Make optimizer and scheduler; restore everything from ``latest`` when resuming."""
     optimizer = torch.optim.Adam(
@@ -264,6 +267,7 @@ def start(
         stop_step=stop,
         config=config_dict,
         state=state,
+        learning_curve=learning_curve,
     )
 
 
@@ -326,6 +330,20 @@ def _validate(run: Run, logger: RunLogger) -> None:
     run.model.train()
 
 
+def _learning_curve(run: Run, logger: RunLogger, *, last: bool) -> None:
+    """The learning-curve hook: rank 0 scores the current weights in-process when due (the others wait)."""
+    curve = run.learning_curve
+    if curve is None or not curve.due(run.state.step, last=last):
+        return
+    if run.info.is_main:
+        run.model.eval()
+        try:
+            curve.run(run.model, run.state.step, logger)
+        finally:
+            run.model.train()
+    barrier(run.info)
+
+
 def _save_latest(run: Run, logger: RunLogger) -> None:
     # Every rank's stream position: ranks reading finite (non-resampled) shards end epochs at different steps.
     run.state.data = all_gather_objects({s.name: s.state_dict() for s in run.streams}, info=run.info)
@@ -361,6 +379,8 @@ def fit(run: Run) -> Path:
     skips = 0
     meter = Meter()  # loss parts averaged over the log interval
     try:
+        if run.state.step == 0:
+            _learning_curve(run, logger, last=False)
         while run.state.step < run.stop_step:
             batch = next(run.streams[run.state.step % len(run.streams)]).to(info.device).normalised()
             lr = run.optimizer.param_groups[0]["lr"]  # the rate of this update (logged)
@@ -381,6 +401,7 @@ def fit(run: Run) -> Path:
                 logger.images(step, _pictures(batch, output))
             if run.validate is not None and (_due(step, cfg.val_interval) or last):
                 _validate(run, logger)
+            _learning_curve(run, logger, last=last)
             if _due(step, cfg.ckpt_interval) or last:
                 _save_latest(run, logger)
         return _finish(run, logger)

@@ -99,8 +99,11 @@ def train(
     resume: bool = False,
     init: Path | None = None,
     max_steps: int | None = None,
+    eval_shards: Path | None = None,
 ) -> Path:
-    """Self-supervised training into ``out_dir``; returns the path of ``final.ckpt``."""
+    """Self-supervised training into ``out_dir``; returns the path of ``final.ckpt``. ``eval_shards``
+    (KITTI 2015-style, with GT) and ``run.eval_every > 0``: a learning curve
+    (mmsf.training.learning_curve)."""
     prepare_out_dir(out_dir, resume=resume, info=info)
     amp, channels_last = resolve_flags(config.run, info.device)
     torch.manual_seed(config.run.seed)  # identical initial weights on every rank (DDP also broadcasts them)
@@ -130,6 +133,18 @@ def train(
                 val_urls, config.val_data, clip_sums, max_clips=config.run.val_clips, info=info
             )
 
+    curve = None
+    if eval_shards is not None and config.run.eval_every > 0:
+        from mmsf.config import to_dict
+        from mmsf.training.learning_curve import LearningCurve
+
+        curve = LearningCurve(data_dir=eval_shards, hw=(config.val_data.height, config.val_data.width),
+                              every=config.run.eval_every, max_images=config.run.eval_images,
+                              diagnostics=config.run.eval_diagnostics, out_dir=out_dir, device=info.device,
+                              config=to_dict(config))
+    elif eval_shards is not None:
+        log.warning("--eval-shards given but run.eval_every is 0: no learning curve")
+
     run = start(
         out_dir=out_dir,
         info=info,
@@ -145,5 +160,6 @@ def train(
         config=config,
         resume=resume,
         max_steps=max_steps,
+        learning_curve=curve,
     )
     return fit(run)

@@ -215,6 +215,14 @@ def pictures_flag(wildcards, output):
     return f"--pictures {shlex.quote(os.path.join(os.path.dirname(output.metrics), 'pictures'))}"
 
 
+def learning_curve_input(wildcards):
+    """The held-out KITTI 2015-style ids for the self-supervised run's learning curve, when its experiment
+    asks for one (run.eval_every > 0; see mmsf.training.learning_curve)."""
+    with open(repo_path(config["train"]["experiment"])) as handle:
+        run = (yaml.safe_load(handle) or {}).get("run") or {}
+    return {"eval": kitti2015_index(config["evaluate"]["finetune_ids"])} if run.get("eval_every") else {}
+
+
 def get_baseline_input(wildcards):
     inputs = {"experiment": repo_path(config["train"]["experiment"])}
     if wildcards.baseline == "constant":

@@ -10,6 +10,7 @@
 
 rule train:
     input:
+        unpack(learning_curve_input),
         experiment=repo_path(config["train"]["experiment"]),
         train=shard_index("train"),
         val=shard_index("val"),
@@ -21,6 +22,7 @@ rule train:
         out=dir_of("checkpoint"),
         train=dir_of("train"),
         val=dir_of("val"),
+        eval=optional_dir_flag("--eval-shards", "eval"),
     log:
         log_file("train.log"),
     conda:
@@ -30,8 +32,8 @@ rule train:
         gpu=config["train"]["gpus"],
     shell:
         "{params.launch} train --config {input.experiment:q} --out {params.out:q} --threads {threads}"
-        " --train-shards {params.train:q} --val-shards {params.val:q} --resume --on-config-change restart"
-        " {params.max_steps} > {log:q} 2>&1"
+        " --train-shards {params.train:q} --val-shards {params.val:q} {params.eval}"
+        " --resume --on-config-change restart {params.max_steps} > {log:q} 2>&1"
 
 
 rule finetune:
