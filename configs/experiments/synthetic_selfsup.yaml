@@ -81,8 +81,9 @@ run:
   image_every: 100
   amp: null
   channels_last: null
-  # learning curve on the held-out KITTI 2015-style ids (the train rule passes --eval-shards): D1/Fl/SF
-  # at step 0 and every 100 steps -> train_log.jsonl, TensorBoard, learning_curve.png
-  eval_every: 100
-  eval_images: 8
+  # learning curve on the 7 held-out KITTI 2015-style ids (the train rule passes --eval-shards): D1/Fl/SF
+  # (and the middle-step Fl) at step 0 and every 150 steps -> train_log.jsonl, TensorBoard,
+  # learning_curve.png; about 16 CPU-seconds per evaluation at 64x208
+  eval_every: 150
+  eval_images: 7
   eval_diagnostics: true

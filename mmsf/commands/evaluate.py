@@ -33,6 +33,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="folder for per-image PNGs (input, maps, KITTI devkit error maps)")
     parser.add_argument("--num-pictures", type=int, default=None,
                         help="write pictures of the first N images only (default: all)")
+    parser.add_argument("--table", default=None, metavar="F.html",
+                        help="also write the metrics as an HTML page (tables of the devkit metrics, depth, "
+                             "diagnostics)")
     parser.add_argument("--runtime-repeats", type=int, default=5, help="timed forward passes (0 = skip)")
     parser.add_argument("--save-predictions", default=None, metavar="F.h5",
                         help="write the full-precision estimates that were scored (disparity, "
@@ -133,6 +136,12 @@ def run(args: argparse.Namespace) -> int:
         }
     )
     atomic_write_json(args.out, summary)
+    if args.table:
+        from mmsf.utils.io import atomic_write_text
+        from mmsf.viz.report_tables import metrics_html
+
+        title = f"{Path(args.checkpoint).parent.name} on {Path(args.data).name}"
+        atomic_write_text(args.table, metrics_html(summary, title=title))
     if not args.quiet:
         print(format_table(summary))
         d, tc = summary["depth"], summary["temporal_consistency"]["aepe_m"]

@@ -389,19 +389,22 @@ def measure_step_runtime(
 
 
 def save_pictures(path: Path, *, batch, b: int, gt: metrics.FrameGT, pred: ClipPrediction) -> None:
-    """Input frame 10, disparity, optical flow, scene flow colour and D1 / Fl error maps in one PNG."""
+    """Input frame 10, disparity, optical flow, scene flow colour, the D1 / Fl error maps (the KITTI
+    devkit's log colour scale), the GT optical flow and the error scale, in one PNG. Estimated and GT
+    flow share one colour scale (the largest GT flow), so that their lengths compare at a glance."""
     import cv2
 
-    from mmsf.viz import colors, figures
+    from mmsf.viz import colors, devkit_colors, figures
 
     image = figures.to_uint8_image(window(batch, 0).left[b, -2].float().cpu().numpy())
     image = cv2.resize(image, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
+    max_flow = float(np.linalg.norm(gt.flow_occ[gt.flow_occ_valid], axis=-1).max(initial=1.0))
     panels = [
         image,
         colors.disparity_to_color(
             pred.disp_0, max_disp=float(gt.disp_occ_0[gt.disp_occ_0_valid].max(initial=1))
         ),
-        colors.flow_to_color(pred.flow),
+        colors.flow_to_color(pred.flow, max_flow=max_flow),
         colors.sceneflow_to_color(pred.sceneflow),
         figures.disparity_error_map(
             estimate=pred.disp_0, gt=gt.disp_occ_0, valid=gt.disp_occ_0_valid, noc_valid=gt.disp_noc_0_valid
@@ -409,6 +412,9 @@ def save_pictures(path: Path, *, batch, b: int, gt: metrics.FrameGT, pred: ClipP
         figures.flow_error_map(
             estimate=pred.flow, gt=gt.flow_occ, valid=gt.flow_occ_valid, noc_valid=gt.flow_noc_valid
         ),
+        colors.flow_to_color(gt.flow_occ, max_flow=max_flow, valid=gt.flow_occ_valid),
+        devkit_colors.error_scale(gt.shape[0], gt.shape[1]),
     ]
-    labels = ["input (frame 10)", "disparity", "optical flow", "scene flow (LAB)", "D1 error", "Fl error"]
+    labels = ["input (frame 10)", "disparity", "optical flow", "scene flow (LAB)", "D1 error", "Fl error",
+              "GT optical flow (occ)", "error scale (devkit)"]
     figures.write_png(path, figures.grid(panels, labels=labels, columns=2))
