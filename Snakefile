@@ -3,6 +3,7 @@
 #   snakemake --cores 4                                   # the synthetic world, end to end
 #   snakemake --cores 4 data                              # data stages only (shards + validation)
 #   snakemake --cores 4 curate_wsvd                       # stage 4 only: curated stereo web videos
+#   snakemake --report report.html                        # after a run: one HTML page of the results
 #   snakemake --profile workflow/profiles/slurm \
 #       --configfile configs/pipeline_kitti.yaml --config data_dir=/big/disk/kitti
 #
@@ -14,6 +15,11 @@ min_version("9.0")
 
 
 configfile: "configs/pipeline.yaml"
+
+
+# `snakemake --report report.html` (after a run): metrics tables, learning curve, pictures and the WSVD
+# contact sheet, with the captions of workflow/report/.
+report: "workflow/report/workflow.rst"
 
 
 include: "workflow/rules/common.smk"

@@ -96,3 +96,26 @@ def test_plot_log_draws_a_log_and_names_a_bad_one(tmp_path):
         learning_curve.plot_log(empty, tmp_path / "e.png")
     with pytest.raises(FileNotFoundError, match="nowhere.jsonl: training log not found"):
         learning_curve.plot_log(tmp_path / "nowhere.jsonl", tmp_path / "n.png")
+
+
+def test_resume_continues_the_curve_and_a_restart_moves_it_aside(world, tmp_path):
+    a = tiny_selfsup_config(tmp_path / "a.yaml", total_steps=4, milestones=(3,), ckpt_interval=2,
+                            val_interval=0, eval_every=2, eval_images=1, eval_diagnostics=False)
+    b = tiny_selfsup_config(tmp_path / "b.yaml", total_steps=4, milestones=(3,), ckpt_interval=2,
+                            val_interval=0, eval_every=4, eval_images=1, eval_diagnostics=False)
+    out = tmp_path / "run"
+
+    def train(config, *extra):
+        argv = ["--config", str(config), "--out", str(out), "--train-shards", str(world["raw"]),
+                "--eval-shards", str(world["shards5"]), "--device", "cpu", "--resume", *extra]
+        assert run_command("train", argv) == 0
+
+    train(a, "--max-steps", "2")
+    train(a)
+    evals = _records(out / "train_log.jsonl", "eval")
+    assert [r["step"] for r in evals] == [0, 2, 4]
+    assert "Fl_middle" not in evals[0]  # 5-frame shards / diagnostics off
+    train(b, "--on-config-change", "restart", "--max-steps", "1")
+    (stale,) = (out / "stale").iterdir()
+    assert (stale / learning_curve.CURVE_PNG).is_file()
+    assert [r["step"] for r in _records(out / "train_log.jsonl", "eval")] == [0, 1]

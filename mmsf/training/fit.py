@@ -26,6 +26,7 @@ from mmsf.models.checkpoint import read_checkpoint
 from mmsf.training import state as ckpt
 from mmsf.training.config import OptimizerConfig, RunConfig, ScheduleConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects, all_reduce_mean, barrier
+from mmsf.training.learning_curve import CURVE_PNG
 from mmsf.training.logging import TRAIN_LOG, Meter, RunLogger, prediction_pictures
 from mmsf.training.schedule import build_scheduler, detach_disparity_at
 from mmsf.training.streams import DataStream
@@ -40,7 +41,7 @@ STALE = "stale"
 # What a run writes into its directory (here, state.py, logging.py). checkpoints/ comes last: it is what
 # makes the run resumable, so a crash part-way through moving leaves it in place and the next start
 # detects the change again and moves the rest.
-RUN_FILES = (ckpt.FINAL, "config.yaml", TRAIN_LOG, "tensorboard", "ranks", CHECKPOINTS)
+RUN_FILES = (ckpt.FINAL, "config.yaml", TRAIN_LOG, CURVE_PNG, "tensorboard", "ranks", CHECKPOINTS)
 
 
 def autocast(device: torch.device, enabled: bool):

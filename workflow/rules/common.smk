@@ -211,16 +211,35 @@ def optional_dir_flag(flag, name):
 def pictures_flag(wildcards, output):
     if not config["evaluate"]["pictures"]:
         return ""
-    # Error pictures are for people to look at, not inputs of any rule: not declared as outputs.
-    return f"--pictures {shlex.quote(os.path.join(os.path.dirname(output.metrics), 'pictures'))}"
+    # The pictures folder is an output for the report only (no rule reads it).
+    return f"--pictures {shlex.quote(output.pictures)} --num-pictures {config['evaluate'].get('num_pictures', 4)}"
+
+
+def evaluate_picture_outputs():
+    """The evaluate rule's pictures folder (a report item), when pictures are on."""
+    if not config["evaluate"]["pictures"]:
+        return {}
+    return {"pictures": report(
+        directory(results("eval", "{model}", "{ids}", "pictures")), patterns=["{key}.png"],
+        caption="../report/pictures.rst", category="3. Pictures", subcategory="{model} on {ids}",
+        labels={"model": "{model}", "ids": "{ids}", "image": "{key}"})}
+
+
+def learning_curve_outputs():
+    """The self-supervised run's learning_curve.png (a report item), when its experiment draws one."""
+    with open(repo_path(config["train"]["experiment"])) as handle:
+        run = (yaml.safe_load(handle) or {}).get("run") or {}
+    if not run.get("eval_every"):
+        return {}
+    return {"curve": report(results("models", "selfsup", "learning_curve.png"),
+                            caption="../report/learning_curve.rst", category="2. Learning curve",
+                            labels={"model": "selfsup"})}
 
 
 def learning_curve_input(wildcards):
     """The held-out KITTI 2015-style ids for the self-supervised run's learning curve, when its experiment
     asks for one (run.eval_every > 0; see mmsf.training.learning_curve)."""
-    with open(repo_path(config["train"]["experiment"])) as handle:
-        run = (yaml.safe_load(handle) or {}).get("run") or {}
-    return {"eval": kitti2015_index(config["evaluate"]["finetune_ids"])} if run.get("eval_every") else {}
+    return {"eval": kitti2015_index(config["evaluate"]["finetune_ids"])} if learning_curve_outputs() else {}
 
 
 def get_baseline_input(wildcards):

@@ -9,6 +9,9 @@ rule evaluate:
         data=kitti2015_index("{ids}"),
     output:
         metrics=results("eval", "{model}", "{ids}", "metrics.json"),
+        table=report(results("eval", "{model}", "{ids}", "metrics.html"), caption="../report/metrics.rst",
+                     category="1. Metrics", labels={"model": "{model}", "ids": "{ids}"}),
+        **evaluate_picture_outputs(),
     params:
         data=dir_of("data"),
         pictures=pictures_flag,
@@ -19,7 +22,7 @@ rule evaluate:
     threads: config["evaluate"]["threads"]
     shell:
         "python -m mmsf evaluate --checkpoint {input.checkpoint:q} --data {params.data:q}"
-        " --out {output.metrics:q} {params.pictures} > {log:q} 2>&1"
+        " --out {output.metrics:q} --table {output.table:q} {params.pictures} > {log:q} 2>&1"
 
 
 rule make_baseline:

@@ -16,6 +16,7 @@ rule train:
         val=shard_index("val"),
     output:
         checkpoint=model_checkpoint("selfsup"),
+        **learning_curve_outputs(),
     params:
         launch=launcher,
         max_steps=max_steps_flag,

@@ -25,6 +25,9 @@ rule curate_wsvd:
     output:
         index=shard_index("wsvd"),
         report=results("reports", "curate_wsvd.json"),
+        # the contact sheet mmsf curate-wsvd writes beside the report
+        sheet=report(results("reports", "curate_wsvd.png"), caption="../report/wsvd_sheet.rst",
+                     category="4. Stereo web videos"),
     params:
         source=wsvd_source_flag,
         options=wsvd_option_flags,

@@ -189,5 +189,7 @@ properties:
       finetune_ids: {$ref: "#/$defs/ids"}
       baselines: {type: boolean}
       pictures: {type: boolean}
+      # pictures per evaluation (the first N images), written with the metrics and shown in the report
+      num_pictures: {type: integer, minimum: 1, default: 4}
       export: {type: boolean}
       threads: {$ref: "#/$defs/threads"}
