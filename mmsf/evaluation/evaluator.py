@@ -9,11 +9,11 @@ optical flow (projection of the scene flow) and for the disparity at t+1 (the D2
 
 Diagnostics (not part of the benchmark): the released loss trains the inner flows of a clip only, not
 the last time step's forward flow (the "outer" flows of ``mmsf.losses.selfsup``), and the benchmark
-reads exactly that flow. When the
-shards also hold frames 12 and 13 (``mmsf shard-kitti2015 --diagnostic-frames``), the same GT pair
-10 -> 11 is also scored from the time step centred on frame 10 of clip 08..12 (the middle step) and
-of clip 09..13 (the first step), with the same devkit rules, plus the mean length of the predicted
-and GT flow and their mean cosine; ``summary()["diagnostics"]`` holds them by window.
+reads exactly that flow. When the shards also hold frames 12 and 13 (``mmsf shard-kitti2015
+--diagnostic-frames``), the same GT pair 10 -> 11 is also scored from the time step centred on frame
+10 of clip 08..12 (the middle step) and of clip 09..13 (the first step), with the same devkit rules,
+plus the mean length of the predicted and GT flow and their mean cosine; ``summary()["diagnostics"]``
+holds them by window.
 """
 
 from __future__ import annotations
