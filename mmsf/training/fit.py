@@ -26,6 +26,7 @@ from mmsf.models.checkpoint import read_checkpoint
 from mmsf.training import state as ckpt
 from mmsf.training.config import OptimizerConfig, RunConfig, ScheduleConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects, all_reduce_mean, barrier
+from mmsf.training.learning_curve import CURVE_PNG
 from mmsf.training.logging import TRAIN_LOG, Meter, RunLogger, prediction_pictures
 from mmsf.training.schedule import build_scheduler, detach_disparity_at
 from mmsf.training.streams import DataStream
@@ -40,7 +41,7 @@ STALE = "stale"
 # What a run writes into its directory (here, state.py, logging.py). checkpoints/ comes last: it is what
 # makes the run resumable, so a crash part-way through moving leaves it in place and the next start
 # detects the change again and moves the rest.
-RUN_FILES = (ckpt.FINAL, "config.yaml", TRAIN_LOG, "tensorboard", "ranks", CHECKPOINTS)
+RUN_FILES = (ckpt.FINAL, "config.yaml", TRAIN_LOG, CURVE_PNG, "tensorboard", "ranks", CHECKPOINTS)
 
 
 def autocast(device: torch.device, enabled: bool):
@@ -187,6 +188,8 @@ class Run:
     stop_step: int  # min(total_steps, --max-steps)
     config: dict  # the resolved experiment config
     state: ckpt.TrainingState
+    # mmsf.training.learning_curve.LearningCurve (or None): devkit metrics every run.eval_every steps
+    learning_curve: object | None = None
 
 
 def start(
@@ -205,6 +208,7 @@ def start(
     config,
     resume: bool,
     max_steps: int | None,
+    learning_curve=None,
 ) -> Run:
     """Make optimizer and scheduler; restore everything from ``latest`` when resuming."""
     optimizer = torch.optim.Adam(
@@ -264,6 +268,7 @@ def start(
         stop_step=stop,
         config=config_dict,
         state=state,
+        learning_curve=learning_curve,
     )
 
 
@@ -342,6 +347,20 @@ def _validate(run: Run, logger: RunLogger) -> None:
     run.model.train()
 
 
+def _learning_curve(run: Run, logger: RunLogger, *, last: bool) -> None:
+    """The learning-curve hook: rank 0 scores the current weights in-process when due (the others wait)."""
+    curve = run.learning_curve
+    if curve is None or not curve.due(run.state.step, last=last):
+        return
+    if run.info.is_main:
+        run.model.eval()
+        try:
+            curve.run(run.model, run.state.step, logger)
+        finally:
+            run.model.train()
+    barrier(run.info)
+
+
 def _save_latest(run: Run, logger: RunLogger) -> None:
     # Every rank's stream position: ranks reading finite (non-resampled) shards end epochs at different steps.
     run.state.data = all_gather_objects({s.name: s.state_dict() for s in run.streams}, info=run.info)
@@ -377,6 +396,8 @@ def fit(run: Run) -> Path:
     skips = 0
     meter = Meter()  # loss parts averaged over the log interval
     try:
+        if run.state.step == 0:
+            _learning_curve(run, logger, last=False)
         while run.state.step < run.stop_step:
             batch = next(run.streams[run.state.step % len(run.streams)]).to(info.device).normalised()
             lr = run.optimizer.param_groups[0]["lr"]  # the rate of this update (logged)
@@ -397,6 +418,7 @@ def fit(run: Run) -> Path:
                 logger.images(step, _pictures(batch, output))
             if run.validate is not None and (_due(step, cfg.val_interval) or last):
                 _validate(run, logger)
+            _learning_curve(run, logger, last=last)
             if _due(step, cfg.ckpt_interval) or last:
                 _save_latest(run, logger)
         return _finish(run, logger)
