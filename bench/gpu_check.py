@@ -37,6 +37,7 @@ import json
 import os
 import platform
 import resource
+import signal
 import statistics
 import subprocess
 import sys
@@ -187,7 +188,7 @@ def tf32_flags() -> dict:
 # ----------------------------------------------------------------------------- sections (children)
 
 
-def section_forward(mode: Mode) -> dict:
+def section_forward(mode: Mode, emit) -> dict:
     steps = 3  # a 5-frame clip = 3 triplets
     result = {"height": mode.height, "width": mode.width, "time_steps": steps, "repeats": mode.repeats,
               "warmup": mode.warmup, **tf32_flags()}
@@ -200,6 +201,7 @@ def section_forward(mode: Mode) -> dict:
         result[dtype] = {"ms_per_clip": median(times) * 1e3, "ms_per_step": median(times) / steps * 1e3,
                          "ms_per_step_min": min(times) / steps * 1e3, **peak_memory(mode)}
         print(f"  forward {dtype}: {result[dtype]['ms_per_step']:.2f} ms per time step", flush=True)
+        emit(result)
     return result
 
 
@@ -238,7 +240,7 @@ def _train_steps(run, batch, mode: Mode, count: int) -> list[float]:
     return times
 
 
-def section_train(mode: Mode) -> dict:
+def section_train(mode: Mode, emit) -> dict:
     with tempfile.TemporaryDirectory() as tmp:
         cfg, run, flags = _trainer(mode, Path(tmp))
         batch = random_clip(mode)
@@ -255,6 +257,7 @@ def section_train(mode: Mode) -> dict:
             result[phase] = {"s_per_step": median(times), "steps_per_s": 1.0 / median(times), **memory}
             print(f"  train ({phase}): {1 / median(times):.2f} steps/s, peak {memory['peak_gb']:.2f} GB",
                   flush=True)
+            emit(result)
         result["peak_bytes"], result["peak_gb"] = peak, peak / GB
     return result
 
@@ -274,7 +277,7 @@ def _loader_shards(tmp: Path, workers: int) -> list[str]:
     return shard_urls(tmp / "shards")
 
 
-def section_loader(mode: Mode) -> dict:
+def section_loader(mode: Mode, emit) -> dict:
     from mmsf.data.loader import make_loader
 
     cfg = load_recipe(mode)
@@ -292,6 +295,7 @@ def section_loader(mode: Mode) -> dict:
             count += len(batch.keys)
         alone = count / (time.perf_counter() - start)
         print(f"  loader alone: {alone:.1f} samples/s ({workers} workers)", flush=True)
+        emit({"workers": workers, "cpu_count": os.cpu_count(), "samples_alone_per_s": alone})
 
         # (b) feeding the trainer's step; the first `warmup` steps (start-up) are not timed
         (Path(tmp) / "run").mkdir()
@@ -319,7 +323,7 @@ def section_loader(mode: Mode) -> dict:
     return result
 
 
-def section_compiled(mode: Mode) -> dict:
+def section_compiled(mode: Mode, emit) -> dict:
     steps = 3
     result = {"backend": mode.compile_backend, "height": mode.height, "width": mode.width,
               "repeats": mode.repeats}
@@ -345,6 +349,7 @@ def section_compiled(mode: Mode) -> dict:
         print(f"  compiled {dtype}: {result[dtype]['compiled_ms_per_step']:.2f} ms per time step "
               f"(eager/compiled {result[dtype]['eager_over_compiled']:.2f}, compile {compile_s:.0f} s)",
               flush=True)
+        emit(result)
     return result
 
 
@@ -356,11 +361,29 @@ def run_child(section: str, mode_name: str, part: Path) -> int:
     mode = CUDA_MODE if mode_name == "cuda" else CPU_MODE
     if mode.device.type == "cpu":
         torch.set_num_threads(1)  # a shared CI machine: one thread is the least disturbed
-    atomic_write_json(part, SECTION_FUNCTIONS[section](mode))
+    def emit(partial: dict) -> None:  # what is measured so far survives a timeout of the section
+        atomic_write_json(part, {**partial, "partial": True})
+
+    atomic_write_json(part, SECTION_FUNCTIONS[section](mode, emit))
     return 0
 
 
 # ----------------------------------------------------------------------------- the parent
+
+
+def run_limited(cmd: list[str], timeout: float, **kwargs) -> tuple[int, str]:
+    """Run ``cmd`` in a process group of its own; -> (exit code, stderr). On timeout the whole group
+    (the child's own children too: torchrun, loader workers) is killed and TimeoutExpired raised."""
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
+    proc = subprocess.Popen(cmd, cwd=ROOT, env=env, stderr=subprocess.PIPE, text=True,
+                            start_new_session=True, **kwargs)
+    try:
+        _, stderr = proc.communicate(timeout=timeout)
+    except subprocess.TimeoutExpired:
+        os.killpg(proc.pid, signal.SIGKILL)
+        proc.communicate()
+        raise
+    return proc.returncode, stderr
 
 
 def run_tests(timeout: float) -> dict:
@@ -368,20 +391,22 @@ def run_tests(timeout: float) -> dict:
         junit = Path(tmp) / "junit.xml"
         cmd = [sys.executable, "-m", "pytest", "-m", "cuda", "-q", "-p", "no:cacheprovider",
                f"--junitxml={junit}", "tests/test_cuda.py"]
-        env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(ROOT), os.environ.get("PYTHONPATH", "")])}
-        proc = subprocess.run(cmd, cwd=ROOT, env=env, timeout=timeout, capture_output=True, text=True)
-        print(proc.stdout[-4000:], proc.stderr[-2000:], sep="", flush=True)
+        code, stderr = run_limited(cmd, timeout)  # pytest's report goes to stdout, live
         if not junit.exists():
-            raise RuntimeError(f"pytest wrote no report (exit {proc.returncode}): {proc.stderr[-500:]}")
+            raise RuntimeError(f"pytest wrote no report (exit {code}): {stderr[-500:]}")
         cases = ET.parse(junit).getroot().iter("testcase")
         outcome: dict[str, str] = {}
+        failures: dict[str, str] = {}
         for case in cases:
             kinds = {child.tag for child in case}
             name = case.get("name")
             outcome[name] = ("failed" if kinds & {"failure", "error"} else
                              "skipped" if "skipped" in kinds else "passed")
+            for child in case:
+                if child.tag in ("failure", "error"):
+                    failures[name] = f"{child.get('message', '')}\n{(child.text or '')[-3000:]}"
     counts = {k: sum(v == k for v in outcome.values()) for k in ("passed", "failed", "skipped")}
-    return {"exit_code": proc.returncode, **counts, "tests": outcome}
+    return {"exit_code": code, **counts, "tests": outcome, "failures": failures}
 
 
 def lookup(results: dict, key: str):
@@ -459,6 +484,7 @@ def main() -> int:
         entry: dict = {"status": "ok"}
         t0 = time.perf_counter()
         print(f"[{section}] (limit {limit:.0f} s)", flush=True)
+        part = out / f".{section}.part.json"
         try:
             if limit < 5:
                 raise TimeoutError(f"skipped: {left:.0f} s of the budget left")
@@ -467,18 +493,18 @@ def main() -> int:
                 if entry["failed"] or entry["exit_code"] not in (0, 5):
                     entry["status"] = "failed"
             else:
-                part = out / f".{section}.part.json"
                 cmd = [sys.executable, str(Path(__file__).resolve()), "--section", section,
                        "--mode", mode.name, "--part", str(part)]
-                proc = subprocess.run(cmd, cwd=ROOT, timeout=limit, stderr=subprocess.PIPE, text=True)
-                if proc.returncode != 0:
-                    raise RuntimeError(f"exit {proc.returncode}: {proc.stderr[-1500:]}")
-                entry.update(json.loads(part.read_text()))
-                part.unlink()
+                code, stderr = run_limited(cmd, limit)
+                if code != 0:
+                    raise RuntimeError(f"exit {code}: {stderr[-1500:]}")
         except subprocess.TimeoutExpired:
             entry = {"status": "timeout", "error": f"ran past its {limit:.0f} s limit"}
         except (TimeoutError, RuntimeError, OSError, ValueError) as exc:
             entry = {"status": "timeout" if isinstance(exc, TimeoutError) else "failed", "error": str(exc)}
+        if part.exists():  # a section that failed or timed out keeps what it measured before
+            entry = {**json.loads(part.read_text()), **entry}
+            part.unlink()
         entry["seconds"] = time.perf_counter() - t0
         if entry["status"] != "ok":
             failed = True
