@@ -7,7 +7,7 @@ Sections, in this order, each in a child process with its own time limit (a cras
 costs only that section, and the run ends inside ``--budget-s``):
 
 - ``tests``: ``pytest -m cuda tests/test_cuda.py`` (CPU vs CUDA fp32, bf16 autocast, channels_last, the
-  device normalisation, a 20-step CUDA run, a CUDA checkpoint on the CPU, torchrun, nccl);
+  device normalisation, a 20-step CUDA run, a CUDA checkpoint on the CPU, evaluate, torchrun, nccl);
 - ``forward``: the KITTI recipe's network, forward per time step of a 5-frame clip (3 time steps) at
   256x832, fp32 and bf16 (autocast + channels_last, the trainer's CUDA setting), warm-up excluded,
   synchronised, median of the repeats;

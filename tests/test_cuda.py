@@ -15,6 +15,7 @@ TF32 is turned off for the fp32 comparisons (with it cuDNN convolutions round in
 from __future__ import annotations
 
 import copy
+import json
 import os
 import shutil
 import subprocess
@@ -24,7 +25,7 @@ from pathlib import Path
 import pytest
 import torch
 from torch import nn
-from train_fixtures import read_log, run_command, tiny_selfsup_config, write_raw_shards
+from train_fixtures import read_log, run_command, tiny_selfsup_config, write_kitti_shards, write_raw_shards
 
 from mmsf.config import load_config
 from mmsf.data.loader import ClipBatch, LoaderConfig, make_loader
@@ -244,6 +245,27 @@ def test_cuda_checkpoint_loads_and_resumes_on_cpu(cuda_run, tmp_path, no_tf32):
     assert read_checkpoint(resumed / "final.ckpt")["step"] == 24
 
 
+def test_evaluate_on_cuda_matches_cpu(cuda_run, tmp_path, no_tf32):
+    """``mmsf evaluate --device cuda`` (flip post-processing, devkit metrics, synchronised runtime)."""
+    out, _ = cuda_run
+    data = write_kitti_shards(tmp_path / "kitti", ids=[0, 1], num_shards=1)
+    metrics = {}
+    for key, device in (("gpu", GPU.type), ("cpu", "cpu")):
+        path = tmp_path / f"metrics_{key}.json"
+        argv = ["--checkpoint", str(out / "final.ckpt"), "--data", str(data), "--device", device, "--quiet",
+                "--out", str(path), "--runtime-repeats", "2"]
+        assert run_command("evaluate", argv) == 0
+        metrics[key] = json.loads(path.read_text())
+    gpu, cpu = metrics["gpu"], metrics["cpu"]
+    assert gpu["num_images"] == cpu["num_images"] == 2
+    assert gpu["runtime"]["device_name"] == torch.cuda.get_device_name(0)
+    assert cpu["runtime"]["device_name"] == "cpu"
+    assert gpu["runtime"]["per_time_step_s"] > 0
+    for metric in ("D1", "D2", "Fl", "SF"):  # percentages of 2 x 32 x 96 pixels: a flipped pixel is 0.03
+        assert abs(gpu["occ"][metric]["all"] - cpu["occ"][metric]["all"]) <= 0.5, metric
+    assert abs(gpu["EPE"]["occ"] - cpu["EPE"]["occ"]) <= 1e-3 * max(cpu["EPE"]["occ"], 1.0)
+
+
 def _torchrun(args: list[str], *, cwd: Path, timeout: int = 300) -> subprocess.CompletedProcess:
     """``torchrun --standalone --nproc-per-node 1 ARGS`` (as ``python -m torch.distributed.run``)."""
     path = os.pathsep.join([str(ROOT), str(TESTS), os.environ.get("PYTHONPATH", "")])
@@ -256,7 +278,7 @@ def _tiny_run(tmp_path: Path, steps: int) -> tuple[Path, Path, Path]:
     train = write_raw_shards(tmp_path / "train", num_clips=8, num_shards=2)
     val = write_raw_shards(tmp_path / "val", num_clips=2, num_shards=1, offset=50)
     config = tiny_selfsup_config(tmp_path / "exp.yaml", total_steps=steps, milestones=(steps - 1,),
-                                 ckpt_interval=2, val_interval=steps, detach_steps=1, image_every=0)
+                                 ckpt_interval=2, val_interval=steps, detach_steps=1, image_every=2)
     return train, val, config
 
 
