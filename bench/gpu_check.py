@@ -17,7 +17,8 @@ costs only that section, and the run ends inside ``--budget-s``):
   and once after it;
 - ``loader``: the recipe's loader (its workers, augmentation, uint8 output) on shards of KITTI-sized
   375x1242 PNGs: samples/s alone, then feeding the training step; GPU-busy fraction = time in the step /
-  wall time (1.0 = the GPU never waits for data);
+  wall time (1.0 = the GPU never waits for data); below 0.9 it is measured again with all but two of
+  the machine's cores as workers;
 - ``compiled``: ``torch.compile`` of the same network, bf16 then fp32, timed alternately with the eager
   model (eager/compiled ratio per round, median); the compile time is reported apart.
 
@@ -277,6 +278,28 @@ def _loader_shards(tmp: Path, workers: int) -> list[str]:
     return shard_urls(tmp / "shards")
 
 
+def _fed(run, urls: list[str], data, mode: Mode) -> dict:
+    """The trainer's step fed by the loader; the first ``warmup`` steps (worker start-up) are not timed.
+    Busy = time from a batch's arrival to the end of its step (copy to the device included) / wall."""
+    from mmsf.data.loader import make_loader
+
+    data = dataclasses.replace(data, epoch_samples=mode.loader_samples + mode.warmup)
+    busy, wall_start, steps = 0.0, None, 0
+    for i, batch in enumerate(make_loader(urls, data)):
+        if i == mode.warmup:
+            wall_start = time.perf_counter()
+        t0 = time.perf_counter()
+        _train_steps(run, batch.to(mode.device).normalised(), mode, 1)
+        if wall_start is not None:
+            busy += time.perf_counter() - t0
+            steps += 1
+    wall = time.perf_counter() - wall_start
+    print(f"  loader ({data.num_workers} workers) feeding the step: {steps / wall:.2f} steps/s, "
+          f"GPU busy {busy / wall:.2f}", flush=True)
+    return {"workers": data.num_workers, "fed_steps": steps, "fed_steps_per_s": steps / wall,
+            "gpu_busy": busy / wall, "seconds": wall}
+
+
 def section_loader(mode: Mode, emit) -> dict:
     from mmsf.data.loader import make_loader
 
@@ -295,31 +318,24 @@ def section_loader(mode: Mode, emit) -> dict:
             count += len(batch.keys)
         alone = count / (time.perf_counter() - start)
         print(f"  loader alone: {alone:.1f} samples/s ({workers} workers)", flush=True)
-        emit({"workers": workers, "cpu_count": os.cpu_count(), "samples_alone_per_s": alone})
-
-        # (b) feeding the trainer's step; the first `warmup` steps (start-up) are not timed
+        result = {"workers": workers, "cpu_count": os.cpu_count(), "samples_alone_per_s": alone,
+                  "source_frames": "375x1242 PNG", "height": mode.height, "width": mode.width,
+                  "output": data.output}
+        emit(result)
+        # (b) feeding the trainer's step with the recipe's workers; (c) the step on a resident clip
         (Path(tmp) / "run").mkdir()
         _, run, flags = _trainer(mode, Path(tmp) / "run")
-        data = dataclasses.replace(data, epoch_samples=n + mode.warmup)
-        busy, wall_start, steps = 0.0, None, 0
-        for i, batch in enumerate(make_loader(urls, data)):
-            if i == mode.warmup:
-                wall_start = time.perf_counter()
-            t0 = time.perf_counter()
-            _train_steps(run, batch.to(mode.device).normalised(), mode, 1)
-            if wall_start is not None:
-                busy += time.perf_counter() - t0
-                steps += 1
-        wall = time.perf_counter() - wall_start
-        # (c) the same step on a resident clip, side by side
+        result.update(flags)
+        fed = _fed(run, urls, data, mode)
         resident = _train_steps(run, random_clip(mode), mode, max(2, min(n, 10)))
-    result = {"workers": workers, "cpu_count": os.cpu_count(), "samples_alone_per_s": alone,
-              "fed_steps": steps, "fed_steps_per_s": steps / wall, "gpu_busy": busy / wall,
-              "resident_steps_per_s": 1.0 / median(resident), "source_frames": "375x1242 PNG",
-              "height": mode.height, "width": mode.width, "output": data.output, **flags}
-    result["fed_over_resident"] = result["fed_steps_per_s"] / result["resident_steps_per_s"]
-    print(f"  loader feeding the step: {result['fed_steps_per_s']:.2f} steps/s, "
-          f"busy {result['gpu_busy']:.2f}", flush=True)
+        result.update({k: v for k, v in fed.items() if k not in ("workers", "seconds")})
+        result["resident_steps_per_s"] = 1.0 / median(resident)
+        result["fed_over_resident"] = result["fed_steps_per_s"] / result["resident_steps_per_s"]
+        emit(result)
+        # (d) starved with the recipe's workers: would the cores this machine has keep the GPU busy?
+        more = min(32, (os.cpu_count() or 1) - 2)
+        if mode.name == "cuda" and result["gpu_busy"] < 0.9 and more > workers and fed["seconds"] < 30:
+            result["more_workers"] = _fed(run, urls, dataclasses.replace(data, num_workers=more), mode)
     return result
 
 
@@ -526,6 +542,10 @@ def main() -> int:
     for dtype in mode.compile_dtypes:
         if dtype in compiled:
             print(f"  {'eager / compiled, ' + dtype:48s} {compiled[dtype]['eager_over_compiled']:>16.2f}")
+    more = results["sections"].get("loader", {}).get("more_workers")
+    if more:
+        label = f"GPU busy with {more['workers']} loader workers"
+        print(f"  {label:48s} {more['gpu_busy']:>16.3f}")
     print(f"wrote {path}")
     return 1 if failed else 0
 
