@@ -42,6 +42,26 @@ class _StepState:
     disparity: torch.Tensor  # previous centre's disparity at network resolution (B, 1, H, W)
 
 
+@dataclass
+class FrameFeatures:
+    """One frame's encoder output as the time steps use it (``MultiFrameSceneFlow.encode_frames``)."""
+
+    features: list[torch.Tensor]  # per decoding level (coarsest first): (B, C, h, w)
+    normalized: list[torch.Tensor]  # the same after normalize_features
+    intrinsics: torch.Tensor  # (B, 3, 3) at the input resolution, at least float32
+    ks: list[torch.Tensor]  # intrinsics per decoding level
+    out_sizes: list[tuple[int, int]]  # output sizes, finest first
+
+
+@dataclass
+class StreamState:
+    """What ``MultiFrameSceneFlow.stream_step`` carries from frame to frame."""
+
+    frames: list[FrameFeatures]  # the last <= 3 frames
+    recurrent: _StepState | None  # states after the last time step (None: fresh start)
+    steps: int = 0  # time steps run so far
+
+
 def _cat(*xs: torch.Tensor) -> torch.Tensor:
     return torch.cat(xs, dim=0)
 
@@ -174,24 +194,77 @@ class MultiFrameSceneFlow(_SceneFlowBase):
     def forward(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> SceneFlowOutput:
         """``frames (B, T, 3, H, W)`` in [0, 1], ``intrinsics (B, 3, 3)`` at (H, W) -> T-2 steps."""
         self._check_inputs(frames, intrinsics)
-        feats, normalized, ks, out_sizes = self._encode(frames, intrinsics)
-        k_full = at_least_float32(intrinsics)
-        b = frames.shape[0]
         state = None
         steps_f, steps_b, steps_d = [], [], []
-        for t in range(frames.shape[1] - 2):
-            triplet = [(f[:, t], f[:, t + 1], f[:, t + 2]) for f in feats]
-            triplet_n = [(n[:, t], n[:, t + 1], n[:, t + 2]) for n in normalized]
-            sf, disp, levels = self._triplet(triplet, triplet_n, ks, k_full, state)
-            # Both directions are upsampled in one call, then split (interpolation is per sample).
-            sf, disp = self._upsample(sf, out_sizes), self._upsample(disp, out_sizes)
-            steps_f.append([x[:b] for x in sf])
-            steps_b.append([x[b:] for x in sf])
-            steps_d.append(disp)
-            if self.recurrent:
-                state = _StepState(levels=levels, sceneflow=sf[0][:b], disparity=disp[0])
+        for frame in self.encode_frames(frames, intrinsics):
+            step, state = self._advance(frame, state)
+            if step is not None:
+                steps_f.append(step[0])
+                steps_b.append(step[1])
+                steps_d.append(step[2])
         return SceneFlowOutput(disparity=_stack(steps_d), sceneflow_forward=_stack(steps_f),
                                sceneflow_backward=_stack(steps_b))
+
+    def encode_frames(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> list[FrameFeatures]:
+        """One batched encoder pass over ``frames (B, T, 3, H, W)`` -> the T frames' features."""
+        feats, normalized, ks, out_sizes = self._encode(frames, intrinsics)
+        k_full = at_least_float32(intrinsics)
+        return [FrameFeatures(features=[f[:, t] for f in feats], normalized=[n[:, t] for n in normalized],
+                              intrinsics=k_full, ks=ks, out_sizes=out_sizes) for t in range(frames.shape[1])]
+
+    def stream_step(self, frame: torch.Tensor | FrameFeatures, intrinsics: torch.Tensor | None = None,
+                    state: StreamState | None = None, *,
+                    reset: bool = False) -> tuple[SceneFlowOutput | None, StreamState]:
+        """Online estimation: feed frames one at a time; each new frame costs one encoder pass and one
+        time step (the triplet ending at it), computed by the same code as ``forward``'s steps.
+
+        ``frame (B, 3, H, W)`` in [0, 1] with ``intrinsics (B, 3, 3)`` at (H, W) (the same for every frame
+        of a stream), or a frame of ``encode_frames`` (then ``intrinsics`` is not needed). Returns (the
+        output of the triplet centred at the previous frame, S = 1 in the ``SceneFlowOutput`` layout;
+        None for the first two frames of a stream, the new state). ``reset=True`` drops the recurrent
+        states before this step, which then starts afresh like the first triplet of a clip (the last two
+        frames' features are kept). Streaming the frames of ``encode_frames(clip)`` gives ``forward(clip)``
+        bit for bit; encoding frame by frame differs from the batched encoder pass by float32 rounding.
+        """
+        if not isinstance(frame, FrameFeatures):
+            if not isinstance(frame, torch.Tensor) or frame.ndim != 4:
+                got = tuple(frame.shape) if isinstance(frame, torch.Tensor) else type(frame).__name__
+                raise ValueError(f"stream_step: frame must be (B, 3, H, W), got {got}")
+            clip = frame[:, None].expand(-1, self.min_frames, -1, -1, -1)  # checked as a clip of one frame
+            self._check_inputs(clip, intrinsics)
+            (frame,) = self.encode_frames(frame[:, None], intrinsics)
+        if reset and state is not None:
+            state.recurrent = None
+        step, state = self._advance(frame, state)
+        if step is None:
+            return None, state
+        sf_f, sf_b, disp = ([x[:, None] for x in maps] for maps in step)  # a single time step, S = 1
+        return SceneFlowOutput(disparity=disp, sceneflow_forward=sf_f, sceneflow_backward=sf_b), state
+
+    def _advance(self, frame: FrameFeatures, state: StreamState | None):
+        """Append ``frame`` to the stream; run the triplet ending at it once three frames are there.
+        Returns ((forward sf, backward sf, disparity) finest-first lists of ``(B, C, H_s, W_s)``, or None;
+        the updated state)."""
+        if state is None:
+            state = StreamState(frames=[], recurrent=None)
+        elif state.frames and (frame.out_sizes != state.frames[-1].out_sizes
+                               or frame.features[0].shape != state.frames[-1].features[0].shape
+                               or not torch.equal(frame.intrinsics, state.frames[-1].intrinsics)):
+            raise ValueError(f"stream_step: the frame's size {frame.out_sizes[0]} or intrinsics differ from "
+                             f"the stream's {state.frames[-1].out_sizes[0]}; start a new stream (state=None)")
+        state.frames = [*state.frames[-2:], frame]
+        if len(state.frames) < 3:
+            return None, state
+        triplet = list(zip(*(f.features for f in state.frames)))
+        triplet_n = list(zip(*(f.normalized for f in state.frames)))
+        b = frame.intrinsics.shape[0]
+        sf, disp, levels = self._triplet(triplet, triplet_n, frame.ks, frame.intrinsics, state.recurrent)
+        # Both directions are upsampled in one call, then split (interpolation is per sample).
+        sf, disp = self._upsample(sf, frame.out_sizes), self._upsample(disp, frame.out_sizes)
+        if self.recurrent:
+            state.recurrent = _StepState(levels=levels, sceneflow=sf[0][:b], disparity=disp[0])
+        state.steps += 1
+        return ([x[:b] for x in sf], [x[b:] for x in sf], disp), state
 
     def _triplet(self, triplet, triplet_n, ks, k_full, state: _StepState | None):
         """Decode one triplet; both directions travel batched as (2B, ...) = (forward, backward).
