@@ -1,27 +1,64 @@
-"""Monocular sequence inference (``mmsf infer``): frame sources, intrinsics and per-window outputs.
+"""Monocular sequence inference (``mmsf infer``): frame sources, intrinsics, resolution and the two modes.
 
-Sliding 5-frame windows with stride 1 as in the released DAVIS / nuScenes scripts (facts §2.5): every
-window starts from a fresh state, only its last triplet is kept, and the result is named after the
-window's frame index 3 (the centre of the last triplet), so the first three frames and the last frame
-of a sequence get no output.
+* ``stream`` (online): every frame is encoded once and costs one time step, the triplet ending at it;
+  the per-level recurrent states run on from triplet to triplet over the whole sequence (optionally
+  dropped every N time steps). After frame i arrives, frame i-1 (the triplet's centre) gets its result,
+  so every frame but the first and the last gets one.
+* ``window``: the 5-frame clips of the evaluation protocol, stride 1, as in the released DAVIS / nuScenes
+  scripts: every clip starts from a fresh state, only its last triplet is kept, and the result is named
+  after the clip's frame index 3 (the centre of the last triplet) — after frame i arrives, frame i-1 gets
+  its result too, but the first three frames and the last get none. It is the network call ``evaluate``
+  makes for KITTI's frames 07..11.
+
+Both modes flip-post-process alike: the same mode runs on the mirrored frames (mirrored intrinsics) and
+the two results are blended as Monodepth does (``mmsf.models.postprocess``).
 """
 
 from __future__ import annotations
 
 import glob
 import logging
+import math
 from collections.abc import Iterator
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
+import torch
 
 log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
 WINDOW = 5
 CENTRE = 3  # result of the last triplet, named after the window's frame index 3
+MIN_FRAMES = {"stream": 3, "window": WINDOW}
 # KITTI's focal length relative to the image width (721.5 px / 1242 px); the fallback when the user
 # gives no intrinsics (depth is then only roughly metric)
 DEFAULT_FX_PER_WIDTH = 721.5377 / 1242.0
+# Training resolution of every preset in the paper's recipe (§4, "256 x 832"), used when a checkpoint
+# stores no config (e.g. one converted by ``mmsf import-official``).
+PRESET_TRAINING_HW = {
+    name: (256, 832)
+    for name in ("official", "mmsf", "baseline_2frame", "three_frame_no_lstm", "lstm_no_warp",
+                 "lstm_backward_warp")
+}
+
+
+@dataclass
+class FrameSource:
+    """Frames of one input: ``frames`` yields (name, RGB uint8 (H, W, 3)); ``total``, ``fps`` if known."""
+
+    source: str
+    frames: Iterator[tuple[str, np.ndarray]]
+    total: int | None
+    fps: float | None
+    is_video: bool
+    min_frames: int  # checked when the frames run out (raise it before iterating to ask for more)
+
+    def require(self, min_frames: int, *, why: str = "") -> None:
+        """Ask for at least ``min_frames`` (checked now when the count is known, else at the end)."""
+        if self.total is not None and self.total < min_frames:
+            raise ValueError(f"{self.source}: found {self.total} frame(s), need at least {min_frames}{why}")
+        self.min_frames = max(self.min_frames, min_frames)
 
 
 def list_frames(source: str) -> tuple[list[Path] | None, Path | None]:
@@ -45,23 +82,29 @@ def list_frames(source: str) -> tuple[list[Path] | None, Path | None]:
     raise FileNotFoundError(f"{source}: no such folder, pattern or video file")
 
 
-def iter_frames(source: str) -> tuple[Iterator[tuple[str, np.ndarray]], int | None]:
-    """(iterator of (name, RGB uint8 (H, W, 3)), number of frames if known). All frames must share a size."""
+def open_source(source: str, *, min_frames: int = WINDOW) -> FrameSource:
+    """Open an image folder, glob or video (any container cv2 reads). Errors name the input: a missing
+    source, an unreadable frame, a frame whose size differs from the first, fewer than ``min_frames``."""
     import cv2
 
     from mmsf.data.kitti_raw import read_image
 
     files, video = list_frames(source)
     if files is not None:
-        if len(files) < WINDOW:
-            raise ValueError(f"{source}: found {len(files)} frame(s), need at least {WINDOW}")
-        return ((p.name, read_image(p)) for p in files), len(files)
+        if len(files) < min_frames:
+            raise ValueError(f"{source}: found {len(files)} frame(s), need at least {min_frames}")
+        named = ((p.name, read_image(p)) for p in files)
+        out = FrameSource(source, iter(()), len(files), None, False, min_frames)
+        out.frames = _same_size(named, out)
+        return out
     capture = cv2.VideoCapture(str(video))
     if not capture.isOpened():
-        raise ValueError(f"{video}: cannot open as a video (and it is not an image folder)")
+        raise ValueError(f"{video}: cannot open as a video (and it is not an image folder or pattern)")
     total = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or None
-    if total is not None and total < WINDOW:
-        raise ValueError(f"{video}: found {total} frame(s), need at least {WINDOW}")
+    fps = float(capture.get(cv2.CAP_PROP_FPS)) or None
+    if total is not None and total < min_frames:
+        capture.release()
+        raise ValueError(f"{video}: found {total} frame(s), need at least {min_frames}")
 
     def frames() -> Iterator[tuple[str, np.ndarray]]:
         index = 0
@@ -75,7 +118,27 @@ def iter_frames(source: str) -> tuple[Iterator[tuple[str, np.ndarray]], int | No
         finally:
             capture.release()
 
-    return frames(), total
+    out = FrameSource(str(video), iter(()), total, fps, True, min_frames)
+    out.frames = _same_size(frames(), out)
+    return out
+
+
+def _same_size(frames, info: FrameSource) -> Iterator[tuple[str, np.ndarray]]:
+    source = info.source
+    first = None
+    count = 0
+    for name, image in frames:
+        if first is None:
+            first = (name, image.shape)
+        elif image.shape != first[1]:
+            raise ValueError(f"{source}: frame {name} has size {image.shape[:2]}, expected {first[1][:2]} "
+                             f"like the first frame {first[0]}")
+        count += 1
+        yield name, image
+    if count == 0:
+        raise ValueError(f"{source}: no decodable frames")
+    if count < info.min_frames:
+        raise ValueError(f"{source}: found {count} frame(s), need at least {info.min_frames}")
 
 
 def windows(frames: Iterator[tuple[str, np.ndarray]], *, source: str) -> Iterator[tuple[int, list]]:
@@ -83,18 +146,22 @@ def windows(frames: Iterator[tuple[str, np.ndarray]], *, source: str) -> Iterato
     buffer: list[tuple[str, np.ndarray]] = []
     count = 0
     for name, image in frames:
-        if buffer and image.shape != buffer[0][1].shape:
-            raise ValueError(
-                f"{source}: frame {name} has size {image.shape[:2]}, expected {buffer[0][1].shape[:2]}"
-            )
-        buffer.append((name, image))
+        buffer = [*buffer[-(WINDOW - 1):], (name, image)]
         count += 1
-        if len(buffer) > WINDOW:
-            buffer.pop(0)
         if len(buffer) == WINDOW:
             yield count - WINDOW + CENTRE, list(buffer)
     if count < WINDOW:
         raise ValueError(f"{source}: found {count} frame(s), need at least {WINDOW}")
+
+
+def check_intrinsics(k: np.ndarray, *, what: str) -> np.ndarray:
+    """``k`` (3, 3) with finite, positive fx, fy, cx, cy, or a ValueError naming ``what``."""
+    fx, fy, cx, cy = float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
+    values = {"fx": fx, "fy": fy, "cx": cx, "cy": cy}
+    bad = [f"{n}={v}" for n, v in values.items() if not math.isfinite(v) or v <= 0]
+    if bad:
+        raise ValueError(f"{what}: intrinsics must be finite and positive, got {', '.join(bad)}")
+    return k
 
 
 def resolve_intrinsics(*, intrinsics: str | None, calib: str | None, image_hw: tuple[int, int]) -> np.ndarray:
@@ -109,7 +176,8 @@ def resolve_intrinsics(*, intrinsics: str | None, calib: str | None, image_hw: t
             fx, fy, cx, cy = (float(v) for v in intrinsics.split(","))
         except ValueError:
             raise ValueError(f"--intrinsics {intrinsics!r}: expected four numbers fx,fy,cx,cy") from None
-        return np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+        k = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
+        return check_intrinsics(k, what=f"--intrinsics {intrinsics!r}")
     if calib:
         from mmsf.data.kitti_raw import parse_calib_cam_to_cam
 
@@ -119,10 +187,112 @@ def resolve_intrinsics(*, intrinsics: str | None, calib: str | None, image_hw: t
         if calib_hw != tuple(image_hw):
             log.warning("%s: calibration is for %s, images are %s; rescaling K", calib, calib_hw, image_hw)
             k = np.asarray(geometry.resize_intrinsics(k, calib_hw, tuple(image_hw)), dtype=np.float64)
-        return k
+        return check_intrinsics(k, what=f"--calib {calib}")
     height, width = image_hw
     fx = DEFAULT_FX_PER_WIDTH * width
     log.warning(
         "no --intrinsics/--calib: assuming KITTI-like fx = fy = %.1f px, principal point at the centre", fx
     )
     return np.array([[fx, 0, width / 2.0], [0, fx, height / 2.0], [0, 0, 1]], dtype=np.float64)
+
+
+def network_resolution(extra: dict, *, preset: str, height: int | None, width: int | None,
+                       checkpoint: str | Path) -> tuple[int, int]:
+    """The network's input size: ``--height``/``--width``, else the checkpoint's stored config, else the
+    preset's training resolution (logged, so the user sees where it came from)."""
+    from mmsf.evaluation import session
+
+    if (height is None) != (width is None):
+        raise ValueError("give both --height and --width, or neither")
+    if height is not None or session.model_config_record(extra) is not None:
+        return session.network_hw(extra, height=height, width=width, checkpoint=checkpoint)
+    if preset not in PRESET_TRAINING_HW:
+        raise ValueError(f"{checkpoint}: no stored config and no known training resolution for preset "
+                         f"{preset!r}; pass --height and --width")
+    hw = PRESET_TRAINING_HW[preset]
+    log.info("input resolution %dx%d: the %r preset's training resolution (the checkpoint %s stores no "
+             "config; --height/--width override)", hw[0], hw[1], preset, checkpoint)
+    return hw
+
+
+def resize_frame(frame: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    """``(B, 3, H, W)`` -> ``(B, 3, *hw)``, bilinear with corners aligned: the resampling and the
+    intrinsics convention of the evaluation loader (``exact_intrinsics``), see ``network_intrinsics``."""
+    import torch.nn.functional as F
+
+    return F.interpolate(frame, size=hw, mode="bilinear", align_corners=True)
+
+
+def network_intrinsics(k: np.ndarray, image_hw: tuple[int, int], hw: tuple[int, int]) -> np.ndarray:
+    """K at the network resolution for ``resize_frame``: corner pixel centres map onto each other, so
+    fx, cx scale by (W' - 1) / (W - 1) and fy, cy by (H' - 1) / (H - 1)."""
+    from mmsf import geometry
+
+    sx = (hw[1] - 1) / max(image_hw[1] - 1, 1)
+    sy = (hw[0] - 1) / max(image_hw[0] - 1, 1)
+    return np.asarray(geometry.scale_intrinsics(np.asarray(k, dtype=np.float64), sx, sy), dtype=np.float64)
+
+
+class StreamPredictor:
+    """``--mode stream``: one encoder pass and one time step per frame (``MultiFrameSceneFlow.stream_step``).
+
+    ``reset_every`` N > 0 drops the recurrent states before every N-th time step (0: never).
+    """
+
+    def __init__(self, model, k_net: torch.Tensor, *, width: int, flip_pp: bool, reset_every: int) -> None:
+        from mmsf import geometry
+
+        if not hasattr(model, "stream_step"):
+            raise ValueError(f"--mode stream needs a multi-frame model, not {type(model).__name__}; "
+                             f"use --mode window")
+        if reset_every < 0:
+            raise ValueError(f"--reset-every must be >= 0, got {reset_every}")
+        self.model, self.k, self.flip_pp, self.reset_every = model, k_net, flip_pp, reset_every
+        # mirrored column u -> W-1-u maps cx to W-1-cx, as flip_postprocess does
+        self.k_flip = geometry.flip_intrinsics(k_net, width - 1)
+        self.state = self.state_flip = None
+
+    def push(self, frame: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        """``frame (1, 3, h, w)`` -> (disparity (1, 1, h, w), forward scene flow (1, 3, h, w)) of the
+        previous frame, or None for the first two frames."""
+        from mmsf import geometry
+        from mmsf.models.postprocess import blend_flipped
+
+        steps = 0 if self.state is None else self.state.steps
+        reset = self.reset_every > 0 and steps > 0 and steps % self.reset_every == 0
+        out, self.state = self.model.stream_step(frame, self.k, self.state, reset=reset)
+        if self.flip_pp:
+            flipped, self.state_flip = self.model.stream_step(geometry.flip_image(frame), self.k_flip,
+                                                              self.state_flip, reset=reset)
+        if out is None:
+            return None
+        disp, sf = out.disparity[0][:, 0], out.sceneflow_forward[0][:, 0]
+        if self.flip_pp:
+            disp = blend_flipped(disp, geometry.flip_image(flipped.disparity[0][:, 0]))
+            sf = blend_flipped(sf, geometry.flip_sceneflow(flipped.sceneflow_forward[0][:, 0]))
+        return disp, sf
+
+
+class WindowPredictor:
+    """``--mode window``: the last triplet of the 5-frame clip ending at each new frame (fresh state)."""
+
+    def __init__(self, model, k_net: torch.Tensor, *, flip_pp: bool) -> None:
+        self.model, self.k, self.flip_pp = model, k_net, flip_pp
+        self.buffer: list[torch.Tensor] = []
+
+    def push(self, frame: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
+        from mmsf.evaluation.evaluator import run_model
+
+        self.buffer = [*self.buffer[-(WINDOW - 1):], frame]
+        if len(self.buffer) < WINDOW:
+            return None
+        out = run_model(self.model, torch.stack(self.buffer, dim=1), self.k, flip_pp=self.flip_pp)
+        return out.disparity[0][:, -1], out.sceneflow_forward[0][:, -1]
+
+
+def make_predictor(mode: str, model, k_net: torch.Tensor, *, width: int, flip_pp: bool, reset_every: int):
+    if mode == "stream":
+        return StreamPredictor(model, k_net, width=width, flip_pp=flip_pp, reset_every=reset_every)
+    if mode == "window":
+        return WindowPredictor(model, k_net, flip_pp=flip_pp)
+    raise ValueError(f"unknown mode {mode!r} (stream | window)")
