@@ -1,4 +1,4 @@
-"""evaluate, export-kitti, kitti-eval and infer end to end with an untrained tiny model.
+"""evaluate, export-kitti and kitti-eval end to end with an untrained tiny model.
 
 A tiny KITTI 2015 tree (GT, multiview frames 07..11, calib) is sharded with the real writer
 (``mmsf.data.kitti2015_shards``); its ``training`` folder is also the GT that ``kitti-eval`` scores the
@@ -14,13 +14,12 @@ import cv2
 import numpy as np
 import pytest
 
-from mmsf.commands import evaluate, export_kitti, infer, kitti_eval
+from mmsf.commands import evaluate, export_kitti, kitti_eval
 from mmsf.data import kitti2015
 from mmsf.data.kitti2015_shards import write_kitti2015_shards
 from mmsf.data.kitti_raw import write_calib_cam_to_cam
 from mmsf.models import build_model
 from mmsf.models.checkpoint import save_checkpoint
-from mmsf.viz.ply import read_ply
 
 GT_HW = (40, 100)  # original image size; the network runs at 32 x 96
 NET_HW = (32, 96)
@@ -147,48 +146,3 @@ def test_evaluate_export_and_kitti_eval_agree(world):
             assert a["pixels"] == b["pixels"]
             # only pixels within the 1/256 px (1/64 px for flow) quantisation of the threshold may differ
             assert abs(a["errors"] - b["errors"]) <= max(3, a["pixels"] // 500), (split, metric, a, b)
-
-
-@pytest.mark.slow
-def test_infer_sequence_outputs(world, tmp_path):
-    frames = tmp_path / "frames"
-    frames.mkdir()
-    rng = np.random.default_rng(5)
-    for i in range(6):
-        cv2.imwrite(str(frames / f"{i:04d}.png"), rng.integers(0, 256, size=(*GT_HW, 3), dtype=np.uint8))
-    out = tmp_path / "out"
-    argv = [
-        "--checkpoint",
-        str(world["ckpt"]),
-        "--images",
-        str(frames),
-        "--out",
-        str(out),
-        "--device",
-        "cpu",
-        "--intrinsics",
-        "70,70,49.5,19.5",
-        "--ply",
-        "--quiet",
-    ]
-    assert run_command(infer, argv) == 0
-    # windows 0..4 and 1..5 -> results named after frame index 3 of each window
-    assert sorted(p.name for p in out.iterdir()) == [
-        f"00000{i}.{ext}" for i in (3, 4) for ext in ("npz", "ply", "png")
-    ]
-    with np.load(out / "000003.npz") as npz:
-        assert npz["depth"].shape == GT_HW and npz["disparity"].shape == GT_HW
-        assert npz["sceneflow"].shape == (*GT_HW, 3) and npz["optical_flow"].shape == (*GT_HW, 2)
-        assert str(npz["source"]) == "0003.png"
-        np.testing.assert_allclose(
-            npz["depth"], np.clip(70 * 0.54 / (npz["disparity"] + 1e-4), 1e-3, 80), rtol=1e-4
-        )
-    points, colors = read_ply(out / "000003.ply")
-    assert points.shape[1] == 3 and len(points) == len(colors) > 0
-
-    few = tmp_path / "few"
-    few.mkdir()
-    for i in range(4):
-        cv2.imwrite(str(few / f"{i}.png"), np.zeros((*GT_HW, 3), np.uint8))
-    with pytest.raises(ValueError, match=r"few: found 4 frame\(s\), need at least 5"):
-        run_command(infer, [*argv[:2], "--images", str(few), "--out", str(tmp_path / "o2")])

@@ -23,7 +23,8 @@ def test_folder_and_glob_windows_are_named_after_frame_index_3(tmp_path):
     write_frames(tmp_path / "seq", 7)
     (tmp_path / "seq" / "notes.txt").write_text("not an image")
     for source in (str(tmp_path / "seq"), str(tmp_path / "seq" / "img_*.png")):
-        frames, total = inference.iter_frames(source)
+        opened = inference.open_source(source)
+        frames, total = opened.frames, opened.total
         assert total == 7
         got = [
             (index, [name for name, _ in window])
@@ -42,8 +43,9 @@ def test_video_source(tmp_path):
     for i in range(6):
         writer.write(np.full((16, 24, 3), i * 30, np.uint8))
     writer.release()
-    frames, _ = inference.iter_frames(str(path))
-    windows = list(inference.windows(frames, source=str(path)))
+    opened = inference.open_source(str(path))
+    assert opened.is_video and opened.fps == pytest.approx(10)
+    windows = list(inference.windows(opened.frames, source=str(path)))
     assert [index for index, _ in windows] == [3, 4]
     assert windows[0][1][0][1].shape == (16, 24, 3)
 
@@ -51,20 +53,20 @@ def test_video_source(tmp_path):
 def test_too_few_frames_and_missing_sources_name_the_path(tmp_path):
     write_frames(tmp_path / "short", 4)
     with pytest.raises(ValueError, match=r"short: found 4 frame\(s\), need at least 5"):
-        inference.iter_frames(str(tmp_path / "short"))
+        inference.open_source(str(tmp_path / "short"))
     with pytest.raises(FileNotFoundError, match="nowhere"):
-        inference.iter_frames(str(tmp_path / "nowhere"))
+        inference.open_source(str(tmp_path / "nowhere"))
     (tmp_path / "empty").mkdir()
     with pytest.raises(FileNotFoundError, match="empty: no image files"):
-        inference.iter_frames(str(tmp_path / "empty"))
+        inference.open_source(str(tmp_path / "empty"))
 
 
 def test_mixed_frame_sizes_are_an_error(tmp_path):
     write_frames(tmp_path / "mixed", 5)
     cv2.imwrite(str(tmp_path / "mixed" / "img_002.png"), np.zeros((8, 8, 3), np.uint8))
-    frames, _ = inference.iter_frames(str(tmp_path / "mixed"))
-    with pytest.raises(ValueError, match="img_002.png has size"):
-        list(inference.windows(frames, source="mixed"))
+    opened = inference.open_source(str(tmp_path / "mixed"))
+    with pytest.raises(ValueError, match="mixed: frame img_002.png has size"):
+        list(inference.windows(opened.frames, source="mixed"))
 
 
 def test_intrinsics_from_flags_calib_and_default(tmp_path):
