@@ -140,6 +140,30 @@ def _split_maps(stack: np.ndarray) -> dict[str, np.ndarray]:
     }
 
 
+class _Post:
+    """Results -> maps at the image resolution as numpy -> the HDF5 and picture sinks (a thread of its
+    own: on a CPU the upsampling and geometry run beside the network's next time step)."""
+
+    def __init__(self, h5_sink: _Sink, pic_sink: _Sink | None, *, k: torch.Tensor, k_orig: np.ndarray,
+                 image_hw, baseline: float) -> None:
+        self.h5_sink, self.pic_sink, self.k, self.k_orig = h5_sink, pic_sink, k, k_orig
+        self.image_hw, self.baseline = image_hw, baseline
+
+    def __call__(self, item) -> None:
+        index, name, image, result = item
+        if isinstance(result[1], torch.cuda.Event):
+            host, ready = result
+            ready.synchronize()
+            stack = host.numpy()
+        else:
+            with torch.inference_mode():
+                stack = _result_maps(*result, self.k, self.image_hw, self.baseline).numpy()
+        arrays = _split_maps(stack)
+        self.h5_sink.put({**arrays, "frame_names": name, "frame_index": index})
+        if self.pic_sink is not None:
+            self.pic_sink.put((index, name, image, arrays, self.k_orig))
+
+
 class _Pictures:
     """Panel PNGs, point clouds and video frames of each result (runs in a writer thread)."""
 
@@ -186,7 +210,7 @@ def run_inference(model: torch.nn.Module, source: inference.FrameSource, out: Pa
     baseline = float(getattr(model, "baseline", geometry.KITTI_BASELINE))
     pin = device.type == "cuda"
     reader = _Prefetch(source.frames, transform=lambda item: (*item, _to_tensor(item[1], pin)))
-    writer = h5_sink = pic_sink = None
+    writer = h5_sink = pic_sink = post = None
     pictures = _Pictures(out, options, fps=source.fps or 10.0)
     progress = tqdm(desc=f"infer ({options.mode})", unit="frame", total=source.total,
                     disable=not options.progress)
@@ -211,30 +235,36 @@ def run_inference(model: torch.nn.Module, source: inference.FrameSource, out: Pa
                 writer = h5io.PredictionWriter(out / "predictions.h5", attrs=attrs)
                 h5_sink = _Sink(writer.append, name="infer-h5")
                 pic_sink = _Sink(pictures, name="infer-pictures")
+                draw = options.pictures or options.video or options.ply
+                post = _Sink(_Post(h5_sink, pic_sink if draw else None, k=k_dev, k_orig=k_orig,
+                                   image_hw=image_hw, baseline=baseline), name="infer-post")
             frame = tensor.to(device, non_blocking=True).permute(2, 0, 1)[None].float().div_(255.0)
             frame = inference.resize_frame(frame, hw)
             with torch.inference_mode():
                 result = predictor.push(frame)
-                if result is not None:
-                    maps = _result_maps(*result, k_dev, image_hw, baseline).cpu().numpy()
+                if result is not None and device.type == "cuda":
+                    # upsampled on the GPU, copied to pinned memory without waiting: the post thread
+                    # waits for the copy while this thread launches the next time step
+                    stack = _result_maps(*result, k_dev, image_hw, baseline)
+                    host = torch.empty(stack.shape, dtype=stack.dtype, pin_memory=True)
+                    host.copy_(stack, non_blocking=True)
+                    ready = torch.cuda.Event()
+                    ready.record()
+                    result = (host, ready)
             if result is not None:
-                p_index, p_name, p_image = previous
-                arrays = _split_maps(maps)
-                h5_sink.put({**arrays, "frame_names": p_name, "frame_index": p_index})
-                if options.pictures or options.video or options.ply:
-                    pic_sink.put((p_index, p_name, p_image, arrays, k_orig))
+                post.put((*previous, result))
                 frames_out += 1
             previous = (index, name, image)
             frames_in += 1
             progress.update(1)
-        for sink in (h5_sink, pic_sink):
+        for sink in (post, h5_sink, pic_sink):
             sink.close()
         ok = True
     finally:
         progress.close()
         reader.close()
         if not ok:
-            for sink in (h5_sink, pic_sink):
+            for sink in (post, h5_sink, pic_sink):
                 if sink is not None:
                     with contextlib.suppress(BaseException):  # the first error is the one raised
                         sink.close()

@@ -1,0 +1,144 @@
+"""Benchmark ``mmsf infer``: frames/s of the whole stream-mode run (decoding, network, HDF5 writing and
+pictures in their threads) against one bare model time step on the same frames, and against window mode.
+
+    .venv/bin/python bench/infer.py                         # CPU default: 64x208 network, 128x416 frames
+    .venv/bin/python bench/infer.py --size 256x832 --image-size 375x1242 --frames 60 --device cuda
+
+Per round the three are run back to back on the same PNG sequence (rounds alternate the order, so a
+shared machine's load drifts affect all alike); the ratios are per round, then the median is taken:
+
+* bare: ``model.stream_step`` on frames decoded, resized and on the device beforehand (no flip
+  post-processing, nothing written) — the network's cost of one new frame;
+* stream: ``infer_engine.run_inference`` in stream mode from PNG files to ``predictions.h5`` (+ the panel
+  PNGs with ``--pictures``), no flip post-processing;
+* window: the same in window mode (5 encoder passes and 3 time steps per frame).
+
+Targets: stream / bare >= 0.8, stream / window >= 2.5.
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from mmsf.data.synthetic_render import render_image
+from mmsf.data.synthetic_scene import make_drive_scene
+from mmsf.evaluation import infer_engine, inference
+from mmsf.models import build_model
+
+
+def parse_size(text: str) -> tuple[int, int]:
+    h, w = text.lower().split("x")
+    return int(h), int(w)
+
+
+def sync(device: torch.device) -> None:
+    if device.type == "cuda":
+        torch.cuda.synchronize()
+
+
+def write_sequence(folder: Path, *, frames: int, hw: tuple[int, int]) -> np.ndarray:
+    """Render a synthetic drive as PNGs; returns its intrinsics."""
+    scene = make_drive_scene(seed=11, drive_index=1, num_frames=frames, anchor_frames=(frames // 2,),
+                             height=hw[0], width=hw[1])
+    for i in range(frames):
+        image = render_image(scene, i, right=False)
+        cv2.imwrite(str(folder / f"{i:06d}.png"), cv2.cvtColor(image, cv2.COLOR_RGB2BGR))
+    return scene.k
+
+
+def bare_steps(model, folder: Path, k_image: np.ndarray, *, hw, device) -> float:
+    """Seconds of the bare time steps over the sequence (frames prepared beforehand)."""
+    from mmsf.data.kitti_raw import read_image
+
+    images = [read_image(p) for p in sorted(folder.glob("*.png"))]
+    k_net = inference.network_intrinsics(k_image, images[0].shape[:2], hw)
+    k = torch.as_tensor(k_net, dtype=torch.float32, device=device)[None]
+    frames = [inference.resize_frame(torch.from_numpy(im).to(device).permute(2, 0, 1)[None].float() / 255, hw)
+              for im in images]
+    sync(device)
+    start = time.perf_counter()
+    state = None
+    with torch.inference_mode():
+        for frame in frames:
+            _, state = model.stream_step(frame, k, state)
+    sync(device)
+    return time.perf_counter() - start
+
+
+def engine_run(model, folder: Path, out: Path, k_image, *, hw, device, mode, pictures) -> float:
+    source = inference.open_source(str(folder), min_frames=inference.MIN_FRAMES[mode])
+    options = infer_engine.InferOptions(mode=mode, flip_pp=False, pictures=pictures, progress=False)
+    intrinsics = f"{k_image[0, 0]},{k_image[1, 1]},{k_image[0, 2]},{k_image[1, 2]}"
+    sync(device)
+    start = time.perf_counter()
+    result = infer_engine.run_inference(model, source, out, hw=hw, device=device, intrinsics=intrinsics,
+                                        calib=None, options=options)
+    sync(device)
+    assert result.frames_in == len(list(folder.glob("*.png")))
+    return time.perf_counter() - start
+
+
+def main() -> None:
+    parser = argparse.ArgumentParser(description=__doc__,
+                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--preset", default="mmsf")
+    parser.add_argument("--size", type=parse_size, default=(64, 208), help="network input HxW")
+    parser.add_argument("--image-size", type=parse_size, default=(128, 416), help="frame HxW")
+    parser.add_argument("--frames", type=int, default=20)
+    parser.add_argument("--rounds", type=int, default=3)
+    parser.add_argument("--device", default="cpu")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads on CPU")
+    parser.add_argument("--pictures", action="store_true", help="also draw the panel PNG of every frame")
+    args = parser.parse_args()
+    device = torch.device(args.device)
+    if device.type == "cpu":
+        torch.set_num_threads(args.threads)
+    torch.manual_seed(0)
+    model = build_model(args.preset).to(device).eval()
+    with tempfile.TemporaryDirectory(prefix="bench_infer_") as tmp:
+        folder = Path(tmp) / "seq"
+        folder.mkdir()
+        k = write_sequence(folder, frames=args.frames, hw=args.image_size)
+        common = dict(hw=args.size, device=device)
+
+        def runs():
+            return {
+                "bare": lambda: bare_steps(model, folder, k, **common),
+                "stream": lambda: engine_run(model, folder, Path(tmp) / "s", k, mode="stream",
+                                             pictures=args.pictures, **common),
+                "window": lambda: engine_run(model, folder, Path(tmp) / "w", k, mode="window",
+                                             pictures=args.pictures, **common),
+            }
+
+        for fn in runs().values():  # warm-up
+            fn()
+        rounds = []
+        for r in range(args.rounds):
+            items = list(runs().items())
+            order = items if r % 2 == 0 else items[::-1]
+            rounds.append({name: fn() for name, fn in order})
+    n = args.frames
+    names = ("bare", "stream", "window")
+    fps = {name: sorted(n / rd[name] for rd in rounds)[len(rounds) // 2] for name in names}
+    vs_bare = sorted(rd["bare"] / rd["stream"] for rd in rounds)[len(rounds) // 2]
+    vs_window = sorted(rd["window"] / rd["stream"] for rd in rounds)[len(rounds) // 2]
+    where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu, {args.threads} thread(s)"
+    setting = (f"{args.preset} at {args.size[0]}x{args.size[1]}, frames {args.image_size[0]}x"
+               f"{args.image_size[1]}, {n} frames, {args.rounds} rounds, {where}, "
+               f"pictures {'on' if args.pictures else 'off'}")
+    print(setting)
+    for name in ("bare", "stream", "window"):
+        print(f"  {name:7s} {fps[name]:8.2f} frames/s")
+    print(f"  stream / bare time step: {vs_bare:.2f}x (target >= 0.8)")
+    print(f"  stream / window:         {vs_window:.2f}x (target >= 2.5)")
+
+
+if __name__ == "__main__":
+    main()
