@@ -28,7 +28,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--out", required=True, help="output folder (predictions.h5 and the extras)")
     parser.add_argument("--mode", choices=("auto", "stream", "window"), default="auto",
                         help="stream: online, one time step per frame; window: 5-frame clips as evaluate "
-                             "runs them; auto (default): stream when the input has more than 5 frames")
+                             "runs them; auto (default): window for exactly 5 frames (one clip) or a model "
+                             "that cannot stream, else stream")
     parser.add_argument("--reset-every", type=int, default=DEFAULT_RESET_EVERY,
                         help="stream mode: drop the recurrent states every N time steps "
                              f"(0 = never; default {DEFAULT_RESET_EVERY})")

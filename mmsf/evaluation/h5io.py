@@ -109,6 +109,7 @@ class PredictionWriter:
         self._file.attrs["format_version"] = FORMAT_VERSION
         self._keys: dict[str, str] | None = None  # dataset name -> "array" | "str" | "int"
         self._hw: tuple[int, int] | None = None  # frame size of the chunks
+        self._dtypes: dict[str, np.dtype] = {}  # stored dtype of each map
         self.frames = 0
         self.update_attrs(attrs or {})
 
@@ -132,9 +133,8 @@ class PredictionWriter:
         hw = self._frame_hw(arrays, row)
         compressed = {}
         if hw == self._hw:  # full chunk: compress in the pool, write the chunk as it is
-            compressed = dict(zip(arrays, self._pool.map(
-                lambda kv: _shuffle_deflate(kv[1].astype(self._file[kv[0]].dtype, copy=False), self._level),
-                arrays.items())))
+            typed = [a.astype(self._dtypes[k], copy=False) for k, a in arrays.items()]
+            compressed = dict(zip(arrays, self._pool.map(lambda a: _shuffle_deflate(a, self._level), typed)))
         for name, kind in self._keys.items():
             ds = self._file[name]
             ds.resize(row + 1, axis=0)
@@ -221,6 +221,7 @@ class PredictionWriter:
                 if array.dtype.kind not in "bfiu":
                     raise ValueError(f"{self.path}: {name!r} has dtype {array.dtype}, expected numbers")
                 keys[name] = "array"
+                self._dtypes[name] = np.dtype(dtype)
                 self._hw = self._hw or tuple(array.shape[:2])
                 self._file.create_dataset(
                     name, shape=(0, *array.shape), maxshape=(None, None, None, *array.shape[2:]),
