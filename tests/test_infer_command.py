@@ -62,9 +62,10 @@ def _argv(world, images, out, *extra):
             "--intrinsics", world["intrinsics"], "--quiet", *extra]
 
 
-def _reference(model, images, k_image, *, mode, flip_pp):
+def _reference(model, images, k_image, *, mode, flip_pp, reset_every=0):
     """The model's own outputs at the image resolution: ``stream`` = one forward over the whole sequence
-    (the recurrence runs through), ``window`` = the last triplet of each 5-frame clip."""
+    (the recurrence runs through) or, with ``reset_every``, ``stream_step`` with the states dropped every
+    N steps; ``window`` = the last triplet of each 5-frame clip."""
     hw = images[0].shape[:2]
     k = torch.as_tensor(k_image, dtype=torch.float32)[None].clone()
     k[:, 0] *= (NET_HW[1] - 1) / (hw[1] - 1)
@@ -73,7 +74,17 @@ def _reference(model, images, k_image, *, mode, flip_pp):
     frames = F.interpolate(frames, size=NET_HW, mode="bilinear", align_corners=True)[None]
     run = (lambda x: flip_postprocess(model, x, k)) if flip_pp else (lambda x: model(x, k))
     with torch.inference_mode():
-        if mode == "stream":
+        if mode == "stream" and reset_every:
+            assert not flip_pp
+            state, disp, sf = None, [], []
+            for t in range(frames.shape[1]):
+                reset = state is not None and state.steps > 0 and state.steps % reset_every == 0
+                out, state = model.stream_step(frames[:, t], k, state, reset=reset)
+                if out is not None:
+                    disp.append(out.disparity[0][0])
+                    sf.append(out.sceneflow_forward[0][0])
+            disp, sf = torch.cat(disp), torch.cat(sf)
+        elif mode == "stream":
             out = run(frames)
             disp, sf = out.disparity[0][0], out.sceneflow_forward[0][0]
         else:
@@ -85,8 +96,9 @@ def _reference(model, images, k_image, *, mode, flip_pp):
     return disp.numpy(), sf.numpy()
 
 
-def _check_file(path, world, images, *, mode, flip_pp, names):
-    ref_disp, ref_sf = _reference(world["model"], images, world["k"], mode=mode, flip_pp=flip_pp)
+def _check_file(path, world, images, *, mode, flip_pp, names, reset_every=0):
+    ref_disp, ref_sf = _reference(world["model"], images, world["k"], mode=mode, flip_pp=flip_pp,
+                                  reset_every=reset_every)
     with h5py.File(path, "r") as f:
         assert list(f["frame_names"].asstr()[:]) == names
         n = len(names)
@@ -119,7 +131,7 @@ def _check_file(path, world, images, *, mode, flip_pp, names):
 def test_infer_synthetic_sequence_both_modes(world, tmp_path, mode):
     out = tmp_path / mode
     flip = mode == "window"  # one mode with, one without flip post-processing
-    extra = ["--mode", mode, "--pictures", "--ply"] + ([] if flip else ["--no-flip-pp"])
+    extra = ["--mode", mode, "--pictures", "--ply", "--reset-every", "0"] + ([] if flip else ["--no-flip-pp"])
     assert run_command(infer, _argv(world, world["seq"], out, *extra)) == 0
     first = 1 if mode == "stream" else 3
     names = [f"{i:06d}.png" for i in range(first, FRAMES - 1)]
@@ -149,7 +161,9 @@ def test_infer_video_file_both_modes(world, tmp_path, mode):
     assert run_command(infer, _argv(world, video, out, "--mode", mode, "--no-flip-pp", "--video")) == 0
     first = 1 if mode == "stream" else 3
     names = [f"drive.avi#{i}" for i in range(first, FRAMES - 1)]
-    _check_file(out / "predictions.h5", world, decoded, mode=mode, flip_pp=False, names=names)
+    # the default --reset-every (3) in stream mode
+    _check_file(out / "predictions.h5", world, decoded, mode=mode, flip_pp=False, names=names,
+                reset_every=infer.DEFAULT_RESET_EVERY if mode == "stream" else 0)
     capture = cv2.VideoCapture(str(out / "overlay.mp4"))
     count = 0
     while (got := capture.read())[0]:

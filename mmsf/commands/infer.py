@@ -18,7 +18,10 @@ from __future__ import annotations
 
 import argparse
 
-DEFAULT_RESET_EVERY = 0
+# Measured best on fresh synthetic drives (README, "Inference"): a model trained on 5-frame clips has seen
+# recurrent states at most 2 time steps old; resetting every 3 steps keeps them in that range (D1 on par
+# with window mode), while states carried on for good drift (D1 27 -> 75 % after 10-20 frames).
+DEFAULT_RESET_EVERY = 3
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -31,8 +34,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "runs them; auto (default): window for exactly 5 frames (one clip) or a model "
                              "that cannot stream, else stream")
     parser.add_argument("--reset-every", type=int, default=DEFAULT_RESET_EVERY,
-                        help="stream mode: drop the recurrent states every N time steps "
-                             f"(0 = never; default {DEFAULT_RESET_EVERY})")
+                        help="stream mode: drop the recurrent states every N time steps (0 = never; "
+                             f"default {DEFAULT_RESET_EVERY}, the ages of state a 5-frame training clip has)")
     parser.add_argument("--intrinsics", default=None, help="fx,fy,cx,cy in px at the images' resolution")
     parser.add_argument("--calib", default=None, help="KITTI calib_cam_to_cam.txt (P_rect_02)")
     parser.add_argument("--height", type=int, default=None,
