@@ -72,9 +72,10 @@ def bare_steps(model, folder: Path, k_image: np.ndarray, *, hw, device) -> float
     return time.perf_counter() - start
 
 
-def engine_run(model, folder: Path, out: Path, k_image, *, hw, device, mode, pictures) -> float:
+def engine_run(model, folder: Path, out: Path, k_image, *, hw, device, mode, pictures, compression) -> float:
     source = inference.open_source(str(folder), min_frames=inference.MIN_FRAMES[mode])
-    options = infer_engine.InferOptions(mode=mode, flip_pp=False, pictures=pictures, progress=False)
+    options = infer_engine.InferOptions(mode=mode, flip_pp=False, pictures=pictures, progress=False,
+                                        compression=compression)
     intrinsics = f"{k_image[0, 0]},{k_image[1, 1]},{k_image[0, 2]},{k_image[1, 2]}"
     sync(device)
     start = time.perf_counter()
@@ -96,6 +97,7 @@ def main() -> None:
     parser.add_argument("--device", default="cpu")
     parser.add_argument("--threads", type=int, default=1, help="torch threads on CPU")
     parser.add_argument("--pictures", action="store_true", help="also draw the panel PNG of every frame")
+    parser.add_argument("--h5-compression", choices=("gzip", "lzf", "none"), default="gzip")
     args = parser.parse_args()
     device = torch.device(args.device)
     if device.type == "cpu":
@@ -107,14 +109,15 @@ def main() -> None:
         folder.mkdir()
         k = write_sequence(folder, frames=args.frames, hw=args.image_size)
         common = dict(hw=args.size, device=device)
+        compression = None if args.h5_compression == "none" else args.h5_compression
 
         def runs():
             return {
                 "bare": lambda: bare_steps(model, folder, k, **common),
                 "stream": lambda: engine_run(model, folder, Path(tmp) / "s", k, mode="stream",
-                                             pictures=args.pictures, **common),
+                                             pictures=args.pictures, compression=compression, **common),
                 "window": lambda: engine_run(model, folder, Path(tmp) / "w", k, mode="window",
-                                             pictures=args.pictures, **common),
+                                             pictures=args.pictures, compression=compression, **common),
             }
 
         for fn in runs().values():  # warm-up
@@ -132,7 +135,7 @@ def main() -> None:
     where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu, {args.threads} thread(s)"
     setting = (f"{args.preset} at {args.size[0]}x{args.size[1]}, frames {args.image_size[0]}x"
                f"{args.image_size[1]}, {n} frames, {args.rounds} rounds, {where}, "
-               f"pictures {'on' if args.pictures else 'off'}")
+               f"pictures {'on' if args.pictures else 'off'}, predictions.h5 {args.h5_compression}")
     print(setting)
     for name in ("bare", "stream", "window"):
         print(f"  {name:7s} {fps[name]:8.2f} frames/s")

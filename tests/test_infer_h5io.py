@@ -52,6 +52,19 @@ def test_writer_layout_read_back_with_plain_h5py(tmp_path):
         assert reader[2]["frame_names"] == "000002.png"
 
 
+@pytest.mark.parametrize("compression", ["lzf", None])
+def test_other_compressions_read_back_exactly(tmp_path, compression):
+    rng = np.random.default_rng(3)
+    frames = [_frame(rng) for _ in range(2)]
+    with h5io.PredictionWriter(tmp_path / "p.h5", compression=compression) as writer:
+        for f in frames:
+            writer.append(f)
+    with h5py.File(tmp_path / "p.h5", "r") as f:
+        assert f["sceneflow"].compression == compression
+        np.testing.assert_array_equal(f["sceneflow"][1], frames[1]["sceneflow"])
+        np.testing.assert_array_equal(f["valid"][0], frames[0]["valid"])
+
+
 def test_frames_of_different_sizes_are_padded_and_cropped_back(tmp_path):
     rng = np.random.default_rng(1)
     small, large = _frame(rng, 10, 18), _frame(rng, 12, 22)

@@ -10,6 +10,7 @@ import time
 from pathlib import Path
 
 import cv2
+import h5py
 import numpy as np
 import pytest
 import torch
@@ -68,7 +69,9 @@ def test_too_few_frames_per_mode(ckpt, tmp_path):
     four = write_frames(tmp_path / "four", 4)
     with pytest.raises(ValueError, match=r"four: found 4 frame\(s\), need at least 5 for --mode window"):
         _infer(ckpt, four, tmp_path / "o", "--mode", "window")
-    assert _infer(ckpt, four, tmp_path / "o4", "--mode", "stream") == 0  # frames 1 and 2 get results
+    assert _infer(ckpt, four, tmp_path / "o4", "--mode", "stream", "--h5-compression", "lzf") == 0
+    with h5py.File(tmp_path / "o4" / "predictions.h5", "r") as f:  # frames 1 and 2 get results
+        assert list(f["frame_index"][:]) == [1, 2] and f["depth"].compression == "lzf"
 
 
 def test_video_with_too_few_frames_and_unreadable_inputs(ckpt, tmp_path):

@@ -47,6 +47,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--video", action="store_true", help="also write the overlay video OUT/overlay.mp4")
     parser.add_argument("--video-format", choices=("mp4", "avi"), default="mp4",
                         help="mp4 (MPEG-4, mp4v) or avi (Motion JPEG)")
+    parser.add_argument("--h5-compression", choices=("gzip", "lzf", "none"), default="gzip",
+                        help="predictions.h5 compression: gzip (default, any HDF5 reader), lzf (faster, "
+                             "h5py's filter), none (fastest, largest)")
     parser.add_argument("--ply", action="store_true", help="also write coloured point clouds")
     parser.add_argument("--ascii-ply", action="store_true", help="ASCII instead of binary .ply")
     parser.add_argument("--no-flip-pp", action="store_true",
@@ -85,6 +88,7 @@ def run(args: argparse.Namespace) -> int:
         mode=mode, reset_every=args.reset_every, flip_pp=not args.no_flip_pp, pictures=args.pictures,
         video=out / f"overlay.{args.video_format}" if args.video else None, ply=args.ply,
         ascii_ply=args.ascii_ply, progress=not args.quiet,
+        compression=None if args.h5_compression == "none" else args.h5_compression,
         attrs={"checkpoint": str(Path(args.checkpoint).resolve()),
                "checkpoint_sha256": session.file_sha256(args.checkpoint), "preset": preset,
                "mmsf_version": mmsf.__version__},

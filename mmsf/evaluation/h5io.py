@@ -86,17 +86,21 @@ class PredictionWriter:
     """Append per-frame predictions to ``path`` (see the module docstring for the layout).
 
     ``attrs``: file attributes, set at once (``update_attrs`` adds more before ``close``).
-    ``compression_level``: deflate level 0-9 (1 is fast and already removes most redundancy).
-    ``threads``: compression threads per frame. Use as a context manager, or call ``close()`` (keeps
+    ``compression``: "gzip" (shuffle + deflate at ``compression_level`` 0-9, readable by any HDF5 reader),
+    "lzf" (h5py's own filter: ~2x faster, readable wherever h5py is) or None (uncompressed, fastest).
+    ``threads``: gzip compression threads per frame. Use as a context manager, or call ``close()`` (keeps
     the file) / ``abort()`` (removes the temporary file); leaving the block with an exception aborts.
     """
 
     def __init__(self, path: str | os.PathLike, *, attrs: dict | None = None, compression_level: int = 1,
-                 threads: int = 4) -> None:
+                 threads: int = 4, compression: str | None = "gzip") -> None:
         import h5py
 
         if not 0 <= compression_level <= 9:
             raise ValueError(f"compression_level must be 0..9, got {compression_level}")
+        if compression not in ("gzip", "lzf", None):
+            raise ValueError(f"compression must be 'gzip', 'lzf' or None, got {compression!r}")
+        self._compression = compression
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
@@ -132,7 +136,7 @@ class PredictionWriter:
         arrays = {k: np.asarray(v) for k, v in frame.items() if self._keys[k] == "array"}
         hw = self._frame_hw(arrays, row)
         compressed = {}
-        if hw == self._hw:  # full chunk: compress in the pool, write the chunk as it is
+        if hw == self._hw and self._compression == "gzip":  # full chunk: compress in the pool, write as is
             typed = [a.astype(self._dtypes[k], copy=False) for k, a in arrays.items()]
             compressed = dict(zip(arrays, self._pool.map(lambda a: _shuffle_deflate(a, self._level), typed)))
         for name, kind in self._keys.items():
@@ -225,8 +229,10 @@ class PredictionWriter:
                 self._hw = self._hw or tuple(array.shape[:2])
                 self._file.create_dataset(
                     name, shape=(0, *array.shape), maxshape=(None, None, None, *array.shape[2:]),
-                    dtype=dtype, chunks=(1, *array.shape), shuffle=True, compression="gzip",
-                    compression_opts=self._level, fillvalue=False if dtype == np.bool_ else np.nan)
+                    dtype=dtype, chunks=(1, *array.shape), shuffle=self._compression == "gzip",
+                    compression=self._compression,
+                    compression_opts=self._level if self._compression == "gzip" else None,
+                    fillvalue=False if dtype == np.bool_ else np.nan)
                 if name in UNITS:
                     self._file[name].attrs["units"] = UNITS[name]
                     units[name] = UNITS[name]

@@ -107,6 +107,7 @@ class InferOptions:
     ascii_ply: bool = False
     progress: bool = True
     attrs: dict = field(default_factory=dict)  # extra HDF5 attributes (checkpoint, preset, ...)
+    compression: str | None = "gzip"  # predictions.h5: gzip | lzf | None
 
 
 @dataclass
@@ -232,7 +233,8 @@ def run_inference(model: torch.nn.Module, source: inference.FrameSource, out: Pa
                          "baseline": baseline, "network_hw": list(hw), "image_hw": list(image_hw),
                          "mode": options.mode, "reset_every": options.reset_every,
                          "flip_postprocessing": options.flip_pp, "source": str(source.source)}
-                writer = h5io.PredictionWriter(out / "predictions.h5", attrs=attrs)
+                writer = h5io.PredictionWriter(out / "predictions.h5", attrs=attrs,
+                                               compression=options.compression)
                 h5_sink = _Sink(writer.append, name="infer-h5")
                 pic_sink = _Sink(pictures, name="infer-pictures")
                 draw = options.pictures or options.video or options.ply
