@@ -55,9 +55,12 @@ def test_calib_intrinsics_reach_the_network(setup, calib_hw):
     assert _run([*common, "--out", tmp_path / "out", "--calib", calib]) == 0
     assert len(seen) == 1  # one 5-frame window, one plain forward
     k = seen[0][0].double()
-    # focal lengths scale with the size: calib -> images -> network input
-    assert k[0, 0].item() == pytest.approx(fx * IMAGE_HW[1] / calib_hw[1] * NET_HW[1] / IMAGE_HW[1])
-    assert k[1, 1].item() == pytest.approx(fy * IMAGE_HW[0] / calib_hw[0] * NET_HW[0] / IMAGE_HW[0])
+    # focal lengths scale with the size: calib -> images (W'/W), images -> network input (the corners-aligned
+    # resize of the evaluation loader: (W'-1)/(W-1))
+    sx = IMAGE_HW[1] / calib_hw[1] * (NET_HW[1] - 1) / (IMAGE_HW[1] - 1)
+    sy = IMAGE_HW[0] / calib_hw[0] * (NET_HW[0] - 1) / (IMAGE_HW[0] - 1)
+    assert k[0, 0].item() == pytest.approx(fx * sx)
+    assert k[1, 1].item() == pytest.approx(fy * sy)
     assert k[2].tolist() == [0.0, 0.0, 1.0]
 
 
