@@ -16,6 +16,7 @@ with the package's metric code. No network runs, so every test takes well under 
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 
 import cv2
@@ -370,8 +371,12 @@ def test_empty_shard_set_is_an_error(world, tmp_path):
     data = _one_scene_set(world, tmp_path / "empty", ["kitti2015-000000"])
     index = json.loads((data / "index.json").read_text())
     for shard in index["shards"]:
-        with tarfile.open(data / shard["name"], "w"):
-            pass  # a valid tar holding no sample
+        path = data / shard["name"]
+        with tarfile.open(path, "w"):
+            pass  # a valid tar holding no sample, recorded as such (the reader checks size and members)
+        shard.update(bytes=path.stat().st_size, sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
+                     member_crc32={}, samples=0)
+    (data / "index.json").write_text(json.dumps(index))
     common = ["--checkpoint", str(world["ckpt"]), "--data", str(data), "--device", "cpu", "--quiet"]
     with pytest.raises(ValueError, match="no samples evaluated"):
         run_command(evaluate, [*common, "--out", str(tmp_path / "m.json")])
