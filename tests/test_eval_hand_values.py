@@ -16,7 +16,6 @@ with the package's metric code. No network runs, so every test takes well under 
 from __future__ import annotations
 
 import argparse
-import hashlib
 import json
 
 import cv2
@@ -24,6 +23,7 @@ import numpy as np
 import pytest
 import torch
 from torch import nn
+from train_fixtures import empty_shard_set
 
 from mmsf.commands import evaluate, export_kitti, make_baseline, shard_kitti2015
 from mmsf.data import kitti2015
@@ -366,17 +366,8 @@ def test_duplicate_kitti_id_is_an_error(world, tmp_path):
 
 
 def test_empty_shard_set_is_an_error(world, tmp_path):
-    import tarfile
-
     data = _one_scene_set(world, tmp_path / "empty", ["kitti2015-000000"])
-    index = json.loads((data / "index.json").read_text())
-    for shard in index["shards"]:
-        path = data / shard["name"]
-        with tarfile.open(path, "w"):
-            pass  # a valid tar holding no sample, recorded as such (the reader checks size and members)
-        shard.update(bytes=path.stat().st_size, sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
-                     member_crc32={}, samples=0)
-    (data / "index.json").write_text(json.dumps(index))
+    empty_shard_set(data)
     common = ["--checkpoint", str(world["ckpt"]), "--data", str(data), "--device", "cpu", "--quiet"]
     with pytest.raises(ValueError, match="no samples evaluated"):
         run_command(evaluate, [*common, "--out", str(tmp_path / "m.json")])

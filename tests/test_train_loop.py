@@ -5,7 +5,14 @@ from __future__ import annotations
 import pytest
 import torch
 from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
-from train_fixtures import conv_dtype_spy, read_log, run_command, tiny_selfsup_config, write_raw_shards
+from train_fixtures import (
+    conv_dtype_spy,
+    empty_shard_set,
+    read_log,
+    run_command,
+    tiny_selfsup_config,
+    write_raw_shards,
+)
 
 from mmsf.config import load_config
 from mmsf.models import load_checkpoint, read_checkpoint
@@ -223,7 +230,7 @@ def test_non_finite_steps_in_a_row_abort_the_run(tmp_path, shards, monkeypatch):
     config = tiny_selfsup_config(
         tmp_path / "exp.yaml", total_steps=6, milestones=(5,), ckpt_interval=2, val_interval=0
     )
-    with pytest.raises(RuntimeError, match="3 consecutive steps with non-finite gradients"):
+    with pytest.raises(RuntimeError, match="3 consecutive steps with a non-finite loss or gradients"):
         _train(config, tmp_path / "run", shards[:1] + (None,))
     train = [r for r in read_log(tmp_path / "run" / "train_log.jsonl") if r["event"] == "train"]
     assert [r["step"] for r in train] == [1, 2]  # two skips are tolerated, the third is not
@@ -234,14 +241,8 @@ def test_non_finite_steps_in_a_row_abort_the_run(tmp_path, shards, monkeypatch):
 
 
 def test_validation_without_clips_is_an_error(tmp_path, shards):
-    import tarfile
-
-    from mmsf.data.shards import read_index
-
     empty = write_raw_shards(tmp_path / "empty", num_clips=1, num_shards=1)
-    for entry in read_index(empty)["shards"]:
-        with tarfile.open(empty / entry["name"], "w"):
-            pass  # a readable tar without a single clip
+    empty_shard_set(empty)  # readable tars without a single clip
     config = tiny_selfsup_config(tmp_path / "exp.yaml", total_steps=2, milestones=(1,), val_interval=1)
     with pytest.raises(RuntimeError, match="validation yielded no clips"):
         _train(config, tmp_path / "run", (shards[0], empty))

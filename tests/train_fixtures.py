@@ -187,3 +187,20 @@ def conv_dtype_spy(monkeypatch, module):
             real = getattr(module, name)
             monkeypatch.setattr(module, name, lambda *a, _real=real, **k: spy(_real(*a, **k)))
     return calls
+
+
+def empty_shard_set(shard_dir: Path) -> None:
+    """Replace every tar of a shard set by a valid tar holding no sample, recorded as such in its index
+    (the lazy reader checks each tar's size and members against ``index.json``)."""
+    import hashlib
+    import json
+    import tarfile
+
+    index = json.loads((shard_dir / "index.json").read_text())
+    for shard in index["shards"]:
+        path = shard_dir / shard["name"]
+        with tarfile.open(path, "w"):
+            pass
+        shard.update(bytes=path.stat().st_size, sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
+                     member_crc32={}, samples=0)
+    (shard_dir / "index.json").write_text(json.dumps(index))
