@@ -85,10 +85,20 @@ class SelfSupLossConfig:
     # bilinear weights round to 1 - 1ulp (README "Deviations"). ``RELEASED_SELFSUP_LOSS`` sets both.
     released_disparity_warp: bool = False
     inside_tolerance: float = 1e-4
+    # Training in the wild (supplementary "Self-Supervised Learning in the Wild", eq. 15; released
+    # --calculate_disparity_scale): the disparity term sees a * d + b, a and b fitted per stereo pair
+    # against the network's own stereo flow (mmsf.models.wild.fit_batch_scale, done by the training step
+    # and passed as ``selfsup_loss(disparity_scale=...)``); the scene-flow terms keep the normalised d.
+    # Use with a model built with disparity_normalization (preset ``wild``). fit_min_pixels: fewer valid
+    # pseudo-disparity pixels than this give the scale-only fallback (mmsf.losses.disparity_fit).
+    disparity_fit: bool = False
+    fit_min_pixels: int = 64
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.inside_tolerance < 1.0:
             raise ValueError(f"loss.inside_tolerance must be in [0, 1), got {self.inside_tolerance}")
+        if self.fit_min_pixels < 2:
+            raise ValueError(f"loss.fit_min_pixels must be >= 2, got {self.fit_min_pixels}")
 
 
 RELEASED_SELFSUP_LOSS = SelfSupLossConfig(official_border_propagation=True, released_disparity_warp=True,
@@ -165,20 +175,27 @@ def disparity_terms(
     beta: float,
     border: int,
     released_shift: bool = False,
+    scale: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Photometric and smoothness terms of the disparity loss at one scale.
 
     left, right ``(N, 3, H, W)``; disparity, disparity_right ``(N, 1, H, W)`` (fraction of width).
+    scale: (a, b) each ``(N,)``: the warp and the stereo mask use a * d + b (both views, released
+    depth_loss_left_img); the smoothness keeps the unscaled d, as released.
     Returns (photo, smooth, stereo visibility ``(N, 1, H, W)`` bool); smooth is not yet divided by 2^s.
     The stereo mask is always the disocclusion of the right disparity (paper supp.: O^disp from forward
     warping the right disparity), whatever ``occlusion`` the scene-flow terms use: a mask that depends
     on the estimate being trained (a left-right check on d_L) lets a wrong disparity hide itself by
     marking everything occluded.
     """
+    smoothed = disparity
+    if scale is not None:
+        a, b = (x.to(disparity.dtype).reshape(-1, 1, 1, 1) for x in scale)
+        disparity, disparity_right = a * disparity + b, a * disparity_right + b
     visible = stereo_disocclusion_mask(disparity_right=disparity_right)
     reconstructed = warp_right_to_left(right, disparity, released_shift=released_shift)
     photo = photometric(image=left, reconstructed=reconstructed, mask=visible, border=border)
-    smooth = edge_aware_smoothness(field=disparity, image=left, beta=beta)
+    smooth = edge_aware_smoothness(field=smoothed, image=left, beta=beta)
     return photo, smooth, visible
 
 
@@ -339,6 +356,7 @@ def selfsup_loss(
     detach_disparity: bool,
     config: SelfSupLossConfig,
     disparity_right_next: Sequence[torch.Tensor] | None = None,
+    disparity_scale: tuple[torch.Tensor, torch.Tensor] | None = None,
 ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
     """Self-supervised loss of one batch of clips.
 
@@ -348,6 +366,9 @@ def selfsup_loss(
     disparity_right: right-view disparities, same shapes as ``output.disparity``, flipped back, detached;
     disparity_right_next: the right view's ``disparity_next`` (two-frame baseline only).
     detach_disparity: detach the disparity inside the scene-flow loss only (released: first 2 epochs).
+    disparity_scale: with ``config.disparity_fit`` (and only then), (a, b) each ``(B, N)`` or ``(B*N,)``,
+    one per stereo pair of ``disparity_frames`` (``mmsf.models.wild.fit_batch_scale``); parts then also
+    hold "fit_a", "fit_b" (means).
     Returns (total scalar, parts) with parts "dp", "sf", "dp_photo", "dp_smooth", "sf_photo", "sf_point",
     "sf_smooth", "total" (detached; each part is the scale-weighted sum of its raw term, so that
     dp = dp_photo + 0.1 dp_smooth and sf = sf_photo + 0.2 sf_point + 1000 sf_smooth).
@@ -359,6 +380,7 @@ def selfsup_loss(
     if disps[0].shape[1] != len(layout.frames):
         raise ValueError(f"selfsup_loss: {disps[0].shape[1]} disparity time steps (disparity_next included) "
                          f"for {len(layout.frames)} frames of this layout; expected one per scene-flow step")
+    scale = _check_scale(disparity_scale, config, b * len(layout.frames))
     num_pairs = len(layout.src)
     photometric = PHOTOMETRIC_LOSSES[config.photometric]
     occlusion = OCCLUSION_MASKS[config.occlusion]
@@ -375,7 +397,8 @@ def selfsup_loss(
         images_l, images_r = _resize(left_c, (hs, ws)), _resize(right_c, (hs, ws))
         photo_d, smooth_d, visible = disparity_terms(
             left=images_l, right=images_r, disparity=_flat(disp), disparity_right=_flat(disps_r[s]),
-            photometric=photometric, beta=beta, border=border, released_shift=config.released_disparity_warp)
+            photometric=photometric, beta=beta, border=border, released_shift=config.released_disparity_warp,
+            scale=scale)
         smooth_d = smooth_d / 2**s
         dp_total = dp_total + weight * (photo_d + config.disp_smooth_weight * smooth_d)
 
@@ -407,4 +430,28 @@ def selfsup_loss(
 
     total = max_balance([sf_total, dp_total])
     parts = {"dp": dp_total.detach(), "sf": sf_total.detach(), **acc, "total": total.detach()}
+    if scale is not None:
+        parts["fit_a"], parts["fit_b"] = scale[0].mean().detach(), scale[1].mean().detach()
     return total, parts
+
+
+def disparity_frames(num_frames: int, output: Any) -> list[int]:
+    """Input frame of each disparity time step, in the order of the disparity-term pairs (``disparity``
+    then, for the two-frame baseline, ``disparity_next``): the stereo pairs whose scale
+    ``selfsup_loss(disparity_scale=...)`` expects, flattened sample-major."""
+    return _layout(num_frames, output.sceneflow_forward[0].shape[1], output.disparity_next is not None).frames
+
+
+def _check_scale(disparity_scale, config: SelfSupLossConfig, pairs: int):
+    if not config.disparity_fit:
+        if disparity_scale is not None:
+            raise ValueError("selfsup_loss: disparity_scale given but loss.disparity_fit is off")
+        return None
+    if disparity_scale is None:
+        raise ValueError("selfsup_loss: loss.disparity_fit is on but no disparity_scale (a, b) was given "
+                         "(mmsf.models.wild.fit_batch_scale)")
+    a, b_ = (torch.as_tensor(x).reshape(-1) for x in disparity_scale)
+    if a.numel() != pairs or b_.numel() != pairs:
+        raise ValueError(f"selfsup_loss: disparity_scale needs one (a, b) per stereo pair ({pairs}), got "
+                         f"{a.numel()} and {b_.numel()}")
+    return a.detach(), b_.detach()

@@ -11,6 +11,9 @@
   post-processing) mirror the principal point exactly (cx' = W - 1 - cx, released: W - cx).
 * ``official`` — every quirk of the released code, weight-compatible with its checkpoints
   (``mmsf import-official``); 7,536,920 parameters.
+* ``wild`` — ``mmsf`` with ``disparity_normalization``: training on stereo videos of unknown focal length
+  and baseline (supplementary "Self-Supervised Learning in the Wild"; ``mmsf.models.wild``). Its
+  disparity, depth and scene flow are up to scale; same weights as ``mmsf`` (``--init`` from it works).
 * ``constant`` — not a network: the reference predictor (``disparity=<fraction of width>``, zero
   scene flow) that evaluation compares every trained model against.
 * ablations of paper Table 5: ``baseline_2frame`` (2 frames, no LSTM, one cost volume per direction),
@@ -54,6 +57,9 @@ _PAPER = {
     "splat_metric_offset": 0.4,
     "keep_unused_lstm": False,  # create the never-used level-0 LSTM (released: True)
     "released_flip_intrinsics": False,  # flipped runs mirror cx to W - cx (released) instead of W - 1 - cx
+    # Training in the wild (supplementary; released --calculate_disparity_scale): layer-normalised
+    # disparity logits, so disparity, depth and scene flow are up to an unknown scale (mmsf.models.wild).
+    "disparity_normalization": False,
 }
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -64,6 +70,7 @@ PRESETS: dict[str, dict[str, Any]] = {
     "three_frame_no_lstm": dict(_PAPER, lstm=False),
     "lstm_no_warp": dict(_PAPER, propagation="none", validity="none"),
     "lstm_backward_warp": dict(_PAPER, propagation="backward", validity="none"),
+    "wild": dict(_PAPER, disparity_normalization=True),
 }
 
 
@@ -130,7 +137,8 @@ def build_model(preset: str = "mmsf", **overrides: Any) -> nn.Module:
     upconvs = nn.ModuleList(UpConv(feature, feature) for _ in range(v["num_levels"] - 1))
     common = dict(encoder=encoder, decoders=decoders, upconvs=upconvs, max_displacement=v["max_displacement"],
                   disparity_scale=v["disparity_scale"], baseline=v["baseline"],
-                  released_flip_intrinsics=v["released_flip_intrinsics"])
+                  released_flip_intrinsics=v["released_flip_intrinsics"],
+                  disparity_normalization=v["disparity_normalization"])
     if v["frames_per_step"] == 2:
         model = TwoFrameSceneFlow(**common)
     else:

@@ -87,6 +87,7 @@ class _SceneFlowBase(nn.Module):
         disparity_scale: float = 0.3,
         baseline: float = geometry.KITTI_BASELINE,
         released_flip_intrinsics: bool = False,
+        disparity_normalization: bool = False,
     ) -> None:
         super().__init__()
         if len(upconvs) != len(decoders) - 1:
@@ -103,6 +104,10 @@ class _SceneFlowBase(nn.Module):
         # Read by ``postprocess.flipped_forward``: the principal point of a mirrored image (cx' = W - cx as
         # released in augmentations.py / the flip intrinsics, else the exact W - 1 - cx).
         self.released_flip_intrinsics = released_flip_intrinsics
+        # Training in the wild (supplementary "Self-Supervised Learning in the Wild"; released
+        # ``--calculate_disparity_scale``): the disparity logit is layer-normalised over (C, H, W) per sample
+        # before the sigmoid, so the output is on a fixed, normalised scale (``mmsf.models.wild``).
+        self.disparity_normalization = disparity_normalization
 
     def _check_inputs(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> None:
         if not isinstance(frames, torch.Tensor) or frames.ndim != 5 or frames.shape[2] != 3:
@@ -152,7 +157,11 @@ class _SceneFlowBase(nn.Module):
         return F.leaky_relu(volume, LEAKY_SLOPE, inplace=True)
 
     def _disparity(self, logit: torch.Tensor) -> torch.Tensor:
-        return torch.sigmoid(at_least_float32(logit)) * self.disparity_scale
+        logit = at_least_float32(logit)
+        if self.disparity_normalization:
+            # released run_multi: nn.LayerNorm(dp_1.size()[1:], elementwise_affine=False) (eps 1e-5)
+            logit = F.layer_norm(logit, logit.shape[1:])
+        return torch.sigmoid(logit) * self.disparity_scale
 
 
 def _stack(steps: list[list[torch.Tensor]]) -> list[torch.Tensor]:

@@ -42,6 +42,7 @@ class SelfSupStep(nn.Module):
             with torch.no_grad():
                 right = flipped_forward(self.model, batch.right, batch.k_right)
         output = as_float32(output)
+        scale = self.disparity_scale(batch, output) if self.loss_config.disparity_fit else None
         total, parts = selfsup_loss(
             left=batch.left,
             right=batch.right,
@@ -51,8 +52,29 @@ class SelfSupStep(nn.Module):
             baseline=batch.baseline,
             detach_disparity=detach_disparity,
             config=self.loss_config,
+            disparity_scale=scale,
         )
         return total, parts, output
+
+    def disparity_scale(self, batch: ClipBatch, output) -> tuple[torch.Tensor, torch.Tensor]:
+        """Training in the wild (``loss.disparity_fit``): (a, b) per stereo pair of the disparity term,
+        fitted against the network's own stereo flow (mmsf.models.wild)."""
+        from mmsf.losses.selfsup import disparity_frames
+        from mmsf.models.wild import fit_batch_scale
+
+        frames = disparity_frames(batch.left.shape[1], output)
+        disparity = output.disparity[0]
+        if output.disparity_next is not None:
+            disparity = torch.cat([disparity, output.disparity_next[0]], dim=1)
+        n = batch.left.shape[0] * len(frames)
+        with autocast(batch.left.device, self.amp):
+            fit = fit_batch_scale(
+                self.model, left=batch.left[:, frames].reshape(n, *batch.left.shape[2:]),
+                right=batch.right[:, frames].reshape(n, *batch.right.shape[2:]),
+                k=batch.k_left.repeat_interleave(len(frames), dim=0),
+                disparity=disparity.reshape(n, *disparity.shape[2:]),
+                min_pixels=self.loss_config.fit_min_pixels)
+        return fit.a, fit.b
 
     def forward(self, batch: ClipBatch, detach_disparity: bool = False):
         return self.selfsup(batch, detach_disparity=detach_disparity)

@@ -1,0 +1,70 @@
+"""Per-pair least-squares fit of the disparity scale for training in the wild (Multi-Mono-SF
+supplementary, "Self-Supervised Learning in the Wild", eq. 15: d_actual = a_scale * d_norm + b_scale;
+released losses.py ``compute_disparity_scale``).
+
+``fit_disparity_scale`` fits, for every row (one stereo pair), the line y = a x + b through the valid
+pixels by ordinary least squares, x = the network's normalised disparity, y = a pseudo disparity (the
+horizontal part of the network's own left -> right optical flow, ``mmsf.models.wild``). Pure function of
+tensors, computed in float64 and without gradient (the released code detaches a and b too).
+
+Differences from the released code (README "Deviations"): one (a, b) per stereo pair instead of one for
+the whole batch (released: "batch-wise implementation is not ready yet"); and degenerate inputs get a
+defined answer instead of a division by zero: fewer than ``min_pixels`` valid pixels, a constant x
+(zero variance) or a non-positive slope (a mirrored, unusable disparity) fall back to the scale-only
+fit a = mean(y) / mean(x), b = 0, and to a = 1, b = 0 when even that is undefined or not positive.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import torch
+
+MIN_PIXELS = 64  # fewer valid pixels than this: the line is not trusted (fallback)
+REL_VARIANCE_EPS = 1e-10  # var(x) <= eps * mean(x)^2 (or exactly 0): x is constant (fallback)
+
+
+@dataclass(frozen=True)
+class DisparityFit:
+    """Per row: ``a``, ``b`` (N,) in the units of y per unit of x (b in y's units), ``pixels`` (N,) the
+    valid pixels used, ``fallback`` (N,) bool where a degenerate input got the fallback."""
+
+    a: torch.Tensor
+    b: torch.Tensor
+    pixels: torch.Tensor
+    fallback: torch.Tensor
+
+
+@torch.no_grad()
+def fit_disparity_scale(x: torch.Tensor, y: torch.Tensor, valid: torch.Tensor, *,
+                        min_pixels: int = MIN_PIXELS) -> DisparityFit:
+    """Least-squares ``y ~ a x + b`` per row over ``valid`` pixels.
+
+    x, y: ``(N, ...)`` (flattened per row), valid: bool of the same shape. Non-finite x or y count as
+    invalid. Returns ``DisparityFit`` with float tensors in x's dtype on x's device.
+    """
+    if x.shape != y.shape or x.shape != valid.shape or x.ndim < 1:
+        raise ValueError(f"fit_disparity_scale: x, y and valid must have one shape (N, ...), got "
+                         f"{tuple(x.shape)}, {tuple(y.shape)}, {tuple(valid.shape)}")
+    if min_pixels < 2:
+        raise ValueError(f"fit_disparity_scale: min_pixels must be >= 2 (a line needs two points), got {min_pixels}")
+    n_rows = x.shape[0]
+    xd, yd = x.reshape(n_rows, -1).double(), y.reshape(n_rows, -1).double()
+    m = valid.reshape(n_rows, -1).bool() & torch.isfinite(xd) & torch.isfinite(yd)
+    w = m.double()
+    xd, yd = torch.where(m, xd, 0.0), torch.where(m, yd, 0.0)
+    n = w.sum(dim=1)
+    safe_n = n.clamp(min=1.0)
+    mx, my = (w * xd).sum(1) / safe_n, (w * yd).sum(1) / safe_n
+    dx, dy = (xd - mx[:, None]) * w, (yd - my[:, None]) * w
+    sxx, sxy = (dx * dx).sum(1), (dx * dy).sum(1)
+    line_ok = (n >= min_pixels) & (sxx > REL_VARIANCE_EPS * mx * mx * safe_n) & (sxx > 0)
+    a_line = sxy / torch.where(line_ok, sxx, 1.0)
+    line_ok &= a_line > 0
+    b_line = my - a_line * mx
+    # Scale-only fallback: the ratio of the means (a line through the origin through the centroid).
+    ratio_ok = (n > 0) & (mx > 0) & (my > 0)
+    a_ratio = torch.where(ratio_ok, my / torch.where(ratio_ok, mx, 1.0), 1.0)
+    a = torch.where(line_ok, a_line, a_ratio)
+    b = torch.where(line_ok, b_line, torch.zeros_like(b_line))
+    return DisparityFit(a=a.to(x.dtype), b=b.to(x.dtype), pixels=n.to(torch.int64), fallback=~line_ok)

@@ -1,0 +1,119 @@
+"""Training in the wild: the network's convention on stereo videos of unknown calibration (Multi-Mono-SF
+supplementary, "Self-Supervised Learning in the Wild"; the released ``--calculate_disparity_scale``).
+
+A model built with ``disparity_normalization`` (preset ``wild``) layer-normalises its disparity logit per
+image, so its disparity is on a fixed, normalised scale. The scene-flow terms of the self-supervised
+loss use that disparity with the videos' *assumed* camera (f = 700 px at the video's resolution, centre
+principal point, 0.54 m: what ``mmsf curate-wsvd`` writes), so depth and scene flow are in one shared,
+arbitrary unit: **up to scale** — an unknown factor per image, the same for depth and scene flow, which
+leaves the optical flow they induce unchanged. Only the disparity term sees each pair's real scale,
+through d = a d_norm + b with a, b fitted by least squares (``mmsf.losses.disparity_fit``) against a pseudo
+disparity: the horizontal part of the network's own left -> right optical flow (``stereo_pseudo_disparity``,
+the released ``find_disparity_scale``).
+
+``is_up_to_scale`` tells inference whether a model or checkpoint follows this convention, and
+``convention_intrinsics`` gives the camera to feed it for an uncalibrated video.
+"""
+
+from __future__ import annotations
+
+import os
+from typing import Any
+
+import numpy as np
+import torch
+from torch import nn
+
+from mmsf.losses.disparity_fit import MIN_PIXELS, DisparityFit, fit_disparity_scale
+from mmsf.losses.warp import sample
+from mmsf.models.warping import sceneflow_to_optical_flow
+
+CONVENTION_FOCAL_PX = 700.0  # mmsf.data.wsvd_filters.CurationConfig.focal_px: the curated shards' assumed f
+CONVENTION_BASELINE_M = 0.54  # CurationConfig.baseline_m (KITTI's)
+# released losses.py fb_consistency_mask: |f_lr + f_rl(x + f_lr)|^2 < 0.01 (|f_lr|^2 + |f_rl|^2) + 0.05
+FB_ALPHA1, FB_ALPHA2 = 0.01, 0.05
+UP_TO_SCALE_NOTE = ("depth and scene flow are up to scale: this model was trained on stereo videos of "
+                    "unknown calibration, so its depth and scene flow share one unknown factor per image "
+                    "(their ratios and the optical flow they induce are meaningful; metres are not)")
+
+
+def is_up_to_scale(model_or_spec: Any) -> bool:
+    """True for a model (or its ``spec`` dict, or a checkpoint path) whose disparity is normalised."""
+    if isinstance(model_or_spec, (str, os.PathLike)):
+        from mmsf.models.checkpoint import read_checkpoint
+
+        model_or_spec = read_checkpoint(model_or_spec, map_location="cpu")["spec"]
+    if isinstance(model_or_spec, nn.Module):
+        return bool(getattr(model_or_spec, "disparity_normalization", False))
+    if isinstance(model_or_spec, dict) and "preset" in model_or_spec:
+        from mmsf.models.builder import PRESETS
+
+        preset = PRESETS.get(model_or_spec["preset"], {})
+        overrides = model_or_spec.get("overrides", {}) or {}
+        return bool(overrides.get("disparity_normalization", preset.get("disparity_normalization", False)))
+    raise TypeError(f"is_up_to_scale: expected a model, a spec dict or a checkpoint path, got "
+                    f"{type(model_or_spec).__name__}")
+
+
+def convention_intrinsics(*, height: int, width: int) -> np.ndarray:
+    """K (3, 3) float64 at (height, width) of the curated shards' assumed camera: f = 700 px, principal
+    point at the centre (W/2, H/2), as ``mmsf.data.wsvd.assumed_intrinsics``."""
+    f = CONVENTION_FOCAL_PX
+    return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def _fb_consistent(flow_ab: torch.Tensor, flow_ba: torch.Tensor) -> torch.Tensor:
+    from mmsf.geometry import pixel_grid
+
+    h, w = flow_ab.shape[-2:]
+    back = sample(flow_ba, pixel_grid(h, w, device=flow_ab.device, dtype=flow_ab.dtype) + flow_ab)
+    sq_diff = ((flow_ab + back) ** 2).sum(dim=1, keepdim=True)
+    sq_sum = (flow_ab**2).sum(dim=1, keepdim=True) + (back**2).sum(dim=1, keepdim=True)
+    return sq_diff < FB_ALPHA1 * sq_sum + FB_ALPHA2
+
+
+@torch.no_grad()
+def stereo_pseudo_disparity(model: nn.Module, left: torch.Tensor, right: torch.Tensor, k: torch.Tensor
+                            ) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pseudo disparity of each left image from the network's own stereo optical flow.
+
+    left, right ``(N, 3, H, W)`` rectified pairs, k ``(N, 3, 3)`` at (H, W). The stereo pair is fed as a
+    clip: (R, L, R) for the left -> right flow and (L, R, L) for right -> left (both directions of the
+    triplet point to the other view and are averaged; the two-frame model gets (L, R) and (R, L)); the
+    scene flow is projected to optical flow with the network's own disparity, the vertical part is
+    dropped (released ``compute_disparity_scale``). Returns (pseudo disparity ``(N, 1, H, W)`` as a
+    fraction of the width = -flow_x / W, valid ``(N, 1, H, W)`` bool: forward-backward consistent with
+    the released thresholds and positive).
+    """
+    n, w = left.shape[0], left.shape[-1]
+    if getattr(model, "min_frames", 3) == 2:
+        clips = torch.cat([torch.stack([left, right], 1), torch.stack([right, left], 1)])
+    else:
+        clips = torch.cat([torch.stack([right, left, right], 1), torch.stack([left, right, left], 1)])
+    kk = torch.cat([k, k]).to(left.dtype)
+    out = model(clips, kk)
+    disp = out.disparity[0][:, 0].float()
+    baseline = getattr(model, "baseline", CONVENTION_BASELINE_M)
+    flow = sceneflow_to_optical_flow(out.sceneflow_forward[0][:, 0].float(), disp, kk.float(), baseline=baseline)
+    if getattr(model, "min_frames", 3) != 2:
+        flow_b = sceneflow_to_optical_flow(out.sceneflow_backward[0][:, 0].float(), disp, kk.float(),
+                                           baseline=baseline)
+        flow = (flow + flow_b) / 2
+    flow = torch.cat([flow[:, :1], torch.zeros_like(flow[:, 1:])], dim=1)  # horizontal part only
+    lr, rl = flow[:n], flow[n:]
+    pseudo = -lr[:, :1] / w
+    valid = _fb_consistent(lr, rl) & (pseudo > 0)
+    return pseudo, valid
+
+
+@torch.no_grad()
+def fit_batch_scale(model: nn.Module, *, left: torch.Tensor, right: torch.Tensor, k: torch.Tensor,
+                    disparity: torch.Tensor, min_pixels: int = MIN_PIXELS) -> DisparityFit:
+    """(a, b) per stereo pair: ``disparity (N, 1, h, w)`` (the network's normalised disparity of the left
+    images, any scale of the output pyramid) against the pseudo disparity of ``left``/``right`` ``(N, 3,
+    H, W)`` with ``k (N, 3, 3)``. Both as fractions of the width, so b is one too."""
+    pseudo, valid = stereo_pseudo_disparity(model, left, right, k)
+    x = disparity.detach().float()
+    if x.shape[-2:] != pseudo.shape[-2:]:
+        x = torch.nn.functional.interpolate(x, size=pseudo.shape[-2:], mode="bilinear", align_corners=True)
+    return fit_disparity_scale(x.flatten(1), pseudo.flatten(1), valid.flatten(1), min_pixels=min_pixels)
