@@ -1,0 +1,119 @@
+"""Training in the wild: the wild preset, its up-to-scale flag, the stereo pseudo disparity and the loss
+switch (mmsf.models.wild, mmsf.losses.selfsup disparity_fit)."""
+
+import dataclasses
+
+import pytest
+import torch
+
+from mmsf.losses import SelfSupLossConfig, selfsup_loss
+from mmsf.models import build_model
+from mmsf.models.checkpoint import save_checkpoint
+from mmsf.models.wild import convention_intrinsics, is_up_to_scale, stereo_pseudo_disparity
+
+H, W = 32, 64
+
+
+def _k(b):
+    return torch.as_tensor(convention_intrinsics(height=H, width=W), dtype=torch.float32).expand(b, 3, 3).clone()
+
+
+def test_wild_preset_normalises_the_disparity_logit_per_image():
+    torch.manual_seed(0)
+    plain, wild = build_model("mmsf"), build_model("wild")
+    wild.load_state_dict(plain.state_dict())  # same weights: --init from a self-supervised model works
+    logit = torch.randn(2, 1, 8, 12) * torch.tensor([5.0, 0.2]).view(2, 1, 1, 1) + torch.tensor([3.0, -1.0]).view(
+        2, 1, 1, 1)
+    norm = torch.logit(wild._disparity(logit) / 0.3, eps=0).double()
+    assert torch.allclose(norm.mean(dim=(1, 2, 3)), torch.zeros(2, dtype=torch.float64), atol=1e-4)
+    assert torch.allclose(norm.std(dim=(1, 2, 3), unbiased=False), torch.ones(2, dtype=torch.float64), atol=1e-3)
+    assert torch.equal(norm.flatten(1).argsort(dim=1), logit.flatten(1).argsort(dim=1))  # order kept
+    assert torch.allclose(plain._disparity(logit), torch.sigmoid(logit) * 0.3)
+    frames = torch.rand(1, 3, 3, H, W)
+    with torch.no_grad():
+        assert not torch.allclose(wild(frames, _k(1)).disparity[0], plain(frames, _k(1)).disparity[0])
+
+
+def test_is_up_to_scale_for_models_specs_and_checkpoints(tmp_path):
+    assert is_up_to_scale(build_model("wild")) and not is_up_to_scale(build_model("mmsf"))
+    assert is_up_to_scale(build_model("mmsf", disparity_normalization=True))
+    assert is_up_to_scale({"preset": "wild", "overrides": {}})
+    assert not is_up_to_scale({"preset": "wild", "overrides": {"disparity_normalization": False}})
+    save_checkpoint(path=tmp_path / "w.ckpt", model=build_model("wild"))
+    save_checkpoint(path=tmp_path / "m.ckpt", model=build_model("official"))
+    assert is_up_to_scale(tmp_path / "w.ckpt") and not is_up_to_scale(str(tmp_path / "m.ckpt"))
+    with pytest.raises(TypeError, match="spec dict"):
+        is_up_to_scale(3)
+
+
+@pytest.mark.parametrize("preset", ["wild", "baseline_2frame"])
+def test_stereo_pseudo_disparity_shapes_and_validity(preset):
+    torch.manual_seed(1)
+    model = build_model(preset)
+    left = torch.rand(3, 3, H, W)
+    right = torch.roll(left, shifts=-2, dims=-1)
+    pseudo, valid = stereo_pseudo_disparity(model, left, right, _k(3))
+    assert pseudo.shape == (3, 1, H, W) and valid.shape == (3, 1, H, W) and valid.dtype == torch.bool
+    assert (pseudo[valid] > 0).all() and torch.isfinite(pseudo).all()
+
+
+def _fake_output(b, s, scales=((H, W), (H // 2, W // 2))):
+    from mmsf.models.outputs import SceneFlowOutput
+
+    g = torch.Generator().manual_seed(3)
+    disp = [0.02 + 0.05 * torch.rand(b, s, 1, h, w, generator=g) for h, w in scales]
+    sf_f = [0.05 * torch.randn(b, s, 3, h, w, generator=g) for h, w in scales]
+    sf_b = [0.05 * torch.randn(b, s, 3, h, w, generator=g) for h, w in scales]
+    return SceneFlowOutput(disparity=disp, sceneflow_forward=sf_f, sceneflow_backward=sf_b)
+
+
+def test_disparity_fit_scales_only_the_disparity_term():
+    b, t = 2, 5
+    g = torch.Generator().manual_seed(4)
+    left, right = torch.rand(b, t, 3, H, W, generator=g), torch.rand(b, t, 3, H, W, generator=g)
+    out = _fake_output(b, t - 2)
+    right_disp = [d * 0.9 for d in out.disparity]
+    base = SelfSupLossConfig(scale_weights=(4.0, 2.0))
+    fit_cfg = dataclasses.replace(base, disparity_fit=True)
+    kw = dict(left=left, right=right, k_left=_k(b), disparity_right=right_disp, baseline=torch.full((b,), 0.54),
+              detach_disparity=False)
+    _, plain = selfsup_loss(output=out, config=base, **kw)
+    ones, zeros = torch.ones(b * 3), torch.zeros(b * 3)
+    _, identity = selfsup_loss(output=out, config=fit_cfg, disparity_scale=(ones, zeros), **kw)
+    for key in ("dp", "sf", "dp_photo", "dp_smooth"):
+        assert torch.allclose(plain[key], identity[key])
+    a, off = torch.full((b * 3,), 1.7), torch.full((b * 3,), 0.004)
+    _, scaled = selfsup_loss(output=out, config=fit_cfg, disparity_scale=(a, off), **kw)
+    scaled_out = out.map(lambda d: 1.7 * d + 0.004, lambda f: f)
+    _, direct = selfsup_loss(output=scaled_out, config=base, **{**kw, "disparity_right": [
+        1.7 * d + 0.004 for d in right_disp]})
+    assert torch.allclose(scaled["dp_photo"], direct["dp_photo"])  # the warp and mask see a d + b
+    assert torch.allclose(scaled["dp_smooth"], plain["dp_smooth"])  # smoothness keeps d (released)
+    # the scene-flow terms keep the normalised d (only their stereo mask comes from a d_R + b, as released)
+    assert not torch.allclose(scaled["sf"], direct["sf"])
+    assert not torch.allclose(scaled["dp_photo"], plain["dp_photo"])
+    assert scaled["fit_a"] == pytest.approx(1.7)
+    with pytest.raises(ValueError, match="disparity_fit is on"):
+        selfsup_loss(output=out, config=fit_cfg, **kw)
+    with pytest.raises(ValueError, match="disparity_fit is off"):
+        selfsup_loss(output=out, config=base, disparity_scale=(ones, zeros), **kw)
+    with pytest.raises(ValueError, match="one \\(a, b\\) per stereo pair"):
+        selfsup_loss(output=out, config=fit_cfg, disparity_scale=(ones[:2], zeros[:2]), **kw)
+
+
+def test_training_step_fits_and_backpropagates():
+    from mmsf.data.loader import ClipBatch
+    from mmsf.training.loop import SelfSupStep
+
+    torch.manual_seed(2)
+    model = build_model("wild")
+    cfg = SelfSupLossConfig(disparity_fit=True, fit_min_pixels=16)
+    step = SelfSupStep(model, loss_config=cfg, amp=False)
+    b, t = 1, 4
+    left = torch.rand(b, t, 3, H, W)
+    batch = ClipBatch(left=left, right=torch.roll(left, -2, dims=-1), k_left=_k(b), k_right=_k(b),
+                      baseline=torch.full((b,), 0.54), keys=["clip"])
+    total, parts, _ = step(batch)
+    total.backward()
+    assert torch.isfinite(total) and "fit_a" in parts and float(parts["fit_a"]) > 0
+    assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
