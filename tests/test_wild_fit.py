@@ -37,7 +37,8 @@ def test_noisy_pairs_and_outliers_outside_the_mask():
 
 def test_image_shaped_input_is_flattened_per_row():
     x, y = _pairs([2.0, 0.5], [0.01, 0.0], n=64)
-    fit = fit_disparity_scale(x.reshape(2, 1, 8, 8), y.reshape(2, 1, 8, 8), torch.ones(2, 1, 8, 8, dtype=torch.bool))
+    valid = torch.ones(2, 1, 8, 8, dtype=torch.bool)
+    fit = fit_disparity_scale(x.reshape(2, 1, 8, 8), y.reshape(2, 1, 8, 8), valid)
     assert torch.allclose(fit.a, torch.tensor([2.0, 0.5]), atol=1e-5)
 
 
@@ -63,4 +64,5 @@ def test_shape_errors_name_the_inputs():
     with pytest.raises(ValueError, match="one shape"):
         fit_disparity_scale(torch.ones(2, 3), torch.ones(2, 4), torch.ones(2, 3, dtype=torch.bool))
     with pytest.raises(ValueError, match="min_pixels"):
-        fit_disparity_scale(torch.ones(2, 3), torch.ones(2, 3), torch.ones(2, 3, dtype=torch.bool), min_pixels=1)
+        fit_disparity_scale(torch.ones(2, 3), torch.ones(2, 3), torch.ones(2, 3, dtype=torch.bool),
+                            min_pixels=1)

@@ -15,18 +15,20 @@ H, W = 32, 64
 
 
 def _k(b):
-    return torch.as_tensor(convention_intrinsics(height=H, width=W), dtype=torch.float32).expand(b, 3, 3).clone()
+    k = torch.as_tensor(convention_intrinsics(height=H, width=W), dtype=torch.float32)
+    return k.expand(b, 3, 3).clone()
 
 
 def test_wild_preset_normalises_the_disparity_logit_per_image():
     torch.manual_seed(0)
     plain, wild = build_model("mmsf"), build_model("wild")
     wild.load_state_dict(plain.state_dict())  # same weights: --init from a self-supervised model works
-    logit = torch.randn(2, 1, 8, 12) * torch.tensor([5.0, 0.2]).view(2, 1, 1, 1) + torch.tensor([3.0, -1.0]).view(
-        2, 1, 1, 1)
+    spread, centre = torch.tensor([5.0, 0.2]).view(2, 1, 1, 1), torch.tensor([3.0, -1.0]).view(2, 1, 1, 1)
+    logit = torch.randn(2, 1, 8, 12) * spread + centre
     norm = torch.logit(wild._disparity(logit) / 0.3, eps=0).double()
     assert torch.allclose(norm.mean(dim=(1, 2, 3)), torch.zeros(2, dtype=torch.float64), atol=1e-4)
-    assert torch.allclose(norm.std(dim=(1, 2, 3), unbiased=False), torch.ones(2, dtype=torch.float64), atol=1e-3)
+    std = norm.std(dim=(1, 2, 3), unbiased=False)
+    assert torch.allclose(std, torch.ones(2, dtype=torch.float64), atol=1e-3)
     assert torch.equal(norm.flatten(1).argsort(dim=1), logit.flatten(1).argsort(dim=1))  # order kept
     assert torch.allclose(plain._disparity(logit), torch.sigmoid(logit) * 0.3)
     frames = torch.rand(1, 3, 3, H, W)
@@ -75,8 +77,8 @@ def test_disparity_fit_scales_only_the_disparity_term():
     right_disp = [d * 0.9 for d in out.disparity]
     base = SelfSupLossConfig(scale_weights=(4.0, 2.0))
     fit_cfg = dataclasses.replace(base, disparity_fit=True)
-    kw = dict(left=left, right=right, k_left=_k(b), disparity_right=right_disp, baseline=torch.full((b,), 0.54),
-              detach_disparity=False)
+    kw = dict(left=left, right=right, k_left=_k(b), disparity_right=right_disp,
+              baseline=torch.full((b,), 0.54), detach_disparity=False)
     _, plain = selfsup_loss(output=out, config=base, **kw)
     ones, zeros = torch.ones(b * 3), torch.zeros(b * 3)
     _, identity = selfsup_loss(output=out, config=fit_cfg, disparity_scale=(ones, zeros), **kw)

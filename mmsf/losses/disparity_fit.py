@@ -47,7 +47,8 @@ def fit_disparity_scale(x: torch.Tensor, y: torch.Tensor, valid: torch.Tensor, *
         raise ValueError(f"fit_disparity_scale: x, y and valid must have one shape (N, ...), got "
                          f"{tuple(x.shape)}, {tuple(y.shape)}, {tuple(valid.shape)}")
     if min_pixels < 2:
-        raise ValueError(f"fit_disparity_scale: min_pixels must be >= 2 (a line needs two points), got {min_pixels}")
+        raise ValueError(f"fit_disparity_scale: min_pixels must be >= 2 (a line needs two points), "
+                         f"got {min_pixels}")
     n_rows = x.shape[0]
     xd, yd = x.reshape(n_rows, -1).double(), y.reshape(n_rows, -1).double()
     m = valid.reshape(n_rows, -1).bool() & torch.isfinite(xd) & torch.isfinite(yd)

@@ -94,7 +94,8 @@ def stereo_pseudo_disparity(model: nn.Module, left: torch.Tensor, right: torch.T
     out = model(clips, kk)
     disp = out.disparity[0][:, 0].float()
     baseline = getattr(model, "baseline", CONVENTION_BASELINE_M)
-    flow = sceneflow_to_optical_flow(out.sceneflow_forward[0][:, 0].float(), disp, kk.float(), baseline=baseline)
+    flow = sceneflow_to_optical_flow(out.sceneflow_forward[0][:, 0].float(), disp, kk.float(),
+                                     baseline=baseline)
     if getattr(model, "min_frames", 3) != 2:
         flow_b = sceneflow_to_optical_flow(out.sceneflow_backward[0][:, 0].float(), disp, kk.float(),
                                            baseline=baseline)
