@@ -22,6 +22,15 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="side-by-side videos, frame folders, or both (default)")
     parser.add_argument("--codec", choices=("mp4v", "mjpg", "ffv1"), default="mp4v",
                         help="video codec: mp4v in .mp4 (default), MJPG or lossless FFV1 in .avi")
+    parser.add_argument("--calibration", choices=("fixed", "random"), default="fixed",
+                        help="fixed: f = 0.9 W, 0.54 m for every video (default); random: each clean video "
+                        "gets its own f (0.625-1.875 W) and baseline (0.15-0.30 m), unknown to curation and "
+                        "training")
+    parser.add_argument("--ground-truth", action="store_true",
+                        help="write gt/<id>.npz per clean video: true camera, depth and optical flow of the "
+                        "left view on every --gt-step-th frame")
+    parser.add_argument("--gt-step", type=int, default=4,
+                        help="frame step of the ground truth (default 4, the curation's frame sampling)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
 
 
@@ -32,7 +41,9 @@ def run(args: argparse.Namespace) -> int:
                else tuple(d.strip() for d in args.defects.split(",") if d.strip()))
     record = make_synthetic_wsvd(args.out, seed=args.seed, frames=args.frames, height=args.height,
                                  width=args.width, defects=defects, clean_videos=args.clean,
-                                 layout=args.layout, codec=args.codec, progress=not args.no_progress)
+                                 layout=args.layout, codec=args.codec, progress=not args.no_progress,
+                                 calibration=args.calibration, ground_truth=args.ground_truth,
+                                 gt_step=args.gt_step)
     print(f"synth-wsvd: {len(record['videos'])} stereo videos of {args.frames} frames at "
           f"2 x {args.width}x{args.height} ({args.layout}, {args.codec}) -> {args.out}")
     return 0

@@ -27,6 +27,16 @@ frame folders of the released Multi-Mono-SF loader ``frames/data/<id>/<frame:06d
 ``expected.json`` (defect -> the filter that must drop it). Video codec: ``mp4v`` in an .mp4 (what
 this OpenCV build writes: its FFmpeg has no H.264 encoder), or ``mjpg`` in an .avi, or lossless
 ``ffv1`` in an .avi. Same arguments, same frames (the encoders themselves are deterministic here).
+
+Calibration (``calibration``): ``fixed`` renders every video with f = 0.9 W and the world's 0.54 m
+baseline. ``random`` gives each clean video its own camera, unknown to the curation and the training (it
+is only written to expected.json and the ground truth): f log-uniform in [0.625, 1.875] W (400-1200 px
+at 640 px, the width of a 360p web video) and baseline log-uniform in [0.15, 0.30] m, redrawn while
+f/W x baseline < 0.2 m (at the synthetic street's 9-100 m depths a smaller product leaves less disparity
+spread than the narrow-baseline filter's 1.5 % of the width, and a clean video must be kept). Defect
+videos reuse their drive's clean views (and camera). ``ground_truth`` writes ``gt/<id>.npz`` for every
+clean video (``write_ground_truth``): the true camera and, on every ``gt_step``-th frame (the curation's
+frame sampling), depth and optical flow of the left view.
 """
 
 from __future__ import annotations
@@ -60,24 +70,99 @@ def letterbox_bars(*, height: int, width: int) -> dict[str, int]:
             for side, frac in LETTERBOX.items()}
 
 
-def render_views(*, seed: int, drive_index: int, frames: int, height: int, width: int,
-                 baseline_scale: float = 1.0, right_only: bool = False
-                 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
-    """Left and right BGR views ``(H, W, 3)`` uint8 of one synthetic drive (right only: left = [])."""
-    from mmsf.data.synthetic_render import render_image
+FIXED_FOCAL_PER_WIDTH = 0.9
+RANDOM_FOCAL_PER_WIDTH = (0.625, 1.875)  # 400-1200 px at 640 px
+RANDOM_BASELINE_M = (0.15, 0.30)
+MIN_FOCAL_BASELINE = 0.2  # f/W x baseline (m): below it a clean video would fail the narrow-baseline filter
+GT_STEP = 4  # the curation's frame sampling (mmsf.data.wsvd_filters.CurationConfig.frame_sampling)
+
+
+@dataclasses.dataclass(frozen=True)
+class Camera:
+    """A video's stereo camera: focal length as a fraction of the view width, baseline in metres."""
+
+    focal_per_width: float = FIXED_FOCAL_PER_WIDTH
+    baseline_m: float | None = None  # None: the synthetic world's (0.54 m)
+
+
+def random_camera(seed: int, index: int) -> Camera:
+    """The ``random`` calibration of clean video ``index`` (module docstring), deterministic in both."""
+    rng = np.random.default_rng([seed, index, 15])
+    while True:
+        f = float(np.exp(rng.uniform(*np.log(RANDOM_FOCAL_PER_WIDTH))))
+        b = float(np.exp(rng.uniform(*np.log(RANDOM_BASELINE_M))))
+        if f * b >= MIN_FOCAL_BASELINE:
+            return Camera(focal_per_width=f, baseline_m=b)
+
+
+def drive_scene(*, seed: int, drive_index: int, frames: int, height: int, width: int,
+                camera: Camera = Camera(), baseline_scale: float = 1.0):
+    """The ``DriveScene`` of one video: the world's drive with the video's square-pixel camera."""
     from mmsf.data.synthetic_scene import make_drive_scene
 
     scene = make_drive_scene(seed=seed, drive_index=drive_index, num_frames=frames, anchor_frames=(),
                              height=height, width=width)
-    f = 0.9 * width  # square pixels, like a web video (KITTI's resized K is anisotropic at this size)
+    f = camera.focal_per_width * width  # square pixels, like a web video (KITTI's resized K is anisotropic)
     k = np.array([[f, 0.0, width / 2], [0.0, f, height / 2], [0.0, 0.0, 1.0]])
-    scene = dataclasses.replace(scene, k=k, baseline=scene.baseline * baseline_scale)
+    baseline = scene.baseline if camera.baseline_m is None else camera.baseline_m
+    return dataclasses.replace(scene, k=k, baseline=baseline * baseline_scale)
+
+
+def render_views(*, seed: int, drive_index: int, frames: int, height: int, width: int,
+                 baseline_scale: float = 1.0, right_only: bool = False, camera: Camera = Camera()
+                 ) -> tuple[list[np.ndarray], list[np.ndarray]]:
+    """Left and right BGR views ``(H, W, 3)`` uint8 of one synthetic drive (right only: left = [])."""
+    from mmsf.data.synthetic_render import render_image
+
+    scene = drive_scene(seed=seed, drive_index=drive_index, frames=frames, height=height, width=width,
+                        camera=camera, baseline_scale=baseline_scale)
 
     def view(right: bool) -> list[np.ndarray]:  # the renderer gives RGB; OpenCV's files want BGR
         return [render_image(scene, t, right=right)[..., ::-1].copy() for t in range(frames)]
 
     lefts = [] if right_only else view(False)
     return lefts, view(True)
+
+
+def write_ground_truth(path: Path, scene, *, step: int = GT_STEP) -> dict:
+    """``path`` (.npz) with the true camera and, on frames 0, step, 2 step, ... of ``scene``, the left
+    view's depth and optical flow to the next sampled frame (exact, from the renderer's geometry).
+
+    Arrays: ``k`` (3, 3) float64 at (H, W); ``baseline`` (m); ``step``; ``frames`` (N,) the sampled video
+    frames; ``depth`` (N-1, H, W) float32 m of frames[:-1] and ``depth_valid`` (surfaces within 80 m, as
+    KITTI's LiDAR range); ``flow`` (N-1, H, W, 2) float32 px from frames[j] to frames[j+1] and
+    ``flow_valid`` (the point stays in front of the camera; leaving the image is allowed, as KITTI's
+    occ maps). Returns a summary (camera, frames).
+    """
+    from mmsf.data.synthetic_render import scene_flow_ground_truth
+    from mmsf.utils.io import atomic_write_bytes
+
+    if step < 1:
+        raise ValueError(f"{path}: the ground-truth frame step must be >= 1, got {step}")
+    picked = list(range(0, scene.num_frames, step))
+    if len(picked) < 2:
+        raise ValueError(f"{path}: {scene.num_frames} frames hold fewer than two frames {step} apart")
+    boxes = tuple(dataclasses.replace(b, centres=b.centres[::step], yaws=b.yaws[::step]) for b in scene.boxes)
+    sub = dataclasses.replace(scene, camera_positions=scene.camera_positions[::step],
+                              camera_yaws=scene.camera_yaws[::step], boxes=boxes)
+    fx = float(scene.k[0, 0])
+    depth, depth_valid, flow, flow_valid = [], [], [], []
+    for j in range(len(picked) - 1):
+        gt = scene_flow_ground_truth(sub, j)
+        valid = gt.disp_occ_0 & (gt.disp_0 > 0)
+        depth.append(np.where(valid, fx * scene.baseline / np.where(valid, gt.disp_0, 1.0), 0.0))
+        depth_valid.append(valid)
+        flow.append(gt.flow)
+        flow_valid.append(gt.flow_occ)
+    import io
+
+    buf = io.BytesIO()
+    np.savez_compressed(buf, k=np.asarray(scene.k, dtype=np.float64), baseline=np.float64(scene.baseline),
+                        step=np.int64(step), frames=np.asarray(picked, dtype=np.int64),
+                        depth=np.stack(depth).astype(np.float32), depth_valid=np.stack(depth_valid),
+                        flow=np.stack(flow).astype(np.float32), flow_valid=np.stack(flow_valid))
+    atomic_write_bytes(Path(path), buf.getvalue())
+    return {"focal_px": fx, "baseline_m": float(scene.baseline), "step": step, "frames": len(picked)}
 
 
 def _barrel(image: np.ndarray, k: float) -> np.ndarray:
@@ -181,10 +266,14 @@ def write_frame_folder(root: Path, video_id: str, lefts: list[np.ndarray], right
 
 def make_synthetic_wsvd(out: Path, *, seed: int = 0, frames: int = 28, height: int = 64, width: int = 96,
                         defects: tuple[str, ...] = DEFECTS, clean_videos: int = 2,
-                        layout: str = "both", codec: str = "mp4v", progress: bool = True) -> dict:
+                        layout: str = "both", codec: str = "mp4v", progress: bool = True,
+                        calibration: str = "fixed", ground_truth: bool = False,
+                        gt_step: int = GT_STEP) -> dict:
     """Render one video per defect (``clean_videos`` clean ones) into ``out``; return expected.json."""
     from tqdm import tqdm
 
+    if calibration not in ("fixed", "random"):
+        raise ValueError(f"calibration must be fixed or random, got {calibration!r}")
     if layout not in ("videos", "frames", "both"):
         raise ValueError(f"layout must be videos, frames or both, got {layout!r}")
     unknown = sorted(set(defects) - set(DEFECTS))
@@ -200,21 +289,33 @@ def make_synthetic_wsvd(out: Path, *, seed: int = 0, frames: int = 28, height: i
     base: dict[int, tuple[list, list]] = {}
     expected, manifest = {}, []
     for video_id, defect, drive in tqdm(plan, desc="synth-wsvd", unit="video", disable=not progress):
-        lefts, rights = base.setdefault(drive, render_views(seed=seed, drive_index=drive, frames=frames,
-                                                            height=height, width=width))
+        camera = random_camera(seed, drive) if calibration == "random" else Camera()
+        if drive not in base:
+            base[drive] = render_views(seed=seed, drive_index=drive, frames=frames, height=height,
+                                       width=width, camera=camera)
+        lefts, rights = base[drive]
         if defect == "narrow_baseline":
             _, rights = render_views(seed=seed, drive_index=drive, frames=frames, height=height, width=width,
-                                     baseline_scale=NARROW_BASELINE_SCALE, right_only=True)
+                                     baseline_scale=NARROW_BASELINE_SCALE, right_only=True, camera=camera)
+        if defect == "clean" and ground_truth:
+            scene = drive_scene(seed=seed, drive_index=drive, frames=frames, height=height, width=width,
+                                camera=camera)
+            write_ground_truth(out / "gt" / f"{video_id}.npz", scene, step=gt_step)
         lefts, rights = apply_defect(defect, lefts, rights)
         if layout in ("videos", "both"):
             write_sbs_video(out / "videos" / f"{video_id}{CODECS[codec][1]}", lefts, rights, codec=codec)
         if layout in ("frames", "both"):
             write_frame_folder(out / "frames", video_id, lefts, rights)
         expected[video_id] = {"defect": defect, "filter": EXPECTED_FILTER[defect]}
+        if calibration == "random":  # the true camera (the pipeline never shows it to curation or training)
+            expected[video_id].update(focal_px=camera.focal_per_width * width,
+                                      baseline_m=camera.baseline_m)
         manifest.append({"video_id": video_id, "clips": [{"frames": list(range(frames)), "label": 1}]})
     atomic_write_json(out / "clips.json", manifest)
     record = {"seed": seed, "frames": frames, "height": height, "width": width, "codec": codec,
-              "layout": layout, "videos": expected}
+              "layout": layout, "calibration": calibration, "videos": expected}
+    if ground_truth:
+        record["ground_truth"] = {"folder": "gt", "step": gt_step}
     if "letterbox" in defects:
         record["letterbox_bars"] = letterbox_bars(height=height, width=width)
     atomic_write_json(out / "expected.json", record)
