@@ -34,6 +34,7 @@ COMMANDS: dict[str, tuple[str, str]] = {
     "train": ("train", "self-supervised training"),
     "finetune": ("finetune", "semi-supervised fine-tuning on KITTI 2015 + raw clips"),
     "evaluate": ("evaluate", "evaluate a checkpoint on KITTI 2015-style shards (D1/D2/Fl/SF)"),
+    "evaluate-wild": ("evaluate_wild", "evaluate checkpoints on stereo videos of unknown calibration (GT)"),
     "kitti-eval": ("kitti_eval", "KITTI devkit scene flow metric on any method's PNGs"),
     "export-kitti": ("export_kitti", "write a KITTI benchmark submission (disp_0, disp_1, flow)"),
     "infer": ("infer", "run a checkpoint on an image sequence: depth, scene flow, pictures, .ply"),
