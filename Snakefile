@@ -24,6 +24,7 @@ include: "workflow/rules/split.smk"
 include: "workflow/rules/shard.smk"
 include: "workflow/rules/wsvd_common.smk"
 include: "workflow/rules/wsvd.smk"
+include: "workflow/rules/wild.smk"
 include: "workflow/rules/train.smk"
 include: "workflow/rules/evaluate.smk"
 
@@ -38,6 +39,7 @@ rule all:
     input:
         all_targets(),
         wsvd_targets(),
+        wild_targets(),
 
 
 rule data:

@@ -79,8 +79,9 @@ wsvd:
   # Videos curated at once (worker processes, the rule's threads; Snakemake caps it at --cores);
   # the output is byte-identical for any value.
   jobs: 2
-  # `mmsf synth-wsvd` (source synthetic): 2 clean videos + one per defect.
-  synthetic: {seed: 0, frames: 28, height: 64, width: 96}
+  # `mmsf synth-wsvd` (source synthetic): `clean` clean videos + one per defect; calibration random
+  # gives each clean video its own focal length and baseline, which curation and training never see.
+  synthetic: {seed: 0, frames: 28, height: 64, width: 96, clean: 4, calibration: random}
 
 train:
   # Experiment of the self-supervised training (model, loss, schedule, loader).
@@ -116,3 +117,21 @@ evaluate:
   export: true
   # CPU threads per evaluate / export job.
   threads: 1
+
+wild:
+  # Training in the wild (supplementary "Self-Supervised Learning in the Wild"): train on the curated
+  # stereo videos (R/shards/wsvd) from the self-supervised model with the normalised disparity and the
+  # per-pair disparity scale fit (R/models/wild), and, as the reference, the same run with the shards'
+  # assumed 0.54 m / f = 700 px camera (R/models/wild_assumed); both and the self-supervised model are
+  # evaluated on videos of unknown calibration (R/eval/wild/metrics.json). Needs wsvd.enabled.
+  enabled: true
+  experiment: configs/experiments/wild_synthetic.yaml
+  # The assumed-camera reference run (null = none).
+  reference_experiment: configs/experiments/wild_synthetic_assumed.yaml
+  test:
+    # synthetic: held-out videos rendered with their own seed, a random camera each, and ground truth;
+    # folder: `path` holds videos/<id>.mp4 (side by side) and gt/<id>.npz; none: no evaluation.
+    source: synthetic
+    path: null
+    # Frames and view size are those of wsvd.synthetic.
+    synthetic: {seed: 1, videos: 2}

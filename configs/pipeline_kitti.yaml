@@ -111,3 +111,13 @@ evaluate:
   export: true
   # CPU threads per evaluate / export job.
   threads: 4
+
+wild:
+  # Training in the wild on your curated WSVD videos (needs wsvd.enabled): 300k steps from the KITTI
+  # self-supervised model (configs/experiments/wild_kitti.yaml, the supplementary's recipe).
+  enabled: false
+  experiment: configs/experiments/wild_kitti.yaml
+  # The assumed-camera reference run (null = none).
+  reference_experiment: null
+  # Real web videos have no ground truth: none, or a folder with videos/<id>.mp4 and gt/<id>.npz.
+  test: {source: none, path: null, synthetic: {seed: 1, videos: 2}}

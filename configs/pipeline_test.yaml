@@ -35,3 +35,8 @@ finetune:
       val_ids: val
 # 3 KITTI 2015-style scenes: ids 0, 1 are "train", id 2 is "val" (the first of the 40 held-out ids).
 evaluate: {selfsup_ids: all, finetune_ids: val, baselines: true, pictures: true, export: true, threads: 1}
+wild:
+  enabled: false
+  experiment: configs/experiments/wild_synthetic.yaml
+  reference_experiment: configs/experiments/wild_synthetic_assumed.yaml
+  test: {source: synthetic, path: null, synthetic: {seed: 1, videos: 1}}

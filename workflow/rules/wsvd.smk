@@ -16,6 +16,7 @@ rule synth_wsvd:
     shell:
         "python -m mmsf synth-wsvd --out {params.out:q} --seed {params.world[seed]}"
         " --frames {params.world[frames]} --height {params.world[height]} --width {params.world[width]}"
+        " --clean {params.world[clean]} --calibration {params.world[calibration]}"
         " --layout videos --no-progress > {log:q} 2>&1"
 
 

@@ -5,6 +5,8 @@
 
 WSVD = config["wsvd"]
 WSVD_SYNTH = os.path.join(SYNTH, "wsvd")
+# optional keys of wsvd.synthetic (`mmsf synth-wsvd` defaults)
+WSVD["synthetic"] = {"clean": 2, "calibration": "fixed", **WSVD["synthetic"]}
 
 if WSVD["enabled"] and WSVD["source"] != "synthetic" and not WSVD["path"]:
     raise ValueError(f"wsvd.path: wsvd.source is {WSVD['source']!r}: set wsvd.path to the folder of "

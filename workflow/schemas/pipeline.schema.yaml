@@ -5,7 +5,7 @@ description: >
   (additionalProperties: false) so that a misspelt key is an error naming the key.
 type: object
 additionalProperties: false
-required: [run_name, results_dir, data_dir, data, download, shard, wsvd, train, finetune, evaluate]
+required: [run_name, results_dir, data_dir, data, download, shard, wsvd, train, finetune, evaluate, wild]
 
 $defs:
   path:
@@ -140,6 +140,15 @@ properties:
           frames: {type: integer, minimum: 17}
           height: {type: integer, minimum: 16}
           width: {type: integer, minimum: 16}
+          clean:
+            description: number of clean videos (default 2)
+            type: integer
+            minimum: 1
+          calibration:
+            description: fixed (f = 0.9 W, 0.54 m for every video; default) or random (each clean video its
+              own focal length and baseline, unknown to curation and training)
+            type: string
+            enum: [fixed, random]
 
   train:
     type: object
@@ -188,3 +197,39 @@ properties:
       pictures: {type: boolean}
       export: {type: boolean}
       threads: {$ref: "#/$defs/threads"}
+
+  wild:
+    description: >
+      training in the wild (supplementary "Self-Supervised Learning in the Wild"): train on the curated
+      stereo videos from the self-supervised model (models/wild, and the assumed-camera reference
+      models/wild_assumed), evaluated on videos of unknown calibration with ground truth (R/eval/wild)
+    type: object
+    additionalProperties: false
+    required: [enabled, experiment, reference_experiment, test]
+    properties:
+      enabled:
+        description: run the stage (needs wsvd.enabled)
+        type: boolean
+      experiment: {$ref: "#/$defs/path"}
+      reference_experiment:
+        description: the same run with the assumed camera (null = no reference run)
+        anyOf: [{$ref: "#/$defs/path"}, {type: "null"}]
+      test:
+        type: object
+        additionalProperties: false
+        required: [source, path, synthetic]
+        properties:
+          source:
+            description: synthetic (held-out videos rendered by `mmsf synth-wsvd --calibration random
+              --ground-truth`), folder (path/videos/<id>.mp4 + path/gt/<id>.npz) or none (no evaluation)
+            type: string
+            enum: [synthetic, folder, none]
+          path:
+            anyOf: [{$ref: "#/$defs/path"}, {type: "null"}]
+          synthetic:
+            type: object
+            additionalProperties: false
+            required: [seed, videos]
+            properties:
+              seed: {type: integer, minimum: 0}
+              videos: {type: integer, minimum: 1}
