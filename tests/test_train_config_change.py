@@ -186,9 +186,11 @@ def test_workflow_training_rules_restart_on_a_changed_config(tmp_path):
     lines = result.stdout.splitlines()
     commands = [line.split("Shell command: ", 1)[1] for line in lines if "Shell command: " in line]
     for name in ("train", "finetune"):
-        (command,) = [c for c in commands if c.startswith(f"python -m mmsf {name} ")]
-        words = shlex.split(command.split(" > ", 1)[0])[4:]
-        parser = argparse.ArgumentParser()
-        importlib.import_module(f"mmsf.commands.{name}").add_arguments(parser)
-        args = parser.parse_args(words)
-        assert args.resume and args.on_config_change == "restart", command
+        found = [c for c in commands if c.startswith(f"python -m mmsf {name} ")]  # train: selfsup + wild runs
+        assert found, name
+        for command in found:
+            words = shlex.split(command.split(" > ", 1)[0])[4:]
+            parser = argparse.ArgumentParser()
+            importlib.import_module(f"mmsf.commands.{name}").add_arguments(parser)
+            args = parser.parse_args(words)
+            assert args.resume and args.on_config_change == "restart", command

@@ -33,10 +33,10 @@ def wild_targets():
     return [results("eval", "wild", "metrics.json")]
 
 
-def wild_test_dirs():
-    if WILD["test"]["source"] == "synthetic":
-        return os.path.join(WILD_TEST, "videos"), os.path.join(WILD_TEST, "gt")
-    return os.path.join(WILD["test"]["path"], "videos"), os.path.join(WILD["test"]["path"], "gt")
+def wild_test_dirs(wildcards):
+    """(videos, gt) folders of the test videos (evaluate_wild runs only when wild.test.source is not none)."""
+    root = WILD_TEST if WILD["test"]["source"] == "synthetic" else WILD["test"]["path"]
+    return os.path.join(root, "videos"), os.path.join(root, "gt")
 
 
 def get_wild_eval_input(wildcards):
@@ -104,7 +104,7 @@ rule evaluate_wild:
         metrics=results("eval", "wild", "metrics.json"),
     params:
         checkpoints=wild_checkpoint_flags,
-        dirs=wild_test_dirs(),
+        dirs=wild_test_dirs,
         # every model at the in-the-wild recipe's input resolution
         model=lambda wildcards, input: experiment_model(input.experiment),
     log:
