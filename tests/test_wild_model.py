@@ -118,4 +118,5 @@ def test_training_step_fits_and_backpropagates():
     total, parts, _ = step(batch)
     total.backward()
     assert torch.isfinite(total) and "fit_a" in parts and float(parts["fit_a"]) > 0
+    assert 0.0 <= float(parts["fit_fallback"]) <= 1.0
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)

@@ -42,7 +42,7 @@ class SelfSupStep(nn.Module):
             with torch.no_grad():
                 right = flipped_forward(self.model, batch.right, batch.k_right)
         output = as_float32(output)
-        scale = self.disparity_scale(batch, output) if self.loss_config.disparity_fit else None
+        fit = self.disparity_scale(batch, output) if self.loss_config.disparity_fit else None
         total, parts = selfsup_loss(
             left=batch.left,
             right=batch.right,
@@ -52,13 +52,15 @@ class SelfSupStep(nn.Module):
             baseline=batch.baseline,
             detach_disparity=detach_disparity,
             config=self.loss_config,
-            disparity_scale=scale,
+            disparity_scale=None if fit is None else (fit.a, fit.b),
         )
+        if fit is not None:  # share of stereo pairs whose fit fell back (mmsf.losses.disparity_fit)
+            parts["fit_fallback"] = fit.fallback.float().mean()
         return total, parts, output
 
-    def disparity_scale(self, batch: ClipBatch, output) -> tuple[torch.Tensor, torch.Tensor]:
-        """Training in the wild (``loss.disparity_fit``): (a, b) per stereo pair of the disparity term,
-        fitted against the network's own stereo flow (mmsf.models.wild)."""
+    def disparity_scale(self, batch: ClipBatch, output):
+        """Training in the wild (``loss.disparity_fit``): the ``DisparityFit`` (a, b per stereo pair of the
+        disparity term) against the network's own stereo flow (mmsf.models.wild)."""
         from mmsf.losses.selfsup import disparity_frames
         from mmsf.models.wild import fit_batch_scale
 
@@ -74,7 +76,7 @@ class SelfSupStep(nn.Module):
                 k=batch.k_left.repeat_interleave(len(frames), dim=0),
                 disparity=disparity.reshape(n, *disparity.shape[2:]),
                 min_pixels=self.loss_config.fit_min_pixels)
-        return fit.a, fit.b
+        return fit
 
     def forward(self, batch: ClipBatch, detach_disparity: bool = False):
         return self.selfsup(batch, detach_disparity=detach_disparity)
