@@ -9,7 +9,7 @@ import torch
 from mmsf.losses import SelfSupLossConfig, selfsup_loss
 from mmsf.models import build_model
 from mmsf.models.checkpoint import save_checkpoint
-from mmsf.models.wild import convention_intrinsics, is_up_to_scale, stereo_pseudo_disparity
+from mmsf.models.wild import convention_intrinsics, inference_camera, is_up_to_scale, stereo_pseudo_disparity
 
 H, W = 32, 64
 
@@ -46,6 +46,9 @@ def test_is_up_to_scale_for_models_specs_and_checkpoints(tmp_path):
     assert is_up_to_scale(tmp_path / "w.ckpt") and not is_up_to_scale(str(tmp_path / "m.ckpt"))
     with pytest.raises(TypeError, match="spec dict"):
         is_up_to_scale(3)
+    k = inference_camera(build_model("wild"), image_hw=(360, 640))
+    assert k.tolist() == [[700.0, 0.0, 320.0], [0.0, 700.0, 180.0], [0.0, 0.0, 1.0]]
+    assert inference_camera(build_model("mmsf"), image_hw=(360, 640)) is None
 
 
 @pytest.mark.parametrize("preset", ["wild", "baseline_2frame"])

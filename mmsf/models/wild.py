@@ -11,8 +11,9 @@ through d = a d_norm + b with a, b fitted by least squares (``mmsf.losses.dispar
 disparity: the horizontal part of the network's own left -> right optical flow (``stereo_pseudo_disparity``,
 the released ``find_disparity_scale``).
 
-``is_up_to_scale`` tells inference whether a model or checkpoint follows this convention, and
-``convention_intrinsics`` gives the camera to feed it for an uncalibrated video.
+``is_up_to_scale`` tells inference whether a model or checkpoint follows this convention,
+``inference_camera`` / ``convention_intrinsics`` give the camera to feed it, and ``UP_TO_SCALE_NOTE``
+is the sentence to put in its output.
 """
 
 from __future__ import annotations
@@ -60,6 +61,15 @@ def convention_intrinsics(*, height: int, width: int) -> np.ndarray:
     point at the centre (W/2, H/2), as ``mmsf.data.wsvd.assumed_intrinsics``."""
     f = CONVENTION_FOCAL_PX
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]], dtype=np.float64)
+
+
+def inference_camera(model: Any, *, image_hw: tuple[int, int]) -> np.ndarray | None:
+    """The camera ``mmsf infer`` must give ``model`` on images of ``image_hw`` = (H, W): the convention
+    camera for an up-to-scale model (its depth and scene flow were learnt with it, whatever the real
+    camera), None for a metric model (infer then resolves --intrinsics / --calib / its default)."""
+    if not is_up_to_scale(model):
+        return None
+    return convention_intrinsics(height=int(image_hw[0]), width=int(image_hw[1]))
 
 
 def _fb_consistent(flow_ab: torch.Tensor, flow_ba: torch.Tensor) -> torch.Tensor:
