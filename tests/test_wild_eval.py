@@ -109,10 +109,12 @@ def test_evaluate_wild_command_on_a_rendered_video(tmp_path, capsys):
     code = main(["evaluate-wild", "--checkpoint", f"wild={tmp_path / 'w.ckpt'}", "--checkpoint",
                  f"plain={tmp_path / 'm.ckpt'}", "--videos", str(tmp_path / "v" / "videos"), "--gt",
                  str(tmp_path / "v" / "gt"), "--out", str(out), "--height", "32", "--width", "48",
-                 "--threads", "1", "--no-flip-pp"])
+                 "--threads", "1", "--no-flip-pp", "--infer-camera", "plain"])
     assert code == 0
     metrics = json.loads(out.read_text())
     assert metrics["models"]["wild"]["up_to_scale"] and not metrics["models"]["plain"]["up_to_scale"]
+    assert metrics["models"]["wild"]["camera"] == "convention"
+    assert metrics["models"]["plain"]["camera"] == "infer"
     assert metrics["videos"]["clean_0"]["windows"] == 1 and metrics["videos"]["clean_0"]["step"] == 2
     for m in metrics["models"].values():
         assert np.isfinite(m["abs_rel"]) and 0 <= m["Fl"] <= 100 and m["depth_pixels"] > 0

@@ -38,6 +38,7 @@ def test_wild_stage_dry_run_commands(tmp_path):
     for name in ("wild", "wild_assumed"):
         assert f"--checkpoint {name}=results/test/models/{name}/final.ckpt" in evaluate
     assert "--checkpoint before=results/test/models/selfsup/final.ckpt" in evaluate
+    assert "--infer-camera before" in evaluate
     assert "--gt results/test/synth/wsvd_test/gt" in evaluate and "--height 64 --width 96" in evaluate
     (synth,) = [c for c in commands if "synth-wsvd" in c and "wsvd_test" not in c]
     assert "--calibration random" in synth and "--clean 2" in synth

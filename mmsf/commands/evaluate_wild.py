@@ -49,6 +49,14 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="torch CPU threads (default: torch's choice); on a busy CPU, use 1",
     )
+    parser.add_argument(
+        "--infer-camera",
+        action="append",
+        default=[],
+        metavar="NAME",
+        help="give model NAME the camera `mmsf infer` assumes without intrinsics (f = 0.58 W, KITTI's) "
+        "instead of the 700 px convention of the curated videos (repeatable)",
+    )
     parser.add_argument("--quiet", action="store_true", help="no progress bar and no table")
 
 
@@ -77,6 +85,7 @@ def run(args: argparse.Namespace) -> int:
         hw=hw,
         flip_pp=not args.no_flip_pp,
         progress=not args.quiet,
+        infer_camera=tuple(args.infer_camera),
     )
     atomic_write_json(args.out, record)
     if not args.quiet:

@@ -5,8 +5,11 @@ video, with the ground truth of ``mmsf synth-wsvd --ground-truth`` (``gt/<id>.np
 Protocol. Every model sees each video as an uncalibrated one: the frames the curation samples (every
 ``step``-th, the GT's frames), in 5-frame windows, resized to the network resolution, with the
 convention camera f = 700 px at the video's resolution and principal point at the centre
-(``mmsf.models.wild.convention_intrinsics``, what the curated shards assume), flip post-processed. The
-last time step of a window (centre = its 4th frame, flow to the 5th) is scored, as ``mmsf evaluate``.
+(``mmsf.models.wild.convention_intrinsics``, what the curated shards assume and what the in-the-wild and
+assumed-camera models were trained with) or, for the models named in ``infer_camera``, the camera
+``mmsf infer`` gives a model without intrinsics (KITTI's f = 0.58 W: a model trained on KITTI-like data
+sees the geometry it knows); flip post-processed. The last time step of a window (centre = its 4th
+frame, flow to the 5th) is scored, as ``mmsf evaluate``.
 
 * **scale-invariant depth**: the depth of a model is right only up to an unknown factor (the camera is
   unknown), so the factor is recovered per video as median(GT) / median(prediction) over all of the
@@ -87,18 +90,37 @@ def find_video(videos: Path, video_id: str) -> Path:
     return found[0]
 
 
-@torch.inference_mode()
-def predict_video(
-    model, frames: list[np.ndarray], *, hw: tuple[int, int], device, flip_pp: bool
-) -> list[tuple[int, np.ndarray, np.ndarray]]:
-    """(index of the scored sampled frame, depth (H, W), flow (H, W, 2)) per 5-frame window, at the
-    video's resolution, in the model's own (convention-camera) units."""
-    from mmsf import geometry
-    from mmsf.evaluation.evaluator import run_model
+def camera(kind: str, *, height: int, width: int) -> np.ndarray:
+    """K (3, 3) at (height, width): ``convention`` (700 px) or ``infer`` (``mmsf infer``'s default)."""
     from mmsf.models.wild import convention_intrinsics
 
+    if kind == "convention":
+        return convention_intrinsics(height=height, width=width)
+    if kind == "infer":
+        from mmsf.evaluation.inference import DEFAULT_FX_PER_WIDTH
+
+        f = DEFAULT_FX_PER_WIDTH * width
+        return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
+    raise ValueError(f"unknown camera {kind!r}; expected convention or infer")
+
+
+@torch.inference_mode()
+def predict_video(
+    model,
+    frames: list[np.ndarray],
+    *,
+    hw: tuple[int, int],
+    device,
+    flip_pp: bool,
+    camera_kind: str = "convention",
+) -> list[tuple[int, np.ndarray, np.ndarray]]:
+    """(index of the scored sampled frame, depth (H, W), flow (H, W, 2)) per 5-frame window, at the
+    video's resolution, in the model's own units (``camera_kind``: see ``camera``)."""
+    from mmsf import geometry
+    from mmsf.evaluation.evaluator import run_model
+
     h0, w0 = frames[0].shape[:2]
-    k_orig = torch.as_tensor(convention_intrinsics(height=h0, width=w0), dtype=torch.float32, device=device)[
+    k_orig = torch.as_tensor(camera(camera_kind, height=h0, width=w0), dtype=torch.float32, device=device)[
         None
     ]
     k_net = torch.as_tensor(
@@ -196,8 +218,10 @@ def evaluate_wild(
     hw: tuple[int, int] | None,
     flip_pp: bool = True,
     progress: bool = True,
+    infer_camera: tuple[str, ...] = (),
 ) -> dict:
-    """Metrics of every named checkpoint on every video with a ground-truth file in ``gt_dir``."""
+    """Metrics of every named checkpoint on every video with a ground-truth file in ``gt_dir``;
+    the models named in ``infer_camera`` get ``mmsf infer``'s default camera, the others the convention."""
     from tqdm import tqdm
 
     from mmsf.evaluation import session
@@ -218,8 +242,9 @@ def evaluate_wild(
         "models": {},
         "flip_pp": flip_pp,
         "protocol": "left view, frames every GT step, 5-frame windows, last time step scored; camera "
-        "f = 700 px at the video resolution (centre principal point) for every model; depth "
-        "median-scaled per video (abs_rel_frame: per frame); Fl = KITTI outlier rule",
+        "(per model): convention = f 700 px at the video resolution, infer = f 0.58 W (mmsf infer's "
+        "default), centre principal point; depth median-scaled per video (abs_rel_frame: per frame); "
+        "Fl = KITTI outlier rule",
     }
     for vid, gt, frames in data:
         h0, w0 = frames[0].shape[:2]
@@ -231,19 +256,26 @@ def evaluate_wild(
             "step": int(gt["step"]),
             "windows": len(frames) - CLIP_FRAMES + 1,
         }
+    unknown = sorted(set(infer_camera) - set(checkpoints))
+    if unknown:
+        raise ValueError(
+            f"--infer-camera names no evaluated model: {unknown} (models: {sorted(checkpoints)})"
+        )
     for name, ckpt in tqdm(checkpoints.items(), desc="evaluate-wild", unit="model", disable=not progress):
+        kind = "infer" if name in infer_camera else "convention"
         model, extra = session.load_model(ckpt, device)
         net_hw = hw or session.network_hw(extra, height=None, width=None, checkpoint=ckpt)
         per_video = {}
         for vid, gt, frames in data:
             per_video[vid] = score_video(
-                gt, predict_video(model, frames, hw=net_hw, device=device, flip_pp=flip_pp)
+                gt, predict_video(model, frames, hw=net_hw, device=device, flip_pp=flip_pp, camera_kind=kind)
             )
         record["models"][name] = {
             "checkpoint": str(ckpt),
             "sha256": session.file_sha256(ckpt),
             "up_to_scale": is_up_to_scale(model),
             "network_hw": list(net_hw),
+            "camera": kind,
             **_rates(list(per_video.values())),
             "per_video": {
                 vid: {

@@ -50,7 +50,10 @@ def get_wild_eval_input(wildcards):
 
 def wild_checkpoint_flags(wildcards, input):
     names = [*WILD_EXPERIMENTS, "before"]
-    return " ".join(f"--checkpoint {name}={shlex.quote(input[name])}" for name in names)
+    flags = [f"--checkpoint {name}={shlex.quote(input[name])}" for name in names]
+    # the self-supervised model was trained on a calibrated KITTI-like camera: it gets the camera
+    # `mmsf infer` assumes for it without intrinsics; the wild runs the curated videos' 700 px convention
+    return " ".join([*flags, "--infer-camera before"])
 
 
 rule synth_wsvd_test:
