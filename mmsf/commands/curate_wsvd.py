@@ -23,7 +23,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--clips", type=Path, default=None,
                         help="clip list: our JSON manifest or a released WSVD *_clip_frame_ids.pkl "
                              "(default: each whole video is one clip)")
-    parser.add_argument("--out", required=True, type=Path, help="shard set directory (replaced atomically)")
+    parser.add_argument("--out", required=True, type=Path,
+                        help="shard set directory (replaced atomically; an existing folder only if it "
+                             "holds nothing but an mmsf shard set)")
     parser.add_argument("--report", required=True, type=Path,
                         help="JSON report of every clip; the contact sheet goes beside it as .png")
     parser.add_argument("--config", type=Path, default=None,
@@ -34,6 +36,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="videos analysed at once in worker processes (default 1; 0 = all cores); the "
                              "output is byte-identical for any value")
     parser.add_argument("--save-config", type=Path, default=None, help="write the resolved config here")
+    parser.add_argument("--strict", action="store_true",
+                        help="an unreadable video is an error (default: its clips are dropped as "
+                             "'unreadable', with the reason in the report)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bars")
 
 
@@ -53,7 +58,7 @@ def run(args: argparse.Namespace) -> int:
     try:
         report = curate_wsvd(out_dir=args.out, report_path=args.report, cfg=cfg, videos=args.videos,
                              frames=args.frames, clip_list=args.clips, num_shards=args.shards, seed=args.seed,
-                             jobs=args.jobs, progress=not args.no_progress)
+                             jobs=args.jobs, progress=not args.no_progress, strict=args.strict)
     except RuntimeError:
         from mmsf.utils.io import read_json
 

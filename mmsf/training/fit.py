@@ -26,6 +26,7 @@ from mmsf.models.checkpoint import read_checkpoint
 from mmsf.training import state as ckpt
 from mmsf.training.config import OptimizerConfig, RunConfig, ScheduleConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects, all_reduce_mean, barrier
+from mmsf.training.learning_curve import CURVE_PNG
 from mmsf.training.logging import TRAIN_LOG, Meter, RunLogger, prediction_pictures
 from mmsf.training.schedule import build_scheduler, detach_disparity_at
 from mmsf.training.streams import DataStream
@@ -40,7 +41,7 @@ STALE = "stale"
 # What a run writes into its directory (here, state.py, logging.py). checkpoints/ comes last: it is what
 # makes the run resumable, so a crash part-way through moving leaves it in place and the next start
 # detects the change again and moves the rest.
-RUN_FILES = (ckpt.FINAL, "config.yaml", TRAIN_LOG, "tensorboard", "ranks", CHECKPOINTS)
+RUN_FILES = (ckpt.FINAL, "config.yaml", TRAIN_LOG, CURVE_PNG, "tensorboard", "ranks", CHECKPOINTS)
 
 
 def autocast(device: torch.device, enabled: bool):
@@ -187,6 +188,8 @@ class Run:
     stop_step: int  # min(total_steps, --max-steps)
     config: dict  # the resolved experiment config
     state: ckpt.TrainingState
+    # mmsf.training.learning_curve.LearningCurve (or None): devkit metrics every run.eval_every steps
+    learning_curve: object | None = None
 
 
 def start(
@@ -205,6 +208,7 @@ def start(
     config,
     resume: bool,
     max_steps: int | None,
+    learning_curve=None,
 ) -> Run:
     """Make optimizer and scheduler; restore everything from ``latest`` when resuming."""
     optimizer = torch.optim.Adam(
@@ -264,6 +268,7 @@ def start(
         stop_step=stop,
         config=config_dict,
         state=state,
+        learning_curve=learning_curve,
     )
 
 
@@ -277,19 +282,35 @@ def train_step(run: Run, batch) -> tuple[dict[str, float], object, bool]:
     # Gradients are identical on all ranks after DDP's all-reduce, so every rank takes the same decision.
     grads = [p.grad for p in run.model.parameters() if p.grad is not None]
     finite = bool(torch.stack([torch.isfinite(g).all() for g in grads]).all()) if grads else True
+    finite = finite and bool(torch.isfinite(total.detach()))  # a non-finite loss is skipped the same way
     if finite:
         run.optimizer.step()
+        _check_weights(run)
     run.scheduler.step()
     values = {"total": float(total.detach()), **{k: float(v.detach()) for k, v in parts.items()}}
     return values, output, finite
 
 
+def _check_weights(run: Run) -> None:
+    """Abort when an update made a weight non-finite (finite gradients, but e.g. an infinite learning
+    rate): nothing after it can be right, and no checkpoint must be written from such weights."""
+    params = list(run.model.parameters())
+    if not params or bool(torch.stack([torch.isfinite(p.detach()).all() for p in params]).all()):
+        return
+    bad = [name for name, p in run.model.named_parameters() if not bool(torch.isfinite(p.detach()).all())]
+    lr = run.optimizer.param_groups[0]["lr"]
+    raise RuntimeError(f"step {run.state.step}: the optimizer update made {len(bad)} weight tensors "
+                       f"non-finite (e.g. {bad[0]}) at learning rate {lr:g}; training stopped, no checkpoint "
+                       f"written from them (check optimizer.lr and the schedule)")
+
+
 def _check_skips(skips: int, *, step: int, keys: list[str]) -> int:
     """Count consecutive skipped updates; too many in a row means the run has diverged."""
     if skips:
-        log.warning("step %d: non-finite gradients (clips %s); update skipped", step, keys)
+        log.warning("step %d: non-finite loss or gradients (clips %s); update skipped", step, keys)
     if skips >= MAX_CONSECUTIVE_SKIPS:
-        raise RuntimeError(f"{skips} consecutive steps with non-finite gradients up to step {step}: diverged")
+        raise RuntimeError(f"{skips} consecutive steps with a non-finite loss or gradients up to step "
+                           f"{step}: diverged; training stopped")
     return skips
 
 
@@ -324,6 +345,20 @@ def _validate(run: Run, logger: RunLogger) -> None:
                 extra={"val_key": run.val_key, "val_value": value, "val_metrics": metrics},
             )
     run.model.train()
+
+
+def _learning_curve(run: Run, logger: RunLogger, *, last: bool) -> None:
+    """The learning-curve hook: rank 0 scores the current weights in-process when due (the others wait)."""
+    curve = run.learning_curve
+    if curve is None or not curve.due(run.state.step, last=last):
+        return
+    if run.info.is_main:
+        run.model.eval()
+        try:
+            curve.run(run.model, run.state.step, logger)
+        finally:
+            run.model.train()
+    barrier(run.info)
 
 
 def _save_latest(run: Run, logger: RunLogger) -> None:
@@ -361,6 +396,8 @@ def fit(run: Run) -> Path:
     skips = 0
     meter = Meter()  # loss parts averaged over the log interval
     try:
+        if run.state.step == 0:
+            _learning_curve(run, logger, last=False)
         while run.state.step < run.stop_step:
             batch = next(run.streams[run.state.step % len(run.streams)]).to(info.device).normalised()
             lr = run.optimizer.param_groups[0]["lr"]  # the rate of this update (logged)
@@ -381,6 +418,7 @@ def fit(run: Run) -> Path:
                 logger.images(step, _pictures(batch, output))
             if run.validate is not None and (_due(step, cfg.val_interval) or last):
                 _validate(run, logger)
+            _learning_curve(run, logger, last=last)
             if _due(step, cfg.ckpt_interval) or last:
                 _save_latest(run, logger)
         return _finish(run, logger)

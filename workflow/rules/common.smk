@@ -19,6 +19,44 @@ import yaml
 from snakemake.utils import validate
 
 
+# A --configfile is the whole config: Snakemake would merge it over the Snakefile's default
+# (configs/pipeline.yaml), so that a section missing from the user's file silently came from the
+# synthetic recipe. With --configfile the default is dropped (as `--replace-workflow-config` does) and the
+# schema below names any missing section; --config KEY=VALUE still applies on top.
+if workflow.overwrite_configfiles:
+    import copy
+    import sys
+
+    config.clear()
+    config.update(copy.deepcopy(workflow.config_settings.overwrite_config))
+    print(f"mmsf: config from {', '.join(map(str, workflow.overwrite_configfiles))} alone"
+          f"{' + --config' if workflow.config_settings.config else ''} (configs/pipeline.yaml not merged in)",
+          file=sys.stderr)
+
+
+
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """Snakemake's YAML reading keeps the last of two equal keys; a pipeline config must not have any."""
+
+    def construct_mapping(self, node, deep=False):
+        seen = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=deep)
+            line = key_node.start_mark.line + 1
+            if isinstance(key, str) and seen.setdefault(key, line) != line:
+                raise ValueError(f"{self.name}:{line}: duplicate key {key!r} (first on line {seen[key]})")
+        return super().construct_mapping(node, deep=deep)
+
+
+for _path in workflow.overwrite_configfiles or workflow.configfiles:
+    with open(_path, encoding="utf-8") as _handle:
+        _loader = _UniqueKeyLoader(_handle)
+        _loader.name = str(_path)
+        try:
+            _loader.get_single_data()
+        finally:
+            _loader.dispose()
+
 validate(config, schema="../schemas/pipeline.schema.yaml")
 
 SOURCE = config["data"]["source"]
@@ -38,6 +76,24 @@ MMSF_ENV = "../envs/mmsf.yaml"
 
 if len(set(FINETUNE_STAGES)) != len(FINETUNE_STAGES):
     raise ValueError(f"finetune.stages: stage names must be unique, got {FINETUNE_STAGES}")
+
+
+def check_recipes_fit_the_source():
+    """The shipped recipes are named for their world (configs/experiments/{synthetic,kitti}_*.yaml): one of
+    the other world is an error (e.g. KITTI data trained with the 600-step synthetic recipe). Experiments
+    of other names are the user's own and are not second-guessed."""
+    other = {"kitti": "synthetic_", "synthetic": "kitti_"}[SOURCE]
+    used = [("train.experiment", config["train"]["experiment"])]
+    used += [(f"finetune.stages[{i}].experiment", stage["experiment"])
+             for i, stage in enumerate(config["finetune"]["stages"])]
+    wrong = [f"{key}: {path}" for key, path in used if os.path.basename(path).startswith(other)]
+    if wrong:
+        raise ValueError(f"data.source is {SOURCE}, but these experiments are recipes for the "
+                         f"{other.rstrip('_')} world: {'; '.join(wrong)} (use configs/experiments/"
+                         f"{SOURCE}_*.yaml or an experiment of your own)")
+
+
+check_recipes_fit_the_source()
 
 
 wildcard_constraints:
@@ -211,8 +267,35 @@ def optional_dir_flag(flag, name):
 def pictures_flag(wildcards, output):
     if not config["evaluate"]["pictures"]:
         return ""
-    # Error pictures are for people to look at, not inputs of any rule: not declared as outputs.
-    return f"--pictures {shlex.quote(os.path.join(os.path.dirname(output.metrics), 'pictures'))}"
+    # The pictures folder is an output for the report only (no rule reads it).
+    return f"--pictures {shlex.quote(output.pictures)} --num-pictures {config['evaluate'].get('num_pictures', 4)}"
+
+
+def evaluate_picture_outputs():
+    """The evaluate rule's pictures folder (a report item), when pictures are on."""
+    if not config["evaluate"]["pictures"]:
+        return {}
+    return {"pictures": report(
+        directory(results("eval", "{model}", "{ids}", "pictures")), patterns=["{key}.png"],
+        caption="../report/pictures.rst", category="3. Pictures", subcategory="{model} on {ids}",
+        labels={"model": "{model}", "ids": "{ids}", "image": "{key}"})}
+
+
+def learning_curve_outputs():
+    """The self-supervised run's learning_curve.png (a report item), when its experiment draws one."""
+    with open(repo_path(config["train"]["experiment"])) as handle:
+        run = (yaml.safe_load(handle) or {}).get("run") or {}
+    if not run.get("eval_every"):
+        return {}
+    return {"curve": report(results("models", "selfsup", "learning_curve.png"),
+                            caption="../report/learning_curve.rst", category="2. Learning curve",
+                            labels={"model": "selfsup"})}
+
+
+def learning_curve_input(wildcards):
+    """The held-out KITTI 2015-style ids for the self-supervised run's learning curve, when its experiment
+    asks for one (run.eval_every > 0; see mmsf.training.learning_curve)."""
+    return {"eval": kitti2015_index(config["evaluate"]["finetune_ids"])} if learning_curve_outputs() else {}
 
 
 def get_baseline_input(wildcards):
