@@ -183,3 +183,25 @@ def test_auto_mode_and_preset_resolution_without_stored_config(world, tmp_path, 
     assert "mode stream" in caplog.text  # 3 frames: only stream mode gives a result
     with h5py.File(tmp_path / "o" / "predictions.h5", "r") as f:
         assert list(f.attrs["network_hw"]) == [256, 832] and f["disparity"].shape[0] == 1
+
+
+def test_an_in_the_wild_model_gets_its_convention_camera_and_says_up_to_scale(world, tmp_path, caplog):
+    from mmsf.models.wild import UP_TO_SCALE_NOTE, convention_intrinsics
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "wild.ckpt"
+    save_checkpoint(ckpt, model=build_model("wild", **TINY).eval(),
+                    extra={"config": {"val_data": {"height": NET_HW[0], "width": NET_HW[1]}}})
+    argv = ["--checkpoint", str(ckpt), "--images", str(world["seq"]), "--out", str(tmp_path / "o"),
+            "--device", "cpu", "--quiet", "--no-flip-pp"]
+    with caplog.at_level(logging.INFO):
+        assert run_command(infer, argv) == 0
+    assert UP_TO_SCALE_NOTE in caplog.text
+    with h5py.File(tmp_path / "o" / "predictions.h5", "r") as f:
+        assert bool(f.attrs["up_to_scale"]) and f.attrs["scale_note"] == UP_TO_SCALE_NOTE
+        np.testing.assert_allclose(f.attrs["intrinsics"], convention_intrinsics(height=IMAGE_HW[0],
+                                                                                width=IMAGE_HW[1]))
+    # A metric model keeps the usual camera and says nothing of scale.
+    assert run_command(infer, _argv(world, world["seq"], tmp_path / "m", "--no-flip-pp")) == 0
+    with h5py.File(tmp_path / "m" / "predictions.h5", "r") as f:
+        assert not bool(f.attrs["up_to_scale"]) and "scale_note" not in f.attrs

@@ -63,6 +63,7 @@ def run(args: argparse.Namespace) -> int:
 
     import mmsf
     from mmsf.evaluation import infer_engine, inference, session
+    from mmsf.models.wild import UP_TO_SCALE_NOTE, is_up_to_scale
 
     log = logging.getLogger("mmsf.infer")
     if args.reset_every < 0:
@@ -74,6 +75,8 @@ def run(args: argparse.Namespace) -> int:
     source = inference.open_source(args.images, min_frames=inference.MIN_FRAMES["stream"])
     model, extra = session.load_model(args.checkpoint, device)
     preset = getattr(model, "spec", {}).get("preset", "")
+    if is_up_to_scale(model):
+        log.warning("%s", UP_TO_SCALE_NOTE)
     mode = args.mode
     if mode == "auto":
         # exactly one clip: what evaluate runs; fewer frames: only stream mode gives a result

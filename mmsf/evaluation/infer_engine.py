@@ -25,6 +25,7 @@ import torch.nn.functional as F
 
 from mmsf import geometry
 from mmsf.evaluation import h5io, inference
+from mmsf.models import wild
 
 log = logging.getLogger(__name__)
 QUEUE_DEPTH = 4
@@ -209,6 +210,7 @@ def run_inference(model: torch.nn.Module, source: inference.FrameSource, out: Pa
 
     out.mkdir(parents=True, exist_ok=True)
     baseline = float(getattr(model, "baseline", geometry.KITTI_BASELINE))
+    up_to_scale = wild.is_up_to_scale(model)
     pin = device.type == "cuda"
     reader = _Prefetch(source.frames, transform=lambda item: (*item, _to_tensor(item[1], pin)))
     writer = h5_sink = pic_sink = post = None
@@ -223,7 +225,12 @@ def run_inference(model: torch.nn.Module, source: inference.FrameSource, out: Pa
         for index, (name, image, tensor) in enumerate(reader):
             if writer is None:
                 image_hw = tuple(image.shape[:2])
-                k_orig = inference.resolve_intrinsics(intrinsics=intrinsics, calib=calib, image_hw=image_hw)
+                if up_to_scale and not (intrinsics or calib):
+                    # A model trained in the wild knows only its convention camera (mmsf.models.wild).
+                    k_orig = wild.inference_camera(model, image_hw=image_hw)
+                else:
+                    k_orig = inference.resolve_intrinsics(intrinsics=intrinsics, calib=calib,
+                                                          image_hw=image_hw)
                 k_net = inference.network_intrinsics(k_orig, image_hw, hw)
                 k_dev = torch.as_tensor(k_orig, dtype=torch.float32, device=device)[None]
                 k_net_dev = torch.as_tensor(k_net, dtype=torch.float32, device=device)[None]
@@ -232,7 +239,10 @@ def run_inference(model: torch.nn.Module, source: inference.FrameSource, out: Pa
                 attrs = {**options.attrs, "intrinsics": k_orig, "intrinsics_network": np.asarray(k_net),
                          "baseline": baseline, "network_hw": list(hw), "image_hw": list(image_hw),
                          "mode": options.mode, "reset_every": options.reset_every,
-                         "flip_postprocessing": options.flip_pp, "source": str(source.source)}
+                         "flip_postprocessing": options.flip_pp, "source": str(source.source),
+                         "up_to_scale": up_to_scale}
+                if up_to_scale:
+                    attrs["scale_note"] = wild.UP_TO_SCALE_NOTE
                 writer = h5io.PredictionWriter(out / "predictions.h5", attrs=attrs,
                                                compression=options.compression)
                 h5_sink = _Sink(writer.append, name="infer-h5")
