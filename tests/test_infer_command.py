@@ -205,3 +205,18 @@ def test_an_in_the_wild_model_gets_its_convention_camera_and_says_up_to_scale(wo
     assert run_command(infer, _argv(world, world["seq"], tmp_path / "m", "--no-flip-pp")) == 0
     with h5py.File(tmp_path / "m" / "predictions.h5", "r") as f:
         assert not bool(f.attrs["up_to_scale"]) and "scale_note" not in f.attrs
+
+
+def test_ascii_ply_holds_the_same_points_as_binary(world, tmp_path):
+    images = str(world["seq"] / "00000[0-2].png")
+    for name, extra in (("bin", []), ("asc", ["--ascii-ply"])):
+        argv = _argv(world, images, tmp_path / name, "--mode", "stream", "--no-flip-pp", "--ply", *extra)
+        assert run_command(infer, argv) == 0
+    (first,) = sorted((tmp_path / "bin" / "pointclouds").iterdir())
+    text = (tmp_path / "asc" / "pointclouds" / first.name).read_bytes()
+    assert b"format ascii 1.0" in text[:200] and b"binary" not in text[:200]
+    points_b, colours_b = read_ply(first)
+    points_a, colours_a = read_ply(tmp_path / "asc" / "pointclouds" / first.name)
+    assert len(points_b) > 0
+    np.testing.assert_allclose(points_a, points_b, rtol=1e-5, atol=1e-6)
+    np.testing.assert_array_equal(colours_a, colours_b)
