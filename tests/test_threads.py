@@ -57,3 +57,18 @@ def test_cli_main_sets_the_passive_wait_policy_and_keeps_a_users_choice(monkeypa
     with pytest.raises(SystemExit):
         main(["--version"])
     assert os.environ["OMP_WAIT_POLICY"] == "ACTIVE"
+
+
+def test_ddp_ranks_split_the_cores_evenly_whatever_the_load(monkeypatch):
+    import torch
+
+    monkeypatch.setenv("LOCAL_WORLD_SIZE", "2")
+    monkeypatch.setattr(threads, "usable_cores", lambda: 8)
+    monkeypatch.setattr(threads, "free_cores",
+                        lambda **_: pytest.fail("a DDP rank must not measure the load"))
+    before = torch.get_num_threads()
+    try:
+        assert threads.configure_cpu_threads(None) == 4
+        assert threads.configure_cpu_threads(3) == 3  # an explicit --threads still wins
+    finally:
+        torch.set_num_threads(before)

@@ -9,7 +9,7 @@ threads sleep at once; it must be in the environment before the OpenMP runtime l
 
 ``free_cores`` estimates how many of this process's cores are not busy with other runnable tasks,
 sampling the kernel's count of running tasks a few times; ``configure_cpu_threads`` sizes torch's
-intra-op pool from it unless the user asked for a number.
+intra-op pool from it unless the user asked for a number (DDP ranks on one node split its cores evenly).
 """
 
 from __future__ import annotations
@@ -71,7 +71,16 @@ def configure_cpu_threads(requested: int | None) -> int:
 
     if requested is not None and requested <= 0:
         raise ValueError(f"--threads must be positive, got {requested}")
-    threads = requested if requested is not None else free_cores()
+    local_ranks = int(os.environ.get("LOCAL_WORLD_SIZE", "1") or 1)
+    if requested is not None:
+        threads = requested
+    elif local_ranks > 1:
+        # DDP ranks (torchrun) split the node's cores evenly and never measure the load: replicas must run
+        # with one thread count, because the optimizer's vectorised kernels round the chunk tails
+        # differently for different counts and the replicas' weights would drift apart bit by bit.
+        threads = max(1, usable_cores() // local_ranks)
+    else:
+        threads = free_cores()
     torch.set_num_threads(threads)
     if requested is None and threads < usable_cores():
         log.info("CPU: %d of %d cores busy with other work; torch uses %d threads (--threads to override)",
