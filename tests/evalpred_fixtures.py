@@ -29,12 +29,12 @@ def run_command(module, argv):
     return module.run(parser.parse_args(argv))
 
 
-def _write_png(path, rgb):
+def write_png(path, rgb):
     path.parent.mkdir(parents=True, exist_ok=True)
     assert cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
 
-def _write_gt(train, idx):
+def write_gt(train, idx):
     rng = np.random.default_rng(idx)
     h, w = GT_HW
     name = f"{idx:06d}_10.png"
@@ -59,12 +59,12 @@ def make_world(root):
     """KITTI tree under ``root`` + shard sets ``shards5`` (07..11) and ``shards7`` (07..13) + checkpoint."""
     h, w = GT_HW
     for idx in IDS:
-        _write_gt(root / "data_scene_flow" / "training", idx)
+        write_gt(root / "data_scene_flow" / "training", idx)
         rng = np.random.default_rng(100 + idx)
         for view in (2, 3):
             for frame in range(7, 14):
                 img = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
-                _write_png(kitti2015.multiview_image_path(root, idx, view, frame), img)
+                write_png(kitti2015.multiview_image_path(root, idx, view, frame), img)
         calib = root / "data_scene_flow_calib" / "training" / "calib_cam_to_cam" / f"{idx:06d}.txt"
         calib.parent.mkdir(parents=True, exist_ok=True)
         write_calib_cam_to_cam(calib, k=np.array(K), baseline=0.54, image_size=(w, h))

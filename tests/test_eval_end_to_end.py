@@ -7,12 +7,12 @@ exported submission against, to compare with ``evaluate``.
 
 from __future__ import annotations
 
-import argparse
 import json
 
 import cv2
 import numpy as np
 import pytest
+from evalpred_fixtures import GT_HW, IDS, NET_HW, TINY, K, run_command, write_gt, write_png
 
 from mmsf.commands import evaluate, export_kitti, kitti_eval
 from mmsf.data import kitti2015
@@ -20,47 +20,6 @@ from mmsf.data.kitti2015_shards import write_kitti2015_shards
 from mmsf.data.kitti_raw import write_calib_cam_to_cam
 from mmsf.models import build_model
 from mmsf.models.checkpoint import save_checkpoint
-
-GT_HW = (40, 100)  # original image size; the network runs at 32 x 96
-NET_HW = (32, 96)
-K = [[70.0, 0.0, 49.5], [0.0, 70.0, 19.5], [0.0, 0.0, 1.0]]
-IDS = (3, 7)
-TINY = dict(
-    encoder_channels=(8, 8, 8, 8, 8), trunk_channels=(8, 8, 8), head_channels=(8, 8), max_displacement=1
-)
-
-
-def run_command(module, argv):
-    parser = argparse.ArgumentParser()
-    module.add_arguments(parser)
-    return module.run(parser.parse_args(argv))
-
-
-def write_png(path, rgb):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    assert cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
-
-
-def write_gt(train, idx):
-    """Random but plausible GT of scene ``idx`` in the official encodings."""
-    rng = np.random.default_rng(idx)
-    h, w = GT_HW
-    name = f"{idx:06d}_10.png"
-    disp = rng.uniform(5, 30, size=(h, w)).astype(np.float32)
-    disp_valid = rng.random((h, w)) > 0.3
-    disp1 = (disp * rng.uniform(0.8, 1.2, size=(h, w))).astype(np.float32)
-    flow = rng.uniform(-6, 6, size=(h, w, 2)).astype(np.float32)
-    flow_valid = rng.random((h, w)) > 0.2
-    noc = rng.random((h, w)) > 0.1
-    obj = np.zeros((h, w), np.uint8)
-    obj[10:25, 30:60] = 1
-    kitti2015.write_disp_png(train / "disp_occ_0" / name, disp, disp_valid)
-    kitti2015.write_disp_png(train / "disp_noc_0" / name, disp, disp_valid & noc)
-    kitti2015.write_disp_png(train / "disp_occ_1" / name, disp1, disp_valid)
-    kitti2015.write_disp_png(train / "disp_noc_1" / name, disp1, disp_valid & noc)
-    kitti2015.write_flow_png(train / "flow_occ" / name, flow, flow_valid)
-    kitti2015.write_flow_png(train / "flow_noc" / name, flow, flow_valid & noc)
-    kitti2015.write_obj_map(train / "obj_map" / name, obj)
 
 
 def make_kitti2015_root(root):

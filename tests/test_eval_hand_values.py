@@ -15,13 +15,12 @@ with the package's metric code. No network runs, so every test takes well under 
 
 from __future__ import annotations
 
-import argparse
 import json
 
-import cv2
 import numpy as np
 import pytest
 import torch
+from evalpred_fixtures import run_command, write_png
 from torch import nn
 from train_fixtures import empty_shard_set
 
@@ -44,17 +43,6 @@ IDS = (0, 1, 2)
 CONSTANT = 0.1234  # constant disparity as a fraction of the width: 12.34 px at GT width (never a tie)
 DISP = (0.0517, 0.1017, 0.1517)  # stub disparity per time step (centres 08, 09, 10)
 SF_Z = (0.1, 0.4, 0.9)  # stub forward scene flow z per time step (m)
-
-
-def run_command(module, argv):
-    parser = argparse.ArgumentParser()
-    module.add_arguments(parser)
-    return module.run(parser.parse_args(argv))
-
-
-def _write_png(path, rgb):
-    path.parent.mkdir(parents=True, exist_ok=True)
-    assert cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
 
 def make_tree(root):
@@ -82,7 +70,7 @@ def make_tree(root):
         for view in (2, 3):
             for frame in range(7, 12):
                 img = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
-                _write_png(kitti2015.multiview_image_path(root, idx, view, frame), img)
+                write_png(kitti2015.multiview_image_path(root, idx, view, frame), img)
         calib = root / "data_scene_flow_calib" / "training" / "calib_cam_to_cam" / f"{idx:06d}.txt"
         calib.parent.mkdir(parents=True, exist_ok=True)
         write_calib_cam_to_cam(calib, k=K, baseline=BASELINE, image_size=(w, h))
