@@ -21,7 +21,7 @@ a str becomes a string dataset, an int an int64 dataset. Reading needs nothing b
         names = f["frame_names"].asstr()[:]     # source frames
         k = f.attrs["intrinsics"]               # (3, 3) at the image resolution
 
-Crash safety: the writer works on a temporary file next to the target (``.NAME.XXXX.tmp``), flushes
+Crash safety: the writer works on a temporary file next to the target (``.NAME.<random>.tmp``), flushes
 after every frame and renames it to the final name in ``close()``. A run killed midway therefore leaves
 no file under the final name (and a temporary file with the frames completed so far).
 
