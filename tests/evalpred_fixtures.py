@@ -55,19 +55,25 @@ def write_gt(train, idx):
     kitti2015.write_obj_map(train / "obj_map" / name, obj)
 
 
-def make_world(root):
-    """KITTI tree under ``root`` + shard sets ``shards5`` (07..11) and ``shards7`` (07..13) + checkpoint."""
+def make_kitti2015_tree(root, *, last_frame: int = 11):
+    """data_scene_flow (GT), data_scene_flow_multiview (frames 07..last_frame) and data_scene_flow_calib."""
     h, w = GT_HW
     for idx in IDS:
         write_gt(root / "data_scene_flow" / "training", idx)
         rng = np.random.default_rng(100 + idx)
         for view in (2, 3):
-            for frame in range(7, 14):
+            for frame in range(7, last_frame + 1):
                 img = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
                 write_png(kitti2015.multiview_image_path(root, idx, view, frame), img)
         calib = root / "data_scene_flow_calib" / "training" / "calib_cam_to_cam" / f"{idx:06d}.txt"
         calib.parent.mkdir(parents=True, exist_ok=True)
         write_calib_cam_to_cam(calib, k=np.array(K), baseline=0.54, image_size=(w, h))
+    return root
+
+
+def make_world(root):
+    """KITTI tree under ``root`` + shard sets ``shards5`` (07..11) and ``shards7`` (07..13) + checkpoint."""
+    make_kitti2015_tree(root, last_frame=13)
     for name, diagnostic in (("shards5", False), ("shards7", True)):
         write_kitti2015_shards(root=root, ids="all", kitti_ids=list(IDS), out_dir=root / name, num_shards=1,
                                progress=False, diagnostic_frames=diagnostic)

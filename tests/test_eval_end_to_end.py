@@ -12,30 +12,17 @@ import json
 import cv2
 import numpy as np
 import pytest
-from evalpred_fixtures import GT_HW, IDS, NET_HW, TINY, K, run_command, write_gt, write_png
+from evalpred_fixtures import GT_HW, IDS, NET_HW, TINY, make_kitti2015_tree, run_command
 
 from mmsf.commands import evaluate, export_kitti, kitti_eval
-from mmsf.data import kitti2015
 from mmsf.data.kitti2015_shards import write_kitti2015_shards
-from mmsf.data.kitti_raw import write_calib_cam_to_cam
 from mmsf.models import build_model
 from mmsf.models.checkpoint import save_checkpoint
 
 
 def make_kitti2015_root(root):
     """data_scene_flow (GT), data_scene_flow_multiview (frames 07..11) and data_scene_flow_calib."""
-    h, w = GT_HW
-    for idx in IDS:
-        write_gt(root / "data_scene_flow" / "training", idx)
-        rng = np.random.default_rng(100 + idx)
-        for view in (2, 3):
-            for frame in range(7, 12):
-                img = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
-                write_png(kitti2015.multiview_image_path(root, idx, view, frame), img)
-        calib = root / "data_scene_flow_calib" / "training" / "calib_cam_to_cam" / f"{idx:06d}.txt"
-        calib.parent.mkdir(parents=True, exist_ok=True)
-        write_calib_cam_to_cam(calib, k=np.array(K), baseline=0.54, image_size=(w, h))
-    return root
+    return make_kitti2015_tree(root, last_frame=11)
 
 
 @pytest.fixture(scope="module")
