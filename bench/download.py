@@ -31,8 +31,8 @@ import urllib.request
 import zipfile
 from pathlib import Path
 
-from mmsf.data.download import DownloadOptions, download_archives
-from mmsf.data.manifest import ArchiveEntry
+from mmsf.data.acquire.download import DownloadOptions, download_archives
+from mmsf.data.acquire.manifest import ArchiveEntry
 
 
 def load_loopback_server():

@@ -135,7 +135,7 @@ def load_recipe(mode: Mode):
 
 
 def random_clip(mode: Mode, *, seed: int = 0):
-    from mmsf.data.loader import ClipBatch
+    from mmsf.data.loading.batch import ClipBatch
 
     gen = torch.Generator().manual_seed(seed)
     h, w = mode.height, mode.width
@@ -211,7 +211,7 @@ def _trainer(mode: Mode, out_dir: Path):
     from mmsf.models import build_model
     from mmsf.training.distributed import DistInfo
     from mmsf.training.fit import resolve_flags, start
-    from mmsf.training.loop import SelfSupStep
+    from mmsf.training.self_supervised import SelfSupStep
 
     cfg = load_recipe(mode)
     info = DistInfo(rank=0, local_rank=0, world_size=1, device=mode.device)
@@ -267,8 +267,9 @@ def _loader_shards(tmp: Path, workers: int) -> list[str]:
     """Shards of one KITTI-sized drive (375x1242 PNGs of smooth noise, see bench/shard.py)."""
     from shard import make_tree
 
-    from mmsf.data.shards import shard_urls, write_raw_shards
-    from mmsf.data.splits import Split, write_split
+    from mmsf.data.formats.splits import Split, write_split
+    from mmsf.data.shards.index import shard_urls
+    from mmsf.data.shards.raw_clips import write_raw_shards
 
     frames = 24
     names = make_tree(tmp / "raw", 1, frames)
@@ -281,7 +282,7 @@ def _loader_shards(tmp: Path, workers: int) -> list[str]:
 def _fed(run, urls: list[str], data, mode: Mode) -> dict:
     """The trainer's step fed by the loader; the first ``warmup`` steps (worker start-up) are not timed.
     Busy = time from a batch's arrival to the end of its step (copy to the device included) / wall."""
-    from mmsf.data.loader import make_loader
+    from mmsf.data.loading.loader import make_loader
 
     data = dataclasses.replace(data, epoch_samples=mode.loader_samples + mode.warmup)
     busy, wall_start, steps = 0.0, None, 0
@@ -301,7 +302,7 @@ def _fed(run, urls: list[str], data, mode: Mode) -> dict:
 
 
 def section_loader(mode: Mode, emit) -> dict:
-    from mmsf.data.loader import make_loader
+    from mmsf.data.loading.loader import make_loader
 
     cfg = load_recipe(mode)
     workers = cfg.train_data.num_workers if mode.loader_workers is None else mode.loader_workers

@@ -27,10 +27,10 @@ import cv2
 import numpy as np
 import torch
 
-from mmsf.data.synthetic_render import render_image
-from mmsf.data.synthetic_scene import make_drive_scene
 from mmsf.evaluation import infer_engine, inference
 from mmsf.models import build_model
+from mmsf.synth.render import render_image
+from mmsf.synth.scene import make_drive_scene
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -55,7 +55,7 @@ def write_sequence(folder: Path, *, frames: int, hw: tuple[int, int]) -> np.ndar
 
 def bare_steps(model, folder: Path, k_image: np.ndarray, *, hw, device) -> float:
     """Seconds of the bare time steps over the sequence (frames prepared beforehand)."""
-    from mmsf.data.kitti_raw import read_image
+    from mmsf.data.formats.kitti_raw import read_image
 
     images = [read_image(p) for p in sorted(folder.glob("*.png"))]
     k_net = inference.network_intrinsics(k_image, images[0].shape[:2], hw)

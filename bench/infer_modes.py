@@ -25,10 +25,10 @@ import h5py
 import numpy as np
 import torch
 
-from mmsf.data.synthetic_render import render_image, scene_flow_ground_truth
-from mmsf.data.synthetic_scene import make_drive_scene
-from mmsf.evaluation import infer_engine, inference, metrics, session
+from mmsf.evaluation import infer_engine, inference, metrics, model_and_data
 from mmsf.evaluation.temporal import temporal_consistency_sums
+from mmsf.synth.render import render_image, scene_flow_ground_truth
+from mmsf.synth.scene import make_drive_scene
 
 
 def parse_size(text: str) -> tuple[int, int]:
@@ -106,7 +106,7 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device("cpu")
-    model, extra = session.load_model(args.checkpoint, device)
+    model, extra = model_and_data.load_model(args.checkpoint, device)
     hw = inference.network_resolution(extra, preset=model.spec["preset"], height=None, width=None,
                                       checkpoint=args.checkpoint)
     edges = [int(e) for e in args.edges.split(",")]

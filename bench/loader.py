@@ -34,9 +34,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parent))
 
 from shard import make_tree  # noqa: E402
 
-from mmsf.data.loader import LoaderConfig, make_loader  # noqa: E402
-from mmsf.data.shards import shard_urls, write_raw_shards  # noqa: E402
-from mmsf.data.splits import Split, write_split  # noqa: E402
+from mmsf.data.formats.splits import Split, write_split  # noqa: E402
+from mmsf.data.loading.config import LoaderConfig  # noqa: E402
+from mmsf.data.loading.loader import make_loader  # noqa: E402
+from mmsf.data.shards.index import shard_urls  # noqa: E402
+from mmsf.data.shards.raw_clips import write_raw_shards  # noqa: E402
 
 
 def _decode_worker(args) -> tuple[float, float, float]:

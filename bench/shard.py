@@ -39,9 +39,9 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from mmsf.data.kitti_raw import write_calib_cam_to_cam  # noqa: E402
-from mmsf.data.shards import write_raw_shards  # noqa: E402
-from mmsf.data.splits import Split, write_split  # noqa: E402
+from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam  # noqa: E402
+from mmsf.data.formats.splits import Split, write_split  # noqa: E402
+from mmsf.data.shards.raw_clips import write_raw_shards  # noqa: E402
 
 SIZE = (1242, 375)
 K = np.array([[721.5377, 0.0, 609.5593], [0.0, 721.5377, 172.854], [0.0, 0.0, 1.0]])

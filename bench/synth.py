@@ -13,9 +13,9 @@ from __future__ import annotations
 import argparse
 import time
 
-from mmsf.data.synthetic import _encode_image
-from mmsf.data.synthetic_render import render_image, scene_flow_ground_truth
-from mmsf.data.synthetic_scene import make_drive_scene
+from mmsf.synth.render import render_image, scene_flow_ground_truth
+from mmsf.synth.scene import make_drive_scene
+from mmsf.synth.world import _encode_image
 
 TARGET_S = 1.0
 

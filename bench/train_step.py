@@ -16,12 +16,12 @@ from pathlib import Path
 import torch
 
 from mmsf.config import load_config
-from mmsf.data.loader import ClipBatch, KittiGT
+from mmsf.data.loading.batch import ClipBatch, KittiGT
 from mmsf.losses import FinetuneLossConfig
 from mmsf.models import build_model
 from mmsf.training.config import ExperimentConfig
-from mmsf.training.finetune import FinetuneStep
-from mmsf.training.loop import SelfSupStep
+from mmsf.training.self_supervised import SelfSupStep
+from mmsf.training.semi_supervised import FinetuneStep
 
 ROOT = Path(__file__).resolve().parent.parent
 

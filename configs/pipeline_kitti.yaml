@@ -65,7 +65,7 @@ wsvd:
   path: null
   # Clip list: the released wsvd_train_clip_frame_ids.pkl, or our JSON manifest (null = whole videos).
   clips: null
-  # Curation thresholds (null = the built-in defaults of mmsf.data.wsvd_filters.CurationConfig).
+  # Curation thresholds (null = the built-in defaults of mmsf.data.wsvd.filters.CurationConfig).
   config: null
   shards: 64
   seed: 0

@@ -59,7 +59,7 @@ def build_parser() -> argparse.ArgumentParser:
 
 def main(argv: list[str] | None = None) -> int:
     # A fatal signal (e.g. SIGBUS when a memory-mapped input frame is truncated while `mmsf shard`
-    # runs, see mmsf.data.tar_writer.map_frame) prints the Python stack instead of just "Bus error".
+    # runs, see mmsf.data.shards.tar_writer.map_frame) prints the Python stack instead of just "Bus error".
     with contextlib.suppress(AttributeError, OSError):  # stderr without a file descriptor (captured)
         faulthandler.enable()
     # Before any command imports torch: idle OpenMP threads sleep rather than spin (mmsf.utils.threads).

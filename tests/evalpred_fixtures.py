@@ -8,9 +8,9 @@ import argparse
 import cv2
 import numpy as np
 
-from mmsf.data import kitti2015
-from mmsf.data.kitti2015_shards import write_kitti2015_shards
-from mmsf.data.kitti_raw import write_calib_cam_to_cam
+from mmsf.data.formats import kitti2015
+from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam
+from mmsf.data.shards.kitti2015 import write_kitti2015_shards
 from mmsf.models import build_model
 from mmsf.models.checkpoint import save_checkpoint
 

@@ -28,11 +28,13 @@ from torch import nn
 from train_fixtures import read_log, run_command, tiny_selfsup_config, write_kitti_shards, write_raw_shards
 
 from mmsf.config import load_config
-from mmsf.data.loader import ClipBatch, LoaderConfig, make_loader
-from mmsf.data.shards import shard_urls
+from mmsf.data.loading.batch import ClipBatch
+from mmsf.data.loading.config import LoaderConfig
+from mmsf.data.loading.loader import make_loader
+from mmsf.data.shards.index import shard_urls
 from mmsf.models import build_model, load_checkpoint, read_checkpoint
 from mmsf.training.config import ExperimentConfig
-from mmsf.training.loop import SelfSupStep
+from mmsf.training.self_supervised import SelfSupStep
 
 pytestmark = [
     pytest.mark.cuda,
@@ -304,7 +306,7 @@ import torch.distributed as dist
 from mmsf.config import load_config
 from mmsf.training.config import ExperimentConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects, all_reduce_sum, barrier, init_distributed
-from mmsf.training.loop import train
+from mmsf.training.self_supervised import train
 
 
 class OneRankGroup(DistInfo):

@@ -1,4 +1,4 @@
-"""Inline zip CRC test (mmsf.data.zip_stream) on its own and inside the download stage."""
+"""Inline zip CRC test (mmsf.data.acquire.zip_stream) on its own and inside the download stage."""
 
 from __future__ import annotations
 
@@ -10,9 +10,9 @@ import zipfile
 import pytest
 from loopback_server import LoopbackServer
 
-from mmsf.data.download import DownloadError, DownloadOptions, download_archives
-from mmsf.data.manifest import ArchiveEntry
-from mmsf.data.zip_stream import ZipCorrupt, ZipStreamCheck
+from mmsf.data.acquire.download import DownloadError, DownloadOptions, download_archives
+from mmsf.data.acquire.manifest import ArchiveEntry
+from mmsf.data.acquire.zip_stream import ZipCorrupt, ZipStreamCheck
 
 # Stalled requests never answer before the client gives up, so this only needs to exceed what a
 # healthy loopback request can take on a loaded machine (each stall fault costs this much).

@@ -1,7 +1,7 @@
 """evaluate, export-kitti and kitti-eval end to end with an untrained tiny model.
 
 A tiny KITTI 2015 tree (GT, multiview frames 07..11, calib) is sharded with the real writer
-(``mmsf.data.kitti2015_shards``); its ``training`` folder is also the GT that ``kitti-eval`` scores the
+(``mmsf.data.shards.kitti2015``); its ``training`` folder is also the GT that ``kitti-eval`` scores the
 exported submission against, to compare with ``evaluate``.
 """
 
@@ -15,7 +15,7 @@ import pytest
 from evalpred_fixtures import GT_HW, IDS, NET_HW, TINY, make_kitti2015_tree, run_command
 
 from mmsf.commands import evaluate, export_kitti, kitti_eval
-from mmsf.data.kitti2015_shards import write_kitti2015_shards
+from mmsf.data.shards.kitti2015 import write_kitti2015_shards
 from mmsf.models import build_model
 from mmsf.models.checkpoint import save_checkpoint
 

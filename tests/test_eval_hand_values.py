@@ -25,11 +25,12 @@ from torch import nn
 from train_fixtures import empty_shard_set
 
 from mmsf.commands import evaluate, export_kitti, make_baseline, shard_kitti2015
-from mmsf.data import kitti2015
-from mmsf.data.kitti2015_shards import make_kitti2015_sample
-from mmsf.data.kitti_raw import write_calib_cam_to_cam
-from mmsf.data.shards import write_shard_set
-from mmsf.evaluation import evaluator, metrics, session
+from mmsf.data.formats import kitti2015
+from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam
+from mmsf.data.shards.index import write_shard_set
+from mmsf.data.shards.kitti2015 import make_kitti2015_sample
+from mmsf.evaluation import evaluator, metrics
+from mmsf.evaluation import model_and_data as session
 from mmsf.models import build_model, load_checkpoint
 from mmsf.models.checkpoint import save_checkpoint
 from mmsf.models.outputs import SceneFlowOutput

@@ -6,10 +6,10 @@ import cv2
 import numpy as np
 import pytest
 
-from mmsf.data.kitti_raw import write_calib_cam_to_cam
+from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam
 from mmsf.evaluation import inference
 from mmsf.evaluation.evaluator import kitti_id
-from mmsf.evaluation.session import network_hw
+from mmsf.evaluation.model_and_data import network_hw
 
 
 def write_frames(folder, count, hw=(16, 24)):

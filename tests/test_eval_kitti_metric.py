@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from mmsf.commands import kitti_eval
-from mmsf.data import kitti2015
+from mmsf.data.formats import kitti2015
 from mmsf.evaluation.interpolation import interpolate_disparity, interpolate_flow
 from mmsf.evaluation.metrics import disparity_outliers, flow_outliers
 

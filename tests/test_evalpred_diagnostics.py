@@ -11,9 +11,11 @@ import torch
 from evalpred_fixtures import run_command
 
 from mmsf.commands import evaluate
-from mmsf.data.loader import LoaderConfig, make_loader
-from mmsf.data.shards import shard_urls
-from mmsf.evaluation import evaluator, metrics, session
+from mmsf.data.loading.config import LoaderConfig
+from mmsf.data.loading.loader import make_loader
+from mmsf.data.shards.index import shard_urls
+from mmsf.evaluation import evaluator, metrics
+from mmsf.evaluation import model_and_data as session
 from mmsf.models.checkpoint import load_checkpoint
 
 

@@ -11,7 +11,8 @@ import pytest
 from evalpred_fixtures import IDS, run_command
 
 from mmsf.commands import evaluate, export_kitti, kitti_eval
-from mmsf.evaluation import evaluator, export, session
+from mmsf.evaluation import evaluator, export
+from mmsf.evaluation import model_and_data as session
 from mmsf.models.checkpoint import load_checkpoint
 
 SPLITS = ("occ", "noc", "occ_result", "noc_result")

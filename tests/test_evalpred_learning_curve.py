@@ -12,7 +12,8 @@ from evalpred_fixtures import run_command as run_module
 from train_fixtures import run_command, tiny_selfsup_config, write_raw_shards
 
 from mmsf.commands import evaluate
-from mmsf.evaluation import evaluator, metrics, session
+from mmsf.evaluation import evaluator, metrics
+from mmsf.evaluation import model_and_data as session
 from mmsf.training import learning_curve
 
 

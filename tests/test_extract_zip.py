@@ -16,7 +16,7 @@ import numpy as np
 import pytest
 
 from mmsf.commands import extract as extract_cmd
-from mmsf.data.extract import extract_archives
+from mmsf.data.acquire.extract import extract_archives
 
 DATE = "2011_09_26"
 DRIVE = f"{DATE}_drive_0001_sync"

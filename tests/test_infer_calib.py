@@ -14,8 +14,8 @@ import pytest
 from test_eval_hand_values import NET_HW, StepCodedModel
 
 from mmsf.commands import infer
-from mmsf.data.kitti_raw import write_calib_cam_to_cam
-from mmsf.evaluation import session
+from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam
+from mmsf.evaluation import model_and_data as session
 from mmsf.models import build_model
 from mmsf.models.checkpoint import save_checkpoint
 

@@ -1,8 +1,8 @@
 import numpy as np
 import pytest
 
-from mmsf.data import kitti2015 as k15
-from mmsf.data import kitti_raw as kr
+from mmsf.data.formats import kitti2015 as k15
+from mmsf.data.formats import kitti_raw as kr
 
 
 def test_disp_png_roundtrip_exact(tmp_path):

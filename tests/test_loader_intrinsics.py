@@ -10,8 +10,9 @@ import pytest
 import torch
 from test_shard_fixtures import one_torch_thread
 
-from mmsf.data.augment import Clip
-from mmsf.data.loader import LoaderConfig, process_clip
+from mmsf.data.loading.augment import StereoClip as Clip
+from mmsf.data.loading.config import LoaderConfig
+from mmsf.data.loading.loader import process_clip
 
 H, W = 60, 160
 K = np.array([[100.0, 0.0, 70.3], [0.0, 95.0, 28.7], [0.0, 0.0, 1.0]])
@@ -130,8 +131,7 @@ def test_photometric_is_shared_by_all_frames_and_views():
 
 
 def test_exact_k_is_the_inverse_warp_applied_to_the_source_k():
-    from mmsf.data import augment
-
+    from mmsf.data.loading import augment
     gen = torch.Generator().manual_seed(3)
     clip = augment.random_crop(stereo_clip(), crop_hw=(56, 150), gen=gen)
     for flipped in (False, True):
@@ -143,8 +143,7 @@ def test_exact_k_is_the_inverse_warp_applied_to_the_source_k():
 
 
 def test_photometric_table_equals_the_float_formula_on_uint8_levels():
-    from mmsf.data import augment
-
+    from mmsf.data.loading import augment
     frames = [np.random.default_rng(i).integers(0, 256, (H, W, 3), dtype=np.uint8) for i in range(2)]
     clip = Clip(frames, frames, K.copy(), K.copy(), BASELINE)
     colour = torch.tensor([0.85, 1.0, 1.15], dtype=torch.float64)

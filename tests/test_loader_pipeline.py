@@ -10,8 +10,10 @@ import torch
 import webdataset as wds
 from test_shard_fixtures import make_train_shards, one_torch_thread
 
-from mmsf.data.loader import LoaderConfig, make_loader
-from mmsf.data.shards import shard_urls, write_tar
+from mmsf.data.loading.config import LoaderConfig
+from mmsf.data.loading.loader import make_loader
+from mmsf.data.shards.index import shard_urls
+from mmsf.data.shards.tar_writer import write_tar
 
 A, B, C = (f"2011_09_26_drive_000{i}_sync" for i in (1, 2, 3))
 FRAMES = {A: 13, B: 9}
@@ -119,7 +121,7 @@ def corrupt_shard(shards, tmp_path):
 def test_corrupt_samples_are_skipped_counted_and_reported(corrupt_shard, caplog):
     url, keys = corrupt_shard
     loader = make_loader([url], dataclasses.replace(PLAIN, windows="first"))
-    with caplog.at_level(logging.WARNING, logger="mmsf.data.loader"):
+    with caplog.at_level(logging.WARNING, logger="mmsf.data.loading.loader"):
         batches = list(loader)
     assert [b.keys[0] for b in batches] == [keys[0]]
     assert loader.stats["skipped"] == 3 and loader.stats["skipped_keys"] == keys[1:]

@@ -11,9 +11,12 @@ import torch
 import webdataset as wds
 from test_shard_fixtures import make_train_shards, one_torch_thread
 
-from mmsf.data import shard_reader
-from mmsf.data.loader import SLOTS_PER_WORKER, BufferPool, ClipBatch, LoaderConfig, SlotTracker, make_loader
-from mmsf.data.shards import shard_urls
+from mmsf.data.loading.batch import ClipBatch
+from mmsf.data.loading.buffers import SLOTS_PER_WORKER, BufferPool, SlotTracker
+from mmsf.data.loading.config import LoaderConfig
+from mmsf.data.loading.loader import make_loader
+from mmsf.data.shards import reader as shard_reader
+from mmsf.data.shards.index import shard_urls
 
 A, B, C = (f"2011_09_26_drive_000{i}_sync" for i in (1, 2, 3))
 

@@ -5,7 +5,7 @@ from types import SimpleNamespace
 
 import torch
 
-from mmsf.losses.finetune import FinetuneLossConfig, finetune_loss
+from mmsf.losses.supervised import FinetuneLossConfig, finetune_loss
 from mmsf.models.outputs import SceneFlowOutput
 
 B, HG, WG = 2, 30, 100

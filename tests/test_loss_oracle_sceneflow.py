@@ -15,13 +15,13 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from mmsf.data.synthetic_render import FIRST_BOX, cast_rays, render_image
-from mmsf.data.synthetic_scene import make_drive_scene, yaw_matrix
 from mmsf.geometry import DEPTH_MAX, flip_image, flip_intrinsics, flip_sceneflow
 from mmsf.losses import SelfSupLossConfig, selfsup_loss
 from mmsf.losses.occlusion import OCCLUSION_MASKS
 from mmsf.losses.selfsup import PHOTOMETRIC_LOSSES, sceneflow_terms
 from mmsf.models.outputs import SceneFlowOutput
+from mmsf.synth.render import FIRST_BOX, cast_rays, render_image
+from mmsf.synth.scene import make_drive_scene, yaw_matrix
 
 H, W, T = 64, 208, 4
 SCALES = 4

@@ -97,7 +97,7 @@ def test_training_stops_when_an_update_makes_the_weights_non_finite(tmp_path):
     from mmsf.training import fit
     from mmsf.training.config import RunConfig
     from mmsf.training.distributed import DistInfo
-    from mmsf.training.state import TrainingState
+    from mmsf.training.run_checkpoints import TrainingState
 
     class Step(nn.Module):
         def __init__(self, model):

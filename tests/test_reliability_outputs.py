@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 from loopback_server import LoopbackServer
 
-from mmsf.data.shards import INDEX_NAME, json_bytes, write_shard_set
+from mmsf.data.shards.index import INDEX_NAME, json_bytes, write_shard_set
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -135,7 +135,7 @@ def test_two_downloads_into_one_folder_at_once(tmp_path):
 
 
 def test_lock_is_released_when_the_holder_dies(tmp_path):
-    from mmsf.data.download import folder_lock
+    from mmsf.data.acquire.download import folder_lock
 
     holder = subprocess.Popen([sys.executable, "-c", "import fcntl, sys, time; f = open(sys.argv[1], 'a');"
                                "fcntl.flock(f, fcntl.LOCK_EX); print('locked', flush=True); time.sleep(60)",
@@ -152,8 +152,8 @@ def test_shard_kitti2015_and_curate_wsvd_refuse_a_user_folder_too(tmp_path, tmp_
     from test_shard_fixtures import make_kitti2015_tree
     from wsvd_fixtures import TEST_CONFIG, synthetic_set
 
-    from mmsf.data.kitti2015_shards import write_kitti2015_shards
-    from mmsf.data.wsvd import curate_wsvd
+    from mmsf.data.shards.kitti2015 import write_kitti2015_shards
+    from mmsf.data.wsvd.curate import curate_wsvd
 
     out = tmp_path / "U"
     out.mkdir()

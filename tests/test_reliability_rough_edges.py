@@ -19,9 +19,9 @@ from wsvd_fixtures import synthetic_set
 
 from mmsf.commands import shard as shard_command
 from mmsf.commands import split as split_command
-from mmsf.data import wsvd
-from mmsf.data.extract import extract_archives
-from mmsf.data.wsvd_sources import read_clip_list
+from mmsf.data.acquire.extract import extract_archives
+from mmsf.data.wsvd import curate as wsvd
+from mmsf.data.wsvd.sources import read_clip_list
 
 A, B, C = (f"2011_09_26_drive_000{i}_sync" for i in (1, 2, 3))
 

@@ -20,8 +20,9 @@ import pytest
 import torch
 from train_fixtures import HEIGHT, WIDTH, write_kitti_shards, write_raw_shards
 
-from mmsf.data.loader import LoaderConfig, LoaderError, make_loader
-from mmsf.data.shards import INDEX_NAME, shard_urls
+from mmsf.data.loading.config import LoaderConfig
+from mmsf.data.loading.loader import LoaderError, make_loader
+from mmsf.data.shards.index import INDEX_NAME, shard_urls
 
 torch.set_num_threads(1)
 PLAIN = LoaderConfig(height=HEIGHT, width=WIDTH, windows="first", shardshuffle=False)
@@ -152,7 +153,7 @@ def test_a_loader_worker_dies_with_its_parent(tmp_path):
     """A trainer killed while its worker is busy used to leave the worker spinning (orphaned)."""
     script = (
         "import os, sys, time\n"
-        "from mmsf.data.loader import die_with_parent\n"
+        "from mmsf.data.loading.loader import die_with_parent\n"
         "parent = os.getpid()\n"
         "if os.fork() == 0:\n"
         "    die_with_parent(parent)\n"

@@ -12,8 +12,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mmsf.data.kitti2015 import encode_disp_png, encode_flow_png, encode_obj_map
-from mmsf.data.kitti_raw import write_calib_cam_to_cam
+from mmsf.data.formats.kitti2015 import encode_disp_png, encode_flow_png, encode_obj_map
+from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam
 
 SIZE = (96, 32)  # (W, H)
 K = np.array([[70.0, 0.0, 47.0], [0.0, 70.0, 15.5], [0.0, 0.0, 1.0]])

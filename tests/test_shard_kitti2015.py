@@ -11,10 +11,11 @@ import webdataset as wds
 from test_shard_fixtures import make_kitti2015_tree, one_torch_thread, run_command
 
 from mmsf.commands import shard_kitti2015 as command
-from mmsf.data import kitti2015
-from mmsf.data.kitti2015_shards import select_ids, write_kitti2015_shards
-from mmsf.data.loader import LoaderConfig, make_loader
-from mmsf.data.shards import read_index, shard_urls
+from mmsf.data.formats import kitti2015
+from mmsf.data.loading.config import LoaderConfig
+from mmsf.data.loading.loader import make_loader
+from mmsf.data.shards.index import read_index, shard_urls
+from mmsf.data.shards.kitti2015 import select_ids, write_kitti2015_shards
 
 IDS = [0, 2, 5]
 

@@ -15,7 +15,8 @@ from test_shard_fixtures import make_raw_tree, run_command, write_scene_list
 
 from mmsf.commands import shard as shard_command
 from mmsf.commands import split as split_command
-from mmsf.data.shards import clip_runs, png_size, read_index, shard_urls, verify_shards
+from mmsf.data.shards.index import png_size, read_index, shard_urls, verify_shards
+from mmsf.data.shards.raw_clips import clip_runs
 
 A, B, C, D = (f"2011_09_26_drive_000{i}_sync" for i in (1, 2, 3, 4))
 FRAMES = {A: 13, B: 5, C: 9}
@@ -138,7 +139,7 @@ def test_corrupt_and_missing_frames_are_named(data, tmp_path):
 def test_write_tar_is_byte_identical_to_webdataset_tarwriter(tmp_path):
     from webdataset import TarWriter
 
-    from mmsf.data.tar_writer import TAR_MTIME, TAR_USER, write_tar
+    from mmsf.data.shards.tar_writer import TAR_MTIME, TAR_USER, write_tar
 
     rng = np.random.default_rng(0)
     samples = [{"__key__": "a-0000000000", "l0.png": rng.bytes(70_000), "meta.json": b"{}",
@@ -160,7 +161,7 @@ def test_write_tar_is_byte_identical_to_webdataset_tarwriter(tmp_path):
 
 
 def test_prefetch_keeps_order_and_reraises():
-    from mmsf.data.tar_writer import prefetch
+    from mmsf.data.shards.tar_writer import prefetch
 
     assert list(prefetch(iter(range(50)))) == list(range(50))
 
@@ -177,8 +178,8 @@ def test_prefetch_keeps_order_and_reraises():
 
 def expected_samples(root):
     """Each sample of a raw shard set rebuilt from the source tree alone (not through the writer)."""
-    from mmsf.data.kitti_raw import parse_calib_cam_to_cam
-    from mmsf.data.shards import calib_record, json_bytes
+    from mmsf.data.formats.kitti_raw import parse_calib_cam_to_cam
+    from mmsf.data.shards.index import calib_record, json_bytes
 
     samples = {}
     for drive, num_frames in FRAMES.items():
@@ -200,8 +201,8 @@ def expected_samples(root):
 def test_every_tar_equals_webdataset_tarwriter_output_and_parallelism_changes_no_byte(data, monkeypatch):
     from webdataset import TarWriter
 
-    import mmsf.data.tar_writer as tar_writer
-    from mmsf.data.tar_writer import TAR_MTIME, TAR_USER
+    import mmsf.data.shards.tar_writer as tar_writer
+    from mmsf.data.shards.tar_writer import TAR_MTIME, TAR_USER
 
     tmp, root, _ = data
     out = shard(data, tmp / "ref")
@@ -226,7 +227,8 @@ def test_every_tar_equals_webdataset_tarwriter_output_and_parallelism_changes_no
 
 
 def test_mapped_frames_and_an_empty_frame(data, tmp_path):
-    from mmsf.data.shards import FrameSource, map_frame
+    from mmsf.data.shards.raw_clips import FrameSource
+    from mmsf.data.shards.tar_writer import map_frame
 
     _, root, split = data
     path = root / "2011_09_26" / A / "image_02" / "data" / "0000000003.png"
@@ -250,7 +252,7 @@ def test_fast_member_header_equals_tarfile_header():
     import random
     import string
 
-    from mmsf.data.tar_writer import _tarfile_member_header, tar_member_header
+    from mmsf.data.shards.tar_writer import _tarfile_member_header, tar_member_header
 
     rng = random.Random(0)
     cases = [(name, size) for name in ("x", "a" * 100, "a" * 101, "é.png", "k-0000000000.l0.png", "a/b c.png")
@@ -267,8 +269,8 @@ def test_a_failing_shard_stops_the_others_and_its_own_error_surfaces(tmp_path, m
     import threading
     import types
 
-    import mmsf.data.shards as shards
-    import mmsf.data.tar_writer as tar_writer
+    import mmsf.data.shards.index as shards
+    import mmsf.data.shards.tar_writer as tar_writer
 
     # The writer's stop flag is the first Event tar_writer makes in write_shard_set; recording it lets the
     # samples wait for it instead of sleeping, so the order of events does not depend on the load.

@@ -8,7 +8,7 @@ import pytest
 from test_shard_fixtures import make_raw_tree, run_command, write_scene_list
 
 from mmsf.commands import split as split_command
-from mmsf.data.splits import make_split, read_scene_list, read_split
+from mmsf.data.formats.splits import make_split, read_scene_list, read_split
 
 A, B, C, X = (f"2011_09_26_drive_000{i}_sync" for i in (1, 2, 3, 9))
 

@@ -6,11 +6,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from mmsf.data import kitti2015 as k15
-from mmsf.data.kitti_raw import parse_calib_cam_to_cam, read_image
-from mmsf.data.synthetic import SynthConfig, render_world
-from mmsf.data.synthetic_render import FIRST_BOX, GROUND, scene_flow_ground_truth
-from mmsf.data.synthetic_scene import CAMERA_HEIGHT, make_drive_scene
+from mmsf.data.formats import kitti2015 as k15
+from mmsf.data.formats.kitti_raw import parse_calib_cam_to_cam, read_image
+from mmsf.synth.render import FIRST_BOX, GROUND, scene_flow_ground_truth
+from mmsf.synth.scene import CAMERA_HEIGHT, make_drive_scene
+from mmsf.synth.world import SynthConfig, render_world
 
 H, W = 64, 208
 SCENES = 4

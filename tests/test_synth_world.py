@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from mmsf.commands import synth as synth_command
-from mmsf.data.kitti_raw import parse_calib_cam_to_cam, read_drive, read_image, read_timestamps
-from mmsf.data.manifest import read_manifest
-from mmsf.data.synthetic import SynthConfig, plan_world, render_world
-from mmsf.data.synthetic_scene import synth_intrinsics
+from mmsf.data.acquire.manifest import read_manifest
+from mmsf.data.formats.kitti_raw import parse_calib_cam_to_cam, read_drive, read_image, read_timestamps
+from mmsf.synth.scene import synth_intrinsics
+from mmsf.synth.world import SynthConfig, plan_world, render_world
 
 DATE = "2000_01_01"
 CFG = SynthConfig(seed=1, drives=4, frames=3, kitti2015=3, height=32, width=96)

@@ -17,7 +17,7 @@ from train_fixtures import read_log, run_command, tiny_selfsup_config, write_raw
 
 from mmsf.models import load_checkpoint, read_checkpoint
 from mmsf.training import fit
-from mmsf.training import state as ckpt
+from mmsf.training import run_checkpoints as ckpt
 from mmsf.training.distributed import DistInfo
 
 torch.set_num_threads(1)

@@ -44,11 +44,11 @@ def _single_process_validation(config: Path, checkpoint: Path, val: Path) -> dic
     import torch
 
     from mmsf.config import load_config
-    from mmsf.data.shards import shard_urls
+    from mmsf.data.shards.index import shard_urls
     from mmsf.models import load_checkpoint
     from mmsf.training.config import ExperimentConfig
     from mmsf.training.distributed import DistInfo
-    from mmsf.training.loop import SelfSupStep, mean_over_clips
+    from mmsf.training.self_supervised import SelfSupStep, mean_over_clips
 
     cfg = load_config(config, ExperimentConfig)
     model = load_checkpoint(checkpoint).eval()

@@ -14,10 +14,10 @@ from train_fixtures import (
     write_raw_shards,
 )
 
-from mmsf.data.loader import ClipBatch, KittiGT
+from mmsf.data.loading.batch import ClipBatch, KittiGT
 from mmsf.models import build_model, read_checkpoint, save_checkpoint
 from mmsf.models.outputs import SceneFlowOutput
-from mmsf.training.finetune import sf_validation_sums
+from mmsf.training.semi_supervised import sf_validation_sums
 
 torch.set_num_threads(1)
 
@@ -156,7 +156,7 @@ def test_finetune_val_shards_need_val_data(tmp_path, data):
 
 
 def test_finetune_bf16_autocast_covers_every_training_pass(tmp_path, data, monkeypatch):
-    import mmsf.training.finetune as finetune
+    import mmsf.training.semi_supervised as finetune
 
     calls = conv_dtype_spy(monkeypatch, finetune)
     finals = {}

@@ -158,7 +158,7 @@ def test_resume_refuses_a_changed_experiment(tmp_path, shards):
 
 
 def test_bf16_autocast_and_channels_last_paths(tmp_path, shards, monkeypatch):
-    import mmsf.training.loop as loop
+    import mmsf.training.self_supervised as loop
 
     # On by default only with CUDA; forced on here to run the same code path on CPU.
     calls = conv_dtype_spy(monkeypatch, loop)
@@ -188,7 +188,7 @@ def test_bf16_autocast_and_channels_last_paths(tmp_path, shards, monkeypatch):
 
 
 def test_detach_window_reaches_the_loss(tmp_path, shards, monkeypatch):
-    import mmsf.training.loop as loop
+    import mmsf.training.self_supervised as loop
 
     calls = []
     real = loop.selfsup_loss
@@ -216,7 +216,7 @@ def test_bad_run_flags(tmp_path, shards, flag, value):
 @pytest.mark.filterwarnings("ignore:Detected call of `lr_scheduler.step\\(\\)` before")
 def test_non_finite_steps_in_a_row_abort_the_run(tmp_path, shards, monkeypatch):
     import mmsf.training.fit as fit
-    import mmsf.training.loop as loop
+    import mmsf.training.self_supervised as loop
 
     assert fit.MAX_CONSECUTIVE_SKIPS == 10  # the rule; lowered below only to keep the run short
     monkeypatch.setattr(fit, "MAX_CONSECUTIVE_SKIPS", 3)

@@ -44,7 +44,7 @@ def _kill_during_training(config, out, shards) -> None:
     waits for that line (or for the child's end), not for a deadline."""
     code = (
         f"import sys, threading; sys.path.insert(0, {str(TESTS)!r}); from train_fixtures import run_command\n"
-        "from mmsf.training.logging import RunLogger\n"
+        "from mmsf.training.run_log import RunLogger\n"
         "real = RunLogger.event\n"
         "def event(self, kind, step, **fields):\n"
         "    real(self, kind, step, **fields)\n"

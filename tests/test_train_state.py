@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from mmsf.training import state as ckpt
+from mmsf.training import run_checkpoints as ckpt
 
 TINY_MODEL = dict(encoder_channels=(8, 16, 24, 32, 48), trunk_channels=(32, 32, 24), head_channels=(16, 8))
 

@@ -11,8 +11,8 @@ import numpy as np
 import pytest
 
 from mmsf.commands import validate as validate_cmd
-from mmsf.data.kitti_raw import write_calib_cam_to_cam
-from mmsf.data.validate import read_drive_list, read_split_drives, validate_drives
+from mmsf.data.acquire.validate import read_drive_list, read_split_drives, validate_drives
+from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam
 
 W, H = 96, 32
 K = np.array([[100.0, 0, 48], [0, 100.0, 16], [0, 0, 1]])

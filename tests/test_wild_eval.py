@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from mmsf.cli import main
-from mmsf.data.synthetic_stereo_video import (
+from mmsf.evaluation.wild import load_ground_truth, score_video
+from mmsf.synth.stereo_video import (
     RANDOM_BASELINE_M,
     RANDOM_FOCAL_PER_WIDTH,
     drive_scene,
@@ -17,7 +18,6 @@ from mmsf.data.synthetic_stereo_video import (
     random_camera,
     write_ground_truth,
 )
-from mmsf.evaluation.wild import load_ground_truth, score_video
 
 
 def test_random_cameras_are_deterministic_varied_and_in_range():
@@ -38,7 +38,7 @@ def scene():
 
 
 def test_ground_truth_step_one_is_the_renderers(tmp_path, scene):
-    from mmsf.data.synthetic_render import scene_flow_ground_truth
+    from mmsf.synth.render import scene_flow_ground_truth
 
     summary = write_ground_truth(tmp_path / "a.npz", scene, step=1)
     gt = load_ground_truth(tmp_path / "a.npz")

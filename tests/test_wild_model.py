@@ -107,8 +107,8 @@ def test_disparity_fit_scales_only_the_disparity_term():
 
 
 def test_training_step_fits_and_backpropagates():
-    from mmsf.data.loader import ClipBatch
-    from mmsf.training.loop import SelfSupStep
+    from mmsf.data.loading.batch import ClipBatch
+    from mmsf.training.self_supervised import SelfSupStep
 
     torch.manual_seed(2)
     model = build_model("wild")

@@ -12,8 +12,8 @@ import numpy as np
 import pytest
 from wsvd_fixtures import TEST_CONFIG, by_video, curated, synthetic_set
 
-from mmsf.data import wsvd_filters
-from mmsf.data.synthetic_stereo_video import EXPECTED_FILTER
+from mmsf.data.wsvd import filters as wsvd_filters
+from mmsf.synth.stereo_video import EXPECTED_FILTER
 
 
 @pytest.mark.parametrize("source", ["videos", "frames"])

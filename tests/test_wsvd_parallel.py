@@ -10,8 +10,8 @@ import pytest
 from wsvd_fixtures import synthetic_set
 
 from mmsf.commands import curate_wsvd as command
-from mmsf.data import wsvd
-from mmsf.data.wsvd import resolve_jobs
+from mmsf.data.wsvd import curate as wsvd
+from mmsf.data.wsvd.curate import resolve_jobs
 
 # the thresholds of wsvd_fixtures.TEST_CONFIG, as the CLI reads them
 CONFIG = "min_width: 64\nmin_height: 40\n"

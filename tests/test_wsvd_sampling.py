@@ -11,9 +11,9 @@ import pytest
 from wsvd_fixtures import by_video, curated, synthetic_set
 
 from mmsf.config import ConfigError, load_config
-from mmsf.data.wsvd import group_runs, sample_positions, sequence_starts
-from mmsf.data.wsvd_filters import CurationConfig
-from mmsf.data.wsvd_sources import VideoSource, find_sources, read_clip_list
+from mmsf.data.wsvd.curate import group_runs, sample_positions, sequence_starts
+from mmsf.data.wsvd.filters import CurationConfig
+from mmsf.data.wsvd.sources import VideoSource, find_sources, read_clip_list
 
 
 def test_every_4th_frame_and_every_2nd_sequence():

@@ -10,8 +10,9 @@ import torch
 import webdataset as wds
 from wsvd_fixtures import curated
 
-from mmsf.data.loader import LoaderConfig, make_loader
-from mmsf.data.shards import shard_urls, verify_shards
+from mmsf.data.loading.config import LoaderConfig
+from mmsf.data.loading.loader import make_loader
+from mmsf.data.shards.index import shard_urls, verify_shards
 
 
 def _digests(shards):

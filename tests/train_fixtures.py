@@ -13,8 +13,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mmsf.data.kitti2015 import encode_disp_png, encode_flow_png, encode_obj_map
-from mmsf.data.shards import json_bytes, write_shard_set
+from mmsf.data.formats.kitti2015 import encode_disp_png, encode_flow_png, encode_obj_map
+from mmsf.data.shards.index import json_bytes, write_shard_set
 
 HEIGHT, WIDTH = 32, 96
 K = [[70.0, 0.0, 47.5], [0.0, 70.0, 15.5], [0.0, 0.0, 1.0]]

@@ -5,9 +5,9 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-from mmsf.data.synthetic_stereo_video import make_synthetic_wsvd
-from mmsf.data.wsvd import curate_wsvd
-from mmsf.data.wsvd_filters import CurationConfig
+from mmsf.data.wsvd.curate import curate_wsvd
+from mmsf.data.wsvd.filters import CurationConfig
+from mmsf.synth.stereo_video import make_synthetic_wsvd
 
 # 2 x 96x64 views: the resolution minimum must sit between the low-resolution video (48x32) and the
 # letterboxed one (88x52 after cropping); everything else keeps the defaults of real web videos.

@@ -7,7 +7,7 @@ model:
   preset: mmsf            # the paper's network with the released quirks fixed (`official` reproduces them)
   overrides: {}
 
-train_data:               # mmsf.data.loader.LoaderConfig
+train_data:               # mmsf.data.loading.loader.LoaderConfig
   frames: 5               # one 5-frame clip = 3 triplets
   height: 256             # network input 256 x 832
   width: 832

@@ -9,7 +9,7 @@ model:
   preset: official        # the released network, weight-compatible with its checkpoints
   overrides: {}
 
-train_data:               # mmsf.data.loader.LoaderConfig
+train_data:               # mmsf.data.loading.loader.LoaderConfig
   frames: 5               # one 5-frame clip = 3 triplets
   height: 256             # network input 256 x 832
   width: 832

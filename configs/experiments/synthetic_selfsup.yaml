@@ -8,7 +8,7 @@ model:
   preset: mmsf
   overrides: {}
 
-train_data:               # mmsf.data.loader.LoaderConfig
+train_data:               # mmsf.data.loading.loader.LoaderConfig
   frames: 5
   height: 64
   width: 208

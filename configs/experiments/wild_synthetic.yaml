@@ -10,7 +10,7 @@ model:
   preset: wild            # mmsf + layer-normalised disparity logits (disparity up to scale)
   overrides: {}
 
-train_data:               # mmsf.data.loader.LoaderConfig
+train_data:               # mmsf.data.loading.loader.LoaderConfig
   frames: 5
   height: 64
   width: 96

@@ -6,7 +6,7 @@ model:
   preset: mmsf            # the plain network: disparity in pixels of the assumed camera
   overrides: {}
 
-train_data:               # mmsf.data.loader.LoaderConfig
+train_data:               # mmsf.data.loading.loader.LoaderConfig
   frames: 5
   height: 64
   width: 96

@@ -1,7 +1,7 @@
 """``mmsf curate-wsvd``: filter WSVD-style stereo web videos (or their extracted frame folders) and write
 the kept clips as WebDataset shards in the raw-KITTI sample schema, with a report of every clip.
 
-Filters (thresholds in a YAML of ``mmsf.data.wsvd_filters.CurationConfig`` keys, --config): resolution,
+Filters (thresholds in a YAML of ``mmsf.data.wsvd.filters.CurationConfig`` keys, --config): resolution,
 static scene, burnt-in text/watermarks, blur, stereo matches, vertical disparity, lens distortion,
 narrow baseline, swapped views; black borders are cropped. Every 4th frame, every 2nd sequence.
 --jobs N analyses N videos at once (one worker process per video), with byte-identical output.
@@ -44,9 +44,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from mmsf.config import load_config, save_config
-    from mmsf.data.wsvd import curate_wsvd
-    from mmsf.data.wsvd_filters import CurationConfig
-    from mmsf.data.wsvd_report import sheet_path, summary_text
+    from mmsf.data.wsvd.curate import curate_wsvd
+    from mmsf.data.wsvd.filters import CurationConfig
+    from mmsf.data.wsvd.report import sheet_path, summary_text
 
     if args.shards < 1:
         raise ValueError(f"--shards must be >= 1, got {args.shards}")

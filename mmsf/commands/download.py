@@ -27,8 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mmsf.data.download import DownloadOptions, download_archives
-    from mmsf.data.manifest import read_manifest, select_entries
+    from mmsf.data.acquire.download import DownloadOptions, download_archives
+    from mmsf.data.acquire.manifest import read_manifest, select_entries
 
     if args.jobs < 1 or args.retries < 0 or args.timeout <= 0 or args.backoff < 0:
         raise ValueError("--jobs must be >= 1, --retries >= 0, --timeout > 0, --backoff >= 0")

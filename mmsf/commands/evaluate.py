@@ -51,18 +51,18 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from mmsf.evaluation import evaluator, session
+    from mmsf.evaluation import evaluator, model_and_data
     from mmsf.evaluation.metrics import format_table
     from mmsf.utils.io import atomic_write_json
 
     if args.num_pictures is not None and args.num_pictures < 0:
         raise ValueError(f"--num-pictures must be >= 0, got {args.num_pictures}")
-    device = session.resolve_device(args.device)
-    model, extra = session.load_model(args.checkpoint, device)
-    hw = session.network_hw(extra, height=args.height, width=args.width, checkpoint=args.checkpoint)
-    held = session.shard_frames(args.data)
+    device = model_and_data.resolve_device(args.device)
+    model, extra = model_and_data.load_model(args.checkpoint, device)
+    hw = model_and_data.network_hw(extra, height=args.height, width=args.width, checkpoint=args.checkpoint)
+    held = model_and_data.shard_frames(args.data)
     diagnostics = not args.no_diagnostics and len(held) > evaluator.CLIP_LENGTH
-    batches, index_sha = session.kitti_batches(
+    batches, index_sha = model_and_data.kitti_batches(
         args.data, hw=hw, extra=extra, workers=args.workers, frames=len(held) if diagnostics else 5
     )
     state = {"runtime": None, "pictures": 0, "intrinsics": []}
@@ -74,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
         writer = PredictionWriter(args.save_predictions, attrs={
             "source": "mmsf evaluate",
             "checkpoint": str(Path(args.checkpoint).resolve()),
-            "checkpoint_sha256": session.file_sha256(args.checkpoint),
+            "checkpoint_sha256": model_and_data.file_sha256(args.checkpoint),
             "preset": (getattr(model, "spec", None) or {}).get("preset", "unknown"),
             "mmsf_version": mmsf.__version__,
             "network_hw": list(hw),
@@ -124,10 +124,10 @@ def run(args: argparse.Namespace) -> int:
     summary.update(
         {
             "checkpoint": str(Path(args.checkpoint).resolve()),
-            "checkpoint_sha256": session.file_sha256(args.checkpoint),
+            "checkpoint_sha256": model_and_data.file_sha256(args.checkpoint),
             "data": str(Path(args.data).resolve()),
             "data_index_sha256": index_sha,
-            "config": session.model_config_record(extra),
+            "config": model_and_data.model_config_record(extra),
             "model_spec": getattr(model, "spec", None),
             "input_hw": list(hw),
             "flip_postprocess": not args.no_flip_pp,

@@ -18,8 +18,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mmsf.data.extract import MARKER_DIR, REPORT_NAME, extract_archives
-    from mmsf.data.manifest import read_manifest, select_entries
+    from mmsf.data.acquire.extract import MARKER_DIR, REPORT_NAME, extract_archives
+    from mmsf.data.acquire.manifest import read_manifest, select_entries
 
     names, expected = None, None
     if args.only and args.manifest is None:

@@ -49,7 +49,7 @@ def run(args: argparse.Namespace) -> int:
     from mmsf.config import load_config
     from mmsf.training.config import FinetuneConfig
     from mmsf.training.distributed import init_distributed, shutdown_distributed
-    from mmsf.training.finetune import finetune
+    from mmsf.training.semi_supervised import finetune
 
     apply_run_arguments(args)
     config = load_config(args.config, FinetuneConfig)

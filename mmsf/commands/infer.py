@@ -62,7 +62,7 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     import mmsf
-    from mmsf.evaluation import infer_engine, inference, session
+    from mmsf.evaluation import infer_engine, inference, model_and_data
     from mmsf.models.wild import UP_TO_SCALE_NOTE, is_up_to_scale
 
     log = logging.getLogger("mmsf.infer")
@@ -70,10 +70,10 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--reset-every must be >= 0, got {args.reset_every}")
     if args.intrinsics:  # a bad value is an error before anything is loaded
         inference.resolve_intrinsics(intrinsics=args.intrinsics, calib=None, image_hw=(1, 1))
-    device = session.resolve_device(args.device)
+    device = model_and_data.resolve_device(args.device)
     # errors about the input (missing, too few frames) come before loading the model
     source = inference.open_source(args.images, min_frames=inference.MIN_FRAMES["stream"])
-    model, extra = session.load_model(args.checkpoint, device)
+    model, extra = model_and_data.load_model(args.checkpoint, device)
     preset = getattr(model, "spec", {}).get("preset", "")
     if is_up_to_scale(model):
         log.warning("%s", UP_TO_SCALE_NOTE)
@@ -93,7 +93,7 @@ def run(args: argparse.Namespace) -> int:
         ascii_ply=args.ascii_ply, progress=not args.quiet,
         compression=None if args.h5_compression == "none" else args.h5_compression,
         attrs={"checkpoint": str(Path(args.checkpoint).resolve()),
-               "checkpoint_sha256": session.file_sha256(args.checkpoint), "preset": preset,
+               "checkpoint_sha256": model_and_data.file_sha256(args.checkpoint), "preset": preset,
                "mmsf_version": mmsf.__version__},
     )
     result = infer_engine.run_inference(model, source, out, hw=hw, device=device, intrinsics=args.intrinsics,

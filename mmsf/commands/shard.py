@@ -2,7 +2,7 @@
 
 Each sample stores a run of 2(L-1) consecutive stereo frames (8 for L = 5) starting every L-1 frames
 and owns the L-1 windows that start in its first half, so the loader reaches every L-frame window of
-a drive while each frame is stored at most twice (see ``mmsf.data.shards``).
+a drive while each frame is stored at most twice (see ``mmsf.data.shards.index``).
 """
 
 from __future__ import annotations
@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mmsf.data.shards import write_raw_shards
+    from mmsf.data.shards.raw_clips import write_raw_shards
 
     if args.shards < 1:
         raise ValueError(f"--shards must be >= 1, got {args.shards}")

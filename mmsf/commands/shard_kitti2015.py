@@ -27,7 +27,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mmsf.data.kitti2015_shards import write_kitti2015_shards
+    from mmsf.data.shards.kitti2015 import write_kitti2015_shards
 
     if args.shards < 1:
         raise ValueError(f"--shards must be >= 1, got {args.shards}")

@@ -16,7 +16,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mmsf.data.splits import make_split, read_scene_list, write_split
+    from mmsf.data.formats.splits import make_split, read_scene_list, write_split
 
     excluded = read_scene_list(args.exclude) if args.exclude is not None else []
     split = make_split(

@@ -36,7 +36,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mmsf.data.synthetic import SynthConfig, render_world
+    from mmsf.synth.world import SynthConfig, render_world
 
     cfg = SynthConfig(
         seed=args.seed,

@@ -35,7 +35,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mmsf.data.synthetic_stereo_video import DEFECTS, make_synthetic_wsvd
+    from mmsf.synth.stereo_video import DEFECTS, make_synthetic_wsvd
 
     defects = (DEFECTS if args.defects == "all"
                else tuple(d.strip() for d in args.defects.split(",") if d.strip()))

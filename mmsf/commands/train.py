@@ -94,7 +94,7 @@ def run(args: argparse.Namespace) -> int:
     from mmsf.config import load_config
     from mmsf.training.config import ExperimentConfig
     from mmsf.training.distributed import init_distributed, shutdown_distributed
-    from mmsf.training.loop import train
+    from mmsf.training.self_supervised import train
 
     apply_run_arguments(args)
     config = load_config(args.config, ExperimentConfig)

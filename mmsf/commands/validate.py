@@ -18,7 +18,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mmsf.data.validate import read_drive_list, read_split_drives, summarize, validate_drives
+    from mmsf.data.acquire.validate import read_drive_list, read_split_drives, summarize, validate_drives
     from mmsf.utils.io import atomic_write_json
 
     if not args.drives and not args.split:

@@ -20,8 +20,8 @@ def median_disparity_fraction(shard_dir: str | Path, *, gt_name: str = "disp_occ
     """Median of the valid ``gt_name`` disparities of a KITTI 2015-style shard set, over image width."""
     import webdataset as wds
 
-    from mmsf.data.kitti2015 import decode_disp_png
-    from mmsf.data.shards import shard_urls
+    from mmsf.data.formats.kitti2015 import decode_disp_png
+    from mmsf.data.shards.index import shard_urls
 
     values = []
     for sample in wds.WebDataset(shard_urls(shard_dir), shardshuffle=False, empty_check=False):

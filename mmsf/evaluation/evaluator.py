@@ -321,8 +321,8 @@ class EvaluationAccumulator:
 def evaluate_model(model: torch.nn.Module, batches, *, device: torch.device, flip_pp: bool = True,
                    max_samples: int | None = None, diagnostics: bool = True, on_batch=None,
                    on_prediction=None, progress=None) -> EvaluationAccumulator:
-    """Score ``model`` on KITTI 2015 ClipBatches (``session.kitti_batches``): the benchmark clip 07..11 of
-    every sample and, when the batches hold frames 07..13 and ``diagnostics`` is on, the diagnostic
+    """Score ``model`` on KITTI 2015 ClipBatches (``model_and_data.kitti_batches``): the benchmark clip
+    07..11 of every sample and, when the batches hold frames 07..13 and ``diagnostics`` is on, the diagnostic
     windows. ``on_batch(batch)`` sees each batch on the device first, ``on_prediction(batch, b, gt,
     pred)`` each benchmark prediction; ``progress`` (a tqdm) is advanced per image."""
     acc = EvaluationAccumulator()

@@ -11,7 +11,7 @@ Ground truth (``--gt``, a KITTI 2015 ``training`` folder)::
     <gt>/{disp_occ_0,disp_occ_1,disp_noc_0,disp_noc_1,flow_occ,flow_noc,obj_map}/%06d_10.png
 
 Values are clipped before the uint16 cast (the released exporter cast first and wrapped negative or
-overflowing values around; see ``mmsf.data.kitti2015``'s encoders).
+overflowing values around; see ``mmsf.data.formats.kitti2015``'s encoders).
 
 ``--pred`` may also be the HDF5 file of ``mmsf evaluate --save-predictions`` (``mmsf.evaluation.h5io``
 layout: ``disparity``, ``disparity_next``, ``optical_flow`` ... per row, ``kitti_id`` per row): the
@@ -26,7 +26,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmsf.data import kitti2015
+from mmsf.data.formats import kitti2015
 from mmsf.evaluation.metrics import DevkitAccumulator, FrameEstimate, FrameGT, frame_counts
 
 SUBMISSION_DIRS = ("disp_0", "disp_1", "flow")

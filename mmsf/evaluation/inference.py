@@ -87,7 +87,7 @@ def open_source(source: str, *, min_frames: int = WINDOW) -> FrameSource:
     source, an unreadable frame, a frame whose size differs from the first, fewer than ``min_frames``."""
     import cv2
 
-    from mmsf.data.kitti_raw import read_image
+    from mmsf.data.formats.kitti_raw import read_image
 
     files, video = list_frames(source)
     if files is not None:
@@ -179,7 +179,7 @@ def resolve_intrinsics(*, intrinsics: str | None, calib: str | None, image_hw: t
         k = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
         return check_intrinsics(k, what=f"--intrinsics {intrinsics!r}")
     if calib:
-        from mmsf.data.kitti_raw import parse_calib_cam_to_cam
+        from mmsf.data.formats.kitti_raw import parse_calib_cam_to_cam
 
         cal = parse_calib_cam_to_cam(calib)
         calib_hw = (int(cal.image_size[1]), int(cal.image_size[0]))
@@ -200,12 +200,11 @@ def network_resolution(extra: dict, *, preset: str, height: int | None, width: i
                        checkpoint: str | Path) -> tuple[int, int]:
     """The network's input size: ``--height``/``--width``, else the checkpoint's stored config, else the
     preset's training resolution (logged, so the user sees where it came from)."""
-    from mmsf.evaluation import session
-
+    from mmsf.evaluation import model_and_data
     if (height is None) != (width is None):
         raise ValueError("give both --height and --width, or neither")
-    if height is not None or session.model_config_record(extra) is not None:
-        return session.network_hw(extra, height=height, width=width, checkpoint=checkpoint)
+    if height is not None or model_and_data.model_config_record(extra) is not None:
+        return model_and_data.network_hw(extra, height=height, width=width, checkpoint=checkpoint)
     if preset not in PRESET_TRAINING_HW:
         raise ValueError(f"{checkpoint}: no stored config and no known training resolution for preset "
                          f"{preset!r}; pass --height and --width")

@@ -1,6 +1,6 @@
 """Evaluation on stereo videos of unknown calibration (``mmsf evaluate-wild``): the left view of each
 video, with the ground truth of ``mmsf synth-wsvd --ground-truth`` (``gt/<id>.npz``, see
-``mmsf.data.synthetic_stereo_video.write_ground_truth``).
+``mmsf.synth.stereo_video.write_ground_truth``).
 
 Protocol. Every model sees each video as an uncalibrated one: the frames the curation samples (every
 ``step``-th, the GT's frames), in 5-frame windows, resized to the network resolution, with the
@@ -224,7 +224,7 @@ def evaluate_wild(
     the models named in ``infer_camera`` get ``mmsf infer``'s default camera, the others the convention."""
     from tqdm import tqdm
 
-    from mmsf.evaluation import session
+    from mmsf.evaluation import model_and_data
     from mmsf.models.wild import is_up_to_scale
 
     gt_files = sorted(Path(gt_dir).glob("*.npz"))
@@ -263,8 +263,8 @@ def evaluate_wild(
         )
     for name, ckpt in tqdm(checkpoints.items(), desc="evaluate-wild", unit="model", disable=not progress):
         kind = "infer" if name in infer_camera else "convention"
-        model, extra = session.load_model(ckpt, device)
-        net_hw = hw or session.network_hw(extra, height=None, width=None, checkpoint=ckpt)
+        model, extra = model_and_data.load_model(ckpt, device)
+        net_hw = hw or model_and_data.network_hw(extra, height=None, width=None, checkpoint=ckpt)
         per_video = {}
         for vid, gt, frames in data:
             per_video[vid] = score_video(
@@ -272,7 +272,7 @@ def evaluate_wild(
             )
         record["models"][name] = {
             "checkpoint": str(ckpt),
-            "sha256": session.file_sha256(ckpt),
+            "sha256": model_and_data.file_sha256(ckpt),
             "up_to_scale": is_up_to_scale(model),
             "network_hw": list(net_hw),
             "camera": kind,

@@ -9,8 +9,8 @@
 * ``finetune``: the semi-supervised fine-tuning loss.
 """
 
-from mmsf.losses.finetune import FinetuneLossConfig, finetune_loss
 from mmsf.losses.selfsup import RELEASED_SELFSUP_LOSS, SelfSupLossConfig, max_balance, selfsup_loss
+from mmsf.losses.supervised import FinetuneLossConfig, finetune_loss
 
 __all__ = ["RELEASED_SELFSUP_LOSS", "FinetuneLossConfig", "SelfSupLossConfig", "finetune_loss", "max_balance",
            "selfsup_loss"]

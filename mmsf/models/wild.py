@@ -29,7 +29,7 @@ from mmsf.losses.disparity_fit import MIN_PIXELS, DisparityFit, fit_disparity_sc
 from mmsf.losses.warp import sample
 from mmsf.models.warping import sceneflow_to_optical_flow
 
-CONVENTION_FOCAL_PX = 700.0  # mmsf.data.wsvd_filters.CurationConfig.focal_px: the curated shards' assumed f
+CONVENTION_FOCAL_PX = 700.0  # mmsf.data.wsvd.filters.CurationConfig.focal_px: the curated shards' assumed f
 CONVENTION_BASELINE_M = 0.54  # CurationConfig.baseline_m (KITTI's)
 # released losses.py fb_consistency_mask: |f_lr + f_rl(x + f_lr)|^2 < 0.01 (|f_lr|^2 + |f_rl|^2) + 0.05
 FB_ALPHA1, FB_ALPHA2 = 0.01, 0.05
@@ -58,7 +58,7 @@ def is_up_to_scale(model_or_spec: Any) -> bool:
 
 def convention_intrinsics(*, height: int, width: int) -> np.ndarray:
     """K (3, 3) float64 at (height, width) of the curated shards' assumed camera: f = 700 px, principal
-    point at the centre (W/2, H/2), as ``mmsf.data.wsvd.assumed_intrinsics``."""
+    point at the centre (W/2, H/2), as ``mmsf.data.wsvd.curate.assumed_intrinsics``."""
     f = CONVENTION_FOCAL_PX
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]], dtype=np.float64)
 

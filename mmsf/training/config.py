@@ -12,7 +12,7 @@ import math
 from dataclasses import dataclass, field
 from typing import Any
 
-from mmsf.data.loader import LoaderConfig
+from mmsf.data.loading.config import LoaderConfig
 from mmsf.losses import FinetuneLossConfig, SelfSupLossConfig
 from mmsf.training.schedule import check_milestones
 

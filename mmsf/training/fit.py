@@ -23,11 +23,11 @@ from torch import nn
 
 from mmsf.config import save_config, to_dict
 from mmsf.models.checkpoint import read_checkpoint
-from mmsf.training import state as ckpt
+from mmsf.training import run_checkpoints as ckpt
 from mmsf.training.config import OptimizerConfig, RunConfig, ScheduleConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects, all_reduce_mean, barrier
 from mmsf.training.learning_curve import CURVE_PNG
-from mmsf.training.logging import TRAIN_LOG, Meter, RunLogger, prediction_pictures
+from mmsf.training.run_log import TRAIN_LOG, Meter, RunLogger, prediction_pictures
 from mmsf.training.schedule import build_scheduler, detach_disparity_at
 from mmsf.training.streams import DataStream
 from mmsf.utils.io import atomic_write_json

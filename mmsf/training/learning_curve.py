@@ -50,13 +50,12 @@ class LearningCurve:
 
     def __init__(self, *, data_dir: Path, hw: tuple[int, int], every: int, max_images: int,
                  diagnostics: bool, out_dir: Path, device, config: dict | None = None):
-        from mmsf.evaluation import session
-
+        from mmsf.evaluation import model_and_data
         if every <= 0:
             raise ValueError(f"run.eval_every must be positive for a learning curve, got {every}")
         self.data_dir, self.hw, self.every, self.max_images = Path(data_dir), tuple(hw), every, max_images
         self.out_dir, self.device, self.config = Path(out_dir), device, config
-        self.frames = len(session.shard_frames(self.data_dir))
+        self.frames = len(model_and_data.shard_frames(self.data_dir))
         self.diagnostics = diagnostics and self.frames > 5
         self._zero: tuple[int, int] | None = None
 
@@ -65,9 +64,9 @@ class LearningCurve:
 
     def metrics(self, model) -> dict[str, float]:
         """Score ``model`` (eval mode is the caller's business) on the evaluation images."""
-        from mmsf.evaluation import evaluator, session
+        from mmsf.evaluation import evaluator, model_and_data
 
-        batches, _ = session.kitti_batches(self.data_dir, hw=self.hw, extra={"config": self.config},
+        batches, _ = model_and_data.kitti_batches(self.data_dir, hw=self.hw, extra={"config": self.config},
                                            frames=self.frames if self.diagnostics else 5)
         zero = [0, 0]
 

@@ -15,7 +15,9 @@ from collections.abc import Iterator
 
 from tqdm import tqdm
 
-from mmsf.data.loader import ClipBatch, LoaderConfig, make_loader
+from mmsf.data.loading.batch import ClipBatch
+from mmsf.data.loading.config import LoaderConfig
+from mmsf.data.loading.loader import make_loader
 
 log = logging.getLogger(__name__)
 

@@ -16,7 +16,7 @@ import queue
 import threading
 from pathlib import Path
 
-from mmsf.data.zip_stream import ZipStreamCheck
+from mmsf.data.acquire.zip_stream import ZipStreamCheck
 
 # Buffer size, measured (bench/download.py, 2 shared cores): 1 MiB beat 256 KiB and 4 MiB clearly;
 # the buffers in flight (4 MiB) stay in cache between recv, sha256, crc32 and write, 16 MiB do not.

@@ -15,8 +15,10 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from mmsf.data.loader import ClipBatch, LoaderConfig, make_loader
-from mmsf.data.shards import shard_urls
+from mmsf.data.loading.batch import ClipBatch
+from mmsf.data.loading.config import LoaderConfig
+from mmsf.data.loading.loader import make_loader
+from mmsf.data.shards.index import shard_urls
 from mmsf.losses import SelfSupLossConfig, selfsup_loss
 from mmsf.models import build_model
 from mmsf.models.postprocess import flipped_forward

@@ -89,8 +89,9 @@ def kitti_batches(data_dir: str | Path, *, hw: tuple[int, int], extra: dict | No
 
     Returns (iterable of ClipBatch, sha256 of the set's index.json).
     """
-    from mmsf.data.loader import LoaderConfig, make_loader
-    from mmsf.data.shards import INDEX_NAME, shard_urls
+    from mmsf.data.loading.config import LoaderConfig
+    from mmsf.data.loading.loader import make_loader
+    from mmsf.data.shards.index import INDEX_NAME, shard_urls
 
     data_dir = Path(data_dir)
     urls = shard_urls(data_dir)
@@ -127,7 +128,7 @@ def shard_frames(data_dir: str | Path) -> list[int]:
     written with ``--diagnostic-frames``)."""
     import json
 
-    from mmsf.data.shards import INDEX_NAME
+    from mmsf.data.shards.index import INDEX_NAME
 
     path = Path(data_dir) / INDEX_NAME
     try:

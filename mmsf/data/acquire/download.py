@@ -38,9 +38,9 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from mmsf.data.download_stream import Pipeline, scan_file
-from mmsf.data.manifest import ArchiveEntry, Sha256Record, local_path, resolve_url
-from mmsf.data.zip_stream import ZipCorrupt, ZipStreamCheck
+from mmsf.data.acquire.download_stream import Pipeline, scan_file
+from mmsf.data.acquire.manifest import ArchiveEntry, Sha256Record, local_path, resolve_url
+from mmsf.data.acquire.zip_stream import ZipCorrupt, ZipStreamCheck
 from mmsf.utils.io import atomic_write_json, read_json
 
 log = logging.getLogger(__name__)

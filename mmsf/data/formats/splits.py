@@ -17,7 +17,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from mmsf.data.kitti_raw import DRIVE_RE, read_drive
+from mmsf.data.formats.kitti_raw import DRIVE_RE, read_drive
 from mmsf.utils.io import atomic_write_json, read_json
 
 SUBSETS = ("train", "val", "excluded")

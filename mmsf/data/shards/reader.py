@@ -9,7 +9,7 @@ each, instead of streaming every member through tarfile's 10 KiB records; and a 
 a shuffle buffer costs a few hundred bytes instead of ~17 MB. Other urls (``http://``, ``pipe:``,
 object stores) are streamed by webdataset as usual and yield plain dicts.
 
-Integrity: a local tar beside an ``index.json`` that records it (``mmsf.data.shards``) is checked
+Integrity: a local tar beside an ``index.json`` that records it (``mmsf.data.shards.index``) is checked
 against it: its size when it is opened (a truncated or grown tar is an unreadable shard) and the
 CRC-32 of each member when that member is read (``CorruptMember``), so exactly the bytes a consumer
 uses are verified, at ~0.3 ms per MB. Indexes without ``member_crc32`` (older shard sets) and
@@ -42,7 +42,7 @@ class CorruptMember(MemberError):
     """A member's bytes differ from what the shard index recorded, or the index does not list it."""
 
 
-INDEX_NAME = "index.json"  # as mmsf.data.shards.INDEX_NAME (not imported: shards imports numpy etc.)
+INDEX_NAME = "index.json"  # as mmsf.data.shards.index.INDEX_NAME (not imported: shards imports numpy etc.)
 _index_cache: dict[str, tuple[tuple[int, int], dict]] = {}
 
 

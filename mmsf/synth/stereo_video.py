@@ -2,9 +2,9 @@
 with one injected defect each, so that the curation stage (``mmsf curate-wsvd``) runs and is tested
 without YouTube.
 
-Frames come from the ray-casting renderer of ``mmsf.data.synthetic_render`` (a drive of the synthetic
+Frames come from the ray-casting renderer of ``mmsf.synth.render`` (a drive of the synthetic
 world, square pixels: f = 0.9 W, principal point at the centre). A defect is applied to the rendered
-views; each one targets exactly one filter of ``mmsf.data.wsvd_filters``:
+views; each one targets exactly one filter of ``mmsf.data.wsvd.filters``:
 
 ==================  =================================================================  ================
 defect              what is done                                                       filter
@@ -50,7 +50,7 @@ from mmsf.utils.io import atomic_path, atomic_write_bytes, atomic_write_json
 
 DEFECTS = ("clean", "vertical", "distortion", "narrow_baseline", "swapped", "letterbox", "blur", "overlay",
            "low_resolution", "static_scene")
-# defect -> the filter of mmsf.data.wsvd_filters that must drop it (None: the clip is kept)
+# defect -> the filter of mmsf.data.wsvd.filters that must drop it (None: the clip is kept)
 EXPECTED_FILTER = {"clean": None, "vertical": "vertical", "distortion": "distortion",
                    "narrow_baseline": "narrow_baseline", "swapped": "swapped", "letterbox": None,
                    "blur": "blur", "overlay": "overlay", "low_resolution": "resolution",
@@ -74,7 +74,7 @@ FIXED_FOCAL_PER_WIDTH = 0.9
 RANDOM_FOCAL_PER_WIDTH = (0.625, 1.875)  # 400-1200 px at 640 px
 RANDOM_BASELINE_M = (0.15, 0.30)
 MIN_FOCAL_BASELINE = 0.2  # f/W x baseline (m): below it a clean video would fail the narrow-baseline filter
-GT_STEP = 4  # the curation's frame sampling (mmsf.data.wsvd_filters.CurationConfig.frame_sampling)
+GT_STEP = 4  # the curation's frame sampling (mmsf.data.wsvd.filters.CurationConfig.frame_sampling)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -98,7 +98,7 @@ def random_camera(seed: int, index: int) -> Camera:
 def drive_scene(*, seed: int, drive_index: int, frames: int, height: int, width: int,
                 camera: Camera = Camera(), baseline_scale: float = 1.0):
     """The ``DriveScene`` of one video: the world's drive with the video's square-pixel camera."""
-    from mmsf.data.synthetic_scene import make_drive_scene
+    from mmsf.synth.scene import make_drive_scene
 
     scene = make_drive_scene(seed=seed, drive_index=drive_index, num_frames=frames, anchor_frames=(),
                              height=height, width=width)
@@ -112,7 +112,7 @@ def render_views(*, seed: int, drive_index: int, frames: int, height: int, width
                  baseline_scale: float = 1.0, right_only: bool = False, camera: Camera = Camera()
                  ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Left and right BGR views ``(H, W, 3)`` uint8 of one synthetic drive (right only: left = [])."""
-    from mmsf.data.synthetic_render import render_image
+    from mmsf.synth.render import render_image
 
     scene = drive_scene(seed=seed, drive_index=drive_index, frames=frames, height=height, width=width,
                         camera=camera, baseline_scale=baseline_scale)
@@ -134,7 +134,7 @@ def write_ground_truth(path: Path, scene, *, step: int = GT_STEP) -> dict:
     ``flow_valid`` (the point stays in front of the camera; leaving the image is allowed, as KITTI's
     occ maps). Returns a summary (camera, frames).
     """
-    from mmsf.data.synthetic_render import scene_flow_ground_truth
+    from mmsf.synth.render import scene_flow_ground_truth
     from mmsf.utils.io import atomic_write_bytes
 
     if step < 1:

@@ -1,6 +1,6 @@
 """KITTI Scene Flow 2015 as WebDataset shards: frames 07..11 of both views plus every GT map.
 
-Input tree (the three archives extracted side by side; see ``mmsf.data.kitti2015``)::
+Input tree (the three archives extracted side by side; see ``mmsf.data.formats.kitti2015``)::
 
     ROOT/data_scene_flow/training/{disp_occ_0,disp_occ_1,disp_noc_0,disp_noc_1,flow_occ,flow_noc,obj_map}/%06d_10.png
     ROOT/data_scene_flow_multiview/training/image_2|image_3/%06d_%02d.png   (frames 00..20)
@@ -22,7 +22,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-from mmsf.data.shards import calib_record, json_bytes, png_size, prepare_out_dir, write_shard_set
+from mmsf.data.shards.index import calib_record, json_bytes, png_size, prepare_out_dir, write_shard_set
 
 FRAMES = (7, 8, 9, 10, 11)
 # The benchmark window plus the two frames after it (see the module docstring).
@@ -38,7 +38,7 @@ def select_ids(ids: str, num_scenes: int = 200) -> list[int]:
     KITTI 2015 has 200 training scenes (160 train + 40 val); a smaller set (the synthetic world's)
     declares its size explicitly so that a missing scene in a full set is still an error.
     """
-    from mmsf.data.kitti2015 import NUM_TRAINING, TRAIN_IDS, VALIDATION_IDS
+    from mmsf.data.formats.kitti2015 import NUM_TRAINING, TRAIN_IDS, VALIDATION_IDS
 
     if not 1 <= num_scenes <= NUM_TRAINING:
         raise ValueError(f"num_scenes must be in 1..{NUM_TRAINING}, got {num_scenes}")
@@ -61,8 +61,8 @@ def _read(path: Path) -> bytes:
 def make_kitti2015_sample(root: Path, idx: int, *, frames: tuple[int, ...] = FRAMES) -> dict:
     """The shard sample of training scene ``idx`` (multiview ``frames``: ``FRAMES`` or
     ``DIAGNOSTIC_FRAMES``); every file is checked (structure + CRCs, sizes)."""
-    from mmsf.data.kitti2015 import GT_NAMES, multiview_image_path, scene_paths
-    from mmsf.data.kitti_raw import parse_calib_cam_to_cam
+    from mmsf.data.formats.kitti2015 import GT_NAMES, multiview_image_path, scene_paths
+    from mmsf.data.formats.kitti_raw import parse_calib_cam_to_cam
 
     paths = scene_paths(root, idx)
     calib = parse_calib_cam_to_cam(paths["calib"])

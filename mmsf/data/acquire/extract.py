@@ -31,7 +31,7 @@ from pathlib import Path, PurePosixPath
 
 from tqdm import tqdm
 
-from mmsf.data.manifest import file_sha256
+from mmsf.data.acquire.manifest import file_sha256
 from mmsf.utils.io import atomic_write_json, read_json
 
 log = logging.getLogger(__name__)

@@ -9,7 +9,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mmsf.data.wsvd_filters import FILTER_ORDER
+from mmsf.data.wsvd.filters import FILTER_ORDER
 from mmsf.utils.io import atomic_path, atomic_write_json
 
 GREEN, RED, GREY = (60, 180, 60), (40, 40, 210), (90, 90, 90)  # BGR
@@ -23,7 +23,7 @@ def _round(value):
 
 
 def clip_record(result) -> dict:
-    from mmsf.data.wsvd import COMPARISON
+    from mmsf.data.wsvd.curate import COMPARISON
 
     measured = {}
     for name, (value, threshold) in result.measurements.items():
@@ -55,7 +55,7 @@ def reason(result) -> str:
     value, threshold = result.measurements[name]
     if value is None:
         return f"{name}: not measurable (too few stereo matches)"
-    from mmsf.data.wsvd import COMPARISON
+    from mmsf.data.wsvd.curate import COMPARISON
 
     op = COMPARISON.get(name, ">=")
     return f"{name}: {value:.4g} (needs {op} {threshold:.4g} {UNITS[name]})"

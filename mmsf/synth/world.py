@@ -38,8 +38,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mmsf.data.synthetic_render import render_image, scene_flow_ground_truth
-from mmsf.data.synthetic_scene import MIN_KITTI_FRAMES, SYNTH_DATE, DriveScene, SynthConfig, make_drive_scene
+from mmsf.synth.render import render_image, scene_flow_ground_truth
+from mmsf.synth.scene import MIN_KITTI_FRAMES, SYNTH_DATE, DriveScene, SynthConfig, make_drive_scene
 from mmsf.utils.io import atomic_path, atomic_write_bytes, atomic_write_text
 
 __all__ = ["SynthConfig", "WorldPlan", "plan_world", "render_world", "drive_name"]
@@ -154,7 +154,7 @@ def _write_zip_from_tree(path: Path, root: Path, members: Iterable[str]) -> None
 
 
 def _calib_bytes(scene: DriveScene) -> bytes:
-    from mmsf.data.kitti_raw import write_calib_cam_to_cam
+    from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam
 
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "calib_cam_to_cam.txt"
@@ -176,7 +176,7 @@ def _write_kitti_scene(
     members: dict[str, list[str]],
 ) -> None:
     """Scene ``idx``: multiview frames 00..20 (raw bytes), the _10/_11 pair, exact GT, calib."""
-    from mmsf.data.kitti2015 import encode_disp_png, encode_flow_png, encode_obj_map
+    from mmsf.data.formats.kitti2015 import encode_disp_png, encode_flow_png, encode_obj_map
 
     def put(tree: str, member: str, data: bytes) -> None:
         atomic_write_bytes(kitti / tree / member, data)

@@ -1,6 +1,6 @@
 """Validate stage: prove that every drive a split needs is complete and readable.
 
-Checked per drive (tree drawn in :mod:`mmsf.data.kitti_raw`):
+Checked per drive (tree drawn in :mod:`mmsf.data.formats.kitti_raw`):
 
 * ``<root>/<date>/calib_cam_to_cam.txt`` parses (P_rect_02, P_rect_03, S_rect_02);
 * ``image_02/data`` and ``image_03/data`` hold the same frames, 0-based, contiguous, 10-digit names;
@@ -25,7 +25,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from mmsf.data.kitti_raw import (
+from mmsf.data.formats.kitti_raw import (
     DRIVE_RE,
     FRAME_RE,
     Calibration,

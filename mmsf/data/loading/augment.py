@@ -1,6 +1,6 @@
 """The paper's augmentations of a stereo clip, on uint8 frames with OpenCV, intrinsics kept exact.
 
-A decoded sample is a ``Clip``: T uint8 BGR frames ``(H0, W0, 3)`` per view exactly as cv2 decodes them
+A decoded sample is a ``StereoClip``: T uint8 BGR frames ``(H0, W0, 3)`` per view exactly as cv2 decodes them
 (never modified), the intrinsics ``(3, 3)`` float64 of the *current* view, and for KITTI 2015 samples
 the ground-truth maps ``(C, Hg, Wg)`` with their own K. Every random draw is shared by all frames and
 both views (paper supplementary, Table 4). Order, as released (facts §4.4): dataset-level crop ->
@@ -46,7 +46,7 @@ def _affine(a: float, c: float, e: float, f: float) -> np.ndarray:
 
 
 @dataclass
-class Clip:
+class StereoClip:
     """One stereo clip (see the module docstring). ``hw``: size of the current view."""
 
     left: list[np.ndarray]  # T frames, uint8 BGR (H0, W0, 3), as decoded
@@ -71,7 +71,7 @@ class Clip:
             self.hw = tuple(int(s) for s in self.left[0].shape[:2])
 
 
-def crop(clip: Clip, *, x0: int, y0: int, height: int, width: int) -> Clip:
+def crop(clip: StereoClip, *, x0: int, y0: int, height: int, width: int) -> StereoClip:
     """Integer crop of images and GT alike (the dataset-level 370x1224 crop)."""
     h, w = clip.hw
     if height > h or width > w or x0 < 0 or y0 < 0 or x0 + width > w or y0 + height > h:
@@ -83,7 +83,7 @@ def crop(clip: Clip, *, x0: int, y0: int, height: int, width: int) -> Clip:
                                to_source=clip.to_source @ _affine(1.0, x0, 1.0, y0), hw=(height, width))
 
 
-def flip(clip: Clip, *, exact: bool = True) -> Clip:
+def flip(clip: StereoClip, *, exact: bool = True) -> StereoClip:
     """Mirror both views and swap them: the new left view is the mirrored old right view.
 
     A mirrored right camera is a left camera of the mirrored world, so the baseline stays positive.
@@ -111,8 +111,8 @@ def _step(dst: int, window: int) -> float:
     return (window - 1) / (dst - 1) if dst > 1 else 0.0
 
 
-def scale_crop_resize(clip: Clip, *, x0: float, y0: float, crop_hw: tuple[int, int],
-                      out_hw: tuple[int, int], exact: bool = True) -> Clip:
+def scale_crop_resize(clip: StereoClip, *, x0: float, y0: float, crop_hw: tuple[int, int],
+                      out_hw: tuple[int, int], exact: bool = True) -> StereoClip:
     """Bilinearly resample the window of size ``crop_hw`` at sub-pixel corner (x0, y0) to ``out_hw``.
 
     Output pixel (u, v) samples the current view at (x0 + u (w-1)/(W'-1), y0 + v (h-1)/(H'-1)), the
@@ -141,7 +141,7 @@ def scale_crop_resize(clip: Clip, *, x0: float, y0: float, crop_hw: tuple[int, i
                                hw=(int(ho), int(wo)))
 
 
-def resize(clip: Clip, *, out_hw: tuple[int, int], exact: bool = True) -> Clip:
+def resize(clip: StereoClip, *, out_hw: tuple[int, int], exact: bool = True) -> StereoClip:
     """Resize only (validation / evaluation): bilinear, ``align_corners=True``."""
     h, w = clip.hw
     if (h, w) == tuple(out_hw):
@@ -149,7 +149,7 @@ def resize(clip: Clip, *, out_hw: tuple[int, int], exact: bool = True) -> Clip:
     return scale_crop_resize(clip, x0=0.0, y0=0.0, crop_hw=(h, w), out_hw=out_hw, exact=exact)
 
 
-def photometric(clip: Clip, *, gamma: float, brightness: float, colour: torch.Tensor) -> Clip:
+def photometric(clip: StereoClip, *, gamma: float, brightness: float, colour: torch.Tensor) -> StereoClip:
     """``clamp(img ** gamma * brightness * colour[c], 0, 1)`` on every frame of both views.
 
     Composed into the per-channel tables: the same float32 expression as the released float pipeline,
@@ -184,14 +184,14 @@ def _integer_shift(m: np.ndarray) -> tuple[int, int] | None:
     return None
 
 
-def render(clip: Clip, *, left: torch.Tensor | None = None, right: torch.Tensor | None = None,
+def render(clip: StereoClip, *, left: torch.Tensor | None = None, right: torch.Tensor | None = None,
            dtype: torch.dtype = torch.float32) -> RenderedClip:
     """Resample every frame into ``left`` / ``right`` ``(T, 3, H, W)`` of ``dtype`` (new if None).
 
     float32: the RGB planes are written through the per-channel tables (photometric and /255) in
     the same pass. uint8: the resampled RGB levels are written as they are and the tables travel
     with the clip (``RenderedClip.tables``), to be applied later on the device that trains
-    (``mmsf.data.loader.ClipBatch.normalised``): a quarter of the bytes to move, and the same
+    (``mmsf.data.loading.batch.ClipBatch.normalised``): a quarter of the bytes to move, and the same
     float values in the end. The buffers may live in shared memory (the loader's worker batches).
     """
     import cv2
@@ -239,7 +239,7 @@ def _uniform(gen: torch.Generator, low: float, high: float, size: int = 1) -> to
     return low + (high - low) * torch.rand(size, generator=gen, dtype=torch.float64)
 
 
-def random_crop(clip: Clip, *, crop_hw: tuple[int, int], gen: torch.Generator) -> Clip:
+def random_crop(clip: StereoClip, *, crop_hw: tuple[int, int], gen: torch.Generator) -> StereoClip:
     """Uniform integer offsets (the released dataset-level crop)."""
     h, w = clip.hw
     if crop_hw[0] > h or crop_hw[1] > w:
@@ -249,7 +249,7 @@ def random_crop(clip: Clip, *, crop_hw: tuple[int, int], gen: torch.Generator) -
     return crop(clip, x0=x0, y0=y0, height=crop_hw[0], width=crop_hw[1])
 
 
-def center_crop(clip: Clip, *, crop_hw: tuple[int, int]) -> Clip:
+def center_crop(clip: StereoClip, *, crop_hw: tuple[int, int]) -> StereoClip:
     h, w = clip.hw
     if crop_hw[0] > h or crop_hw[1] > w:
         raise ValueError(f"crop {crop_hw[0]}x{crop_hw[1]} is larger than the {h}x{w} image")
@@ -257,8 +257,8 @@ def center_crop(clip: Clip, *, crop_hw: tuple[int, int]) -> Clip:
                 width=crop_hw[1])
 
 
-def random_scale_crop_resize(clip: Clip, *, out_hw: tuple[int, int], scale_range: tuple[float, float],
-                             max_translation: float, gen: torch.Generator, exact: bool = True) -> Clip:
+def random_scale_crop_resize(clip: StereoClip, *, out_hw: tuple[int, int], scale_range: tuple[float, float],
+                             max_translation: float, gen: torch.Generator, exact: bool = True) -> StereoClip:
     """s ~ U[scale_range]; window floor(s H) x floor(s W) centred at the image centre plus
     t ~ U[-1, 1] * min(1 - s, max_translation) * 0.5 * (W, H) (facts §4.4); corners stay inside."""
     h, w = clip.hw
@@ -275,7 +275,7 @@ def random_scale_crop_resize(clip: Clip, *, out_hw: tuple[int, int], scale_range
     return scale_crop_resize(clip, x0=x0, y0=y0, crop_hw=(hc, wc), out_hw=out_hw, exact=exact)
 
 
-def random_photometric(clip: Clip, *, gen: torch.Generator) -> Clip:
+def random_photometric(clip: StereoClip, *, gen: torch.Generator) -> StereoClip:
     """gamma ~ U[0.8, 1.2], brightness ~ U[0.5, 2], colour ~ U[0.8, 1.2]^3 (paper Table 4)."""
     gamma = float(_uniform(gen, 0.8, 1.2))
     brightness = float(_uniform(gen, 0.5, 2.0))

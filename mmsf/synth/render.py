@@ -23,7 +23,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mmsf.data.synthetic_scene import CAMERA_HEIGHT, DriveScene, shade, value_noise, yaw_matrix
+from mmsf.synth.scene import CAMERA_HEIGHT, DriveScene, shade, value_noise, yaw_matrix
 
 SKY, GROUND, BACKDROP, FIRST_BOX = -1, 0, 1, 2
 GROUND_STRETCH = 0.25

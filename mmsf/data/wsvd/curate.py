@@ -6,10 +6,10 @@ or watermarks, vertical disparity, lens distortion, narrow baselines; remove bla
 Per clip (a clip list, or a whole video as one clip): the clip's frames are subsampled (every
 ``frame_sampling``-th listed frame, as the released loader: list positions, gaps in the indices are
 kept), a few sampled frames are analysed (black-border crop box, then the filters of
-``mmsf.data.wsvd_filters``), and a kept clip is cut into ``clip_length``-frame sequences starting every
+``mmsf.data.wsvd.filters``), and a kept clip is cut into ``clip_length``-frame sequences starting every
 ``sequence_sampling``-th sampled frame. Clips with fewer than ``clip_length`` sampled frames are dropped.
 
-Shards follow the raw-KITTI schema (``mmsf.data.shards``): a sample stores a run of sampled frames
+Shards follow the raw-KITTI schema (``mmsf.data.shards.index``): a sample stores a run of sampled frames
 ``l0..lN`` / ``r0..rN`` and owns the sequences listed in meta.json ``window_starts`` (two per sample for
 sampling 2 and length 5: 7 frames, next sample 4 frames later, so every frame is stored at most twice).
 calib.json holds the *assumed* camera: f = ``focal_px`` (700) and the principal point at the centre
@@ -38,9 +38,9 @@ from typing import NoReturn
 
 import numpy as np
 
-from mmsf.data import wsvd_filters as filters
-from mmsf.data.wsvd_filters import FILTER_ORDER, CurationConfig
-from mmsf.data.wsvd_sources import Clip, find_sources, read_clip_list
+from mmsf.data.wsvd import filters
+from mmsf.data.wsvd.filters import FILTER_ORDER, CurationConfig
+from mmsf.data.wsvd.sources import Clip, find_sources, read_clip_list
 
 log = logging.getLogger(__name__)
 
@@ -368,8 +368,9 @@ def curate_wsvd(*, out_dir: Path, report_path: Path, cfg: CurationConfig, videos
     all cores); write the report (JSON + contact sheet PNG beside it). Returns the report. Raises
     RuntimeError when no clip survives. An unreadable video is a dropped clip (reason in the report),
     or with ``strict`` an error."""
-    from mmsf.data.shards import json_bytes, prepare_out_dir, scratch_name, write_shard_set
-    from mmsf.data.wsvd_report import build_report, write_report
+    from mmsf.data.shards.index import json_bytes, prepare_out_dir, write_shard_set
+    from mmsf.data.shards.tar_writer import scratch_name
+    from mmsf.data.wsvd.report import build_report, write_report
 
     sources = find_sources(videos=videos, frames=frames)
     listed = read_clip_list(clip_list) if clip_list is not None else None

@@ -17,8 +17,8 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from mmsf.data.loader import ClipBatch
-from mmsf.data.shards import shard_urls
+from mmsf.data.loading.batch import ClipBatch
+from mmsf.data.shards.index import shard_urls
 from mmsf.evaluation.evaluator import frame_gt, predict_batch
 from mmsf.evaluation.metrics import frame_counts
 from mmsf.losses import FinetuneLossConfig, SelfSupLossConfig, finetune_loss
@@ -27,7 +27,7 @@ from mmsf.models.postprocess import blend_flipped, flipped_forward
 from mmsf.training.config import FinetuneConfig
 from mmsf.training.distributed import DistInfo
 from mmsf.training.fit import as_float32, autocast, fit, prepare_out_dir, resolve_flags, start
-from mmsf.training.loop import SelfSupStep, mean_over_clips
+from mmsf.training.self_supervised import SelfSupStep, mean_over_clips
 from mmsf.training.streams import DataStream
 
 SF_METRICS = ("D1", "D2", "Fl", "SF")

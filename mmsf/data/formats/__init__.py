@@ -1,0 +1,2 @@
+"""What the datasets look like on disk: KITTI raw (calibration, drives, images), KITTI Scene Flow 2015
+(GT PNG encodings, ids, folders) and the scene-level train / validation split."""

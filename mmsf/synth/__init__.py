@@ -1,0 +1,3 @@
+"""The synthetic world, a data source beside the real downloads: drives rendered into exactly what KITTI
+raw and KITTI 2015 ship (``scene``, ``render``, ``world``; ``mmsf synth``) and WSVD-style side-by-side
+stereo videos of it (``stereo_video``; ``mmsf synth-wsvd``)."""
