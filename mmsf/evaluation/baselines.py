@@ -14,15 +14,15 @@ from pathlib import Path
 
 import numpy as np
 import torch
+import webdataset as wds
+
+from mmsf.data.formats.kitti2015 import decode_disp_png
+from mmsf.data.shards.index import shard_urls
+from mmsf.models import build_model, save_checkpoint
 
 
 def median_disparity_fraction(shard_dir: str | Path, *, gt_name: str = "disp_occ_0") -> float:
     """Median of the valid ``gt_name`` disparities of a KITTI 2015-style shard set, over image width."""
-    import webdataset as wds
-
-    from mmsf.data.formats.kitti2015 import decode_disp_png
-    from mmsf.data.shards.index import shard_urls
-
     values = []
     for sample in wds.WebDataset(shard_urls(shard_dir), shardshuffle=False, empty_check=False):
         field = f"{gt_name}.png"
@@ -41,8 +41,6 @@ def make_baseline(
     kitti_shards: str | Path | None = None,
 ) -> dict:
     """Write the ``kind`` baseline checkpoint to ``out``; returns a description of it."""
-    from mmsf.models import build_model, save_checkpoint
-
     if kind == "untrained":
         torch.manual_seed(seed)
         model = build_model(preset)

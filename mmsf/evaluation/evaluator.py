@@ -18,17 +18,22 @@ holds them by window.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
 
 from mmsf import geometry
 from mmsf.evaluation import metrics
+from mmsf.evaluation.runtime import measure_runtime
 from mmsf.evaluation.temporal import temporal_consistency_sums
+from mmsf.models.postprocess import flip_postprocess
+from mmsf.viz import colors, devkit_colors, figures
 
 log = logging.getLogger(__name__)
 KITTI_KEY_PREFIX = "kitti2015-"
@@ -84,8 +89,6 @@ def kitti_id(key: str) -> int:
 def run_model(model: torch.nn.Module, frames: torch.Tensor, k: torch.Tensor, *, flip_pp: bool):
     """Forward (optionally flip post-processed). frames (B, T, 3, H, W), k (B, 3, 3) -> SceneFlowOutput."""
     if flip_pp:
-        from mmsf.models.postprocess import flip_postprocess
-
         return flip_postprocess(model, frames, k)
     return model(frames, k)
 
@@ -129,8 +132,6 @@ DIAGNOSTIC_WINDOWS = {"window_07_11": 0, "window_08_12": 1, "window_09_13": 2}
 def window(batch, offset: int, length: int = CLIP_LENGTH):
     """The ClipBatch cut to its ``length`` stored frames from ``offset`` on (the batch itself when that is
     all of it); a batch too short for the window is an error naming its keys."""
-    import dataclasses
-
     stored = batch.left.shape[1]
     if offset + length > stored:
         raise ValueError(f"batch {batch.keys}: {stored} frames do not hold a {length}-frame window at "
@@ -374,8 +375,6 @@ def measure_step_runtime(
     model: torch.nn.Module, batch, *, device: torch.device, warmup: int = 2, repeats: int = 5
 ) -> dict:
     """Runtime of the plain forward (no flip post-processing) on one clip, per time step (triplet)."""
-    from mmsf.evaluation.runtime import measure_runtime
-
     batch = window(batch, 0)
     frames, k = batch.left[:1], batch.k_left[:1]
     with torch.inference_mode():
@@ -392,10 +391,6 @@ def save_pictures(path: Path, *, batch, b: int, gt: metrics.FrameGT, pred: ClipP
     """Input frame 10, disparity, optical flow, scene flow colour, the D1 / Fl error maps (the KITTI
     devkit's log colour scale), the GT optical flow and the error scale, in one PNG. Estimated and GT
     flow share one colour scale (the largest GT flow), so that their lengths compare at a glance."""
-    import cv2
-
-    from mmsf.viz import colors, devkit_colors, figures
-
     image = figures.to_uint8_image(window(batch, 0).left[b, -2].float().cpu().numpy())
     image = cv2.resize(image, (gt.shape[1], gt.shape[0]), interpolation=cv2.INTER_LINEAR)
     max_flow = float(np.linalg.norm(gt.flow_occ[gt.flow_occ_valid], axis=-1).max(initial=1.0))

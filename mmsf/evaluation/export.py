@@ -24,9 +24,12 @@ from __future__ import annotations
 import re
 from pathlib import Path
 
+import h5py
 import numpy as np
+from tqdm import tqdm
 
 from mmsf.data.formats import kitti2015
+from mmsf.evaluation.h5io import open_predictions
 from mmsf.evaluation.metrics import DevkitAccumulator, FrameEstimate, FrameGT, frame_counts
 
 SUBMISSION_DIRS = ("disp_0", "disp_1", "flow")
@@ -133,8 +136,6 @@ class H5Estimates:
     REQUIRED = ("disparity", "disparity_next", "optical_flow", "kitti_id")
 
     def __init__(self, path: str | Path):
-        from mmsf.evaluation.h5io import open_predictions
-
         self.path = Path(path)
         self.reader = open_predictions(self.path)
         missing = [k for k in self.REQUIRED if k not in self.reader.keys]
@@ -142,7 +143,6 @@ class H5Estimates:
             self.reader.close()
             raise ValueError(f"{self.path}: not a saved evaluation (datasets {', '.join(missing)} missing; "
                              "write it with mmsf evaluate --save-predictions)")
-        import h5py
 
         with h5py.File(self.path, "r") as fh:
             ids = [int(i) for i in fh["kitti_id"][:]]
@@ -173,8 +173,6 @@ def evaluate_folders(
     """Score a submission folder (or an HDF5 predictions file, see the module docstring) against the GT
     folder's images (``ids``: all of them, as the devkit, or only the KITTI training ``train`` /
     held-out ``val`` ids among them); returns the pooled summary."""
-    from tqdm import tqdm
-
     gt_dir = resolve_gt_dir(gt_dir)
     pred_dir = Path(pred_dir)
     h5 = H5Estimates(pred_dir) if is_predictions_file(pred_dir) else None

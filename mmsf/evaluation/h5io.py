@@ -41,6 +41,7 @@ from concurrent.futures import ThreadPoolExecutor
 from pathlib import Path
 from typing import Any
 
+import h5py
 import numpy as np
 
 FORMAT = "mmsf-predictions"
@@ -94,8 +95,6 @@ class PredictionWriter:
 
     def __init__(self, path: str | os.PathLike, *, attrs: dict | None = None, compression_level: int = 1,
                  threads: int = 4, compression: str | None = "gzip") -> None:
-        import h5py
-
         if not 0 <= compression_level <= 9:
             raise ValueError(f"compression_level must be 0..9, got {compression_level}")
         if compression not in ("gzip", "lzf", None):
@@ -201,8 +200,6 @@ class PredictionWriter:
         return hw
 
     def _create(self, frame: dict[str, Any]) -> None:
-        import h5py
-
         keys: dict[str, str] = {}
         units = {}
         for name, value in frame.items():
@@ -260,8 +257,6 @@ class PredictionReader:
     dict of the frame's maps cropped to its image size, plus its str/int entries."""
 
     def __init__(self, path: str | os.PathLike) -> None:
-        import h5py
-
         self.path = Path(path)
         if not self.path.is_file():
             raise FileNotFoundError(f"{self.path}: no such predictions file")

@@ -22,10 +22,13 @@ from pathlib import Path
 import numpy as np
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
 
 from mmsf import geometry
 from mmsf.evaluation import h5io, inference
 from mmsf.models import wild
+from mmsf.viz import figures, ply, sequence
+from mmsf.viz.sequence import VideoWriter
 
 log = logging.getLogger(__name__)
 QUEUE_DEPTH = 4
@@ -170,14 +173,10 @@ class _Pictures:
     """Panel PNGs, point clouds and video frames of each result (runs in a writer thread)."""
 
     def __init__(self, out: Path, options: InferOptions, *, fps: float) -> None:
-        from mmsf.viz.sequence import VideoWriter
-
         self.out, self.options, self.scales = out, options, None
         self.video = VideoWriter(options.video, fps=fps) if options.video else None
 
     def __call__(self, item) -> None:
-        from mmsf.viz import figures, ply, sequence
-
         index, name, image, maps, k = item
         if self.scales is None:
             self.scales = sequence.ColourScales.from_frame(maps)
@@ -206,8 +205,6 @@ def run_inference(model: torch.nn.Module, source: inference.FrameSource, out: Pa
                   options: InferOptions) -> InferResult:
     """Predict every frame of ``source`` that the mode gives a result (see ``mmsf.evaluation.inference``)
     and write ``out/predictions.h5`` plus the optional pictures. Returns what was done."""
-    from tqdm import tqdm
-
     out.mkdir(parents=True, exist_ok=True)
     baseline = float(getattr(model, "baseline", geometry.KITTI_BASELINE))
     up_to_scale = wild.is_up_to_scale(model)

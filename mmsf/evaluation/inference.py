@@ -23,8 +23,16 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
+
+from mmsf import geometry
+from mmsf.data.formats.kitti_raw import parse_calib_cam_to_cam, read_image
+from mmsf.evaluation import model_and_data
+from mmsf.evaluation.evaluator import run_model
+from mmsf.models.postprocess import blend_flipped
 
 log = logging.getLogger(__name__)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".ppm", ".bmp", ".tif", ".tiff")
@@ -85,10 +93,6 @@ def list_frames(source: str) -> tuple[list[Path] | None, Path | None]:
 def open_source(source: str, *, min_frames: int = WINDOW) -> FrameSource:
     """Open an image folder, glob or video (any container cv2 reads). Errors name the input: a missing
     source, an unreadable frame, a frame whose size differs from the first, fewer than ``min_frames``."""
-    import cv2
-
-    from mmsf.data.formats.kitti_raw import read_image
-
     files, video = list_frames(source)
     if files is not None:
         if len(files) < min_frames:
@@ -167,8 +171,6 @@ def check_intrinsics(k: np.ndarray, *, what: str) -> np.ndarray:
 def resolve_intrinsics(*, intrinsics: str | None, calib: str | None, image_hw: tuple[int, int]) -> np.ndarray:
     """K (3, 3) float64 valid at ``image_hw`` = (H, W) from ``fx,fy,cx,cy``, a KITTI calib file (rescaled
     when its image size differs) or, failing both, KITTI-like defaults (with a warning)."""
-    from mmsf import geometry
-
     if intrinsics and calib:
         raise ValueError("give either --intrinsics or --calib, not both")
     if intrinsics:
@@ -179,8 +181,6 @@ def resolve_intrinsics(*, intrinsics: str | None, calib: str | None, image_hw: t
         k = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
         return check_intrinsics(k, what=f"--intrinsics {intrinsics!r}")
     if calib:
-        from mmsf.data.formats.kitti_raw import parse_calib_cam_to_cam
-
         cal = parse_calib_cam_to_cam(calib)
         calib_hw = (int(cal.image_size[1]), int(cal.image_size[0]))
         k = np.asarray(cal.k_left, dtype=np.float64)
@@ -200,7 +200,6 @@ def network_resolution(extra: dict, *, preset: str, height: int | None, width: i
                        checkpoint: str | Path) -> tuple[int, int]:
     """The network's input size: ``--height``/``--width``, else the checkpoint's stored config, else the
     preset's training resolution (logged, so the user sees where it came from)."""
-    from mmsf.evaluation import model_and_data
     if (height is None) != (width is None):
         raise ValueError("give both --height and --width, or neither")
     if height is not None or model_and_data.model_config_record(extra) is not None:
@@ -217,16 +216,12 @@ def network_resolution(extra: dict, *, preset: str, height: int | None, width: i
 def resize_frame(frame: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
     """``(B, 3, H, W)`` -> ``(B, 3, *hw)``, bilinear with corners aligned: the resampling and the
     intrinsics convention of the evaluation loader (``exact_intrinsics``), see ``network_intrinsics``."""
-    import torch.nn.functional as F
-
     return F.interpolate(frame, size=hw, mode="bilinear", align_corners=True)
 
 
 def network_intrinsics(k: np.ndarray, image_hw: tuple[int, int], hw: tuple[int, int]) -> np.ndarray:
     """K at the network resolution for ``resize_frame``: corner pixel centres map onto each other, so
     fx, cx scale by (W' - 1) / (W - 1) and fy, cy by (H' - 1) / (H - 1)."""
-    from mmsf import geometry
-
     sx = (hw[1] - 1) / max(image_hw[1] - 1, 1)
     sy = (hw[0] - 1) / max(image_hw[0] - 1, 1)
     return np.asarray(geometry.scale_intrinsics(np.asarray(k, dtype=np.float64), sx, sy), dtype=np.float64)
@@ -239,8 +234,6 @@ class StreamPredictor:
     """
 
     def __init__(self, model, k_net: torch.Tensor, *, width: int, flip_pp: bool, reset_every: int) -> None:
-        from mmsf import geometry
-
         if not hasattr(model, "stream_step"):
             raise ValueError(f"--mode stream needs a multi-frame model, not {type(model).__name__}; "
                              f"use --mode window")
@@ -254,9 +247,6 @@ class StreamPredictor:
     def push(self, frame: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
         """``frame (1, 3, h, w)`` -> (disparity (1, 1, h, w), forward scene flow (1, 3, h, w)) of the
         previous frame, or None for the first two frames."""
-        from mmsf import geometry
-        from mmsf.models.postprocess import blend_flipped
-
         steps = 0 if self.state is None else self.state.steps
         reset = self.reset_every > 0 and steps > 0 and steps % self.reset_every == 0
         out, self.state = self.model.stream_step(frame, self.k, self.state, reset=reset)
@@ -280,8 +270,6 @@ class WindowPredictor:
         self.buffer: list[torch.Tensor] = []
 
     def push(self, frame: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor] | None:
-        from mmsf.evaluation.evaluator import run_model
-
         self.buffer = [*self.buffer[-(WINDOW - 1):], frame]
         if len(self.buffer) < WINDOW:
             return None

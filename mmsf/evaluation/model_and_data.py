@@ -6,10 +6,16 @@ Kept apart from the pure metric code so that the metric never imports the model 
 from __future__ import annotations
 
 import hashlib
+import json
 import logging
 from pathlib import Path
 
 import torch
+
+from mmsf.data.loading.config import LoaderConfig
+from mmsf.data.loading.loader import make_loader
+from mmsf.data.shards.index import INDEX_NAME, shard_urls
+from mmsf.models.checkpoint import load_checkpoint, read_checkpoint
 
 log = logging.getLogger(__name__)
 # sections of a stored experiment config whose loader settings give the evaluation resolution,
@@ -38,8 +44,6 @@ def file_sha256(path: str | Path) -> str:
 
 def load_model(checkpoint: str | Path, device: torch.device) -> tuple[torch.nn.Module, dict]:
     """Rebuild the network of a checkpoint (eval mode, on ``device``) and return its ``extra`` record."""
-    from mmsf.models.checkpoint import load_checkpoint, read_checkpoint
-
     checkpoint = Path(checkpoint)
     if not checkpoint.is_file():
         raise FileNotFoundError(f"{checkpoint}: checkpoint not found")
@@ -89,10 +93,6 @@ def kitti_batches(data_dir: str | Path, *, hw: tuple[int, int], extra: dict | No
 
     Returns (iterable of ClipBatch, sha256 of the set's index.json).
     """
-    from mmsf.data.loading.config import LoaderConfig
-    from mmsf.data.loading.loader import make_loader
-    from mmsf.data.shards.index import INDEX_NAME, shard_urls
-
     data_dir = Path(data_dir)
     urls = shard_urls(data_dir)
     exact = True
@@ -126,10 +126,6 @@ def kitti_batches(data_dir: str | Path, *, hw: tuple[int, int], extra: dict | No
 def shard_frames(data_dir: str | Path) -> list[int]:
     """The multiview frames a KITTI 2015 shard set holds, from its index.json (07..11 unless it was
     written with ``--diagnostic-frames``)."""
-    import json
-
-    from mmsf.data.shards.index import INDEX_NAME
-
     path = Path(data_dir) / INDEX_NAME
     try:
         index = json.loads(path.read_text())

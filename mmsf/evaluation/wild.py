@@ -25,9 +25,17 @@ from __future__ import annotations
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
+from tqdm import tqdm
+
+from mmsf import geometry
+from mmsf.evaluation import model_and_data
+from mmsf.evaluation.evaluator import run_model
+from mmsf.evaluation.inference import DEFAULT_FX_PER_WIDTH
+from mmsf.models.wild import convention_intrinsics, is_up_to_scale
 
 CLIP_FRAMES = 5
 A1_THRESHOLD = 1.25
@@ -59,8 +67,6 @@ def load_ground_truth(path: Path) -> dict[str, np.ndarray]:
 
 def read_left_frames(video: Path, frames: list[int]) -> list[np.ndarray]:
     """RGB uint8 left halves of the side-by-side ``video`` at the frame indices ``frames``."""
-    import cv2
-
     cap = cv2.VideoCapture(str(video))
     if not cap.isOpened():
         raise ValueError(f"{video}: cannot open the video")
@@ -92,13 +98,9 @@ def find_video(videos: Path, video_id: str) -> Path:
 
 def camera(kind: str, *, height: int, width: int) -> np.ndarray:
     """K (3, 3) at (height, width): ``convention`` (700 px) or ``infer`` (``mmsf infer``'s default)."""
-    from mmsf.models.wild import convention_intrinsics
-
     if kind == "convention":
         return convention_intrinsics(height=height, width=width)
     if kind == "infer":
-        from mmsf.evaluation.inference import DEFAULT_FX_PER_WIDTH
-
         f = DEFAULT_FX_PER_WIDTH * width
         return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
     raise ValueError(f"unknown camera {kind!r}; expected convention or infer")
@@ -116,9 +118,6 @@ def predict_video(
 ) -> list[tuple[int, np.ndarray, np.ndarray]]:
     """(index of the scored sampled frame, depth (H, W), flow (H, W, 2)) per 5-frame window, at the
     video's resolution, in the model's own units (``camera_kind``: see ``camera``)."""
-    from mmsf import geometry
-    from mmsf.evaluation.evaluator import run_model
-
     h0, w0 = frames[0].shape[:2]
     k_orig = torch.as_tensor(camera(camera_kind, height=h0, width=w0), dtype=torch.float32, device=device)[
         None
@@ -222,11 +221,6 @@ def evaluate_wild(
 ) -> dict:
     """Metrics of every named checkpoint on every video with a ground-truth file in ``gt_dir``;
     the models named in ``infer_camera`` get ``mmsf infer``'s default camera, the others the convention."""
-    from tqdm import tqdm
-
-    from mmsf.evaluation import model_and_data
-    from mmsf.models.wild import is_up_to_scale
-
     gt_files = sorted(Path(gt_dir).glob("*.npz"))
     if not gt_files:
         raise FileNotFoundError(f"{gt_dir}: no ground-truth .npz files (mmsf synth-wsvd --ground-truth)")

@@ -24,6 +24,7 @@ from typing import Any
 import torch
 from torch import nn
 
+from mmsf.models.builder import build_model
 from mmsf.utils.io import atomic_path
 
 FORMAT = "mmsf-checkpoint"
@@ -143,8 +144,6 @@ def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
 
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> nn.Module:
     """Rebuild the model from the checkpoint's spec and load its weights strictly."""
-    from mmsf.models.builder import build_model  # local: builder imports the whole model package
-
     content = read_checkpoint(path, map_location="cpu")
     spec = content["spec"]
     try:

@@ -25,8 +25,11 @@ import numpy as np
 import torch
 from torch import nn
 
+from mmsf.geometry import pixel_grid
 from mmsf.losses.disparity_fit import MIN_PIXELS, DisparityFit, fit_disparity_scale
 from mmsf.losses.warp import sample
+from mmsf.models.builder import PRESETS
+from mmsf.models.checkpoint import read_checkpoint
 from mmsf.models.warping import sceneflow_to_optical_flow
 
 CONVENTION_FOCAL_PX = 700.0  # mmsf.data.wsvd.filters.CurationConfig.focal_px: the curated shards' assumed f
@@ -41,14 +44,10 @@ UP_TO_SCALE_NOTE = ("depth and scene flow are up to scale: this model was traine
 def is_up_to_scale(model_or_spec: Any) -> bool:
     """True for a model (or its ``spec`` dict, or a checkpoint path) whose disparity is normalised."""
     if isinstance(model_or_spec, (str, os.PathLike)):
-        from mmsf.models.checkpoint import read_checkpoint
-
         model_or_spec = read_checkpoint(model_or_spec, map_location="cpu")["spec"]
     if isinstance(model_or_spec, nn.Module):
         return bool(getattr(model_or_spec, "disparity_normalization", False))
     if isinstance(model_or_spec, dict) and "preset" in model_or_spec:
-        from mmsf.models.builder import PRESETS
-
         preset = PRESETS.get(model_or_spec["preset"], {})
         overrides = model_or_spec.get("overrides", {}) or {}
         return bool(overrides.get("disparity_normalization", preset.get("disparity_normalization", False)))
@@ -73,8 +72,6 @@ def inference_camera(model: Any, *, image_hw: tuple[int, int]) -> np.ndarray | N
 
 
 def _fb_consistent(flow_ab: torch.Tensor, flow_ba: torch.Tensor) -> torch.Tensor:
-    from mmsf.geometry import pixel_grid
-
     h, w = flow_ab.shape[-2:]
     back = sample(flow_ba, pixel_grid(h, w, device=flow_ab.device, dtype=flow_ab.dtype) + flow_ab)
     sq_diff = ((flow_ab + back) ** 2).sum(dim=1, keepdim=True)

@@ -42,10 +42,15 @@ frame sampling), depth and optical flow of the left view.
 from __future__ import annotations
 
 import dataclasses
+import io
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
+from mmsf.synth.render import render_image, scene_flow_ground_truth
+from mmsf.synth.scene import make_drive_scene
 from mmsf.utils.io import atomic_path, atomic_write_bytes, atomic_write_json
 
 DEFECTS = ("clean", "vertical", "distortion", "narrow_baseline", "swapped", "letterbox", "blur", "overlay",
@@ -98,8 +103,6 @@ def random_camera(seed: int, index: int) -> Camera:
 def drive_scene(*, seed: int, drive_index: int, frames: int, height: int, width: int,
                 camera: Camera = Camera(), baseline_scale: float = 1.0):
     """The ``DriveScene`` of one video: the world's drive with the video's square-pixel camera."""
-    from mmsf.synth.scene import make_drive_scene
-
     scene = make_drive_scene(seed=seed, drive_index=drive_index, num_frames=frames, anchor_frames=(),
                              height=height, width=width)
     f = camera.focal_per_width * width  # square pixels, like a web video (KITTI's resized K is anisotropic)
@@ -112,8 +115,6 @@ def render_views(*, seed: int, drive_index: int, frames: int, height: int, width
                  baseline_scale: float = 1.0, right_only: bool = False, camera: Camera = Camera()
                  ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """Left and right BGR views ``(H, W, 3)`` uint8 of one synthetic drive (right only: left = [])."""
-    from mmsf.synth.render import render_image
-
     scene = drive_scene(seed=seed, drive_index=drive_index, frames=frames, height=height, width=width,
                         camera=camera, baseline_scale=baseline_scale)
 
@@ -134,9 +135,6 @@ def write_ground_truth(path: Path, scene, *, step: int = GT_STEP) -> dict:
     ``flow_valid`` (the point stays in front of the camera; leaving the image is allowed, as KITTI's
     occ maps). Returns a summary (camera, frames).
     """
-    from mmsf.synth.render import scene_flow_ground_truth
-    from mmsf.utils.io import atomic_write_bytes
-
     if step < 1:
         raise ValueError(f"{path}: the ground-truth frame step must be >= 1, got {step}")
     picked = list(range(0, scene.num_frames, step))
@@ -154,7 +152,6 @@ def write_ground_truth(path: Path, scene, *, step: int = GT_STEP) -> dict:
         depth_valid.append(valid)
         flow.append(gt.flow)
         flow_valid.append(gt.flow_occ)
-    import io
 
     buf = io.BytesIO()
     np.savez_compressed(buf, k=np.asarray(scene.k, dtype=np.float64), baseline=np.float64(scene.baseline),
@@ -166,8 +163,6 @@ def write_ground_truth(path: Path, scene, *, step: int = GT_STEP) -> dict:
 
 
 def _barrel(image: np.ndarray, k: float) -> np.ndarray:
-    import cv2
-
     h, w = image.shape[:2]
     v, u = np.mgrid[0:h, 0:w].astype(np.float32)
     xn, yn = (u - w / 2) / (w / 2), (v - h / 2) / (h / 2)
@@ -177,8 +172,6 @@ def _barrel(image: np.ndarray, k: float) -> np.ndarray:
 
 
 def _overlay(image: np.ndarray) -> np.ndarray:
-    import cv2
-
     h, w = image.shape[:2]
     out = image.copy()
     scale = h / 160
@@ -193,8 +186,6 @@ def _overlay(image: np.ndarray) -> np.ndarray:
 def apply_defect(defect: str, lefts: list[np.ndarray], rights: list[np.ndarray]
                  ) -> tuple[list[np.ndarray], list[np.ndarray]]:
     """The views with ``defect`` injected (narrow_baseline is rendered, see ``make_video``)."""
-    import cv2
-
     if defect in ("clean", "narrow_baseline"):
         return lefts, rights
     if defect == "vertical":
@@ -233,8 +224,6 @@ def apply_defect(defect: str, lefts: list[np.ndarray], rights: list[np.ndarray]
 def write_sbs_video(path: Path, lefts: list[np.ndarray], rights: list[np.ndarray], *, fps: float = 10.0,
                     codec: str = "mp4v") -> None:
     """Side-by-side video (left half = left view), written atomically."""
-    import cv2
-
     if codec not in CODECS:
         raise ValueError(f"unknown codec {codec!r}; known: {', '.join(CODECS)}")
     fourcc, suffix = CODECS[codec]
@@ -253,8 +242,6 @@ def write_sbs_video(path: Path, lefts: list[np.ndarray], rights: list[np.ndarray
 def write_frame_folder(root: Path, video_id: str, lefts: list[np.ndarray], rights: list[np.ndarray], *,
                        quality: int = 95) -> None:
     """The released Multi-Mono-SF WSVD layout: ``root/data/<id>/<frame:06d>_l.jpg`` and ``_r.jpg``."""
-    import cv2
-
     folder = Path(root) / "data" / video_id
     for t, (left, right) in enumerate(zip(lefts, rights)):
         for view, image in (("l", left), ("r", right)):
@@ -270,8 +257,6 @@ def make_synthetic_wsvd(out: Path, *, seed: int = 0, frames: int = 28, height: i
                         calibration: str = "fixed", ground_truth: bool = False,
                         gt_step: int = GT_STEP) -> dict:
     """Render one video per defect (``clean_videos`` clean ones) into ``out``; return expected.json."""
-    from tqdm import tqdm
-
     if calibration not in ("fixed", "random"):
         raise ValueError(f"calibration must be fixed or random, got {calibration!r}")
     if layout not in ("videos", "frames", "both"):

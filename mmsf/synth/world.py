@@ -24,6 +24,7 @@ function of the config only: zip members sorted with fixed timestamps, fixed PNG
 
 from __future__ import annotations
 
+import datetime
 import functools
 import hashlib
 import math
@@ -36,8 +37,12 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
+from mmsf.data.formats.kitti2015 import encode_disp_png, encode_flow_png, encode_obj_map
+from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam
 from mmsf.synth.render import render_image, scene_flow_ground_truth
 from mmsf.synth.scene import MIN_KITTI_FRAMES, SYNTH_DATE, DriveScene, SynthConfig, make_drive_scene
 from mmsf.utils.io import atomic_path, atomic_write_bytes, atomic_write_text
@@ -103,8 +108,6 @@ def _zip_add(zf: zipfile.ZipFile, name: str, data: bytes) -> None:
 
 
 def _encode_image(image: np.ndarray, level: int) -> bytes:
-    import cv2
-
     ok, buf = cv2.imencode(
         ".png", np.ascontiguousarray(image[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, level]
     )
@@ -115,8 +118,6 @@ def _encode_image(image: np.ndarray, level: int) -> bytes:
 
 def _timestamps(drive_number: int, num_frames: int) -> str:
     """KITTI-style ``YYYY-MM-DD HH:MM:SS.nnnnnnnnn`` lines at 10 Hz; drives start 5 minutes apart."""
-    import datetime
-
     start = datetime.datetime(2000, 1, 1) + datetime.timedelta(minutes=5 * (drive_number - 1))
     lines = []
     for f in range(num_frames):
@@ -154,8 +155,6 @@ def _write_zip_from_tree(path: Path, root: Path, members: Iterable[str]) -> None
 
 
 def _calib_bytes(scene: DriveScene) -> bytes:
-    from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam
-
     with tempfile.TemporaryDirectory() as tmp:
         path = Path(tmp) / "calib_cam_to_cam.txt"
         write_calib_cam_to_cam(
@@ -176,8 +175,6 @@ def _write_kitti_scene(
     members: dict[str, list[str]],
 ) -> None:
     """Scene ``idx``: multiview frames 00..20 (raw bytes), the _10/_11 pair, exact GT, calib."""
-    from mmsf.data.formats.kitti2015 import encode_disp_png, encode_flow_png, encode_obj_map
-
     def put(tree: str, member: str, data: bytes) -> None:
         atomic_write_bytes(kitti / tree / member, data)
         members[tree].append(member)
@@ -231,8 +228,6 @@ def render_world(
 
     ``threads`` frames render at once; the output bytes are the same for any thread count.
     """
-    from tqdm import tqdm
-
     if threads < 1:
         raise ValueError(f"render_world: threads must be >= 1, got {threads}")
 

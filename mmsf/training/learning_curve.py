@@ -22,7 +22,11 @@ import logging
 import math
 from pathlib import Path
 
+import cv2
 import numpy as np
+
+from mmsf.evaluation import evaluator, model_and_data
+from mmsf.viz.figures import write_png
 
 log = logging.getLogger(__name__)
 
@@ -50,7 +54,6 @@ class LearningCurve:
 
     def __init__(self, *, data_dir: Path, hw: tuple[int, int], every: int, max_images: int,
                  diagnostics: bool, out_dir: Path, device, config: dict | None = None):
-        from mmsf.evaluation import model_and_data
         if every <= 0:
             raise ValueError(f"run.eval_every must be positive for a learning curve, got {every}")
         self.data_dir, self.hw, self.every, self.max_images = Path(data_dir), tuple(hw), every, max_images
@@ -64,8 +67,6 @@ class LearningCurve:
 
     def metrics(self, model) -> dict[str, float]:
         """Score ``model`` (eval mode is the caller's business) on the evaluation images."""
-        from mmsf.evaluation import evaluator, model_and_data
-
         batches, _ = model_and_data.kitti_batches(self.data_dir, hw=self.hw, extra={"config": self.config},
                                            frames=self.frames if self.diagnostics else 5)
         zero = [0, 0]
@@ -150,8 +151,6 @@ def _nice_ticks(lo: float, hi: float, count: int = 5) -> list[float]:
 
 def _panel(series, *, title: str, x_range, y_range=None, size=(340, 760), log_y=False) -> np.ndarray:
     """One chart (RGB uint8): ``series`` = [(x, y, label, rgb, dashed)]."""
-    import cv2
-
     h, w = size
     img = np.full((h, w, 3), 255, np.uint8)
     left, right, top, bottom = 64, 200, 30, 40
@@ -247,8 +246,6 @@ def render_log(records: dict[str, list[dict]]) -> np.ndarray:
 
 def plot_log(log_path: str | Path, out: str | Path) -> Path:
     """Draw ``train_log.jsonl`` (see ``render_log``) into ``out`` (PNG, atomic)."""
-    from mmsf.viz.figures import write_png
-
     records = read_log(log_path)
     if not records.get("train") and not records.get("eval"):
         raise ValueError(f"{log_path}: no train or eval records to plot")

@@ -16,9 +16,12 @@ from typing import Any
 
 import numpy as np
 import torch
+from torch.utils.tensorboard import SummaryWriter
 from tqdm import tqdm
 
+from mmsf.geometry import disp_to_depth, sceneflow_to_flow
 from mmsf.utils.io import atomic_write_text
+from mmsf.viz.colors import disparity_to_color, flow_to_color
 
 TRAIN_LOG = "train_log.jsonl"
 
@@ -79,8 +82,6 @@ class RunLogger:
         self._last_time = time.perf_counter()
         self._last_step = start_step
         if self.is_main:
-            from torch.utils.tensorboard import SummaryWriter
-
             if not resumed and self.log_path.exists():
                 self.log_path.unlink()
             self._log = self.log_path.open("a", encoding="utf-8")
@@ -144,33 +145,6 @@ class RunLogger:
 # pictures
 
 
-def _grey_disparity(disp: np.ndarray) -> np.ndarray:
-    scaled = disp / max(float(np.percentile(disp, 99)), 1e-6)
-    return np.repeat((np.clip(scaled, 0.0, 1.0) * 255).astype(np.uint8)[..., None], 3, axis=-1)
-
-
-def _hsv_flow(flow: np.ndarray) -> np.ndarray:
-    """Hue = direction, value = magnitude / max magnitude. flow: (H, W, 2) px -> (H, W, 3) uint8."""
-    import cv2
-
-    u, v = flow[..., 0], flow[..., 1]
-    magnitude = np.sqrt(u**2 + v**2)
-    hsv = np.zeros((*flow.shape[:2], 3), dtype=np.uint8)
-    hsv[..., 0] = ((np.arctan2(-v, -u) / np.pi + 1.0) * 90.0).astype(np.uint8) % 180
-    hsv[..., 1] = 255
-    hsv[..., 2] = (np.clip(magnitude / max(float(magnitude.max()), 1e-6), 0, 1) * 255).astype(np.uint8)
-    return cv2.cvtColor(hsv, cv2.COLOR_HSV2RGB)
-
-
-def _colour_functions():
-    """mmsf.viz colour coding when the package provides it, else the simple inline versions."""
-    try:
-        from mmsf.viz.colors import disparity_to_color, flow_to_color
-    except ImportError:
-        return _grey_disparity, _hsv_flow
-    return disparity_to_color, flow_to_color
-
-
 def prediction_pictures(
     *, image: torch.Tensor, disparity: torch.Tensor, sceneflow: torch.Tensor, intrinsics: torch.Tensor
 ) -> dict[str, np.ndarray]:
@@ -179,16 +153,13 @@ def prediction_pictures(
     image (3, H, W) in [0, 1]; disparity (1, H, W) as a fraction of width; sceneflow (3, H, W) m;
     intrinsics (3, 3) valid at (H, W). Returns {"image", "disparity", "flow"} (H, W, 3) uint8.
     """
-    from mmsf.geometry import disp_to_depth, sceneflow_to_flow
-
     width = image.shape[-1]
     disp_px = disparity.detach().float()[None] * width
     k = intrinsics.detach().float()[None]
     depth = disp_to_depth(disp_px, k[:, 0, 0])
     flow = sceneflow_to_flow(sceneflow.detach().float()[None], depth, k)[0]
-    disparity_colour, flow_colour = _colour_functions()
     return {
         "image": (image.detach().float().clamp(0, 1).permute(1, 2, 0).cpu().numpy() * 255).astype(np.uint8),
-        "disparity": disparity_colour(disp_px[0, 0].cpu().numpy()),
-        "flow": flow_colour(flow.permute(1, 2, 0).cpu().numpy()),
+        "disparity": disparity_to_color(disp_px[0, 0].cpu().numpy()),
+        "flow": flow_to_color(flow.permute(1, 2, 0).cpu().numpy()),
     }

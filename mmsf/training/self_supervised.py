@@ -15,16 +15,20 @@ from pathlib import Path
 import torch
 from torch import nn
 
+from mmsf.config import to_dict
 from mmsf.data.loading.batch import ClipBatch
 from mmsf.data.loading.config import LoaderConfig
 from mmsf.data.loading.loader import make_loader
 from mmsf.data.shards.index import shard_urls
 from mmsf.losses import SelfSupLossConfig, selfsup_loss
+from mmsf.losses.selfsup import disparity_frames
 from mmsf.models import build_model
 from mmsf.models.postprocess import flipped_forward
+from mmsf.models.wild import fit_batch_scale
 from mmsf.training.config import ExperimentConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects
 from mmsf.training.fit import as_float32, autocast, fit, init_weights, prepare_out_dir, resolve_flags, start
+from mmsf.training.learning_curve import LearningCurve
 from mmsf.training.streams import DataStream
 
 log = logging.getLogger(__name__)
@@ -63,9 +67,6 @@ class SelfSupStep(nn.Module):
     def disparity_scale(self, batch: ClipBatch, output):
         """Training in the wild (``loss.disparity_fit``): the ``DisparityFit`` (a, b per stereo pair of the
         disparity term) against the network's own stereo flow (mmsf.models.wild)."""
-        from mmsf.losses.selfsup import disparity_frames
-        from mmsf.models.wild import fit_batch_scale
-
         frames = disparity_frames(batch.left.shape[1], output)
         disparity = output.disparity[0]
         if output.disparity_next is not None:
@@ -161,9 +162,6 @@ def train(
 
     curve = None
     if eval_shards is not None and config.run.eval_every > 0:
-        from mmsf.config import to_dict
-        from mmsf.training.learning_curve import LearningCurve
-
         curve = LearningCurve(data_dir=eval_shards, hw=(config.val_data.height, config.val_data.width),
                               every=config.run.eval_every, max_images=config.run.eval_images,
                               diagnostics=config.run.eval_diagnostics, out_dir=out_dir, device=info.device,

@@ -67,7 +67,7 @@ def free_cores(*, samples: int = 5, interval_s: float = 0.05, stat_path: str = "
 
 def configure_cpu_threads(requested: int | None) -> int:
     """Set torch's intra-op thread count: ``requested`` or, if None, the free cores. Returns it."""
-    import torch
+    import torch  # noqa: PLC0415  (here: mmsf.cli imports this module and must start without torch)
 
     if requested is not None and requested <= 0:
         raise ValueError(f"--threads must be positive, got {requested}")

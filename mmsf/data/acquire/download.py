@@ -22,6 +22,7 @@ on helper threads) lives in ``download_stream``.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import hashlib
 import http.client
 import logging
@@ -393,8 +394,6 @@ def folder_lock(out_dir: Path):
     waits here, then finds the first run's archives verified. The kernel drops the lock when the
     holder dies, so a killed run never leaves the folder locked.
     """
-    import fcntl
-
     with open(out_dir / LOCK_NAME, "a+") as fh:
         try:
             fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)

@@ -32,6 +32,7 @@ import dataclasses
 import math
 from dataclasses import dataclass, field
 
+import cv2
 import numpy as np
 import torch
 
@@ -194,8 +195,6 @@ def render(clip: StereoClip, *, left: torch.Tensor | None = None, right: torch.T
     (``mmsf.data.loading.batch.ClipBatch.normalised``): a quarter of the bytes to move, and the same
     float values in the end. The buffers may live in shared memory (the loader's worker batches).
     """
-    import cv2
-
     (h, w), t = clip.hw, len(clip.left)
     tables = np.broadcast_to(NORMALISE, (3, 256)) if clip.tables is None else clip.tables
     luts = [np.ascontiguousarray(tables[c], dtype=np.float32).reshape(1, 256) for c in range(3)]

@@ -22,6 +22,15 @@ from __future__ import annotations
 
 from pathlib import Path
 
+from mmsf.data.formats.kitti2015 import (
+    GT_NAMES,
+    NUM_TRAINING,
+    TRAIN_IDS,
+    VALIDATION_IDS,
+    multiview_image_path,
+    scene_paths,
+)
+from mmsf.data.formats.kitti_raw import parse_calib_cam_to_cam
 from mmsf.data.shards.index import calib_record, json_bytes, png_size, prepare_out_dir, write_shard_set
 
 FRAMES = (7, 8, 9, 10, 11)
@@ -38,8 +47,6 @@ def select_ids(ids: str, num_scenes: int = 200) -> list[int]:
     KITTI 2015 has 200 training scenes (160 train + 40 val); a smaller set (the synthetic world's)
     declares its size explicitly so that a missing scene in a full set is still an error.
     """
-    from mmsf.data.formats.kitti2015 import NUM_TRAINING, TRAIN_IDS, VALIDATION_IDS
-
     if not 1 <= num_scenes <= NUM_TRAINING:
         raise ValueError(f"num_scenes must be in 1..{NUM_TRAINING}, got {num_scenes}")
     choices = {"all": list(range(NUM_TRAINING)), "train": list(TRAIN_IDS), "val": list(VALIDATION_IDS)}
@@ -61,9 +68,6 @@ def _read(path: Path) -> bytes:
 def make_kitti2015_sample(root: Path, idx: int, *, frames: tuple[int, ...] = FRAMES) -> dict:
     """The shard sample of training scene ``idx`` (multiview ``frames``: ``FRAMES`` or
     ``DIAGNOSTIC_FRAMES``); every file is checked (structure + CRCs, sizes)."""
-    from mmsf.data.formats.kitti2015 import GT_NAMES, multiview_image_path, scene_paths
-    from mmsf.data.formats.kitti_raw import parse_calib_cam_to_cam
-
     paths = scene_paths(root, idx)
     calib = parse_calib_cam_to_cam(paths["calib"])
     sample = {"__key__": f"kitti2015-{idx:06d}"}

@@ -29,6 +29,8 @@ import zlib
 from collections.abc import Callable, Iterator, Mapping
 from urllib.parse import urlparse
 
+from webdataset.tariterators import base_plus_ext, group_by_keys, tar_file_expander, url_opener
+
 
 class MemberError(ValueError):
     """A member of a tar cannot be used (base of the two below)."""
@@ -182,8 +184,6 @@ def local_path(url: str) -> str | None:
 def local_samples(url: str, *, verify: bool = True) -> Iterator[LazySample]:
     """Samples of a local tar, headers only; raises ``tarfile.ReadError`` / ``OSError`` on a bad tar
     (``ValueError`` on an unreadable index). ``verify``: check against the index (module docstring)."""
-    from webdataset.tariterators import base_plus_ext
-
     tar = _TarFile(local_path(url), verify=verify)
     current: LazySample | None = None
     with tarfile.open(fileobj=_HeaderReader(tar), mode="r:") as archive:
@@ -252,8 +252,6 @@ def iter_samples(urls: Iterator[str], *, on_error: Callable[[Exception, str], No
 
 
 def _streamed_samples(url: str, *, on_error: Callable[[Exception, str], None]) -> Iterator[dict]:
-    from webdataset.tariterators import group_by_keys, tar_file_expander, url_opener
-
     def handler(exn: Exception) -> bool:
         on_error(exn, url)
         return True

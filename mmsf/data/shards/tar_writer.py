@@ -40,6 +40,8 @@ from collections.abc import Callable, Iterable, Iterator
 from concurrent.futures import FIRST_EXCEPTION, ThreadPoolExecutor, wait
 from pathlib import Path
 
+from tqdm import tqdm
+
 log = logging.getLogger(__name__)
 
 # 2000-01-01T00:00:00Z: any fixed value makes the tars reproducible; 0 upsets some tar tools.
@@ -428,8 +430,6 @@ def write_tars(
     early and is raised (the lowest-numbered tar's own error, not a cancellation). ``member_crc32``: a
     list that receives one ``{member: crc32}`` per tar (see ``write_tar``).
     """
-    from tqdm import tqdm
-
     if member_crc32 is not None:
         member_crc32[:] = [{} for _ in groups]
     stop, bar_lock = threading.Event(), threading.Lock()

@@ -30,24 +30,28 @@ from __future__ import annotations
 
 import contextlib
 import logging
+import multiprocessing
 import os
 import tempfile
+from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures.process import BrokenProcessPool
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import NoReturn
 
+import cv2
 import numpy as np
+from tqdm import tqdm
 
+from mmsf.config import to_dict
+from mmsf.data.shards.index import json_bytes, prepare_out_dir, write_shard_set
+from mmsf.data.shards.tar_writer import scratch_name
 from mmsf.data.wsvd import filters
-from mmsf.data.wsvd.filters import FILTER_ORDER, CurationConfig
+from mmsf.data.wsvd.filters import COMPARISON, FILTER_ORDER, CurationConfig
+from mmsf.data.wsvd.report import build_report, write_report
 from mmsf.data.wsvd.sources import Clip, find_sources, read_clip_list
 
 log = logging.getLogger(__name__)
-
-COMPARISON = {"resolution": ">=", "static_scene": ">=", "overlay": "<=", "blur": ">=",
-              "stereo_matches": ">=", "vertical": "<=", "distortion": "<=", "narrow_baseline": ">=",
-              "swapped": ">="}
-
 
 def sample_positions(num_frames: int, *, frame_sampling: int) -> list[int]:
     """Positions (into a clip's frame list) of the frames kept by frame sampling."""
@@ -107,8 +111,6 @@ def _passes(name: str, value: float | None, threshold: float) -> bool:
 
 def judge_clip(clip: Clip, frames: list, cfg: CurationConfig) -> ClipResult:
     """Measure the analysed ``frames`` (``wsvd_sources.Frame``) of ``clip``; decide keep or drop."""
-    import cv2
-
     result = ClipResult(clip, [])
     lefts, rights = [f.left for f in frames], [f.right for f in frames]
     h, w = lefts[0].shape[:2]
@@ -153,8 +155,6 @@ def judge_clip(clip: Clip, frames: list, cfg: CurationConfig) -> ClipResult:
 
 
 def _encode(image: np.ndarray, cfg: CurationConfig, name: str) -> bytes:
-    import cv2
-
     if cfg.image_format == "jpg":
         ok, buf = cv2.imencode(".jpg", image, [cv2.IMWRITE_JPEG_QUALITY, cfg.jpeg_quality])
     else:
@@ -227,16 +227,12 @@ def resolve_jobs(jobs: int) -> int:
 
 
 def _init_worker() -> None:
-    import cv2
-
     cv2.setNumThreads(1)  # one video per process already fills the cores; see the module docstring
 
 
 @contextlib.contextmanager
 def _single_threaded_cv2():
     """cv2 with one thread inside (as the pool's workers), the caller's setting restored after."""
-    import cv2
-
     before = cv2.getNumThreads()
     cv2.setNumThreads(1)
     try:
@@ -275,8 +271,6 @@ def _video_failed(source, clips, exc: Exception, *, strict: bool) -> list[ClipRe
 
 def _read_errors() -> tuple[type[Exception], ...]:
     """What an unreadable video raises (bad file, codec, missing frames); other errors are bugs."""
-    import cv2
-
     return (ValueError, OSError, RuntimeError, cv2.error)
 
 
@@ -293,8 +287,6 @@ def analyse_sources(tasks: list[tuple], cfg: CurationConfig, stage: Path, *, job
     order whatever order the workers finish in. A video that cannot be read (unopenable, undecodable
     frames, frames missing) drops its clips as ``unreadable`` with the error, or with ``strict`` is
     raised naming its file."""
-    from tqdm import tqdm
-
     read_errors = _read_errors()
 
     per_video: list[list[ClipResult] | None] = [None] * len(tasks)
@@ -311,10 +303,6 @@ def analyse_sources(tasks: list[tuple], cfg: CurationConfig, stage: Path, *, job
                         _raise_named(source, exc)
                     bar.update()
         else:
-            import multiprocessing
-            from concurrent.futures import ProcessPoolExecutor, as_completed
-            from concurrent.futures.process import BrokenProcessPool
-
             pool = ProcessPoolExecutor(max_workers=workers, mp_context=multiprocessing.get_context("spawn"),
                                        initializer=_init_worker)
             try:
@@ -368,10 +356,6 @@ def curate_wsvd(*, out_dir: Path, report_path: Path, cfg: CurationConfig, videos
     all cores); write the report (JSON + contact sheet PNG beside it). Returns the report. Raises
     RuntimeError when no clip survives. An unreadable video is a dropped clip (reason in the report),
     or with ``strict`` an error."""
-    from mmsf.data.shards.index import json_bytes, prepare_out_dir, write_shard_set
-    from mmsf.data.shards.tar_writer import scratch_name
-    from mmsf.data.wsvd.report import build_report, write_report
-
     sources = find_sources(videos=videos, frames=frames)
     listed = read_clip_list(clip_list) if clip_list is not None else None
     if listed is not None:
@@ -408,7 +392,6 @@ def curate_wsvd(*, out_dir: Path, report_path: Path, cfg: CurationConfig, videos
                     sample[f"{view}{t}.{ext}"] = (stage / f"{drive}_{frame:010d}_{view}").read_bytes()
             return sample
 
-        from mmsf.config import to_dict
 
         extra = {"kind": "wsvd", "clip_length": cfg.clip_length, "image_format": ext, "config": to_dict(cfg),
                  "videos": sorted({p["meta"]["video_id"] for p in plans}),

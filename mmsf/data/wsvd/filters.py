@@ -29,10 +29,15 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal
 
+import cv2
 import numpy as np
 
 FILTER_ORDER = ("resolution", "static_scene", "overlay", "blur", "stereo_matches", "vertical",
                 "distortion", "narrow_baseline", "swapped")
+# how each filter's measurement is compared with its threshold (kept when it holds)
+COMPARISON = {"resolution": ">=", "static_scene": ">=", "overlay": "<=", "blur": ">=",
+              "stereo_matches": ">=", "vertical": "<=", "distortion": "<=", "narrow_baseline": ">=",
+              "swapped": ">="}
 
 
 @dataclass(frozen=True, kw_only=True)
@@ -105,8 +110,6 @@ class CurationConfig:
 
 
 def grey(image: np.ndarray) -> np.ndarray:
-    import cv2
-
     return cv2.cvtColor(image, cv2.COLOR_BGR2GRAY)
 
 
@@ -148,8 +151,6 @@ def frame_change(greys: list[np.ndarray]) -> float:
 
 def sharpness(greys: list[np.ndarray]) -> float:
     """Median variance of the Laplacian (a blurred or heavily compressed view has few high frequencies)."""
-    import cv2
-
     return float(np.median([cv2.Laplacian(g, cv2.CV_64F).var() for g in greys]))
 
 
@@ -165,8 +166,6 @@ def overlay_mask(greys: list[np.ndarray], *, persistence: float, max_std: float)
     of the scene that move with the camera (a car's bonnet or dashboard), which is wanted here:
     they carry no stereo/motion signal either.
     """
-    import cv2
-
     edges = np.mean([cv2.Canny(g, 50, 150) > 0 for g in greys], axis=0)
     stack = np.stack(greys).astype(np.float32)
     mask = (edges >= persistence) & (stack.std(axis=0) <= max_std)
@@ -194,8 +193,6 @@ def match_stereo(lefts: list[np.ndarray], rights: list[np.ndarray], *, features:
     """Features of each left/right pair matched with a ratio test, false matches removed by RANSAC of
     a fundamental matrix per frame (the threshold is loose on purpose: the vertical-disparity and
     distortion checks must see the very offsets a tight epipolar model would throw away)."""
-    import cv2
-
     if features == "sift":
         detector, norm = cv2.SIFT_create(), cv2.NORM_L2
     else:

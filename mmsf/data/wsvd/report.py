@@ -7,9 +7,11 @@ from __future__ import annotations
 from collections import Counter
 from pathlib import Path
 
+import cv2
 import numpy as np
 
-from mmsf.data.wsvd.filters import FILTER_ORDER
+from mmsf.config import to_dict
+from mmsf.data.wsvd.filters import COMPARISON, FILTER_ORDER
 from mmsf.utils.io import atomic_path, atomic_write_json
 
 GREEN, RED, GREY = (60, 180, 60), (40, 40, 210), (90, 90, 90)  # BGR
@@ -23,8 +25,6 @@ def _round(value):
 
 
 def clip_record(result) -> dict:
-    from mmsf.data.wsvd.curate import COMPARISON
-
     measured = {}
     for name, (value, threshold) in result.measurements.items():
         measured[name] = {"value": _round(value), "threshold": _round(threshold),
@@ -55,15 +55,11 @@ def reason(result) -> str:
     value, threshold = result.measurements[name]
     if value is None:
         return f"{name}: not measurable (too few stereo matches)"
-    from mmsf.data.wsvd.curate import COMPARISON
-
     op = COMPARISON.get(name, ">=")
     return f"{name}: {value:.4g} (needs {op} {threshold:.4g} {UNITS[name]})"
 
 
 def build_report(results: list, cfg, *, num_samples: int, inputs: dict) -> dict:
-    from mmsf.config import to_dict
-
     clips = [clip_record(r) for r in results]
     dropped = Counter(r.dropped_by for r in results if not r.kept)
     return {"source": "wsvd", "inputs": inputs, "config": to_dict(cfg),
@@ -90,8 +86,6 @@ def summary_text(report: dict) -> str:
 
 def contact_sheet(results: list, *, columns: int = 6) -> np.ndarray:
     """BGR uint8 picture: a tile per clip (thumbnail, green/red frame, id, reason)."""
-    import cv2
-
     tile_w, thumb_h, text_h, pad = 180, 120, 58, 6  # text: id, filter, up to 2 lines of value
     rows = max(1, -(-len(results) // columns))
     cols = min(columns, max(1, len(results)))
@@ -118,8 +112,6 @@ def contact_sheet(results: list, *, columns: int = 6) -> np.ndarray:
 
 def _wrap(text: str, *, width: int, scale: float) -> list[str]:
     """Greedy word wrap of ``text`` to lines at most ``width`` px wide in HERSHEY_SIMPLEX at ``scale``."""
-    import cv2
-
     lines: list[str] = []
     for word in text.split():
         candidate = f"{lines[-1]} {word}" if lines else word
@@ -136,8 +128,6 @@ def sheet_path(report_path: Path) -> Path:
 
 def write_report(report: dict, results: list, report_path: Path) -> None:
     """The JSON report and the contact sheet beside it (``<report>.png``), both atomically."""
-    import cv2
-
     atomic_write_json(report_path, report)
     with atomic_path(sheet_path(report_path), suffix=".png") as tmp:
         if not cv2.imwrite(str(tmp), contact_sheet(results)):

@@ -15,6 +15,8 @@ from collections.abc import Iterator
 from dataclasses import dataclass
 from pathlib import Path
 
+import cv2
+import jsonschema
 import numpy as np
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".webm", ".mov")
@@ -109,8 +111,6 @@ def _pickled_clip(clip, where: str) -> dict:
 
 def read_clip_list(path: Path) -> dict[str, list[Clip]]:
     """Clips per video id from a JSON manifest (schema-checked) or a WSVD ``*.pkl`` clip pickle."""
-    import jsonschema
-
     path = Path(path)
     if path.suffix.lower() in (".pkl", ".pickle"):
         raw = load_restricted_pickle(path)
@@ -159,8 +159,6 @@ class Frame:
 
 
 def _decode(data: bytes, name: str) -> np.ndarray:
-    import cv2
-
     image = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR) if data else None
     if image is None:
         raise ValueError(f"{name}: cannot decode image (truncated or not an image)")
@@ -174,8 +172,6 @@ class VideoSource:
         self.video_id, self.path = video_id, Path(path)
 
     def _open(self):
-        import cv2
-
         capture = cv2.VideoCapture(str(self.path))
         if not capture.isOpened():
             raise ValueError(f"{self.path}: cannot open video (unreadable or unsupported codec)")
