@@ -2,7 +2,7 @@
 #
 #   snakemake --cores 4                                   # the synthetic world, end to end
 #   snakemake --cores 4 data                              # data stages only (shards + validation)
-#   snakemake --cores 4 curate_wsvd                       # stage 4 only: curated stereo web videos
+#   snakemake --cores 4 curate_wsvd                       # the stereo web videos only: curated WSVD-style shards
 #   snakemake --report report.html                        # after a run: one HTML page of the results
 #   snakemake --profile workflow/profiles/slurm \
 #       --configfile configs/pipeline_kitti.yaml --config data_dir=/big/disk/kitti

@@ -64,7 +64,7 @@ shard:
   threads: 1
 
 wsvd:
-  # Stage 4: stereo web videos (WSVD-style), quality-filtered into shards R/shards/wsvd with a report
+  # Stereo web videos (WSVD-style), quality-filtered into shards R/shards/wsvd with a report
   # of every clip (R/reports/curate_wsvd.json + .png contact sheet).
   enabled: true
   # synthetic (tiny rendered videos with injected defects), videos (a folder of side-by-side videos)

@@ -57,7 +57,7 @@ shard:
   threads: 4
 
 wsvd:
-  # Stage 4: stereo web videos (WSVD-style) curated into R/shards/wsvd (+ R/reports/curate_wsvd.json).
+  # Stereo web videos (WSVD-style) curated into R/shards/wsvd (+ R/reports/curate_wsvd.json).
   # Download the WSVD videos yourself (YouTube ids of the WSVD release), then set enabled: true and path.
   enabled: false
   # videos (a folder of side-by-side <video_id>.mp4) or frames (ROOT/data/<id>/<frame:06d>_l.jpg + _r.jpg).

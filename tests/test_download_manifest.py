@@ -6,7 +6,8 @@ from pathlib import Path
 
 import pytest
 
-from mmsf.data.acquire.manifest import local_path, read_manifest, resolve_url, select_entries
+from mmsf.data.acquire.manifest import file_url_path as local_path
+from mmsf.data.acquire.manifest import read_manifest, resolve_url, select_entries
 
 HEADER = "name\turl\tsize\tsha256\n"
 SHA = "ab" * 32

@@ -30,7 +30,7 @@ def test_default_dry_run_plans_the_whole_synthetic_pipeline(tmp_path):
         "shard": 3,  # train, val (self-supervised), all = val + train (raw clips of fine-tuning)
         "shard_kitti2015": 3,  # all (self-supervised eval, baselines), train + val (fine-tuning)
         "train": 1, "finetune": 1, "make_baseline": 2, "export": 1, "all": 1,
-        "synth_wsvd": 1, "curate_wsvd": 1,  # stage 4 on the synthetic stereo videos
+        "synth_wsvd": 1, "curate_wsvd": 1,  # the WSVD curation on the synthetic stereo videos
         # training in the wild: the in-the-wild run + its assumed-camera reference, held-out test videos
         "train_wild": 2, "synth_wsvd_test": 1, "evaluate_wild": 1,
         "evaluate": 6,  # selfsup (all ids), finetuned (val ids), both baselines on all and on val

@@ -1,5 +1,5 @@
-"""Stage 4 in the workflow: synth_wsvd -> curate_wsvd for real on a tiny synthetic set, and the dry run
-of a user folder of videos (KITTI config)."""
+"""The WSVD curation in the workflow: synth_wsvd -> curate_wsvd for real on a tiny synthetic set, and the
+dry run of a user folder of videos (KITTI config)."""
 
 from __future__ import annotations
 

@@ -160,11 +160,6 @@ def _resize(images: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
     return F.interpolate(images, size=hw, mode="bilinear", align_corners=True)
 
 
-def _keep_mask(mask: torch.Tensor, border: int) -> torch.Tensor:
-    del border
-    return mask
-
-
 def disparity_terms(
     *,
     left: torch.Tensor,
@@ -215,7 +210,7 @@ def sceneflow_terms(
     occlusion: Callable[..., torch.Tensor],
     beta: float,
     border: int,
-    propagate_border: Callable[[torch.Tensor, int], torch.Tensor],
+    propagate_border: Callable[[torch.Tensor, int], torch.Tensor] | None,
     inside_tolerance: float = VALID_SAMPLE_TOL,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """Photometric, 3D point and 3D smoothness terms of the scene-flow loss at one scale.
@@ -224,6 +219,8 @@ def sceneflow_terms(
     visible_* stereo visibility ``(P, 1, H, W)`` bool; k ``(P, 3, 3)`` valid at (H, W); baseline ``(P,)``.
     Returns (photo, point, smooth), each summed over both directions; smooth not yet divided by 2^s.
     ``inside_tolerance``: see ``warp.reconstruct`` (0 = the released exact inside test).
+    ``propagate_border``: applied to both visibility masks before the 3D point term (the released border
+    zeroing, ``census.zero_border``); None leaves them as they are.
     """
     h, w = image_src.shape[-2:]
     tol = inside_tolerance
@@ -242,7 +239,8 @@ def sceneflow_terms(
                         border=border) + photometric(
         image=image_tgt, reconstructed=reconstruct(image_src, coord_b, tol), mask=visible_b, border=border)
 
-    visible_f, visible_b = propagate_border(visible_f, border), propagate_border(visible_b, border)
+    if propagate_border is not None:
+        visible_f, visible_b = propagate_border(visible_f, border), propagate_border(visible_b, border)
     norm_src = points_src.norm(dim=1, keepdim=True)
     norm_tgt = points_tgt.norm(dim=1, keepdim=True)
     dist_f = (moved_src - reconstruct(points_tgt, coord_f, tol)).norm(dim=1, keepdim=True)
@@ -384,7 +382,7 @@ def selfsup_loss(
     num_pairs = len(layout.src)
     photometric = PHOTOMETRIC_LOSSES[config.photometric]
     occlusion = OCCLUSION_MASKS[config.occlusion]
-    propagate = zero_border if config.official_border_propagation else _keep_mask
+    propagate = zero_border if config.official_border_propagation else None
     border, beta = config.census_border, config.smooth_beta
     left_c, right_c = _flat(left[:, layout.frames]), _flat(right[:, layout.frames])
     baseline_pairs = baseline.to(left.dtype).repeat_interleave(num_pairs)
@@ -404,7 +402,9 @@ def selfsup_loss(
 
         disp_sf = disp.detach() if detach_disparity else disp
         images_l = images_l.reshape(b, -1, 3, hs, ws)
-        visible = propagate(visible, border).reshape(b, -1, 1, hs, ws)
+        if propagate is not None:
+            visible = propagate(visible, border)
+        visible = visible.reshape(b, -1, 1, hs, ws)
         k_s = scale_intrinsics(k_left.to(left.dtype), ws / w, hs / h).repeat_interleave(num_pairs, dim=0)
         photo_f, point_f, smooth_f = sceneflow_terms(
             image_src=_steps(images_l, layout.src), image_tgt=_steps(images_l, layout.tgt),

@@ -47,14 +47,14 @@ from mmsf.synth.render import render_image, scene_flow_ground_truth
 from mmsf.synth.scene import MIN_KITTI_FRAMES, SYNTH_DATE, DriveScene, SynthConfig, make_drive_scene
 from mmsf.utils.io import atomic_path, atomic_write_bytes, atomic_write_text
 
-__all__ = ["SynthConfig", "WorldPlan", "plan_world", "render_world", "drive_name"]
+__all__ = ["SynthConfig", "WorldPlan", "plan_world", "render_world", "synthetic_drive_name"]
 
 ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 KITTI_TREES = ("data_scene_flow", "data_scene_flow_multiview", "data_scene_flow_calib")
 MANIFEST_HEADER = "name\turl\tsize\tsha256\n"
 
 
-def drive_name(number: int) -> str:
+def synthetic_drive_name(number: int) -> str:
     return f"{SYNTH_DATE}_drive_{number:04d}_sync"
 
 
@@ -73,7 +73,7 @@ class WorldPlan:
 def plan_world(cfg: SynthConfig) -> WorldPlan:
     """Seeded split (~70 % train, >= 1 val, ~15 % excluded when KITTI 2015 scenes are asked for)."""
     rng = np.random.default_rng([cfg.seed, 0])
-    names = [drive_name(i) for i in range(1, cfg.drives + 1)]
+    names = [synthetic_drive_name(i) for i in range(1, cfg.drives + 1)]
     n_val = max(1, round(0.15 * cfg.drives))
     n_excluded = max(1, round(0.15 * cfg.drives)) if cfg.kitti2015 else 0
     order = [names[i] for i in rng.permutation(cfg.drives)]

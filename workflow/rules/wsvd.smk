@@ -1,4 +1,4 @@
-# Stage 4: WSVD-style stereo web videos -> quality-filtered shards + a report of every clip
+# WSVD-style stereo web videos -> quality-filtered shards + a report of every clip
 # (paths and input functions: wsvd_common.smk).
 
 

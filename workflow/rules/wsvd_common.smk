@@ -1,4 +1,4 @@
-# Stage 4 (wsvd.smk): config checks, paths and input functions of the WSVD curation rules.
+# The WSVD curation (wsvd.smk): config checks, paths and input functions of the WSVD curation rules.
 #   R/synth/wsvd/               synthetic stereo videos (wsvd.source: synthetic)
 #   R/shards/wsvd/index.json    curated clips (raw-KITTI sample schema)
 #   R/reports/curate_wsvd.json  every clip, kept or dropped and why (+ curate_wsvd.png contact sheet)

@@ -103,7 +103,7 @@ properties:
 
   wsvd:
     description: >
-      stage 4, WSVD-style stereo web videos curated into shards (`mmsf curate-wsvd`); the shards are
+      WSVD-style stereo web videos curated into shards (`mmsf curate-wsvd`); the shards are
       R/shards/wsvd, the report R/reports/curate_wsvd.json (+ .png contact sheet)
     type: object
     additionalProperties: false

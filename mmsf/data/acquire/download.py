@@ -40,7 +40,7 @@ from pathlib import Path
 from tqdm import tqdm
 
 from mmsf.data.acquire.download_stream import Pipeline, scan_file
-from mmsf.data.acquire.manifest import ArchiveEntry, Sha256Record, local_path, resolve_url
+from mmsf.data.acquire.manifest import ArchiveEntry, Sha256Record, file_url_path, resolve_url
 from mmsf.data.acquire.zip_stream import ZipCorrupt, ZipStreamCheck
 from mmsf.utils.io import atomic_write_json, read_json
 
@@ -138,7 +138,7 @@ class _Fetcher:
             offset = self._sync_hasher()
             self._progress(offset)
             try:
-                if local_path(self.url) is not None:
+                if file_url_path(self.url) is not None:
                     self._copy_local(offset)
                 else:
                     self._get_http(offset)
@@ -161,7 +161,7 @@ class _Fetcher:
         return DownloadError(f"{self.entry.name} ({self.url}): " + HTML_HINT.format(out_dir=self.out_dir))
 
     def _copy_local(self, offset: int) -> None:
-        src = local_path(self.url)
+        src = file_url_path(self.url)
         if not src.is_file():
             raise DownloadError(f"{self.entry.name}: source file {src} not found")
         with open(src, "rb") as fh:

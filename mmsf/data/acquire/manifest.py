@@ -133,7 +133,7 @@ def resolve_url(entry: ArchiveEntry, base_url: str | None) -> str:
     return urllib.parse.urljoin(base_url, urllib.parse.quote(entry.name if absolute else entry.url))
 
 
-def local_path(url: str) -> Path | None:
+def file_url_path(url: str) -> Path | None:
     """The file a file:// URL points at (None for other schemes)."""
     parts = urllib.parse.urlsplit(url)
     if parts.scheme.lower() != "file":

@@ -171,7 +171,7 @@ class LazySample(Mapping):
         return name in self._values or name in self._members
 
 
-def local_path(url: str) -> str | None:
+def local_tar_path(url: str) -> str | None:
     """The file behind ``url`` when it is a local path or a ``file:`` url, else None."""
     parsed = urlparse(url)
     if parsed.scheme == "file":
@@ -184,7 +184,7 @@ def local_path(url: str) -> str | None:
 def local_samples(url: str, *, verify: bool = True) -> Iterator[LazySample]:
     """Samples of a local tar, headers only; raises ``tarfile.ReadError`` / ``OSError`` on a bad tar
     (``ValueError`` on an unreadable index). ``verify``: check against the index (module docstring)."""
-    tar = _TarFile(local_path(url), verify=verify)
+    tar = _TarFile(local_tar_path(url), verify=verify)
     current: LazySample | None = None
     with tarfile.open(fileobj=_HeaderReader(tar), mode="r:") as archive:
         for member in archive:
@@ -240,7 +240,7 @@ def iter_samples(urls: Iterator[str], *, on_error: Callable[[Exception, str], No
 
     for url in urls:
         errors.clear()
-        if local_path(url) is None:
+        if local_tar_path(url) is None:
             yield from _streamed_samples(url, on_error=noted)
         else:
             try:

@@ -49,7 +49,7 @@ from mmsf.data.shards.tar_writer import scratch_name
 from mmsf.data.wsvd import filters
 from mmsf.data.wsvd.filters import COMPARISON, FILTER_ORDER, CurationConfig
 from mmsf.data.wsvd.report import build_report, write_report
-from mmsf.data.wsvd.sources import Clip, find_sources, read_clip_list
+from mmsf.data.wsvd.sources import VideoClip, find_sources, read_clip_list
 
 log = logging.getLogger(__name__)
 
@@ -75,7 +75,7 @@ def group_runs(starts: list[int], *, clip_length: int, sequence_sampling: int
     return runs
 
 
-def drive_name(clip: Clip) -> str:
+def clip_drive_name(clip: VideoClip) -> str:
     """The shard "drive" of a clip: ``<video_id>_c<clip:04d>`` (no dots, so a valid key part)."""
     return f"{clip.video_id}_c{clip.index:04d}"
 
@@ -90,7 +90,7 @@ def assumed_intrinsics(*, width: int, height: int, focal_px: float) -> np.ndarra
 class ClipResult:
     """One clip's verdict; ``measurements[filter] = (value, threshold)``."""
 
-    clip: Clip
+    clip: VideoClip
     sampled_frames: list[int]
     kept: bool = False
     dropped_by: str | None = None
@@ -109,7 +109,7 @@ def _passes(name: str, value: float | None, threshold: float) -> bool:
     return value >= threshold if COMPARISON[name] == ">=" else value <= threshold
 
 
-def judge_clip(clip: Clip, frames: list, cfg: CurationConfig) -> ClipResult:
+def judge_clip(clip: VideoClip, frames: list, cfg: CurationConfig) -> ClipResult:
     """Measure the analysed ``frames`` (``wsvd_sources.Frame``) of ``clip``; decide keep or drop."""
     result = ClipResult(clip, [])
     lefts, rights = [f.left for f in frames], [f.right for f in frames]
@@ -164,7 +164,8 @@ def _encode(image: np.ndarray, cfg: CurationConfig, name: str) -> bytes:
     return buf.tobytes()
 
 
-def curate_source(source, clips: list[Clip] | None, cfg: CurationConfig, stage: Path) -> list[ClipResult]:
+def curate_source(source, clips: list[VideoClip] | None, cfg: CurationConfig,
+                  stage: Path) -> list[ClipResult]:
     """Judge every clip of one video (``clips`` None: the whole video is one clip); write the stored
     frames of kept clips into ``stage`` (file names start with the clip's drive name, so videos never
     share a file)."""
@@ -172,7 +173,7 @@ def curate_source(source, clips: list[Clip] | None, cfg: CurationConfig, stage: 
     indices = source.frame_indices()
     available = set(indices)
     if clips is None:
-        clips = [Clip(source.video_id, 0, tuple(indices))]
+        clips = [VideoClip(source.video_id, 0, tuple(indices))]
     for clip in clips:
         missing = [f for f in clip.frames if f not in available]
         if missing:
@@ -213,7 +214,7 @@ def curate_source(source, clips: list[Clip] | None, cfg: CurationConfig, stage: 
                 name = f"{source.path}: frame {frame.index} ({view})"
                 if not (full and data is not None and cfg.image_format == "jpg"):
                     data = _encode(np.ascontiguousarray(image[y0:y0 + ch, x0:x0 + cw]), cfg, name)
-                (stage / f"{drive_name(r.clip)}_{frame.index:010d}_{view}").write_bytes(data)
+                (stage / f"{clip_drive_name(r.clip)}_{frame.index:010d}_{view}").write_bytes(data)
     return results
 
 
@@ -251,11 +252,11 @@ def _raise_named(source, exc: Exception) -> NoReturn:
     raise kind(f"{where}: {type(exc).__name__}: {exc}") from exc
 
 
-def unreadable_results(source, clips: list[Clip] | None, exc: Exception) -> list[ClipResult]:
+def unreadable_results(source, clips: list[VideoClip] | None, exc: Exception) -> list[ClipResult]:
     """The clips of a video that could not be read, each dropped as ``unreadable`` with the error."""
     where = str(source.path)
     message = str(exc) if where in str(exc) else f"{where}: {type(exc).__name__}: {exc}"
-    clips = clips if clips is not None else [Clip(source.video_id, 0, ())]
+    clips = clips if clips is not None else [VideoClip(source.video_id, 0, ())]
     return [ClipResult(clip, [], dropped_by="unreadable", error=message) for clip in clips]
 
 
@@ -339,13 +340,13 @@ def plan_samples(results: list[ClipResult], cfg: CurationConfig) -> list[dict]:
                  "image_size": [cw, ch], "date": "wsvd"}
         for first, end, offsets in r.runs:
             frames = r.sampled_frames[first:end]
-            meta = {"drive": drive_name(r.clip), "video_id": r.clip.video_id, "clip": r.clip.index,
+            meta = {"drive": clip_drive_name(r.clip), "video_id": r.clip.video_id, "clip": r.clip.index,
                     "label": r.clip.label, "frames": frames, "window_starts": offsets,
                     "clip_length": cfg.clip_length, "frame_sampling": cfg.frame_sampling,
                     "sequence_sampling": cfg.sequence_sampling, "crop": list(r.crop),
                     "views_swapped": r.swapped, "assumed_intrinsics": True, "assumed_baseline": True,
                     "source": "wsvd"}
-            plans.append({"key": f"{drive_name(r.clip)}-{frames[0]:010d}", "calib": calib, "meta": meta})
+            plans.append({"key": f"{clip_drive_name(r.clip)}-{frames[0]:010d}", "calib": calib, "meta": meta})
     return plans
 
 

@@ -56,7 +56,7 @@ ALLOWED_GLOBALS = frozenset({
 
 
 @dataclass(frozen=True)
-class Clip:
+class VideoClip:
     video_id: str
     index: int  # position of the clip in its video's clip list
     frames: tuple[int, ...]  # frame indices of the video
@@ -109,7 +109,7 @@ def _pickled_clip(clip, where: str) -> dict:
     return {"frames": [int(f) for f in frames], "label": label}
 
 
-def read_clip_list(path: Path) -> dict[str, list[Clip]]:
+def read_clip_list(path: Path) -> dict[str, list[VideoClip]]:
     """Clips per video id from a JSON manifest (schema-checked) or a WSVD ``*.pkl`` clip pickle."""
     path = Path(path)
     if path.suffix.lower() in (".pkl", ".pickle"):
@@ -138,12 +138,12 @@ def read_clip_list(path: Path) -> dict[str, list[Clip]]:
     except jsonschema.ValidationError as exc:
         where = "/".join(str(p) for p in exc.absolute_path)
         raise ValueError(f"{path}: clip manifest invalid at {where or 'top level'}: {exc.message}") from None
-    clips: dict[str, list[Clip]] = {}
+    clips: dict[str, list[VideoClip]] = {}
     for record in records:
         vid = record["video_id"]
         if vid in clips:
             raise ValueError(f"{path}: video {vid} listed twice")
-        clips[vid] = [Clip(vid, i, tuple(c["frames"]), int(c.get("label", 1)))
+        clips[vid] = [VideoClip(vid, i, tuple(c["frames"]), int(c.get("label", 1)))
                       for i, c in enumerate(record["clips"])]
     return clips
 
