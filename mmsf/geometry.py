@@ -1,6 +1,6 @@
 """Camera geometry shared by the data pipeline, the network, the losses and the metric.
 
-Conventions (those of the released Multi-Mono-SF code, facts §1.9-1.10):
+Conventions (those of the released Multi-Mono-SF code: utils/sceneflow_util.py and augmentations.py):
 
 * pixel grid: u in 0..W-1 (x, columns), v in 0..H-1 (y, rows);
 * intrinsics K = [[fx, 0, cx], [0, fy, cy], [0, 0, 1]] valid at one image size;

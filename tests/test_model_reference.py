@@ -1,8 +1,9 @@
 """The batched network against a literal, sequential transcription of the released forward pass.
 
-The reference follows the released control flow call by call (facts §1.4-1.8, §2.1): one direction at a
-time, forward before backward, a stateful per-level cell, the disocclusion/validity test inside every
-state warp. It reuses only the separately tested primitives (encoder/decoder layers, softsplat, warping).
+The reference follows the released control flow call by call (released models/model_monosceneflow.py,
+MonoSceneFlow.run_multi and run_multiframe): one direction at a time, forward before backward, a stateful
+per-level cell, the disocclusion/validity test inside every state warp. It reuses only the separately tested
+primitives (encoder/decoder layers, softsplat, warping).
 """
 
 import pytest

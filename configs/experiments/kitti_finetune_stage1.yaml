@@ -1,4 +1,4 @@
-# Multi-Mono-SF semi-supervised fine-tuning, stage 1 (paper Sec. 4 and supplementary; facts 3.3, 4.6;
+# Multi-Mono-SF semi-supervised fine-tuning, stage 1 (paper Sec. 4 and supplementary; released losses.py Loss_SceneFlow_SemiSupFinetune_Multi, datasets/kitti_comb_mnsf_multiframe.py;
 # released scripts/ft_1st_stage.sh with the loss bug fixed).
 # Stage 1: KITTI 2015 train-160, validated on the 40 held-out ids (SF-all, best = min),
 # alternating with raw clips of all 32 KITTI split drives. Loaded strictly by `mmsf finetune --config`
@@ -75,7 +75,7 @@ loss:                     # mmsf.losses.SelfSupLossConfig (paper Sec. 3.3; relea
   census_border: 3
   official_border_propagation: false
 
-finetune_loss:            # mmsf.losses.FinetuneLossConfig (facts 3.3)
+finetune_loss:            # mmsf.losses.FinetuneLossConfig (released losses.py, Loss_SceneFlow_SemiSupFinetune_Multi)
   scale_weights: [4.0, 2.0, 1.0, 1.0]
   baseline: 0.54
 

@@ -1,4 +1,4 @@
-# Multi-Mono-SF semi-supervised fine-tuning, stage 2 (paper Sec. 4 and supplementary; facts 3.3, 4.6;
+# Multi-Mono-SF semi-supervised fine-tuning, stage 2 (paper Sec. 4 and supplementary; released losses.py Loss_SceneFlow_SemiSupFinetune_Multi, datasets/kitti_comb_mnsf_multiframe.py;
 # released scripts/ft_2nd_stage.sh with the loss bug fixed).
 # Stage 2: KITTI 2015 all 200 ids, no validation,
 # alternating with raw clips of all 32 KITTI split drives. Loaded strictly by `mmsf finetune --config`
@@ -58,7 +58,7 @@ loss:                     # mmsf.losses.SelfSupLossConfig (paper Sec. 3.3; relea
   census_border: 3
   official_border_propagation: false
 
-finetune_loss:            # mmsf.losses.FinetuneLossConfig (facts 3.3)
+finetune_loss:            # mmsf.losses.FinetuneLossConfig (released losses.py, Loss_SceneFlow_SemiSupFinetune_Multi)
   scale_weights: [4.0, 2.0, 1.0, 1.0]
   baseline: 0.54
 

@@ -67,7 +67,7 @@ schedule:                 # 400k iterations, halved at 150k, 250k, 300k, 350k (s
   milestones: [150000, 250000, 300000, 350000]
   gamma: 0.5
 
-detach_steps: 12660       # "first 2 epochs" = 2 x 6,330 clips (paper Sec. 3.4, facts 3.1)
+detach_steps: 12660       # "first 2 epochs" = 2 x 6,330 clips (paper Sec. 3.4; released losses.py, Loss_SceneFlow_SelfSup_Multi)
 
 run:
   seed: 1

@@ -3,7 +3,7 @@
 # higher rate (2e-4) collapsed the finest disparity to zero within 100 steps in our runs.
 # Loaded strictly by `mmsf finetune --config` (mmsf.training.config.FinetuneConfig).
 
-kitti_data:               # KITTI 2015-style clips with GT; no flip (facts 4.4)
+kitti_data:               # KITTI 2015-style clips with GT; no flip (released augmentations.py, Augmentation_SceneFlow_Finetuning_MultiFrame)
   frames: 5
   height: 64
   width: 208

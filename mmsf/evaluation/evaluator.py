@@ -1,11 +1,11 @@
 """Run a scene flow model over KITTI 2015-style ClipBatches and pool the evaluation counts.
 
-Prediction follows the released evaluation (facts §5.1): the 5-frame clip 07..11 is run (with the
-Monodepth flip post-processing unless disabled), the finest scale of the last triplet (centre = frame
-10) is taken, disparity is resized bilinearly (align_corners=True) to the GT resolution and multiplied
-by the GT width, scene flow is only resized (metric units), and the original, unscaled K valid at the
-GT resolution (``gt.k``) is used for depth (fx * 0.54 / (d + 1e-4), clamped to [1e-3, 80] m), for the
-optical flow (projection of the scene flow) and for the disparity at t+1 (the D2 rule).
+Prediction follows the released evaluation (losses.py, Eval_SceneFlow_KITTI_Train_Multi): the 5-frame
+clip 07..11 is run (with the Monodepth flip post-processing unless disabled), the finest scale of the last
+triplet (centre = frame 10) is taken, disparity is resized bilinearly (align_corners=True) to the GT
+resolution and multiplied by the GT width, scene flow is only resized (metric units), and the original,
+unscaled K valid at the GT resolution (``gt.k``) is used for depth (fx * 0.54 / (d + 1e-4), clamped to [1e-3,
+80] m), for the optical flow (projection of the scene flow) and for the disparity at t+1 (the D2 rule).
 
 Diagnostics (not part of the benchmark): the released loss trains the inner flows of a clip only, not
 the last time step's forward flow (the "outer" flows of ``mmsf.losses.selfsup``), and the benchmark

@@ -1,4 +1,4 @@
-"""Losses of mmsf: pure functions of tensors (paper §3.3 and supplementary; facts §3).
+"""Losses of mmsf: pure functions of tensors (paper §3.3 and supplementary; released losses.py).
 
 * ``census``: occlusion-aware and standard ternary census photometric losses;
 * ``photometric``: brightness + SSIM (ablation);

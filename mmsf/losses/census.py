@@ -1,4 +1,4 @@
-"""Ternary census photometric losses (paper §3.3, eq. 4-6; facts §3.2).
+"""Ternary census photometric losses (paper §3.3, eq. 4-6; released losses.py, TernaryCensusLoss_OccAware).
 
 Both losses compare a reference image with a reconstruction of it through continuous 7x7 census
 signatures:

@@ -1,4 +1,5 @@
-"""Occlusion masks of the self-supervised loss (facts §3.1; paper supp. Table 8).
+"""Occlusion masks of the self-supervised loss (released losses.py, Loss_SceneFlow_SelfSup_Multi; paper supp.
+Table 8).
 
 Every mask is boolean ``(B, 1, H, W)``, True = visible, and detached (computed without gradients).
 

@@ -1,4 +1,5 @@
-"""Brightness + SSIM photometric loss (the paper's ablation, Table 5; as in Self-Mono-SF, facts §10).
+"""Brightness + SSIM photometric loss (the paper's ablation, Table 5; as in Self-Mono-SF, released
+visinf/self-mono-sf losses.py).
 
 Per pixel: ``0.85 * SSIM_dist + 0.15 * L1`` with
 * ``SSIM_dist = clamp((1 - SSIM) / 2, 0, 1)`` from 3x3 box statistics (C1 = 0.01^2, C2 = 0.03^2),

@@ -1,4 +1,5 @@
-"""Self-supervised loss of Multi-Mono-SF (paper §3.3 eq. 3, supp. eq. 7-14; facts §3.1-3.2).
+"""Self-supervised loss of Multi-Mono-SF (paper §3.3 eq. 3, supp. eq. 7-14; released losses.py,
+Loss_SceneFlow_SelfSup_Multi).
 
 total = L_dp * (m / L_dp) + L_sf * (m / L_sf), m = max(L_dp, L_sf), factors detached (the paper's
 per-iteration lambda_sf), with, at every output scale s (weights w_s = 4, 2, 1, 1):

@@ -1,4 +1,5 @@
-"""Edge-aware second-order smoothness (paper supp. eq. 9 and 14; facts §3.1).
+"""Edge-aware second-order smoothness (paper supp. eq. 9 and 14; released losses.py,
+Loss_SceneFlow_SelfSup_Multi).
 
 ``smooth(X; I; n) = [mean(w_x * rho(X_xx) / n) + mean(w_y * rho(X_yy) / n)] / 2`` with
 

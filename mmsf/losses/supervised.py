@@ -1,4 +1,5 @@
-"""Semi-supervised fine-tuning loss (facts §3.3), with the released bug fixed.
+"""Semi-supervised fine-tuning loss (released losses.py, Loss_SceneFlow_SemiSupFinetune_Multi), with the
+released bug fixed.
 
 total = U * (m / U) + D * (m / D) + F * (m / F), m = max(U, D, F), factors detached, where
 * U: the self-supervised total of the same clip (``selfsup_loss``),
@@ -9,9 +10,9 @@ total = U * (m / U) + D * (m / D) + F * (m / F), m = max(U, D, F), factors detac
   - F: mean (|flow_pred - flow_occ|_2 + 0.01)^0.4 over valid pixels, flow_pred projected from the
     scene flow with the GT-resolution intrinsics ``gt.k`` (the cropped original K, not the augmented one).
 
-Released bug (facts §3.3): its constructor builds the census loss in place of the self-supervised loss
-and crashes on the first call. Here the caller passes the self-supervised total in, which is what the
-released code intended and what Self-Mono-SF does.
+Released bug (losses.py, Loss_SceneFlow_SemiSupFinetune_Multi.__init__): its constructor builds the census
+loss in place of the self-supervised loss and crashes on the first call. Here the caller passes the
+self-supervised total in, which is what the released code intended and what Self-Mono-SF does.
 """
 
 from __future__ import annotations

@@ -1,4 +1,5 @@
-"""Backward-warping helpers of the self-supervised loss (facts §1.9, §3.1).
+"""Backward-warping helpers of the self-supervised loss (released utils/sceneflow_util.py; losses.py,
+Loss_SceneFlow_SelfSup_Multi).
 
 All sampling is bilinear with zero padding and ``align_corners=True`` (pixel u maps to
 -1 + 2u/(W-1)), as in the released code.

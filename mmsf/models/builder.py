@@ -1,4 +1,5 @@
-"""One builder for every model variant; the presets hold the paper's numbers (paper §3, facts §1).
+"""One builder for every model variant; the presets hold the paper's numbers (paper §3; released
+models/model_monosceneflow.py).
 
 ``build_model(preset, **overrides)`` turns a preset (a dict of keyword values) into modules. Presets:
 

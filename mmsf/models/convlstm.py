@@ -1,4 +1,5 @@
-"""Convolutional LSTM of the decoder (paper §3.2 "LSTM with forward warping", facts §1.6).
+"""Convolutional LSTM of the decoder (paper §3.2 "LSTM with forward warping"; released
+models/modules_sceneflow.py, MonoSceneFlowDecoder_LSTM.forward_lstm).
 
 One 3x3 gate convolution maps ``cat(x, h_prev)`` to the i, f, o, g pre-activations (in that order).
 Following the paper, the two tanh of a standard ConvLSTM are replaced by LeakyReLU(0.1) ("aiding faster

@@ -1,4 +1,5 @@
-"""Cost volume with per-sample feature normalization (paper §3.1 "cost volume normalization", facts §1.3).
+"""Cost volume with per-sample feature normalization (paper §3.1 "cost volume normalization"; released
+models/modules_sceneflow.py, compute_cost_volume and normalize_features).
 
 Pure torch, two interchangeable implementations behind ``cost_volume`` (see its docstring).
 """

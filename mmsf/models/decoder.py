@@ -1,4 +1,5 @@
-"""Split decoder of one pyramid level (paper §3.1 "split-decoder design", Fig. 3c; facts §1.5).
+"""Split decoder of one pyramid level (paper §3.1 "split-decoder design", Fig. 3c; released
+models/modules_sceneflow.py, MonoSceneFlowDecoder_LSTM).
 
 A shared trunk of three ``ConvAct`` (128, 128, 96 channels), then (optionally) the ConvLSTM, then two
 heads of 64, 32 channels and an activation-free output layer: 3-channel scene flow (metres, camera frame,

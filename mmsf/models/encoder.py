@@ -1,4 +1,4 @@
-"""Feature pyramid encoder (paper §3.1, facts §1.2).
+"""Feature pyramid encoder (paper §3.1; released models/modules_sceneflow.py, FeatureExtractor).
 
 Five levels, each a stride-2 ``ConvAct`` followed by a stride-1 ``ConvAct``. The encoder is shared by
 all frames; the network encodes every frame of a clip once, in one batched call.

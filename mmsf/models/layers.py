@@ -1,4 +1,5 @@
-"""Convolution building blocks shared by the encoder, the decoders and the ConvLSTM (facts §1.1).
+"""Convolution building blocks shared by the encoder, the decoders and the ConvLSTM (released
+models/modules_sceneflow.py, conv).
 
 ``ConvAct`` is the released code's ``conv(a, b)``: a 3x3 (by default) stride-1 convolution with bias and
 "same" padding, followed by LeakyReLU(0.1); with ``negative_slope=None`` it is the activation-free
@@ -43,14 +44,16 @@ class ConvAct(nn.Module):
 
 
 class UpConv(ConvAct):
-    """Learned x2 upsampling of decoder features: nearest x2, then ``ConvAct`` (facts §1.4)."""
+    """Learned x2 upsampling of decoder features: nearest x2, then ``ConvAct`` (released
+    models/modules_sceneflow.py, upconv)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         return super().forward(F.interpolate(x, scale_factor=2, mode="nearest"))
 
 
 def initialize_msra(module: nn.Module) -> None:
-    """Kaiming-normal weights, zero biases for every Conv2d / ConvTranspose2d, as released (facts §1.1)."""
+    """Kaiming-normal weights, zero biases for every Conv2d / ConvTranspose2d, as released
+    (models/modules_sceneflow.py, initialize_msra)."""
     for layer in module.modules():
         if isinstance(layer, nn.Conv2d | nn.ConvTranspose2d):
             nn.init.kaiming_normal_(layer.weight)

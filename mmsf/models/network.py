@@ -1,4 +1,4 @@
-"""Multi-Mono-SF networks (paper §3, Fig. 2 and 4; facts §1.4, §1.8, §2).
+"""Multi-Mono-SF networks (paper §3, Fig. 2 and 4; released models/model_monosceneflow.py, MonoSceneFlow).
 
 ``MultiFrameSceneFlow`` runs overlapping triplets (t-1, t, t+1) of a clip in order. Per triplet and pyramid
 level (coarse to fine) it backward-warps the features of t+1 and t-1 with the upsampled forward/backward
@@ -155,10 +155,12 @@ class _SceneFlowBase(nn.Module):
         pyramid = self.encoder(frames.reshape(b * t, *frames.shape[2:]))
         num_levels = len(self.decoders)
         feats = [f.reshape(b, t, *f.shape[1:]) for f in pyramid[:num_levels]]
-        # Released intrinsics scaling per level: fx, cx by w_l / W and fy, cy by h_l / H (facts §1.9).
+        # Released intrinsics scaling per level: fx, cx by w_l / W and fy, cy by h_l / H (released
+        # utils/sceneflow_util.py, intrinsic_scale).
         k = at_least_float32(intrinsics)
         ks = [geometry.scale_intrinsics(k, f.shape[-1] / w, f.shape[-2] / h) for f in feats]
-        # Each level's output is upsampled x4 to the size of the pyramid level two steps finer (facts §1.8).
+        # Each level's output is upsampled x4 to the size of the pyramid level two steps finer (released
+        # MonoSceneFlow.run_multi).
         finer = [tuple(f.shape[-2:]) for f in pyramid[::-1]]
         out_sizes = [(h, w), *finer[: num_levels - 1]]
         # The normalization is per sample, so each frame's normalized features are computed once here
@@ -192,9 +194,10 @@ def _stack(steps: list[list[torch.Tensor]]) -> list[torch.Tensor]:
 class MultiFrameSceneFlow(_SceneFlowBase):
     """Three-frame estimation with (optional) recurrence over triplets.
 
-    ``shared_cell_state=True`` reproduces the released quirk (facts §1.6): one cell state per level shared
-    by both directions, so the forward call of step t uses the backward cell of t-1 and the backward call
-    uses the forward cell just produced. Decoders with ``recurrent=False`` make triplets independent.
+    ``shared_cell_state=True`` reproduces the released quirk (MonoSceneFlowDecoder_LSTM.cell_state): one cell
+    state per level shared by both directions, so the forward call of step t uses the backward cell of t-1 and
+    the backward call uses the forward cell just produced. Decoders with ``recurrent=False`` make triplets
+    independent.
     """
 
     def __init__(self, *, shared_cell_state: bool = False, **kwargs) -> None:
@@ -202,7 +205,8 @@ class MultiFrameSceneFlow(_SceneFlowBase):
         self.shared_cell_state = shared_cell_state
         self.recurrent = any(d.recurrent for d in self.decoders)
         if self.recurrent and self.decoders[0].recurrent:
-            raise ValueError("the coarsest level has no upsampled flow and is never recurrent (facts §1.6)")
+            raise ValueError("the coarsest level has no upsampled flow and is never recurrent "
+                             "(released MonoSceneFlow.run_multi)")
 
     def forward(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> SceneFlowOutput:
         """``frames (B, T, 3, H, W)`` in [0, 1], ``intrinsics (B, 3, 3)`` at (H, W) -> T-2 steps."""
@@ -311,7 +315,8 @@ class MultiFrameSceneFlow(_SceneFlowBase):
             if lvl == 0:
                 pieces += [(corr_f, corr_b), (corr_b, corr_f)]
             else:
-                # forward: corr_f, corr_b, sf_f, -sf_b; backward: corr_b, corr_f, sf_b, -sf_f (facts §1.4)
+                # forward: corr_f, corr_b, sf_f, -sf_b; backward: corr_b, corr_f, sf_b, -sf_f (released
+                # MonoSceneFlow.run_multi)
                 sf_f, sf_b = sf[:b], sf[b:]
                 pieces += [(feat[:b], feat[b:]), (corr_f, corr_b), (corr_b, corr_f), (sf_f, sf_b),
                            (-sf_b, -sf_f), (disp, disp)]

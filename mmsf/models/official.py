@@ -1,8 +1,9 @@
 """State-dict key mapping between the released Multi-Mono-SF checkpoints and the ``official`` preset.
 
-Released keys (facts §1.12) are ``_model.`` + optional ``module.`` (DataParallel) + the released module
-names below; every block there is an ``nn.Sequential`` whose index 0 is the Conv2d. Ours name the conv
-``.conv`` inside a ``ConvAct``. The table is the complete correspondence, one row per conv block.
+Released keys (the state_dict of the released checkpoints/*.ckpt) are ``_model.`` + optional ``module.``
+(DataParallel) + the released module names below; every block there is an ``nn.Sequential`` whose index 0 is
+the Conv2d. Ours name the conv ``.conv`` inside a ``ConvAct``. The table is the complete correspondence, one
+row per conv block.
 """
 
 from __future__ import annotations

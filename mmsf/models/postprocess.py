@@ -1,4 +1,5 @@
-"""Horizontal-flip runs and Monodepth flip post-processing (facts §2.3-2.4, §5.1).
+"""Horizontal-flip runs and Monodepth flip post-processing (released models/model_monosceneflow.py,
+MonoSceneFlow.forward; the post-processing of losses.py, Eval_SceneFlow_KITTI_Train_Multi).
 
 ``flipped_forward`` runs the model on mirrored frames with mirrored intrinsics (cx' = W - 1 - cx, or
 W - cx as released for a model built with ``released_flip_intrinsics``) and mirrors the results back

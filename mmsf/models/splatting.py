@@ -1,4 +1,4 @@
-"""Forward warping by (softmax) splatting, pure torch (Niklaus & Liu, CVPR 2020; facts §1.7).
+"""Forward warping by (softmax) splatting, pure torch (Niklaus & Liu, CVPR 2020; released utils/softsplat.py).
 
 Replaces the released CuPy kernels (which have no CPU path) with ``scatter_add`` on flattened pixel
 indices: every source pixel adds its value, weighted bilinearly, to the 4 integer pixels around its target

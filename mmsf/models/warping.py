@@ -1,10 +1,12 @@
 """Warping inside the network: backward feature warping by scene flow, and hidden-state propagation.
 
-* ``warp_by_sceneflow``: the released ``WarpingLayer_SF`` (facts §1.9) — backward-warp a feature map of
-  the target frame to the reference frame through the 3D points of the reference disparity + scene flow.
+* ``warp_by_sceneflow``: the released ``WarpingLayer_SF`` (models/modules_sceneflow.py) — backward-warp a
+  feature map of the target frame to the reference frame through the 3D points of the reference disparity
+  + scene flow.
 * ``StatePropagation``: brings the previous time step's ConvLSTM states into the current frame (paper §3.2,
-  facts §1.7): forward warping by softmax splatting ordered by disparity with a validity mask (the paper's
-  method), backward warping with the current backward flow (ablation), or no warping (ablation).
+  models/modules_sceneflow.py, FeatureProp_Softsplat): forward warping by softmax splatting ordered by
+  disparity with a validity mask (the paper's method), backward warping with the current backward flow
+  (ablation), or no warping (ablation).
 
 Geometry runs in float32 with autocast disabled: bf16 pixel coordinates would be off by pixels.
 """
@@ -112,7 +114,8 @@ class Alignment:
 
 
 class StatePropagation(nn.Module):
-    """Per-level propagation of ConvLSTM states between time steps (facts §1.7).
+    """Per-level propagation of ConvLSTM states between time steps (released models/modules_sceneflow.py,
+    FeatureProp_Softsplat).
 
     Forward mode, given the previous centre frame's full-resolution forward optical flow and disparity:
 

@@ -139,7 +139,8 @@ class ExperimentConfig:
 class FinetuneConfig:
     """Semi-supervised fine-tuning (``mmsf finetune``); the model comes from ``--init``.
 
-    Iterations alternate: even steps draw a KITTI 2015 clip (with GT), odd steps a raw clip (facts 4.6).
+    Iterations alternate: even steps draw a KITTI 2015 clip (with GT), odd steps a raw clip (released
+    datasets/custom_batchsampler.py, CustomBatchSampler_Multi).
     """
 
     kitti_data: LoaderConfig  # KITTI 2015 clips with GT (no flip)

@@ -249,7 +249,8 @@ def start(
     if info.is_main:  # only now: a resume with a different config must not overwrite the run's config.yaml
         save_config(config, out_dir / "config.yaml")
     if info.distributed:
-        # find_unused_parameters: the `official` level-0 LSTM weights never get a gradient (facts 1.11).
+        # find_unused_parameters: the `official` level-0 LSTM weights never get a gradient (released
+        # models/modules_sceneflow.py: the level-0 MonoSceneFlowDecoder_LSTM's conv_lstm).
         step_module = nn.parallel.DistributedDataParallel(step_module, find_unused_parameters=True)
     stop = schedule.total_steps if max_steps is None else min(schedule.total_steps, max_steps)
     return Run(

@@ -18,7 +18,8 @@ from collections.abc import Sequence
 
 import torch
 
-KITTI_EPOCH_CLIPS = 6330  # clips per epoch of the 25-drive KITTI train split (facts 4.3)
+# released datasets/kitti_raw_multiframe.py, KITTI_Raw_Multi
+KITTI_EPOCH_CLIPS = 6330  # clips per epoch of the 25-drive KITTI train split
 KITTI_DETACH_STEPS = 2 * KITTI_EPOCH_CLIPS  # 12,660
 
 PAPER_SELFSUP_STEPS = 400_000

@@ -1,6 +1,7 @@
 """Self-supervised training (``mmsf train``): build data, model, optimizer, then ``fit()``.
 
-One step (facts 2.3, 3.1): the model runs on the left clip; the right clip runs horizontally flipped
+One step (released models/model_monosceneflow.py, MonoSceneFlow.forward; losses.py,
+Loss_SceneFlow_SelfSup_Multi): the model runs on the left clip; the right clip runs horizontally flipped
 through the same network under no_grad and gives the right-view disparity (used only for the stereo
 occlusion mask); ``selfsup_loss``; backward; Adam; the per-iteration MultiStep schedule.
 Validation: the mean self-supervised loss over the validation drives; ``best`` = min.

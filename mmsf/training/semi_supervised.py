@@ -1,4 +1,5 @@
-"""Semi-supervised fine-tuning (``mmsf finetune``, paper Sec. 4 / supplementary; facts 3.3, 4.6).
+"""Semi-supervised fine-tuning (``mmsf finetune``, paper Sec. 4 / supplementary;
+released losses.py, Loss_SceneFlow_SemiSupFinetune_Multi).
 
 Iterations alternate between a KITTI 2015 clip with ground truth (even steps) and a KITTI raw clip
 (odd steps). Every step computes the self-supervised loss of its clip (left pass + right-view pass
@@ -7,7 +8,7 @@ supervised disparity / disparity-at-t+1 / flow terms, balanced three ways by ``f
 Validation (stage 1, the 40 held-out KITTI 2015 ids): the devkit scene flow outlier rate SF-all of the
 flip post-processed last time step, pooled over images; ``best`` = min.
 The model comes from ``--init``; its schedule starts at step 0 (the released code mistook the
-initialisation for a resume and shifted its epoch counters, facts 7.2 #14).
+initialisation for a resume and shifted its epoch counters: released main.py's checkpoint restore).
 """
 
 from __future__ import annotations

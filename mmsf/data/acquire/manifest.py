@@ -10,7 +10,7 @@ Format (tab-separated, UTF-8, one header line)::
 time (``--base-url``: http(s)://, file:// or a plain local directory, e.g. a mirror on a shared disk);
 with a base URL, absolute urls are replaced by ``<base>/<name>`` (see :func:`resolve_url`).
 ``size`` (bytes) and ``sha256`` (64 hex digits) may be empty when unknown: KITTI publishes no
-checksums (ecosystem facts §1.4), so the download stage records them on the first good download.
+checksums, so the download stage records them on the first good download.
 Blank lines and lines starting with ``#`` are ignored.
 
 Also here: ``sha256.tsv`` (``name<TAB>sha256``, the hashes the download stage recorded; read and

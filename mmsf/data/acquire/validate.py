@@ -7,7 +7,7 @@ Checked per drive (tree drawn in :mod:`mmsf.data.formats.kitti_raw`):
 * ``image_02/timestamps.txt`` and ``image_03/timestamps.txt`` exist with one line per frame;
 * every frame decodes (cv2, in a thread pool: decoding releases the GIL) at the date's size S_rect_02.
 
-Upstream gaps that do not matter here (velodyne, oxts, image_00/01; ecosystem facts §1.4) are not
+Upstream gaps that do not matter here (velodyne, oxts, image_00/01 of some drives) are not
 looked at. All problems are collected, each with its path, instead of stopping at the first.
 Report (JSON)::
 

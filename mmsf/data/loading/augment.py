@@ -3,8 +3,9 @@
 A decoded sample is a ``StereoClip``: T uint8 BGR frames ``(H0, W0, 3)`` per view exactly as cv2 decodes them
 (never modified), the intrinsics ``(3, 3)`` float64 of the *current* view, and for KITTI 2015 samples
 the ground-truth maps ``(C, Hg, Wg)`` with their own K. Every random draw is shared by all frames and
-both views (paper supplementary, Table 4). Order, as released (facts §4.4): dataset-level crop ->
-flip with left/right swap -> scale-crop-resize -> photometric. Evaluation is resize only.
+both views (paper supplementary, Table 4). Order, as released (augmentations.py and
+datasets/kitti_raw_multiframe.py): dataset-level crop -> flip with left/right swap -> scale-crop-resize ->
+photometric. Evaluation is resize only.
 
 Lazy rendering. The geometric steps only compose ``to_source``, a 3x3 affine mapping a pixel of the
 current view to a pixel of the source frame, and the photometric step only composes a per-channel
@@ -93,7 +94,7 @@ def flip(clip: StereoClip, *, exact: bool = True) -> StereoClip:
     if clip.gt is not None:
         raise ValueError("samples with ground truth are not flipped (as in the released fine-tuning)")
     w = clip.hw[1]
-    # exact: u' = W-1-u; released convention: cx' = W - cx (facts §1.10).
+    # exact: u' = W-1-u; released convention: cx' = W - cx (released augmentations.py).
     axis_width = w - 1 if exact else w
     return dataclasses.replace(clip, left=clip.right, right=clip.left,
                                k_left=flip_intrinsics(clip.k_right, axis_width),
@@ -104,7 +105,7 @@ def flip(clip: StereoClip, *, exact: bool = True) -> StereoClip:
 def _resample_scale(dst: int, window: int, exact: bool) -> float:
     if exact:
         return (dst - 1) / (window - 1) if window > 1 else 1.0
-    return dst / window  # released: sx = W' / w (facts §1.10)
+    return dst / window  # released: sx = W' / w (released augmentations.py)
 
 
 def _step(dst: int, window: int) -> float:
@@ -259,7 +260,8 @@ def center_crop(clip: StereoClip, *, crop_hw: tuple[int, int]) -> StereoClip:
 def random_scale_crop_resize(clip: StereoClip, *, out_hw: tuple[int, int], scale_range: tuple[float, float],
                              max_translation: float, gen: torch.Generator, exact: bool = True) -> StereoClip:
     """s ~ U[scale_range]; window floor(s H) x floor(s W) centred at the image centre plus
-    t ~ U[-1, 1] * min(1 - s, max_translation) * 0.5 * (W, H) (facts §4.4); corners stay inside."""
+    t ~ U[-1, 1] * min(1 - s, max_translation) * 0.5 * (W, H) (released augmentations.py,
+    Augmentation_SceneFlow_MultiFrame); corners stay inside."""
     h, w = clip.hw
     s = float(_uniform(gen, *scale_range))
     hc, wc = max(2, math.floor(h * s)), max(2, math.floor(w * s))

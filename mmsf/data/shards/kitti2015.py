@@ -36,7 +36,7 @@ from mmsf.data.shards.index import calib_record, json_bytes, png_size, prepare_o
 FRAMES = (7, 8, 9, 10, 11)
 # The benchmark window plus the two frames after it (see the module docstring).
 DIAGNOSTIC_FRAMES = (7, 8, 9, 10, 11, 12, 13)
-# KITTI 2015 ships no date; the image width identifies it (facts §1.10, as the released code does).
+# KITTI 2015 ships no date; the image width identifies it (as the released datasets/common.py does).
 DATE_BY_WIDTH = {1242: "2011_09_26", 1224: "2011_09_28", 1238: "2011_09_29", 1226: "2011_09_30",
                  1241: "2011_10_03"}
 
