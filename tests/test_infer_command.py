@@ -15,12 +15,12 @@ import torch
 import torch.nn.functional as F
 
 from mmsf.commands import infer
-from mmsf.evaluation.model_and_data import file_sha256
 from mmsf.models import build_model
 from mmsf.models.checkpoint import save_checkpoint
 from mmsf.models.postprocess import flip_postprocess
 from mmsf.synth.render import render_image
 from mmsf.synth.scene import make_drive_scene
+from mmsf.utils.io import file_sha256
 from mmsf.viz.ply import read_ply
 
 

@@ -53,11 +53,12 @@ def run(args: argparse.Namespace) -> int:
 
     from mmsf.evaluation import evaluator, model_and_data
     from mmsf.evaluation.metrics import format_table
-    from mmsf.utils.io import atomic_write_json
+    from mmsf.utils.device import resolve_device
+    from mmsf.utils.io import atomic_write_json, file_sha256
 
     if args.num_pictures is not None and args.num_pictures < 0:
         raise ValueError(f"--num-pictures must be >= 0, got {args.num_pictures}")
-    device = model_and_data.resolve_device(args.device)
+    device = resolve_device(args.device)
     model, extra = model_and_data.load_model(args.checkpoint, device)
     hw = model_and_data.network_hw(extra, height=args.height, width=args.width, checkpoint=args.checkpoint)
     held = model_and_data.shard_frames(args.data)
@@ -74,7 +75,7 @@ def run(args: argparse.Namespace) -> int:
         writer = PredictionWriter(args.save_predictions, attrs={
             "source": "mmsf evaluate",
             "checkpoint": str(Path(args.checkpoint).resolve()),
-            "checkpoint_sha256": model_and_data.file_sha256(args.checkpoint),
+            "checkpoint_sha256": file_sha256(args.checkpoint),
             "preset": (getattr(model, "spec", None) or {}).get("preset", "unknown"),
             "mmsf_version": mmsf.__version__,
             "network_hw": list(hw),
@@ -124,7 +125,7 @@ def run(args: argparse.Namespace) -> int:
     summary.update(
         {
             "checkpoint": str(Path(args.checkpoint).resolve()),
-            "checkpoint_sha256": model_and_data.file_sha256(args.checkpoint),
+            "checkpoint_sha256": file_sha256(args.checkpoint),
             "data": str(Path(args.data).resolve()),
             "data_index_sha256": index_sha,
             "config": model_and_data.model_config_record(extra),

@@ -61,8 +61,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mmsf.evaluation import model_and_data
     from mmsf.evaluation.wild import evaluate_wild, format_table
+    from mmsf.utils.device import resolve_device
     from mmsf.utils.io import atomic_write_json
 
     names = [n for n, _ in args.checkpoint]
@@ -81,7 +81,7 @@ def run(args: argparse.Namespace) -> int:
         checkpoints=dict(args.checkpoint),
         videos=args.videos,
         gt_dir=args.gt,
-        device=model_and_data.resolve_device(args.device),
+        device=resolve_device(args.device),
         hw=hw,
         flip_pp=not args.no_flip_pp,
         progress=not args.quiet,

@@ -27,9 +27,10 @@ def run(args: argparse.Namespace) -> int:
 
     from mmsf.evaluation import evaluator, model_and_data
     from mmsf.evaluation.export import write_frame_estimate
-    from mmsf.utils.io import atomic_write_json
+    from mmsf.utils.device import resolve_device
+    from mmsf.utils.io import atomic_write_json, file_sha256
 
-    device = model_and_data.resolve_device(args.device)
+    device = resolve_device(args.device)
     model, extra = model_and_data.load_model(args.checkpoint, device)
     hw = model_and_data.network_hw(extra, height=args.height, width=args.width, checkpoint=args.checkpoint)
     batches, index_sha = model_and_data.kitti_batches(args.data, hw=hw, extra=extra, workers=args.workers)
@@ -56,7 +57,7 @@ def run(args: argparse.Namespace) -> int:
         out / "export.json",
         {
             "checkpoint": str(Path(args.checkpoint).resolve()),
-            "checkpoint_sha256": model_and_data.file_sha256(args.checkpoint),
+            "checkpoint_sha256": file_sha256(args.checkpoint),
             "data_index_sha256": index_sha,
             "kitti_ids": sorted(written),
             "input_hw": list(hw),

@@ -64,13 +64,15 @@ def run(args: argparse.Namespace) -> int:
     import mmsf
     from mmsf.evaluation import infer_engine, inference, model_and_data
     from mmsf.models.wild import UP_TO_SCALE_NOTE, is_up_to_scale
+    from mmsf.utils.device import resolve_device
+    from mmsf.utils.io import file_sha256
 
     log = logging.getLogger("mmsf.infer")
     if args.reset_every < 0:
         raise ValueError(f"--reset-every must be >= 0, got {args.reset_every}")
     if args.intrinsics:  # a bad value is an error before anything is loaded
         inference.resolve_intrinsics(intrinsics=args.intrinsics, calib=None, image_hw=(1, 1))
-    device = model_and_data.resolve_device(args.device)
+    device = resolve_device(args.device)
     # errors about the input (missing, too few frames) come before loading the model
     source = inference.open_source(args.images, min_frames=inference.MIN_FRAMES["stream"])
     model, extra = model_and_data.load_model(args.checkpoint, device)
@@ -93,7 +95,7 @@ def run(args: argparse.Namespace) -> int:
         ascii_ply=args.ascii_ply, progress=not args.quiet,
         compression=None if args.h5_compression == "none" else args.h5_compression,
         attrs={"checkpoint": str(Path(args.checkpoint).resolve()),
-               "checkpoint_sha256": model_and_data.file_sha256(args.checkpoint), "preset": preset,
+               "checkpoint_sha256": file_sha256(args.checkpoint), "preset": preset,
                "mmsf_version": mmsf.__version__},
     )
     result = infer_engine.run_inference(model, source, out, hw=hw, device=device, intrinsics=args.intrinsics,

@@ -5,7 +5,6 @@ Kept apart from the pure metric code so that the metric never imports the model 
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 from pathlib import Path
@@ -16,30 +15,13 @@ from mmsf.data.loading.config import LoaderConfig
 from mmsf.data.loading.loader import make_loader
 from mmsf.data.shards.index import INDEX_NAME, shard_urls
 from mmsf.models.checkpoint import load_checkpoint, read_checkpoint
+from mmsf.utils.io import file_sha256
 
 log = logging.getLogger(__name__)
 # sections of a stored experiment config whose loader settings give the evaluation resolution,
 # in order of preference (validation data is never augmented or cropped)
 _LOADER_SECTIONS = ("val_data", "kitti_data", "train_data", "raw_data")
 _CHECKPOINT_RESERVED = ("format", "version", "spec", "state_dict", "sha256", "optimizer", "scheduler", "rng")
-
-
-def resolve_device(name: str) -> torch.device:
-    """``auto`` picks CUDA when available; ``cuda`` without a GPU is an error."""
-    if name == "auto":
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
-    device = torch.device(name)
-    if device.type == "cuda" and not torch.cuda.is_available():
-        raise RuntimeError("--device cuda requested but no CUDA device is available")
-    return device
-
-
-def file_sha256(path: str | Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
 
 
 def load_model(checkpoint: str | Path, device: torch.device) -> tuple[torch.nn.Module, dict]:

@@ -36,6 +36,7 @@ from mmsf.evaluation import model_and_data
 from mmsf.evaluation.evaluator import run_model
 from mmsf.evaluation.inference import DEFAULT_FX_PER_WIDTH
 from mmsf.models.wild import convention_intrinsics, is_up_to_scale
+from mmsf.utils.io import file_sha256
 
 CLIP_FRAMES = 5
 A1_THRESHOLD = 1.25
@@ -266,7 +267,7 @@ def evaluate_wild(
             )
         record["models"][name] = {
             "checkpoint": str(ckpt),
-            "sha256": model_and_data.file_sha256(ckpt),
+            "sha256": file_sha256(ckpt),
             "up_to_scale": is_up_to_scale(model),
             "network_hw": list(net_hw),
             "camera": kind,

@@ -17,6 +17,8 @@ from typing import Any
 import torch
 import torch.distributed as dist
 
+from mmsf.utils.device import resolve_device
+
 
 @dataclass(frozen=True)
 class DistInfo:
@@ -44,17 +46,6 @@ def _env_int(name: str, default: int) -> int:
         return int(value)
     except ValueError:
         raise RuntimeError(f"environment variable {name}={value!r} is not an integer") from None
-
-
-def resolve_device(choice: str, *, local_rank: int = 0) -> torch.device:
-    """``auto`` -> cuda:<local_rank> if CUDA is available else cpu; ``cpu``; ``cuda`` (must exist)."""
-    if choice not in ("auto", "cpu", "cuda"):
-        raise ValueError(f"--device must be auto, cpu or cuda, got {choice!r}")
-    if choice == "cpu" or (choice == "auto" and not torch.cuda.is_available()):
-        return torch.device("cpu")
-    if not torch.cuda.is_available():
-        raise RuntimeError("--device cuda was requested but torch.cuda.is_available() is False")
-    return torch.device("cuda", local_rank % torch.cuda.device_count())
 
 
 def init_distributed(*, device_choice: str) -> DistInfo:

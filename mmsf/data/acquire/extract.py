@@ -31,8 +31,7 @@ from pathlib import Path, PurePosixPath
 
 from tqdm import tqdm
 
-from mmsf.data.acquire.manifest import file_sha256
-from mmsf.utils.io import atomic_write_json, read_json
+from mmsf.utils.io import atomic_write_json, file_sha256, read_json
 
 log = logging.getLogger(__name__)
 

@@ -14,14 +14,13 @@ checksums, so the download stage records them on the first good download.
 Blank lines and lines starting with ``#`` are ignored.
 
 Also here: ``sha256.tsv`` (``name<TAB>sha256``, the hashes the download stage recorded; read and
-rewritten under a file lock by :class:`Sha256Record`) and :func:`file_sha256`.
+rewritten under a file lock by :class:`Sha256Record`) and ``mmsf.utils.io.file_sha256``.
 """
 
 from __future__ import annotations
 
 import contextlib
 import fcntl
-import hashlib
 import re
 import threading
 import urllib.parse
@@ -139,15 +138,6 @@ def file_url_path(url: str) -> Path | None:
     if parts.scheme.lower() != "file":
         return None
     return Path(urllib.request.url2pathname(parts.path))
-
-
-def file_sha256(path: str | Path, chunk_bytes: int = 1 << 20) -> str:
-    """Hex sha256 of a file, read in big chunks."""
-    h = hashlib.sha256()
-    with open(path, "rb") as fh:
-        while chunk := fh.read(chunk_bytes):
-            h.update(chunk)
-    return h.hexdigest()
 
 
 class Sha256Record:

@@ -23,7 +23,6 @@ Raw frames are stored as their original bytes, memory-mapped (``map_frame``), ch
 
 from __future__ import annotations
 
-import hashlib
 import json
 import logging
 import struct
@@ -45,7 +44,7 @@ from mmsf.data.shards.tar_writer import (  # noqa: F401
     write_tar,
     write_tars,
 )
-from mmsf.utils.io import atomic_write_json, read_json
+from mmsf.utils.io import atomic_write_json, file_sha256, read_json
 
 log = logging.getLogger(__name__)
 
@@ -207,14 +206,11 @@ def verify_shards(shard_dir: str | Path) -> list[str]:
         if not path.is_file():
             problems.append(f"{path}: missing")
             continue
-        digest = hashlib.sha256()
-        with open(path, "rb") as fh:
-            for block in iter(lambda fh=fh: fh.read(1 << 20), b""):
-                digest.update(block)
+        digest = file_sha256(path)
         size = path.stat().st_size
         if size != entry["bytes"]:
             problems.append(f"{path}: {size} bytes, index says {entry['bytes']}")
-        elif digest.hexdigest() != entry["sha256"]:
+        elif digest != entry["sha256"]:
             problems.append(f"{path}: sha256 mismatch")
     return problems
 

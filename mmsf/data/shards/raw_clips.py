@@ -10,7 +10,6 @@ released sampler's 4 phase offsets become the loader's random choice among a sam
 
 from __future__ import annotations
 
-import hashlib
 import tempfile
 from multiprocessing import get_context
 from pathlib import Path
@@ -30,6 +29,7 @@ from mmsf.data.shards.index import (
     write_shard_set,
 )
 from mmsf.data.shards.tar_writer import map_frame, scratch_name
+from mmsf.utils.io import file_sha256
 
 
 def clip_runs(num_frames: int, clip_length: int) -> list[tuple[int, int, tuple[int, ...]]]:
@@ -181,7 +181,7 @@ def write_raw_shards(
                 "window_starts": plan["window_starts"], "clip_length": clip_length, "source": "kitti_raw"})
             return sample
 
-        split_sha = hashlib.sha256(Path(split_path).read_bytes()).hexdigest()
+        split_sha = file_sha256(split_path)
         extra = {"kind": "kitti_raw", "subset": subset, "clip_length": clip_length,
                  "run_length": 2 * (clip_length - 1), "image_format": image_format,
                  "split": {"path": str(split_path), "sha256": split_sha},
