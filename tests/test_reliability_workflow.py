@@ -1,5 +1,5 @@
-"""A user's --configfile is complete on its own: a missing section is an error naming it (it used to be
-filled in from the synthetic defaults), and a KITTI source with a synthetic recipe is refused."""
+"""A user's --configfile is complete on its own: a missing section is an error naming it (never filled
+in from the synthetic defaults), and a KITTI source with a synthetic recipe is refused."""
 
 from __future__ import annotations
 

@@ -389,8 +389,8 @@ class _Downloader:
 def folder_lock(out_dir: Path):
     """Hold an exclusive lock on ``out_dir`` (``fcntl.flock`` of ``out_dir/.lock``) for the block.
 
-    Two downloads into one folder at once used to write the same ``.partial/<name>.part`` and rename
-    it while the other was still appending (a corrupt archive under its final name). A second run now
+    Without it two downloads into one folder would write the same ``.partial/<name>.part`` and one would
+    rename it while the other was still appending (a corrupt archive under its final name). A second run
     waits here, then finds the first run's archives verified. The kernel drops the lock when the
     holder dies, so a killed run never leaves the folder locked.
     """
