@@ -288,11 +288,18 @@ def test_a_failing_shard_stops_the_others_and_its_own_error_surfaces(tmp_path, m
     order = shards.assign_shards(len(keys), 4, 0)
     bad = order[1][2]  # the third sample of shard 1, written while shard 0 is in flight
     calls, lock = [], threading.Lock()
+    # Shard 1 fails only once shard 0 has asked for its second sample: without this, under load shard 1
+    # can reach its error before shard 0's thread has started, and shard 0 is (rightly) cancelled before
+    # its first sample, which is a different order of events from the one this test checks.
+    shard0_in_flight = threading.Event()
 
     def make_sample(i):
         with lock:
             calls.append(i)
+        if i == order[0][1]:
+            shard0_in_flight.set()
         if i == bad:
+            assert shard0_in_flight.wait(timeout=300), "shard 0 never asked for its second sample"
             raise ValueError(f"frame {i}.png: corrupted PNG")
         if i not in order[1] and i != order[0][0]:
             # shard 0 from its second sample on (and any other tar) is held until the writer stops
