@@ -106,9 +106,8 @@ def main() -> None:
     args = parser.parse_args()
     torch.set_num_threads(args.threads)
     device = torch.device("cpu")
-    model, extra = model_and_data.load_model(args.checkpoint, device)
-    hw = inference.network_resolution(extra, preset=model.spec["preset"], height=None, width=None,
-                                      checkpoint=args.checkpoint)
+    model, record = model_and_data.load_model(args.checkpoint, device)
+    hw = inference.network_resolution(record, height=None, width=None)
     edges = [int(e) for e in args.edges.split(",")]
     edges[-1] = max(edges[-1], args.frames)
     runs = [("window", 0)] + [("stream", int(r)) for r in args.resets.split(",")]

@@ -15,6 +15,7 @@ with the package's metric code. No network runs, so every test takes well under 
 
 from __future__ import annotations
 
+import dataclasses
 import json
 
 import numpy as np
@@ -32,7 +33,7 @@ from mmsf.data.shards.kitti2015 import make_kitti2015_sample
 from mmsf.evaluation import evaluator, metrics
 from mmsf.evaluation import model_and_data as session
 from mmsf.models import build_model, load_checkpoint
-from mmsf.models.checkpoint import save_checkpoint
+from mmsf.models.checkpoint import read_record, save_checkpoint
 from mmsf.models.outputs import SceneFlowOutput
 
 GT_HW = (40, 100)  # original image size; the models run at NET_HW
@@ -221,6 +222,15 @@ def world(tmp_path_factory):
     return {"root": root, "shards": shards, "ckpt": ckpt}
 
 
+def stub_loader(stub):
+    """A stand-in for ``model_and_data.load_model``: ``stub`` as the model, the checkpoint's record with
+    a stored config that gives the network resolution ``NET_HW``."""
+    def load_model(checkpoint, device):
+        config = {"val_data": {"height": NET_HW[0], "width": NET_HW[1]}}
+        return stub, dataclasses.replace(read_record(checkpoint), extra={"config": config})
+    return load_model
+
+
 def _evaluate(world, out, *extra):
     argv = ["--checkpoint", str(world["ckpt"]), "--data", str(world["shards"]), "--device", "cpu",
             "--quiet", "--out", str(out), "--runtime-repeats", "0", *extra]
@@ -249,8 +259,7 @@ def test_constant_checkpoint_scores_the_hand_counted_values(world, tmp_path):
 
 def test_metrics_read_the_last_step_and_consistency_the_two_last(world, tmp_path, monkeypatch):
     stub = StepCodedModel()
-    monkeypatch.setattr(session, "load_model", lambda checkpoint, device: (stub, {"config": {
-        "val_data": {"height": NET_HW[0], "width": NET_HW[1]}}}))
+    monkeypatch.setattr(session, "load_model", stub_loader(stub))
     m = _evaluate(world, tmp_path / "m.json", "--no-flip-pp")
     t = expected_metrics(world["root"], IDS, disp_fraction=DISP[2], sf_z=SF_Z[2], sf_z_previous=SF_Z[1])
     assert_matches(m, t, tc=SF_Z[2] - SF_Z[1])
@@ -261,8 +270,7 @@ def test_metrics_read_the_last_step_and_consistency_the_two_last(world, tmp_path
 
 def test_flip_postprocessing_runs_the_mirrored_clip(world, tmp_path, monkeypatch):
     stub = StepCodedModel()
-    monkeypatch.setattr(session, "load_model", lambda checkpoint, device: (stub, {"config": {
-        "val_data": {"height": NET_HW[0], "width": NET_HW[1]}}}))
+    monkeypatch.setattr(session, "load_model", stub_loader(stub))
     m = _evaluate(world, tmp_path / "m.json", "--max-samples", "1")
     assert m["flip_postprocess"] is True and m["num_images"] == 1
     assert len(stub.inputs) == 2 and torch.equal(stub.inputs[1], torch.flip(stub.inputs[0], dims=[-1]))
@@ -324,8 +332,7 @@ def test_kitti_eval_scores_the_exported_constant_like_the_hand_count(world, tmp_
 @pytest.mark.parametrize("flip", [True, False])
 def test_export_flip_postprocessing_flag_reaches_the_model(world, tmp_path, monkeypatch, flip):
     stub = StepCodedModel()
-    monkeypatch.setattr(session, "load_model", lambda checkpoint, device: (stub, {"config": {
-        "val_data": {"height": NET_HW[0], "width": NET_HW[1]}}}))
+    monkeypatch.setattr(session, "load_model", stub_loader(stub))
     out = tmp_path / "sub"
     argv = ["--checkpoint", str(world["ckpt"]), "--data", str(world["shards"]), "--device", "cpu", "--quiet",
             "--out", str(out), "--max-samples", "1", *([] if flip else ["--no-flip-pp"])]
@@ -450,7 +457,7 @@ def test_constant_baseline_is_the_median_gt_disparity(world, tmp_path):
     assert run_command(make_baseline, argv) == 0
     model = load_checkpoint(out)
     assert float(model.disparity) == pytest.approx(_median_fraction(world["root"], IDS), rel=1e-6)
-    _, extra = session.load_model(out, torch.device("cpu"))
+    extra = session.load_model(out, torch.device("cpu"))[1].extra
     assert session.network_hw(extra, height=None, width=None, checkpoint=out) == (32, 96)
     assert extra["config"]["baseline"]["kind"] == "constant"
 
@@ -496,7 +503,7 @@ def test_untrained_baseline_is_the_seeded_initial_network(tmp_path):
     assert loaded.keys() == reference.keys() and all(torch.equal(loaded[k], reference[k]) for k in reference)
     other = load_checkpoint(paths[4]).state_dict()
     assert not all(torch.equal(other[k], reference[k]) for k in reference)
-    _, extra = session.load_model(paths[3], torch.device("cpu"))
+    extra = session.load_model(paths[3], torch.device("cpu"))[1].extra
     assert extra["config"]["val_data"] == {"height": 64, "width": 208}
     assert extra["config"]["baseline"] == {"kind": "untrained", "preset": "mmsf", "seed": 3}
 

@@ -54,17 +54,17 @@ def run(args: argparse.Namespace) -> int:
     from mmsf.evaluation import evaluator, model_and_data
     from mmsf.evaluation.metrics import format_table
     from mmsf.utils.device import resolve_device
-    from mmsf.utils.io import atomic_write_json, file_sha256
+    from mmsf.utils.io import atomic_write_json
 
     if args.num_pictures is not None and args.num_pictures < 0:
         raise ValueError(f"--num-pictures must be >= 0, got {args.num_pictures}")
     device = resolve_device(args.device)
-    model, extra = model_and_data.load_model(args.checkpoint, device)
-    hw = model_and_data.network_hw(extra, height=args.height, width=args.width, checkpoint=args.checkpoint)
+    model, record = model_and_data.load_model(args.checkpoint, device)
+    hw = model_and_data.network_hw(record.extra, height=args.height, width=args.width, checkpoint=record.path)
     held = model_and_data.shard_frames(args.data)
     diagnostics = not args.no_diagnostics and len(held) > evaluator.CLIP_LENGTH
     batches, index_sha = model_and_data.kitti_batches(
-        args.data, hw=hw, extra=extra, workers=args.workers, frames=len(held) if diagnostics else 5
+        args.data, hw=hw, extra=record.extra, workers=args.workers, frames=len(held) if diagnostics else 5
     )
     state = {"runtime": None, "pictures": 0, "intrinsics": []}
     writer = None
@@ -74,8 +74,8 @@ def run(args: argparse.Namespace) -> int:
 
         writer = PredictionWriter(args.save_predictions, attrs={
             "source": "mmsf evaluate",
-            "checkpoint": str(Path(args.checkpoint).resolve()),
-            "checkpoint_sha256": file_sha256(args.checkpoint),
+            "checkpoint": str(record.path.resolve()),
+            "checkpoint_sha256": record.sha256,
             "preset": (getattr(model, "spec", None) or {}).get("preset", "unknown"),
             "mmsf_version": mmsf.__version__,
             "network_hw": list(hw),
@@ -124,11 +124,11 @@ def run(args: argparse.Namespace) -> int:
     summary = acc.summary()
     summary.update(
         {
-            "checkpoint": str(Path(args.checkpoint).resolve()),
-            "checkpoint_sha256": file_sha256(args.checkpoint),
+            "checkpoint": str(record.path.resolve()),
+            "checkpoint_sha256": record.sha256,
             "data": str(Path(args.data).resolve()),
             "data_index_sha256": index_sha,
-            "config": model_and_data.model_config_record(extra),
+            "config": record.config,
             "model_spec": getattr(model, "spec", None),
             "input_hw": list(hw),
             "flip_postprocess": not args.no_flip_pp,

@@ -28,12 +28,13 @@ def run(args: argparse.Namespace) -> int:
     from mmsf.evaluation import evaluator, model_and_data
     from mmsf.evaluation.export import write_frame_estimate
     from mmsf.utils.device import resolve_device
-    from mmsf.utils.io import atomic_write_json, file_sha256
+    from mmsf.utils.io import atomic_write_json
 
     device = resolve_device(args.device)
-    model, extra = model_and_data.load_model(args.checkpoint, device)
-    hw = model_and_data.network_hw(extra, height=args.height, width=args.width, checkpoint=args.checkpoint)
-    batches, index_sha = model_and_data.kitti_batches(args.data, hw=hw, extra=extra, workers=args.workers)
+    model, record = model_and_data.load_model(args.checkpoint, device)
+    hw = model_and_data.network_hw(record.extra, height=args.height, width=args.width, checkpoint=record.path)
+    batches, index_sha = model_and_data.kitti_batches(args.data, hw=hw, extra=record.extra,
+                                                      workers=args.workers)
     out = Path(args.out)
     written: list[int] = []
     progress = tqdm(desc="export-kitti", unit="img", total=args.max_samples, disable=args.quiet)
@@ -56,8 +57,8 @@ def run(args: argparse.Namespace) -> int:
     atomic_write_json(
         out / "export.json",
         {
-            "checkpoint": str(Path(args.checkpoint).resolve()),
-            "checkpoint_sha256": file_sha256(args.checkpoint),
+            "checkpoint": str(record.path.resolve()),
+            "checkpoint_sha256": record.sha256,
             "data_index_sha256": index_sha,
             "kitti_ids": sorted(written),
             "input_hw": list(hw),

@@ -65,7 +65,6 @@ def run(args: argparse.Namespace) -> int:
     from mmsf.evaluation import infer_engine, inference, model_and_data
     from mmsf.models.wild import UP_TO_SCALE_NOTE, is_up_to_scale
     from mmsf.utils.device import resolve_device
-    from mmsf.utils.io import file_sha256
 
     log = logging.getLogger("mmsf.infer")
     if args.reset_every < 0:
@@ -75,7 +74,7 @@ def run(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     # errors about the input (missing, too few frames) come before loading the model
     source = inference.open_source(args.images, min_frames=inference.MIN_FRAMES["stream"])
-    model, extra = model_and_data.load_model(args.checkpoint, device)
+    model, record = model_and_data.load_model(args.checkpoint, device)
     preset = getattr(model, "spec", {}).get("preset", "")
     if is_up_to_scale(model):
         log.warning("%s", UP_TO_SCALE_NOTE)
@@ -86,16 +85,14 @@ def run(args: argparse.Namespace) -> int:
         log.info("mode %s (%s frames, %s)", mode, source.total or "unknown number of",
                  type(model).__name__)
     source.require(inference.MIN_FRAMES[mode], why=f" for --mode {mode}")
-    hw = inference.network_resolution(extra, preset=preset, height=args.height, width=args.width,
-                                      checkpoint=args.checkpoint)
+    hw = inference.network_resolution(record, height=args.height, width=args.width)
     out = Path(args.out)
     options = infer_engine.InferOptions(
         mode=mode, reset_every=args.reset_every, flip_pp=not args.no_flip_pp, pictures=args.pictures,
         video=out / f"overlay.{args.video_format}" if args.video else None, ply=args.ply,
         ascii_ply=args.ascii_ply, progress=not args.quiet,
         compression=None if args.h5_compression == "none" else args.h5_compression,
-        attrs={"checkpoint": str(Path(args.checkpoint).resolve()),
-               "checkpoint_sha256": file_sha256(args.checkpoint), "preset": preset,
+        attrs={"checkpoint": str(record.path.resolve()), "checkpoint_sha256": record.sha256, "preset": preset,
                "mmsf_version": mmsf.__version__},
     )
     result = infer_engine.run_inference(model, source, out, hw=hw, device=device, intrinsics=args.intrinsics,

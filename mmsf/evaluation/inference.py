@@ -32,6 +32,7 @@ from mmsf import geometry
 from mmsf.data.formats.kitti_raw import parse_calib_cam_to_cam, read_image
 from mmsf.evaluation import model_and_data
 from mmsf.evaluation.evaluator import run_model
+from mmsf.models.checkpoint import CheckpointRecord
 from mmsf.models.postprocess import blend_flipped
 
 log = logging.getLogger(__name__)
@@ -196,20 +197,20 @@ def resolve_intrinsics(*, intrinsics: str | None, calib: str | None, image_hw: t
     return np.array([[fx, 0, width / 2.0], [0, fx, height / 2.0], [0, 0, 1]], dtype=np.float64)
 
 
-def network_resolution(extra: dict, *, preset: str, height: int | None, width: int | None,
-                       checkpoint: str | Path) -> tuple[int, int]:
+def network_resolution(record: CheckpointRecord, *, height: int | None, width: int | None) -> tuple[int, int]:
     """The network's input size: ``--height``/``--width``, else the checkpoint's stored config, else the
     preset's training resolution (logged, so the user sees where it came from)."""
     if (height is None) != (width is None):
         raise ValueError("give both --height and --width, or neither")
-    if height is not None or model_and_data.model_config_record(extra) is not None:
-        return model_and_data.network_hw(extra, height=height, width=width, checkpoint=checkpoint)
+    if height is not None or record.config is not None:
+        return model_and_data.network_hw(record.extra, height=height, width=width, checkpoint=record.path)
+    preset = record.spec.get("preset", "")
     if preset not in PRESET_TRAINING_HW:
-        raise ValueError(f"{checkpoint}: no stored config and no known training resolution for preset "
+        raise ValueError(f"{record.path}: no stored config and no known training resolution for preset "
                          f"{preset!r}; pass --height and --width")
     hw = PRESET_TRAINING_HW[preset]
     log.info("input resolution %dx%d: the %r preset's training resolution (the checkpoint %s stores no "
-             "config; --height/--width override)", hw[0], hw[1], preset, checkpoint)
+             "config; --height/--width override)", hw[0], hw[1], preset, record.path)
     return hw
 
 

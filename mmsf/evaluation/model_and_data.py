@@ -14,56 +14,44 @@ import torch
 from mmsf.data.loading.config import LoaderConfig
 from mmsf.data.loading.loader import make_loader
 from mmsf.data.shards.index import INDEX_NAME, shard_urls
-from mmsf.models.checkpoint import load_checkpoint, read_checkpoint
+from mmsf.models.checkpoint import CheckpointRecord, read_record, stored_config
 from mmsf.utils.io import file_sha256
 
 log = logging.getLogger(__name__)
 # sections of a stored experiment config whose loader settings give the evaluation resolution,
 # in order of preference (validation data is never augmented or cropped)
 _LOADER_SECTIONS = ("val_data", "kitti_data", "train_data", "raw_data")
-_CHECKPOINT_RESERVED = ("format", "version", "spec", "state_dict", "sha256", "optimizer", "scheduler", "rng")
 
 
-def load_model(checkpoint: str | Path, device: torch.device) -> tuple[torch.nn.Module, dict]:
-    """Rebuild the network of a checkpoint (eval mode, on ``device``) and return its ``extra`` record."""
-    checkpoint = Path(checkpoint)
-    if not checkpoint.is_file():
-        raise FileNotFoundError(f"{checkpoint}: checkpoint not found")
-    payload = read_checkpoint(checkpoint, map_location="cpu")
-    model = load_checkpoint(checkpoint, map_location="cpu").to(device).eval()
-    # save_checkpoint stores ``extra`` entries next to the weights; accept a nested "extra" dict too
-    nested = payload.get("extra")
-    if isinstance(nested, dict):
-        return model, nested
-    return model, {k: v for k, v in payload.items() if k not in _CHECKPOINT_RESERVED}
+def load_model(checkpoint: str | Path, device: torch.device) -> tuple[torch.nn.Module, CheckpointRecord]:
+    """Read ``checkpoint`` once; return its network (eval mode, on ``device``) and its record."""
+    record = read_record(checkpoint)
+    return record.build_model().to(device).eval(), record
+
+
+def _stored_loaders(extra: dict) -> list[tuple[str, dict]]:
+    """(section, loader settings) of the stored experiment config (``extra["config"]``), in the order of
+    ``_LOADER_SECTIONS``: the one reading of it that the resolution and the intrinsics convention share."""
+    config = stored_config(extra)
+    if config is None:
+        return []
+    return [(s, config[s]) for s in _LOADER_SECTIONS if isinstance(config.get(s), dict)]
 
 
 def network_hw(
     extra: dict, *, height: int | None, width: int | None, checkpoint: str | Path
 ) -> tuple[int, int]:
     """The model's input resolution: explicit flags win, else the checkpoint's stored experiment config
-    (``extra["config"][<loader section>]["height"/"width"]``); an error when neither is available."""
+    (``extra["config"][<loader section>]["height"/"width"]``, ``extra``: ``CheckpointRecord.extra``); an
+    error when neither is available."""
     if height is not None and width is not None:
         return int(height), int(width)
-    config = extra.get("config") if isinstance(extra, dict) else None
-    if isinstance(config, dict):
-        for section in _LOADER_SECTIONS:
-            loader = config.get(section)
-            if isinstance(loader, dict) and loader.get("height") and loader.get("width"):
-                log.info(
-                    "input resolution %sx%s from the checkpoint's config (%s)",
-                    loader["height"],
-                    loader["width"],
-                    section,
-                )
-                return int(loader["height"]), int(loader["width"])
+    for section, loader in _stored_loaders(extra):
+        if loader.get("height") and loader.get("width"):
+            log.info("input resolution %sx%s from the checkpoint's config (%s)", loader["height"],
+                     loader["width"], section)
+            return int(loader["height"]), int(loader["width"])
     raise ValueError(f"{checkpoint}: no stored config with the input resolution; pass --height and --width")
-
-
-def model_config_record(extra: dict) -> dict | None:
-    """The resolved experiment config stored in the checkpoint (None for a bare model file)."""
-    config = extra.get("config") if isinstance(extra, dict) else None
-    return config if isinstance(config, dict) else None
 
 
 def kitti_batches(data_dir: str | Path, *, hw: tuple[int, int], extra: dict | None = None, workers: int = 0,
@@ -77,12 +65,8 @@ def kitti_batches(data_dir: str | Path, *, hw: tuple[int, int], extra: dict | No
     """
     data_dir = Path(data_dir)
     urls = shard_urls(data_dir)
-    exact = True
-    config = model_config_record(extra or {})
-    for section in _LOADER_SECTIONS:
-        if config and isinstance(config.get(section), dict) and "exact_intrinsics" in config[section]:
-            exact = bool(config[section]["exact_intrinsics"])
-            break
+    exact = next((bool(loader["exact_intrinsics"]) for _, loader in _stored_loaders(extra or {})
+                  if "exact_intrinsics" in loader), True)
     cfg = LoaderConfig(
         frames=frames,
         height=hw[0],

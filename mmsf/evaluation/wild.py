@@ -36,7 +36,6 @@ from mmsf.evaluation import model_and_data
 from mmsf.evaluation.evaluator import run_model
 from mmsf.evaluation.inference import DEFAULT_FX_PER_WIDTH
 from mmsf.models.wild import convention_intrinsics, is_up_to_scale
-from mmsf.utils.io import file_sha256
 
 CLIP_FRAMES = 5
 A1_THRESHOLD = 1.25
@@ -258,8 +257,8 @@ def evaluate_wild(
         )
     for name, ckpt in tqdm(checkpoints.items(), desc="evaluate-wild", unit="model", disable=not progress):
         kind = "infer" if name in infer_camera else "convention"
-        model, extra = model_and_data.load_model(ckpt, device)
-        net_hw = hw or model_and_data.network_hw(extra, height=None, width=None, checkpoint=ckpt)
+        model, checkpoint = model_and_data.load_model(ckpt, device)
+        net_hw = hw or model_and_data.network_hw(checkpoint.extra, height=None, width=None, checkpoint=ckpt)
         per_video = {}
         for vid, gt, frames in data:
             per_video[vid] = score_video(
@@ -267,7 +266,7 @@ def evaluate_wild(
             )
         record["models"][name] = {
             "checkpoint": str(ckpt),
-            "sha256": file_sha256(ckpt),
+            "sha256": checkpoint.sha256,
             "up_to_scale": is_up_to_scale(model),
             "network_hw": list(net_hw),
             "camera": kind,

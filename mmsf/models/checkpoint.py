@@ -16,8 +16,10 @@ from __future__ import annotations
 
 import collections
 import hashlib
+import io
 import os
 import struct
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -113,18 +115,11 @@ def _to_device(obj: Any, device) -> Any:
     return obj
 
 
-def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
-    """Load and verify a checkpoint written by ``save_checkpoint``; tensors end up on ``map_location``.
-
-    Raises FileNotFoundError for a missing file and ValueError naming the path for a truncated, corrupt,
-    foreign or tampered one.
-    """
-    path = Path(path)
-    if not path.is_file():
-        raise FileNotFoundError(f"{path}: checkpoint not found")
+def _verified_content(path: Path, data: bytes, map_location: str | torch.device) -> dict[str, Any]:
+    """The checkpoint dict held in ``data`` (the bytes of ``path``), checked as ``read_checkpoint`` says."""
     try:
         with torch.serialization.safe_globals(_SAFE_GLOBALS):
-            content = torch.load(path, map_location="cpu", weights_only=True)
+            content = torch.load(io.BytesIO(data), map_location="cpu", weights_only=True)
     except Exception as exc:  # torch raises RuntimeError/UnpicklingError/EOFError/... on damaged files
         raise ValueError(f"{path}: unreadable checkpoint (truncated or corrupt?): {exc}") from None
     if not isinstance(content, dict) or content.get("format") != FORMAT:
@@ -142,16 +137,75 @@ def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = 
     return content
 
 
+def _read_bytes(path: Path) -> bytes:
+    if not path.is_file():
+        raise FileNotFoundError(f"{path}: checkpoint not found")
+    return path.read_bytes()
+
+
+def read_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> dict[str, Any]:
+    """Load and verify a checkpoint written by ``save_checkpoint``; tensors end up on ``map_location``.
+
+    Raises FileNotFoundError for a missing file and ValueError naming the path for a truncated, corrupt,
+    foreign or tampered one.
+    """
+    path = Path(path)
+    return _verified_content(path, _read_bytes(path), map_location)
+
+
+def stored_config(extra: dict[str, Any]) -> dict[str, Any] | None:
+    """The resolved experiment config in a checkpoint's ``extra`` entries (None for a bare model file).
+    A dict, not the typed config: baseline checkpoints (make-baseline) store only the sections they have,
+    and metrics files copy it as it was written."""
+    config = extra.get("config") if isinstance(extra, dict) else None
+    return config if isinstance(config, dict) else None
+
+
+@dataclass(frozen=True)
+class CheckpointRecord:
+    """One checkpoint file, read and verified once (``read_record``): what evaluation and inference take
+    from it, passed along instead of the path (which would be read again) or the raw dict."""
+
+    path: Path
+    sha256: str  # of the file's bytes: the provenance that metrics, exports and predictions record
+    spec: dict[str, Any]  # build_model(spec["preset"], **spec["overrides"])
+    state_dict: dict[str, torch.Tensor]  # on the CPU
+    # the entries save_checkpoint stored beside the weights (training record: kind, step, config, ...)
+    extra: dict[str, Any]
+
+    @property
+    def config(self) -> dict[str, Any] | None:
+        """The resolved experiment config stored with the weights (``stored_config``)."""
+        return stored_config(self.extra)
+
+    def build_model(self) -> nn.Module:
+        """The model of ``spec`` with these weights loaded strictly, on the CPU."""
+        spec = self.spec
+        try:
+            model = build_model(spec["preset"], **spec.get("overrides", {}))
+        except (KeyError, TypeError, ValueError) as exc:
+            raise ValueError(f"{self.path}: cannot rebuild the model from spec {spec!r}: {exc}") from None
+        try:
+            model.load_state_dict(self.state_dict, strict=True)
+        except RuntimeError as exc:
+            raise ValueError(f"{self.path}: weights do not match the {spec['preset']!r} model: "
+                             f"{exc}") from None
+        return model
+
+
+def read_record(path: str | os.PathLike) -> CheckpointRecord:
+    """Read ``path`` once: verify it (as ``read_checkpoint``) and hash its bytes."""
+    path = Path(path)
+    data = _read_bytes(path)
+    content = _verified_content(path, data, "cpu")
+    extra = {k: v for k, v in content.items() if k not in _RESERVED}
+    nested = extra.get("extra")  # a record saved as save_checkpoint(extra={"extra": {...}}) is read as one
+    if isinstance(nested, dict):
+        extra = nested
+    return CheckpointRecord(path=path, sha256=hashlib.sha256(data).hexdigest(), spec=content["spec"],
+                            state_dict=content["state_dict"], extra=extra)
+
+
 def load_checkpoint(path: str | os.PathLike, map_location: str | torch.device = "cpu") -> nn.Module:
     """Rebuild the model from the checkpoint's spec and load its weights strictly."""
-    content = read_checkpoint(path, map_location="cpu")
-    spec = content["spec"]
-    try:
-        model = build_model(spec["preset"], **spec.get("overrides", {}))
-    except (KeyError, TypeError, ValueError) as exc:
-        raise ValueError(f"{path}: cannot rebuild the model from spec {spec!r}: {exc}") from None
-    try:
-        model.load_state_dict(content["state_dict"], strict=True)
-    except RuntimeError as exc:
-        raise ValueError(f"{path}: weights do not match the {spec['preset']!r} model: {exc}") from None
-    return model.to(map_location)
+    return read_record(path).build_model().to(map_location)

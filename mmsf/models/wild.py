@@ -29,7 +29,7 @@ from mmsf.geometry import pixel_grid
 from mmsf.losses.disparity_fit import MIN_PIXELS, DisparityFit, fit_disparity_scale
 from mmsf.losses.warp import sample
 from mmsf.models.builder import PRESETS
-from mmsf.models.checkpoint import read_checkpoint
+from mmsf.models.checkpoint import CheckpointRecord, read_record
 from mmsf.models.warping import sceneflow_to_optical_flow
 
 CONVENTION_FOCAL_PX = 700.0  # mmsf.data.wsvd.filters.CurationConfig.focal_px: the curated shards' assumed f
@@ -42,16 +42,19 @@ UP_TO_SCALE_NOTE = ("depth and scene flow are up to scale: this model was traine
 
 
 def is_up_to_scale(model_or_spec: Any) -> bool:
-    """True for a model (or its ``spec`` dict, or a checkpoint path) whose disparity is normalised."""
+    """True for a model (or its ``spec`` dict, its ``CheckpointRecord`` or a checkpoint path) whose
+    disparity is normalised."""
     if isinstance(model_or_spec, (str, os.PathLike)):
-        model_or_spec = read_checkpoint(model_or_spec, map_location="cpu")["spec"]
+        model_or_spec = read_record(model_or_spec)
+    if isinstance(model_or_spec, CheckpointRecord):
+        model_or_spec = model_or_spec.spec
     if isinstance(model_or_spec, nn.Module):
         return bool(getattr(model_or_spec, "disparity_normalization", False))
     if isinstance(model_or_spec, dict) and "preset" in model_or_spec:
         preset = PRESETS.get(model_or_spec["preset"], {})
         overrides = model_or_spec.get("overrides", {}) or {}
         return bool(overrides.get("disparity_normalization", preset.get("disparity_normalization", False)))
-    raise TypeError(f"is_up_to_scale: expected a model, a spec dict or a checkpoint path, got "
+    raise TypeError(f"is_up_to_scale: expected a model, a spec dict, a checkpoint record or path, got "
                     f"{type(model_or_spec).__name__}")
 
 
