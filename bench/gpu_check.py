@@ -210,20 +210,18 @@ def _trainer(mode: Mode, out_dir: Path):
     """The trainer's own Run (model, step module, Adam, schedule) for the KITTI recipe on ``mode``."""
     from mmsf.models import build_model
     from mmsf.training.distributed import DistInfo
-    from mmsf.training.fit import resolve_flags, start
+    from mmsf.training.fit import place_model, resolve_flags, start
     from mmsf.training.self_supervised import SelfSupStep
 
     cfg = load_recipe(mode)
     info = DistInfo(rank=0, local_rank=0, world_size=1, device=mode.device)
     amp, channels_last = resolve_flags(cfg.run, mode.device)
     torch.manual_seed(cfg.run.seed)
-    model = build_model(cfg.model.preset, **cfg.model.overrides).to(
-        mode.device, memory_format=torch.channels_last if channels_last else torch.preserve_format)
+    model = place_model(build_model(cfg.model.preset, **cfg.model.overrides), mode.device,
+                        channels_last=channels_last)
     step_module = SelfSupStep(model, loss_config=cfg.loss, amp=amp)
-    run = start(out_dir=out_dir, info=info, model=model, step_module=step_module,
-                optimizer_config=cfg.optimizer, schedule=cfg.schedule, streams=[], validate=None,
-                val_key="total", run_config=cfg.run, detach_steps=cfg.detach_steps, config=cfg,
-                resume=False, max_steps=None)
+    run = start(out_dir=out_dir, info=info, model=model, step_module=step_module, streams=[], validate=None,
+                val_key="total", config=cfg, resume=False, max_steps=None)
     return cfg, run, {"amp_bf16": amp, "channels_last": channels_last, "preset": cfg.model.preset}
 
 

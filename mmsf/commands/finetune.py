@@ -3,9 +3,10 @@
 from __future__ import annotations
 
 import argparse
+import functools
 from pathlib import Path
 
-from mmsf.commands.train import add_run_arguments, apply_run_arguments, settle_run_directory
+from mmsf.commands.train import add_run_arguments, run_experiment
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -46,30 +47,10 @@ def check_trainable(init: Path) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mmsf.config import load_config
     from mmsf.training.config import FinetuneConfig
-    from mmsf.training.distributed import init_distributed, shutdown_distributed
     from mmsf.training.semi_supervised import finetune
 
-    apply_run_arguments(args)
-    config = load_config(args.config, FinetuneConfig)
-    check_trainable(args.init)
-    info = init_distributed(device_choice=args.device)
-    try:
-        settle_run_directory(args, config=config, info=info)
-        final = finetune(
-            config=config,
-            init=args.init,
-            out_dir=args.out,
-            kitti_shards=args.kitti_shards,
-            raw_shards=args.raw_shards,
-            val_shards=args.val_shards,
-            info=info,
-            resume=args.resume,
-            max_steps=args.max_steps,
-        )
-    finally:
-        shutdown_distributed()
-    if info.is_main:
-        print(f"finetune: {final}")
-    return 0
+    launch = functools.partial(finetune, init=args.init, kitti_shards=args.kitti_shards,
+                               raw_shards=args.raw_shards, val_shards=args.val_shards)
+    return run_experiment(args, name="finetune", config_type=FinetuneConfig, launch=launch,
+                          check=functools.partial(check_trainable, args.init))

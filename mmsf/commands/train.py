@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import argparse
+import functools
+from collections.abc import Callable
 from pathlib import Path
 
 
@@ -90,30 +92,35 @@ def settle_run_directory(args: argparse.Namespace, *, config, info) -> None:
         settle_config_change(args.out, config=config, info=info, on_config_change=args.on_config_change)
 
 
-def run(args: argparse.Namespace) -> int:
+def run_experiment(args: argparse.Namespace, *, name: str, config_type: type, launch: Callable,
+                   check: Callable[[], None] | None = None) -> int:
+    """What ``train`` and ``finetune`` share around their training function: the run-level flags, the
+    experiment config (``config_type`` from --config), ``check`` (before any process group exists), the
+    process group, --on-config-change, then ``launch`` with the config, the process group and the
+    run-level flags (out_dir, resume, max_steps) -> the final checkpoint."""
     from mmsf.config import load_config
-    from mmsf.training.config import ExperimentConfig
     from mmsf.training.distributed import init_distributed, shutdown_distributed
-    from mmsf.training.self_supervised import train
 
     apply_run_arguments(args)
-    config = load_config(args.config, ExperimentConfig)
+    config = load_config(args.config, config_type)
+    if check is not None:
+        check()
     info = init_distributed(device_choice=args.device)
     try:
         settle_run_directory(args, config=config, info=info)
-        final = train(
-            config=config,
-            out_dir=args.out,
-            train_shards=args.train_shards,
-            val_shards=args.val_shards,
-            info=info,
-            resume=args.resume,
-            init=args.init,
-            max_steps=args.max_steps,
-            eval_shards=args.eval_shards,
-        )
+        final = launch(config=config, info=info, out_dir=args.out, resume=args.resume,
+                       max_steps=args.max_steps)
     finally:
         shutdown_distributed()
     if info.is_main:
-        print(f"train: {final}")
+        print(f"{name}: {final}")
     return 0
+
+
+def run(args: argparse.Namespace) -> int:
+    from mmsf.training.config import ExperimentConfig
+    from mmsf.training.self_supervised import train
+
+    launch = functools.partial(train, train_shards=args.train_shards, val_shards=args.val_shards,
+                               init=args.init, eval_shards=args.eval_shards)
+    return run_experiment(args, name="train", config_type=ExperimentConfig, launch=launch)

@@ -24,7 +24,7 @@ from torch import nn
 from mmsf.config import save_config, to_dict
 from mmsf.models.checkpoint import read_checkpoint
 from mmsf.training import run_checkpoints as ckpt
-from mmsf.training.config import OptimizerConfig, RunConfig, ScheduleConfig
+from mmsf.training.config import ExperimentConfig, FinetuneConfig, RunConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects, all_reduce_mean, barrier
 from mmsf.training.learning_curve import CURVE_PNG
 from mmsf.training.run_log import TRAIN_LOG, Meter, RunLogger, prediction_pictures
@@ -192,25 +192,28 @@ class Run:
     learning_curve: object | None = None
 
 
+def place_model(model: nn.Module, device: torch.device, *, channels_last: bool) -> nn.Module:
+    """``model`` on ``device``, its weights in the channels-last memory format when ``channels_last``."""
+    return model.to(device, memory_format=torch.channels_last if channels_last else torch.preserve_format)
+
+
 def start(
     *,
     out_dir: Path,
     info: DistInfo,
     model: nn.Module,
     step_module: nn.Module,
-    optimizer_config: OptimizerConfig,
-    schedule: ScheduleConfig,
     streams: Sequence[DataStream],
     validate,
     val_key: str,
-    run_config: RunConfig,
-    detach_steps: int,
-    config,
+    config: ExperimentConfig | FinetuneConfig,
     resume: bool,
     max_steps: int | None,
     learning_curve=None,
 ) -> Run:
-    """Make optimizer and scheduler; restore everything from ``latest`` when resuming."""
+    """Make optimizer and scheduler from ``config`` (its optimizer, schedule, run and detach_steps, the
+    sections train and finetune share); restore everything from ``latest`` when resuming."""
+    optimizer_config, schedule = config.optimizer, config.schedule
     optimizer = torch.optim.Adam(
         model.parameters(),
         lr=optimizer_config.lr,
@@ -263,8 +266,8 @@ def start(
         streams=streams,
         validate=validate,
         val_key=val_key,
-        run_config=run_config,
-        detach_steps=detach_steps,
+        run_config=config.run,
+        detach_steps=config.detach_steps,
         total_steps=schedule.total_steps,
         stop_step=stop,
         config=config_dict,

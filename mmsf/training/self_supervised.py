@@ -28,7 +28,16 @@ from mmsf.models.postprocess import flipped_forward
 from mmsf.models.wild import fit_batch_scale
 from mmsf.training.config import ExperimentConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects
-from mmsf.training.fit import as_float32, autocast, fit, init_weights, prepare_out_dir, resolve_flags, start
+from mmsf.training.fit import (
+    as_float32,
+    autocast,
+    fit,
+    init_weights,
+    place_model,
+    prepare_out_dir,
+    resolve_flags,
+    start,
+)
 from mmsf.training.learning_curve import LearningCurve
 from mmsf.training.streams import DataStream
 
@@ -143,9 +152,7 @@ def train(
     model = build_model(config.model.preset, **config.model.overrides)
     if init is not None:
         init_weights(model, init)  # initialising is not resuming: the schedule starts at step 0
-    model = model.to(
-        info.device, memory_format=torch.channels_last if channels_last else torch.preserve_format
-    )
+    model = place_model(model, info.device, channels_last=channels_last)
     step_module = SelfSupStep(model, loss_config=config.loss, amp=amp)
 
     validate = None
@@ -170,21 +177,6 @@ def train(
     elif eval_shards is not None:
         log.warning("--eval-shards given but run.eval_every is 0: no learning curve")
 
-    run = start(
-        out_dir=out_dir,
-        info=info,
-        model=model,
-        step_module=step_module,
-        optimizer_config=config.optimizer,
-        schedule=config.schedule,
-        streams=[stream],
-        validate=validate,
-        val_key="total",
-        run_config=config.run,
-        detach_steps=config.detach_steps,
-        config=config,
-        resume=resume,
-        max_steps=max_steps,
-        learning_curve=curve,
-    )
-    return fit(run)
+    return fit(start(out_dir=out_dir, info=info, model=model, step_module=step_module, streams=[stream],
+                     validate=validate, val_key="total", config=config, resume=resume, max_steps=max_steps,
+                     learning_curve=curve))

@@ -15,7 +15,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import torch
 from torch import nn
 
 from mmsf.data.loading.batch import ClipBatch
@@ -27,7 +26,7 @@ from mmsf.models.checkpoint import load_checkpoint
 from mmsf.models.postprocess import blend_flipped, flipped_forward
 from mmsf.training.config import FinetuneConfig
 from mmsf.training.distributed import DistInfo
-from mmsf.training.fit import as_float32, autocast, fit, prepare_out_dir, resolve_flags, start
+from mmsf.training.fit import as_float32, autocast, fit, place_model, prepare_out_dir, resolve_flags, start
 from mmsf.training.self_supervised import SelfSupStep, mean_over_clips
 from mmsf.training.streams import DataStream
 
@@ -104,10 +103,7 @@ def finetune(
             name="raw", urls=shard_urls(raw_shards), config=config.raw_data, show_progress=info.is_main
         ),
     ]
-    model = load_checkpoint(init, map_location="cpu")
-    model = model.to(
-        info.device, memory_format=torch.channels_last if channels_last else torch.preserve_format
-    )
+    model = place_model(load_checkpoint(init, map_location="cpu"), info.device, channels_last=channels_last)
     step_module = FinetuneStep(model, loss_config=config.loss, finetune_config=config.finetune_loss, amp=amp)
 
     validate = None
@@ -125,20 +121,5 @@ def finetune(
                 info=info,
             )
 
-    run = start(
-        out_dir=out_dir,
-        info=info,
-        model=model,
-        step_module=step_module,
-        optimizer_config=config.optimizer,
-        schedule=config.schedule,
-        streams=streams,
-        validate=validate,
-        val_key="SF",
-        run_config=config.run,
-        detach_steps=config.detach_steps,
-        config=config,
-        resume=resume,
-        max_steps=max_steps,
-    )
-    return fit(run)
+    return fit(start(out_dir=out_dir, info=info, model=model, step_module=step_module, streams=streams,
+                     validate=validate, val_key="SF", config=config, resume=resume, max_steps=max_steps))
