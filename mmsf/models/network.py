@@ -178,6 +178,31 @@ class _SceneFlowBase(nn.Module):
         volume = cost_volume(feat1, feat2, max_displacement=self.max_displacement)
         return F.leaky_relu(volume, LEAKY_SLOPE, inplace=True)
 
+    def _level_setup(self, lvl: int, *, reference_n, targets, targets_n, coarser, k: torch.Tensor,
+                     shared_disparity: bool):
+        """The per-level set-up of both decoders (released MonoSceneFlow.run_multi): the coarser level's
+        estimates resized to this level (its decoder features through the upconv), the target features of
+        both directions backward-warped by them and normalized, and the cost volume against the references.
+
+        ``reference_n``, ``targets``, ``targets_n``: (forward, backward) pairs of ``(B, C, h, w)`` features
+        (the references normalized; the targets raw and normalized); ``coarser``: the previous level's
+        (sf ``(2B, 3, ...)``, disparity, decoder features), ignored at level 0; ``k``: the intrinsics at
+        this level; ``shared_disparity``: one disparity ``(B, 1, ...)`` for both directions (the
+        multi-frame reference frame's) instead of one per direction ``(2B, 1, ...)``.
+        Returns (cost volume ``(2B, D, h, w)``, (sf, disparity, features) at this level or Nones at 0).
+        """
+        if lvl == 0:
+            warped_n = _cat(*targets_n)  # nothing to warp: the frames' own normalized features
+            return self._correlate(_cat(*reference_n), warped_n), (None, None, None)
+        sf, disp, feat = coarser
+        size = tuple(reference_n[0].shape[-2:])
+        sf, disp = resize_as(sf, size), resize_as(disp, size)
+        feat = resize_as(self.upconvs[lvl - 1](feat), size)
+        warped = warp_by_sceneflow(_cat(*targets), sf, _cat(disp, disp) if shared_disparity else disp,
+                                   _cat(k, k), baseline=self.baseline)
+        (warped_n,) = normalize_features([warped])
+        return self._correlate(_cat(*reference_n), warped_n), (sf, disp, feat)
+
     def _disparity(self, logit: torch.Tensor) -> torch.Tensor:
         logit = at_least_float32(logit)
         if self.disparity_normalization:
@@ -298,16 +323,10 @@ class MultiFrameSceneFlow(_SceneFlowBase):
         out_sf, out_d, levels = [], [], []
         sf = disp = feat = None  # estimates of the previous (coarser) level
         for lvl, ((x0, x1, x2), (x0n, x1n, x2n)) in enumerate(zip(triplet, triplet_n)):
-            b, size = x1.shape[0], tuple(x1.shape[-2:])
-            if lvl == 0:
-                warped_n = _cat(x2n, x0n)  # nothing to warp: the frames' own normalized features
-            else:
-                sf, disp = resize_as(sf, size), resize_as(disp, size)
-                feat = resize_as(self.upconvs[lvl - 1](feat), size)
-                warped = warp_by_sceneflow(_cat(x2, x0), sf, _cat(disp, disp), _cat(ks[lvl], ks[lvl]),
-                                           baseline=self.baseline)
-                (warped_n,) = normalize_features([warped])
-            corr = self._correlate(_cat(x1n, x1n), warped_n)  # (corr_f; corr_b)
+            b = x1.shape[0]
+            corr, (sf, disp, feat) = self._level_setup(  # (corr_f; corr_b)
+                lvl, reference_n=(x1n, x1n), targets=(x2, x0), targets_n=(x2n, x0n), coarser=(sf, disp, feat),
+                k=ks[lvl], shared_disparity=True)
             corr_f, corr_b = corr[:b], corr[b:]
             # The released run_multi reassigns x1 to its normalized version before building the decoder
             # input (models/model_monosceneflow.py, run_multi), so the decoder sees normalized features.
@@ -388,16 +407,10 @@ class TwoFrameSceneFlow(_SceneFlowBase):
         out = [[], [], [], []]
         sf = disp = feat = None  # estimates of the previous (coarser) level
         for lvl, ((xa, xb), (xan, xbn)) in enumerate(zip(pair, pair_n)):
-            b, size = xa.shape[0], tuple(xa.shape[-2:])
-            if lvl == 0:
-                warped_n = _cat(xbn, xan)  # nothing to warp: the frames' own normalized features
-            else:
-                sf, disp = resize_as(sf, size), resize_as(disp, size)
-                feat = resize_as(self.upconvs[lvl - 1](feat), size)
-                warped = warp_by_sceneflow(_cat(xb, xa), sf, disp, _cat(ks[lvl], ks[lvl]),
-                                           baseline=self.baseline)
-                (warped_n,) = normalize_features([warped])
-            corr = self._correlate(_cat(xan, xbn), warped_n)
+            b = xa.shape[0]
+            corr, (sf, disp, feat) = self._level_setup(
+                lvl, reference_n=(xan, xbn), targets=(xb, xa), targets_n=(xbn, xan), coarser=(sf, disp, feat),
+                k=ks[lvl], shared_disparity=False)
             # Channel order: ref, corr (level 0); ref, feat, corr, sf, disp (finer levels).
             inputs = [corr] if lvl == 0 else [feat, corr, sf, disp]
             # Normalized reference features, as in the multi-frame decoder (released run_multi).
