@@ -34,8 +34,10 @@ def write_png(path, rgb):
     assert cv2.imwrite(str(path), cv2.cvtColor(rgb, cv2.COLOR_RGB2BGR))
 
 
-def write_gt(train, idx):
-    rng = np.random.default_rng(idx)
+def write_gt(train, idx, *, rng=None, obj_columns=(30, 60)):
+    """Random GT of KITTI id ``idx`` in the official encodings under ``train`` (data_scene_flow/training),
+    drawn from ``rng`` (default: seeded with ``idx``); the object box spans rows 10..24, ``obj_columns``."""
+    rng = np.random.default_rng(idx) if rng is None else rng
     h, w = GT_HW
     name = f"{idx:06d}_10.png"
     disp = rng.uniform(5, 30, size=(h, w)).astype(np.float32)
@@ -45,7 +47,7 @@ def write_gt(train, idx):
     flow_valid = rng.random((h, w)) > 0.2
     noc = rng.random((h, w)) > 0.1
     obj = np.zeros((h, w), np.uint8)
-    obj[10:25, 30:60] = 1
+    obj[10:25, obj_columns[0] : obj_columns[1]] = 1
     kitti2015.write_disp_png(train / "disp_occ_0" / name, disp, disp_valid)
     kitti2015.write_disp_png(train / "disp_noc_0" / name, disp, disp_valid & noc)
     kitti2015.write_disp_png(train / "disp_occ_1" / name, disp1, disp_valid)

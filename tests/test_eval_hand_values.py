@@ -21,7 +21,7 @@ import json
 import numpy as np
 import pytest
 import torch
-from evalpred_fixtures import run_command, write_png
+from evalpred_fixtures import GT_HW, run_command, write_gt, write_png  # GT_HW: the original image size
 from torch import nn
 from train_fixtures import empty_shard_set
 
@@ -36,7 +36,6 @@ from mmsf.models import build_model, load_checkpoint
 from mmsf.models.checkpoint import read_record, save_checkpoint
 from mmsf.models.outputs import SceneFlowOutput
 
-GT_HW = (40, 100)  # original image size; the models run at NET_HW
 NET_HW = (32, 96)
 FX, CX, CY = 70.0, 49.5, 19.5
 K = np.array([[FX, 0.0, CX], [0.0, FX, CY], [0.0, 0.0, 1.0]])
@@ -52,23 +51,8 @@ def make_tree(root):
     h, w = GT_HW
     train = root / "data_scene_flow" / "training"
     for idx in IDS:
-        rng = np.random.default_rng(40 + idx)
-        name = f"{idx:06d}_10.png"
-        disp = rng.uniform(5, 30, size=(h, w)).astype(np.float32)
-        disp_valid = rng.random((h, w)) > 0.3
-        disp1 = (disp * rng.uniform(0.8, 1.2, size=(h, w))).astype(np.float32)
-        flow = rng.uniform(-6, 6, size=(h, w, 2)).astype(np.float32)
-        flow_valid = rng.random((h, w)) > 0.2
-        noc = rng.random((h, w)) > 0.1
-        obj = np.zeros((h, w), np.uint8)
-        obj[10:25, 30 + 10 * idx : 60 + 10 * idx] = 1
-        kitti2015.write_disp_png(train / "disp_occ_0" / name, disp, disp_valid)
-        kitti2015.write_disp_png(train / "disp_noc_0" / name, disp, disp_valid & noc)
-        kitti2015.write_disp_png(train / "disp_occ_1" / name, disp1, disp_valid)
-        kitti2015.write_disp_png(train / "disp_noc_1" / name, disp1, disp_valid & noc)
-        kitti2015.write_flow_png(train / "flow_occ" / name, flow, flow_valid)
-        kitti2015.write_flow_png(train / "flow_noc" / name, flow, flow_valid & noc)
-        kitti2015.write_obj_map(train / "obj_map" / name, obj)
+        rng = np.random.default_rng(40 + idx)  # draws the GT, then the frames
+        write_gt(train, idx, rng=rng, obj_columns=(30 + 10 * idx, 60 + 10 * idx))
         for view in (2, 3):
             for frame in range(7, 12):
                 img = rng.integers(0, 256, size=(h, w, 3), dtype=np.uint8)
