@@ -77,6 +77,15 @@ def read_json(path: str | os.PathLike) -> Any:
         raise ValueError(f"{path}: invalid JSON ({exc})") from None
 
 
+def read_lines(path: str | os.PathLike, *, what: str) -> list[str]:
+    """The lines of a UTF-8 text file; a missing file raises FileNotFoundError naming it as ``what``."""
+    path = Path(path)
+    try:
+        return path.read_text(encoding="utf-8").splitlines()
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: {what} not found") from None
+
+
 def file_sha256(path: str | os.PathLike, chunk_bytes: int = 1 << 20) -> str:
     """Hex sha256 of a file, read in big chunks."""
     h = hashlib.sha256()

@@ -28,7 +28,7 @@ import urllib.request
 from dataclasses import dataclass
 from pathlib import Path
 
-from mmsf.utils.io import atomic_write_text
+from mmsf.utils.io import atomic_write_text, read_lines
 
 HEADER = ("name", "url", "size", "sha256")
 SHA256_RE = re.compile(r"^[0-9a-f]{64}$")
@@ -75,10 +75,7 @@ def _parse_row(fields: list[str], where: str) -> ArchiveEntry:
 def read_manifest(path: str | Path) -> list[ArchiveEntry]:
     """Read and check an archive manifest TSV; errors name the file and line."""
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: archive manifest not found") from None
+    lines = read_lines(path, what="archive manifest")
     rows = [(n, line) for n, line in enumerate(lines, 1)
             if line.strip() and not line.lstrip().startswith("#")]
     if not rows:

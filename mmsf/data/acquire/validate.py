@@ -34,7 +34,7 @@ from mmsf.data.formats.kitti_raw import (
     parse_calib_cam_to_cam,
     read_timestamps,
 )
-from mmsf.utils.io import read_json
+from mmsf.utils.io import read_json, read_lines
 
 CAMERAS = ("image_02", "image_03")
 _SHORT_DRIVE_RE = re.compile(DRIVE_RE.pattern.replace("_sync$", "$"))  # lists that omit "_sync"
@@ -60,10 +60,7 @@ def normalize_drive_name(text: str, *, source: str) -> str:
 def read_drive_list(path: str | Path) -> list[str]:
     """Drive names of a scene list: one per line; blank lines and ``#`` comments ignored."""
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: drive list not found") from None
+    lines = read_lines(path, what="drive list")
     return [normalize_drive_name(line, source=f"{path}:{n}") for n, line in enumerate(lines, 1)
             if line.strip() and not line.lstrip().startswith("#")]
 

@@ -22,7 +22,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mmsf.utils.io import atomic_write_text
+from mmsf.utils.io import atomic_write_text, read_lines
 
 DRIVE_RE = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})_sync$")
 FRAME_RE = re.compile(r"^(\d{10})\.(png|jpg)$")
@@ -123,10 +123,7 @@ def write_calib_cam_to_cam(
 def read_timestamps(path: str | Path) -> list[str]:
     """Lines of a ``timestamps.txt`` (empty lines kept: KITTI has some, and they are gaps)."""
     path = Path(path)
-    try:
-        return path.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: timestamps file not found") from None
+    return read_lines(path, what="timestamps file")
 
 
 def decode_image_bgr(data: bytes, name: str) -> np.ndarray:

@@ -18,7 +18,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from mmsf.data.formats.kitti_raw import DRIVE_RE, read_drive
-from mmsf.utils.io import atomic_write_json, read_json
+from mmsf.utils.io import atomic_write_json, read_json, read_lines
 
 SUBSETS = ("train", "val", "excluded")
 
@@ -58,10 +58,7 @@ def read_scene_list(path: str | Path) -> list[str]:
     A malformed name or a duplicate is an error naming the file and the line.
     """
     path = Path(path)
-    try:
-        lines = path.read_text(encoding="utf-8").splitlines()
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: scene list not found") from None
+    lines = read_lines(path, what="scene list")
     scenes: list[str] = []
     seen: dict[str, int] = {}
     for number, line in enumerate(lines, 1):
