@@ -133,3 +133,42 @@ def test_sceneflow_terms_are_flip_invariant(world):
     plain, flipped = _pair_terms(world, flip=False), _pair_terms(world, flip=True)
     # exact under cx' = (W - 1) - cx; the released cx' = W - cx already differs by ~0.4 %
     np.testing.assert_allclose(flipped, plain, rtol=1e-4)
+
+
+def _sf_photo_at(world, sf_f: torch.Tensor, sf_b: torch.Tensor, *, resolution: str,
+                 scales: list[int]) -> float:
+    """sf_photo of the oracle world's disparity with this scene flow, only the given scales weighted."""
+    output = SceneFlowOutput(disparity=_pyramid(world["disp"]), sceneflow_forward=_pyramid(sf_f),
+                             sceneflow_backward=_pyramid(sf_b))
+    weights = tuple(1.0 if s in scales else 0.0 for s in range(SCALES))
+    config = SelfSupLossConfig(scale_weights=weights, photometric_resolution=resolution)
+    _, parts = selfsup_loss(left=world["left"], right=world["right"], k_left=world["k"], output=output,
+                            disparity_right=_pyramid(world["disp_r"]), baseline=world["baseline"],
+                            detach_disparity=False, config=config)
+    return float(parts["sf_photo"])
+
+
+def test_input_resolution_photometric_keeps_the_motion_signal_of_coarse_scales(world):
+    """At the coarsest scale (8x26 for a 64x208 input) the census compares mostly padding: computed there
+    it scores zero motion as well as or better than the true motion (measured: 5 % and 23 % better on the
+    two drives); computed at the input resolution from the same upsampled 8x26 scene flow, the true motion
+    wins by about 28 %."""
+    sf_f, sf_b = world["sf_f"], world["sf_b"]
+    coarse = [SCALES - 1]
+    level = {name: _sf_photo_at(world, f, b, resolution="level", scales=coarse)
+             for name, (f, b) in {"oracle": (sf_f, sf_b), "zero": (0 * sf_f, 0 * sf_b)}.items()}
+    full = {name: _sf_photo_at(world, f, b, resolution="input", scales=coarse)
+            for name, (f, b) in {"oracle": (sf_f, sf_b), "zero": (0 * sf_f, 0 * sf_b)}.items()}
+    level_margin = 1 - level["oracle"] / level["zero"]
+    full_margin = 1 - full["oracle"] / full["zero"]
+    print(f"coarsest scale: level margin {level_margin:.3f}, input margin {full_margin:.3f}")
+    assert level_margin < 0.05, f"level: oracle {level['oracle']:.3f} vs zero {level['zero']:.3f}"
+    assert full_margin > 0.15, f"input resolution: oracle {full['oracle']:.3f} vs zero {full['zero']:.3f}"
+    assert full_margin > 2 * level_margin, (level, full)
+
+
+def test_input_resolution_is_the_level_loss_at_the_finest_scale(world):
+    """The finest scale is at the input resolution already: both settings give the same terms there."""
+    sf_f, sf_b = world["sf_f"], world["sf_b"]
+    level = _sf_photo_at(world, sf_f, sf_b, resolution="level", scales=[0])
+    assert _sf_photo_at(world, sf_f, sf_b, resolution="input", scales=[0]) == pytest.approx(level, rel=1e-6)

@@ -93,12 +93,23 @@ class SelfSupLossConfig:
     # pseudo-disparity pixels than this give the scale-only fallback (mmsf.losses.disparity_fit).
     disparity_fit: bool = False
     fit_min_pixels: int = 64
+    # Not in the paper (README "Deviations"): where the image terms (photometric, 3D point, occlusion
+    # masks) of each scale are computed. "level" (paper, released): at the scale's own resolution, the
+    # images downsampled to it. "input": at the network-input resolution, the scale's disparity and scene
+    # flow bilinearly upsampled to it (Monodepth2, Godard et al. ICCV 2019, §3.3 "multi-scale
+    # estimation"); the smoothness terms stay at the scale's resolution. At a 64x208 input the coarse
+    # scales are 8x26 and smaller, where a 7x7 census compares mostly padding and scores zero motion
+    # better than the true motion, so "level" leaves the flow without a photometric signal.
+    photometric_resolution: Literal["level", "input"] = "level"
 
     def __post_init__(self) -> None:
         if not 0.0 <= self.inside_tolerance < 1.0:
             raise ValueError(f"loss.inside_tolerance must be in [0, 1), got {self.inside_tolerance}")
         if self.fit_min_pixels < 2:
             raise ValueError(f"loss.fit_min_pixels must be >= 2, got {self.fit_min_pixels}")
+        if self.photometric_resolution not in ("level", "input"):
+            raise ValueError(f"loss.photometric_resolution must be 'level' or 'input', got "
+                             f"{self.photometric_resolution!r}")
 
 
 RELEASED_SELFSUP_LOSS = SelfSupLossConfig(official_border_propagation=True, released_disparity_warp=True,
@@ -176,13 +187,15 @@ def disparity_terms(
     border: int,
     released_shift: bool = False,
     scale: tuple[torch.Tensor, torch.Tensor] | None = None,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    with_smoothness: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor | None, torch.Tensor]:
     """Photometric and smoothness terms of the disparity loss at one scale.
 
     left, right ``(N, 3, H, W)``; disparity, disparity_right ``(N, 1, H, W)`` (fraction of width).
     scale: (a, b) each ``(N,)``: the warp and the stereo mask use a * d + b (both views, released
     depth_loss_left_img); the smoothness keeps the unscaled d, as released.
-    Returns (photo, smooth, stereo visibility ``(N, 1, H, W)`` bool); smooth is not yet divided by 2^s.
+    Returns (photo, smooth, stereo visibility ``(N, 1, H, W)`` bool); smooth is not yet divided by 2^s
+    (None with ``with_smoothness=False``).
     The stereo mask is always the disocclusion of the right disparity (paper supp.: O^disp from forward
     warping the right disparity), whatever ``occlusion`` the scene-flow terms use: a mask that depends
     on the estimate being trained (a left-right check on d_L) lets a wrong disparity hide itself by
@@ -195,7 +208,7 @@ def disparity_terms(
     visible = stereo_disocclusion_mask(disparity_right=disparity_right)
     reconstructed = warp_right_to_left(right, disparity, released_shift=released_shift)
     photo = photometric(image=left, reconstructed=reconstructed, mask=visible, border=border)
-    smooth = edge_aware_smoothness(field=smoothed, image=left, beta=beta)
+    smooth = edge_aware_smoothness(field=smoothed, image=left, beta=beta) if with_smoothness else None
     return photo, smooth, visible
 
 
@@ -217,13 +230,15 @@ def sceneflow_terms(
     border: int,
     propagate_border: Callable[[torch.Tensor, int], torch.Tensor],
     inside_tolerance: float = VALID_SAMPLE_TOL,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    with_smoothness: bool = True,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
     """Photometric, 3D point and 3D smoothness terms of the scene-flow loss at one scale.
 
     images ``(P, 3, H, W)``; disparities ``(P, 1, H, W)`` (fraction of width); sf ``(P, 3, H, W)`` metres;
     visible_* stereo visibility ``(P, 1, H, W)`` bool; k ``(P, 3, 3)`` valid at (H, W); baseline ``(P,)``.
     Returns (photo, point, smooth), each summed over both directions; smooth not yet divided by 2^s.
     ``inside_tolerance``: see ``warp.reconstruct`` (0 = the released exact inside test).
+    ``with_smoothness=False``: smooth is None (``sceneflow_smoothness`` computes it elsewhere).
     """
     h, w = image_src.shape[-2:]
     tol = inside_tolerance
@@ -250,9 +265,32 @@ def sceneflow_terms(
     point = masked_mean(dist_f / (norm_src + POINT_NORM_EPS), visible_f) + masked_mean(
         dist_b / (norm_tgt + POINT_NORM_EPS), visible_b)
 
-    smooth = edge_aware_smoothness(field=sf_forward, image=image_src, beta=beta, norm=norm_src) + (
-        edge_aware_smoothness(field=sf_backward, image=image_tgt, beta=beta, norm=norm_tgt))
+    smooth = None
+    if with_smoothness:
+        smooth = edge_aware_smoothness(field=sf_forward, image=image_src, beta=beta, norm=norm_src) + (
+            edge_aware_smoothness(field=sf_backward, image=image_tgt, beta=beta, norm=norm_tgt))
     return photo, point, smooth
+
+
+def sceneflow_smoothness(
+    *,
+    image_src: torch.Tensor,
+    image_tgt: torch.Tensor,
+    disparity_src: torch.Tensor,
+    disparity_tgt: torch.Tensor,
+    sf_forward: torch.Tensor,
+    sf_backward: torch.Tensor,
+    k: torch.Tensor,
+    baseline: torch.Tensor,
+    beta: float,
+) -> torch.Tensor:
+    """The 3D smoothness term of ``sceneflow_terms`` alone (same arguments and shapes), both directions."""
+    w = image_src.shape[-1]
+    fx = k[:, 0, 0]
+    norm_src = backproject(disp_to_depth(disparity_src * w, fx, baseline), k).norm(dim=1, keepdim=True)
+    norm_tgt = backproject(disp_to_depth(disparity_tgt * w, fx, baseline), k).norm(dim=1, keepdim=True)
+    return edge_aware_smoothness(field=sf_forward, image=image_src, beta=beta, norm=norm_src) + (
+        edge_aware_smoothness(field=sf_backward, image=image_tgt, beta=beta, norm=norm_tgt))
 
 
 def outer_flow_terms(
@@ -284,6 +322,16 @@ def outer_flow_terms(
     smooth = edge_aware_smoothness(field=sceneflow, image=image_src, beta=beta,
                                    norm=points.norm(dim=1, keepdim=True))
     return photo, smooth
+
+
+def outer_flow_smoothness(*, image_src, image_tgt, disparity_src, sceneflow, k, baseline,
+                          beta) -> torch.Tensor:
+    """The 3D smoothness term of ``outer_flow_terms`` alone (same arguments and shapes)."""
+    del image_tgt  # the smoothness is a property of the source view only
+    w = image_src.shape[-1]
+    points = backproject(disp_to_depth(disparity_src * w, k[:, 0, 0], baseline), k)
+    return edge_aware_smoothness(field=sceneflow, image=image_src, beta=beta,
+                                 norm=points.norm(dim=1, keepdim=True))
 
 
 def _stack_views(
@@ -327,8 +375,14 @@ def _check_inputs(left, right, k_left, baseline, disps, disps_r, output, config)
                 f"{tuple(bw.shape)}")
 
 
-def _outer_flows(*, images_l, left, disp, visible, output, s, k, baseline, photometric, beta, border):
-    """Both outer flows of every clip at scale ``s``, pooled: (photo, smooth)."""
+def _outer_flows(*, images_l, left, disp, visible, sf_forward, sf_backward, k, baseline, photometric, beta,
+                 border, with_photometric=True):
+    """Both outer flows of every clip at one resolution, pooled: (photo, smooth).
+
+    images_l ``(B, N, 3, h, w)`` centre frames, disp ``(B, N, 1, h, w)``, visible ``(B, N, 1, h, w)``,
+    sf_forward / sf_backward ``(B, S, 3, h, w)``, all at the resolution the terms are computed at.
+    ``with_photometric=False`` returns (None, smooth) and skips the photometric term.
+    """
     b, t = left.shape[:2]
     hs, ws = disp.shape[-2:]
     last = disp.shape[1] - 1
@@ -337,12 +391,19 @@ def _outer_flows(*, images_l, left, disp, visible, output, s, k, baseline, photo
     src = torch.cat([images_l[:, 0], images_l[:, -1]])
     tgt = torch.cat([outer_frames[:, 0], outer_frames[:, 1]])
     k_s = scale_intrinsics(k.to(left.dtype), ws / left.shape[-1], hs / left.shape[-2])
-    return outer_flow_terms(
-        image_src=src, image_tgt=tgt, disparity_src=torch.cat([disp[:, 0], disp[:, last]]),
-        sceneflow=torch.cat([output.sceneflow_backward[s][:, 0], output.sceneflow_forward[s][:, last]]),
-        visible_src=torch.cat([visible[:, 0], visible[:, last]]), k=torch.cat([k_s, k_s]),
-        baseline=torch.cat([baseline, baseline]).to(left.dtype), photometric=photometric, beta=beta,
-        border=border)
+    kw = dict(image_src=src, image_tgt=tgt, disparity_src=torch.cat([disp[:, 0], disp[:, last]]),
+              sceneflow=torch.cat([sf_backward[:, 0], sf_forward[:, last]]), k=torch.cat([k_s, k_s]),
+              baseline=torch.cat([baseline, baseline]).to(left.dtype), beta=beta)
+    if not with_photometric:
+        return None, outer_flow_smoothness(**kw)
+    return outer_flow_terms(**kw, visible_src=torch.cat([visible[:, 0], visible[:, last]]),
+                            photometric=photometric, border=border)
+
+
+def _upsample(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
+    """``(B, N, C, h, w)`` -> ``(B, N, C, *hw)``, bilinear (align_corners=True, as the image resize)."""
+    b, n, c = x.shape[:3]
+    return _resize(_flat(x), hw).reshape(b, n, c, *hw)
 
 
 def selfsup_loss(
@@ -395,32 +456,52 @@ def selfsup_loss(
         disp = disps[s]
         hs, ws = disp.shape[-2:]
         images_l, images_r = _resize(left_c, (hs, ws)), _resize(right_c, (hs, ws))
+        # where the image terms are computed: this scale's resolution, or the input's (photometric_resolution)
+        at_input = config.photometric_resolution == "input" and (hs, ws) != (h, w)
+        hp, wp = (h, w) if at_input else (hs, ws)
+        up = (lambda x: _upsample(x, (h, w))) if at_input else (lambda x: x)  # noqa: E731
+        photo_l, photo_r = (left_c, right_c) if at_input else (images_l, images_r)
         photo_d, smooth_d, visible = disparity_terms(
-            left=images_l, right=images_r, disparity=_flat(disp), disparity_right=_flat(disps_r[s]),
+            left=photo_l, right=photo_r, disparity=_flat(up(disp)), disparity_right=_flat(up(disps_r[s])),
             photometric=photometric, beta=beta, border=border, released_shift=config.released_disparity_warp,
-            scale=scale)
+            scale=scale, with_smoothness=not at_input)
+        if at_input:
+            smooth_d = edge_aware_smoothness(field=_flat(disp), image=images_l, beta=beta)
         smooth_d = smooth_d / 2**s
         dp_total = dp_total + weight * (photo_d + config.disp_smooth_weight * smooth_d)
 
         disp_sf = disp.detach() if detach_disparity else disp
-        images_l = images_l.reshape(b, -1, 3, hs, ws)
-        visible = propagate(visible, border).reshape(b, -1, 1, hs, ws)
-        k_s = scale_intrinsics(k_left.to(left.dtype), ws / w, hs / h).repeat_interleave(num_pairs, dim=0)
+        images_p = photo_l.reshape(b, -1, 3, hp, wp)
+        visible = propagate(visible, border).reshape(b, -1, 1, hp, wp)
+        k_p = scale_intrinsics(k_left.to(left.dtype), wp / w, hp / h).repeat_interleave(num_pairs, dim=0)
+        sf_f, sf_b = output.sceneflow_forward[s], output.sceneflow_backward[s]
         photo_f, point_f, smooth_f = sceneflow_terms(
-            image_src=_steps(images_l, layout.src), image_tgt=_steps(images_l, layout.tgt),
-            disparity_src=_steps(disp_sf, layout.src), disparity_tgt=_steps(disp_sf, layout.tgt),
-            sf_forward=_steps(output.sceneflow_forward[s], layout.sf_forward),
-            sf_backward=_steps(output.sceneflow_backward[s], layout.sf_backward),
+            image_src=_steps(images_p, layout.src), image_tgt=_steps(images_p, layout.tgt),
+            disparity_src=_steps(up(disp_sf), layout.src), disparity_tgt=_steps(up(disp_sf), layout.tgt),
+            sf_forward=_steps(up(sf_f), layout.sf_forward), sf_backward=_steps(up(sf_b), layout.sf_backward),
             visible_src=_steps(visible, layout.src), visible_tgt=_steps(visible, layout.tgt),
-            k=k_s, baseline=baseline_pairs, photometric=photometric, occlusion=occlusion, beta=beta,
-            border=border, propagate_border=propagate, inside_tolerance=config.inside_tolerance)
+            k=k_p, baseline=baseline_pairs, photometric=photometric, occlusion=occlusion, beta=beta,
+            border=border, propagate_border=propagate, inside_tolerance=config.inside_tolerance,
+            with_smoothness=not at_input)
+        images_s = images_l.reshape(b, -1, 3, hs, ws)
+        if at_input:
+            k_s = scale_intrinsics(k_left.to(left.dtype), ws / w, hs / h).repeat_interleave(num_pairs, dim=0)
+            smooth_f = sceneflow_smoothness(
+                image_src=_steps(images_s, layout.src), image_tgt=_steps(images_s, layout.tgt),
+                disparity_src=_steps(disp_sf, layout.src), disparity_tgt=_steps(disp_sf, layout.tgt),
+                sf_forward=_steps(sf_f, layout.sf_forward), sf_backward=_steps(sf_b, layout.sf_backward),
+                k=k_s, baseline=baseline_pairs, beta=beta)
         smooth_f = smooth_f / 2**s
         sf_total = sf_total + weight * (photo_f + config.point_weight * point_f
                                         + config.sf_smooth_weight * smooth_f)
         if config.outer_flow_weight and output.disparity_next is None:
-            photo_o, smooth_o = _outer_flows(images_l=images_l, left=left, disp=disp_sf, visible=visible,
-                                             output=output, s=s, k=k_left, baseline=baseline,
-                                             photometric=photometric, beta=beta, border=border)
+            common = dict(left=left, k=k_left, baseline=baseline, photometric=photometric, beta=beta,
+                          border=border)
+            photo_o, smooth_o = _outer_flows(images_l=images_p, disp=up(disp_sf), visible=visible,
+                                             sf_forward=up(sf_f), sf_backward=up(sf_b), **common)
+            if at_input:
+                _, smooth_o = _outer_flows(images_l=images_s, disp=disp_sf, visible=None, sf_forward=sf_f,
+                                           sf_backward=sf_b, with_photometric=False, **common)
             outer = photo_o + config.sf_smooth_weight * smooth_o / 2**s
             sf_total = sf_total + weight * config.outer_flow_weight * outer
             acc["sf_outer"] = acc.get("sf_outer", left.new_zeros(())) + weight * outer.detach()
