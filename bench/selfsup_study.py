@@ -1,0 +1,227 @@
+"""Self-supervised training study: settings x seeds, learning curves, one table and one picture.
+
+Each setting is a set of overrides of a base experiment YAML (``configs/experiments/``); every
+setting runs once per seed pair (run.seed, train_data.seed) through ``python -m mmsf train`` with the
+learning curve on (``--eval-shards``), then ``python -m mmsf evaluate`` scores the final checkpoint on
+a larger KITTI 2015-style set. Runs are resumable (a finished run is kept; a killed one resumes), and
+``--parallel`` runs that many trainings at once (``--threads`` each).
+
+    python bench/selfsup_study.py --study configs/study/synthetic_selfsup.yaml \\
+        --shards results/synthetic/shards --out results/study/synthetic
+
+writes OUT/<setting>/seed<k>/ (config.yaml, the run folder, metrics.json), OUT/study.json (every
+learning-curve point and final metric), OUT/study.md (the table: mean and spread over seeds) and
+OUT/study.png (Fl-all, D1-all and the flow-length ratio against steps, one colour per setting).
+"""
+
+from __future__ import annotations
+
+import argparse
+import concurrent.futures as cf
+import copy
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run from a clone without installing
+    sys.path.insert(0, str(REPO))
+
+from mmsf.training.learning_curve import _panel, read_log  # noqa: E402
+from mmsf.viz.figures import write_png  # noqa: E402
+
+COLOURS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207),
+           (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34)]
+CURVE_KEYS = ("D1", "Fl", "Fl_middle", "SF", "flow_len_ratio", "flow_cosine", "Fl_zero_motion")
+FINAL_KEYS = ("D1", "D2", "Fl", "SF", "Fl_middle", "Fl_zero_motion")
+
+
+def merge(base: dict, overrides: dict, where: str = "") -> dict:
+    """``base`` with ``overrides`` merged in (nested dicts). A key the base lacks is added: the strict
+    experiment loader of ``mmsf train`` rejects it if the config has no such field."""
+    out = copy.deepcopy(base)
+    for key, value in overrides.items():
+        nested = isinstance(value, dict) and isinstance(out.get(key), dict)
+        out[key] = merge(out[key], value, f"{where}{key}.") if nested else value
+    return out
+
+
+def load_study(path: Path) -> dict:
+    study = yaml.safe_load(path.read_text(encoding="utf-8"))
+    unknown = set(study) - {"base", "seeds", "max_steps", "common", "settings"}
+    if unknown:
+        raise KeyError(f"{path}: unknown keys {sorted(unknown)}")
+    for key in ("base", "seeds", "settings"):
+        if key not in study:
+            raise KeyError(f"{path}: missing key {key!r}")
+    return study
+
+
+def run_one(*, setting: str, seed: list[int], config: dict, args, max_steps: int | None) -> Path:
+    run_dir = args.out / setting / f"seed{seed[0]}"
+    run_dir.mkdir(parents=True, exist_ok=True)
+    cfg_path = run_dir / "config.yaml"
+    cfg_path.write_text(yaml.safe_dump(config, sort_keys=False), encoding="utf-8")
+    model_dir = run_dir / "run"
+    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    shards = args.shards
+    if not (model_dir / "final.ckpt").is_file():
+        cmd = [sys.executable, "-m", "mmsf", "train", "--config", str(cfg_path), "--out", str(model_dir),
+               "--train-shards", str(shards / "train"), "--val-shards", str(shards / "val"),
+               "--eval-shards", str(shards / args.eval_set), "--resume", "--on-config-change", "restart",
+               "--threads", str(args.threads)]
+        if max_steps:
+            cmd += ["--max-steps", str(max_steps)]
+        with open(run_dir / "train.log", "w", encoding="utf-8") as log:
+            subprocess.run(cmd, check=True, stdout=log, stderr=subprocess.STDOUT, env=env)
+    metrics = run_dir / "metrics.json"
+    if args.final_set and not metrics.is_file():
+        cmd = [sys.executable, "-m", "mmsf", "evaluate", "--checkpoint", str(model_dir / "final.ckpt"),
+               "--data", str(shards / args.final_set), "--out", str(metrics), "--quiet", "--workers", "0"]
+        with open(run_dir / "evaluate.log", "w", encoding="utf-8") as log:
+            subprocess.run(cmd, check=True, stdout=log, stderr=subprocess.STDOUT, env={**env, "OMP_NUM_THREADS":
+                           str(args.threads)})
+    return run_dir
+
+
+def final_metrics(path: Path, zero_motion_fl: float | None) -> dict[str, float]:
+    """D1/D2/Fl/SF-all (occ GT) of an evaluate metrics file, the middle step's Fl-all (clip 08..12) and
+    the zero-motion Fl-all of the same images when known."""
+    if not path.is_file():
+        return {}
+    m = json.loads(path.read_text(encoding="utf-8"))
+    out = {k: float(m["occ"][k]["all"]) for k in ("D1", "D2", "Fl", "SF")}
+    middle = m.get("diagnostics", {}).get("window_08_12", {}).get("occ", {}).get("Fl")
+    if middle is not None:
+        out["Fl_middle"] = float(middle["all"])
+    if zero_motion_fl is not None:
+        out["Fl_zero_motion"] = zero_motion_fl
+    return out
+
+
+def collect(study: dict, args) -> dict:
+    result: dict = {"settings": {}}
+    zero_motion_fl = None
+    if args.zero_motion:
+        zero = json.loads(args.zero_motion.read_text(encoding="utf-8"))
+        zero_motion_fl = float(zero["occ"]["Fl"]["all"])
+    for setting in study["settings"]:
+        runs = []
+        for seed in study["seeds"]:
+            run_dir = args.out / setting / f"seed{seed[0]}"
+            log = run_dir / "run" / "train_log.jsonl"
+            if not log.is_file():
+                continue
+            evals = read_log(log).get("eval", [])
+            curve = [{k: r[k] for k in ("step", *CURVE_KEYS) if k in r} for r in evals]
+            final = final_metrics(run_dir / "metrics.json", zero_motion_fl)
+            runs.append({"seed": seed, "curve": curve, "final": final})
+        result["settings"][setting] = {"overrides": study["settings"][setting] or {}, "runs": runs}
+    return result
+
+
+def _mean_spread(values: list[float]) -> str:
+    if not values:
+        return "–"
+    if len(values) == 1:
+        return f"{values[0]:.2f}"
+    return f"{np.mean(values):.2f} ± {np.std(values) / 2 * 2:.2f}".replace("± ", "±")
+
+
+def table(result: dict) -> str:
+    """Markdown: per setting the mean over seeds (± half the range for 2 seeds) of the final metrics."""
+    lines = ["| setting | overrides | seeds | D1-all | Fl-all | Fl-all middle step | SF-all | Fl margin over "
+             "zero motion | flow length / GT (held-out, last point) |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, entry in result["settings"].items():
+        runs = entry["runs"]
+        if not runs:
+            continue
+
+        def col(key, runs=runs):
+            return [r["final"][key] for r in runs if key in r["final"]]
+
+        margins = [r["final"]["Fl_zero_motion"] - r["final"]["Fl"] for r in runs
+                   if "Fl" in r["final"] and "Fl_zero_motion" in r["final"]]
+        ratio = [r["curve"][-1]["flow_len_ratio"] for r in runs if r["curve"] and "flow_len_ratio" in r["curve"][-1]]
+        overrides = json.dumps(entry["overrides"], separators=(",", ":")) if entry["overrides"] else "–"
+        lines.append(f"| {name} | `{overrides}` | {len(runs)} | {_mean_spread(col('D1'))} | "
+                     f"{_mean_spread(col('Fl'))} | {_mean_spread(col('Fl_middle'))} | {_mean_spread(col('SF'))} | "
+                     f"{_mean_spread(margins)} | {_mean_spread(ratio)} |")
+    return "\n".join(lines) + "\n"
+
+
+def picture(result: dict, out: Path) -> None:
+    series = {"Fl": [], "D1": [], "flow_len_ratio": []}
+    steps = [1.0]
+    for i, (name, entry) in enumerate(result["settings"].items()):
+        colour = COLOURS[i % len(COLOURS)]
+        for j, run in enumerate(entry["runs"]):
+            for key in series:
+                pts = [(p["step"], p[key]) for p in run["curve"] if key in p]
+                if not pts:
+                    continue
+                x, y = np.array([p[0] for p in pts], float), np.array([p[1] for p in pts], float)
+                steps.append(float(x.max()))
+                label = f"{name} s{run['seed'][0]}"
+                series[key].append((x, y, label, colour, j > 0))
+    x_range = (0.0, max(steps))
+    panels = [
+        _panel(series["Fl"], title="Fl-all (%), 7 held-out images, 10->11 (lower is better)", x_range=x_range,
+               y_range=(50.0, 100.0), size=(360, 980)),
+        _panel(series["D1"], title="D1-all (%)", x_range=x_range, y_range=(0.0, 100.0), size=(360, 980)),
+        _panel(series["flow_len_ratio"], title="mean |predicted flow| / |GT flow|", x_range=x_range,
+               log_y=True, size=(360, 980)),
+    ]
+    write_png(out, np.concatenate(panels, axis=0))
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    p.add_argument("--study", type=Path, required=True, help="study YAML: base, seeds, max_steps, settings")
+    p.add_argument("--shards", type=Path, required=True, help="the pipeline's shard folder (train/, val/, ...)")
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--eval-set", default="kitti2015_val", help="learning-curve shard set under --shards")
+    p.add_argument("--final-set", default="kitti2015_all", help="final evaluation shard set ('' = none)")
+    p.add_argument("--zero-motion", type=Path, default=None,
+                   help="metrics JSON of the zero-motion baseline on the final set (for the Fl margin)")
+    p.add_argument("--parallel", type=int, default=1, help="trainings at once")
+    p.add_argument("--threads", type=int, default=1, help="torch threads per training")
+    p.add_argument("--only", nargs="*", default=None, help="run only these settings")
+    p.add_argument("--collect-only", action="store_true", help="only (re)write study.json/.md/.png")
+    args = p.parse_args(argv)
+    study = load_study(args.study)
+    base = yaml.safe_load((REPO / study["base"]).read_text(encoding="utf-8"))
+    jobs = []
+    for setting, overrides in study["settings"].items():
+        if args.only is not None and setting not in args.only:
+            continue
+        for seed in study["seeds"]:
+            config = merge(merge(base, study.get("common") or {}), overrides or {})
+            config = merge(config, {"run": {"seed": seed[0]}, "train_data": {"seed": seed[1]}})
+            jobs.append((setting, seed, config))
+    if not args.collect_only:
+        with cf.ThreadPoolExecutor(max_workers=args.parallel) as pool:
+            futures = {pool.submit(run_one, setting=s, seed=seed, config=c, args=args,
+                                   max_steps=study.get("max_steps")): (s, seed) for s, seed, c in jobs}
+            for fut in cf.as_completed(futures):
+                s, seed = futures[fut]
+                try:
+                    print(f"done {s} seed {seed}: {fut.result()}", flush=True)
+                except subprocess.CalledProcessError as exc:
+                    print(f"FAILED {s} seed {seed}: {exc}", flush=True)
+    result = collect(study, args)
+    args.out.mkdir(parents=True, exist_ok=True)
+    (args.out / "study.json").write_text(json.dumps(result, indent=1), encoding="utf-8")
+    (args.out / "study.md").write_text(table(result), encoding="utf-8")
+    picture(result, args.out / "study.png")
+    print(table(result))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
