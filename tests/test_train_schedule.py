@@ -95,3 +95,22 @@ def test_device_choice_errors(monkeypatch):
     monkeypatch.setenv("WORLD_SIZE", "two")
     with pytest.raises(RuntimeError, match="WORLD_SIZE"):
         init_distributed(device_choice="cpu")
+
+
+def test_warmup_scheduler_ramps_linearly_then_follows_the_milestones():
+    param = torch.nn.Parameter(torch.zeros(1))
+    optimizer = torch.optim.Adam([param], lr=2.0)
+    scheduler = build_scheduler(optimizer, milestones=(6, 8), gamma=0.5, warmup_steps=4)
+    seen = []
+    for step in range(10):
+        lr = optimizer.param_groups[0]["lr"]
+        assert lr == pytest.approx(learning_rate_at(step=step, base_lr=2.0, milestones=(6, 8), gamma=0.5,
+                                                    warmup_steps=4))
+        seen.append(lr)
+        optimizer.step()
+        scheduler.step()
+    assert seen == pytest.approx([0.5, 1.0, 1.5, 2.0, 2.0, 2.0, 1.0, 1.0, 0.5, 0.5])
+    state = scheduler.state_dict()  # resumable like the plain schedule
+    again = build_scheduler(torch.optim.Adam([param], lr=2.0), milestones=(6, 8), gamma=0.5, warmup_steps=4)
+    again.load_state_dict(state)
+    assert again.last_epoch == scheduler.last_epoch

@@ -50,9 +50,13 @@ class ScheduleConfig:
     total_steps: int
     milestones: tuple[int, ...]
     gamma: float = 0.5
+    # Not in the paper (README "Deviations"): linear warm-up of the rate over the first N updates.
+    warmup_steps: int = 0
 
     def __post_init__(self) -> None:
         check_milestones(milestones=self.milestones, total_steps=self.total_steps, where="")
+        if not 0 <= self.warmup_steps < self.total_steps:
+            raise ValueError(f"warmup_steps must be in [0, total_steps), got {self.warmup_steps}")
         if not (math.isfinite(self.gamma) and 0 < self.gamma <= 1):
             raise ValueError(f"gamma must lie in (0, 1] (the rate is multiplied by it at each milestone), "
                              f"got {self.gamma}")

@@ -218,7 +218,8 @@ def start(
         eps=optimizer_config.eps,
         weight_decay=optimizer_config.weight_decay,
     )
-    scheduler = build_scheduler(optimizer, milestones=schedule.milestones, gamma=schedule.gamma)
+    scheduler = build_scheduler(optimizer, milestones=schedule.milestones, gamma=schedule.gamma,
+                                warmup_steps=schedule.warmup_steps)
     config_dict = to_dict(config)
     state = ckpt.TrainingState()
     found = ckpt.find_resume_checkpoint(out_dir / CHECKPOINTS) if resume else None

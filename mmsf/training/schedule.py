@@ -39,20 +39,32 @@ def check_milestones(*, milestones: Sequence[int], total_steps: int, where: str 
         raise ValueError(f"{prefix}milestone {ms[-1]} is not below total_steps {total_steps}")
 
 
-def learning_rate_at(*, step: int, base_lr: float, milestones: Sequence[int], gamma: float) -> float:
+def warmup_factor(step: int, warmup_steps: int) -> float:
+    """Linear warm-up: (step + 1) / warmup_steps for the first ``warmup_steps`` updates, then 1."""
+    return 1.0 if step >= warmup_steps else (step + 1) / warmup_steps
+
+
+def learning_rate_at(*, step: int, base_lr: float, milestones: Sequence[int], gamma: float,
+                     warmup_steps: int = 0) -> float:
     """Learning rate used for the optimizer update of iteration ``step`` (0-based).
 
     ``base_lr * gamma ** k`` with k = number of milestones <= step, so a milestone of 150k means the
-    update of step 150,000 (the 150,001st) is the first one at the reduced rate.
+    update of step 150,000 (the 150,001st) is the first one at the reduced rate; times the linear
+    warm-up factor (``warmup_factor``) when ``warmup_steps`` > 0 (not in the paper).
     """
-    return base_lr * gamma ** bisect.bisect_right(list(milestones), step)
+    return base_lr * gamma ** bisect.bisect_right(list(milestones), step) * warmup_factor(step, warmup_steps)
 
 
 def build_scheduler(
-    optimizer: torch.optim.Optimizer, *, milestones: Sequence[int], gamma: float
-) -> torch.optim.lr_scheduler.MultiStepLR:
-    """MultiStepLR stepped once per iteration (call ``scheduler.step()`` after each ``optimizer.step()``)."""
-    return torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=list(milestones), gamma=gamma)
+    optimizer: torch.optim.Optimizer, *, milestones: Sequence[int], gamma: float, warmup_steps: int = 0
+) -> torch.optim.lr_scheduler.LRScheduler:
+    """The per-iteration schedule (call ``scheduler.step()`` after each ``optimizer.step()``): MultiStepLR
+    (the paper's), or with ``warmup_steps`` > 0 the same milestones behind a linear warm-up (LambdaLR)."""
+    if warmup_steps <= 0:
+        return torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=list(milestones), gamma=gamma)
+    ms = list(milestones)
+    return torch.optim.lr_scheduler.LambdaLR(
+        optimizer, lambda step: gamma ** bisect.bisect_right(ms, step) * warmup_factor(step, warmup_steps))
 
 
 def detach_disparity_at(*, step: int, detach_steps: int) -> bool:
