@@ -70,7 +70,10 @@ schedule:                 # the paper's milestones at 150/400, 250/400, 300/400,
   milestones: [225, 375, 450, 525]
   gamma: 0.5
 
-detach_steps: 150         # "the first 2 epochs" = 2 x epoch_samples
+# The whole run (paper: "the first 2 epochs", which would be 150 steps here). Measured (README "Results",
+# bench/selfsup_study.py): once the scene-flow loss's gradient reaches the disparity, runs this short
+# fall into zero scene flow (flow length 4-7 % of the GT's within 75-150 steps) in 2 of 3 seeds.
+detach_steps: 600
 
 run:
   seed: 1

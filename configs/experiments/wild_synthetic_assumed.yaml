@@ -69,7 +69,7 @@ schedule:
   milestones: [18]
   gamma: 0.5
 
-detach_steps: 0           # starts from a trained disparity decoder
+detach_steps: 24          # the whole run, as the synthetic self-supervised recipe (README "Results")
 
 run:
   seed: 1

@@ -149,7 +149,7 @@ def _nice_ticks(lo: float, hi: float, count: int = 5) -> list[float]:
     return [first + i * step for i in range(int((hi - first) / step + 1e-9) + 1)]
 
 
-def _panel(series, *, title: str, x_range, y_range=None, size=(340, 760), log_y=False) -> np.ndarray:
+def chart(series, *, title: str, x_range, y_range=None, size=(340, 760), log_y=False) -> np.ndarray:
     """One chart (RGB uint8): ``series`` = [(x, y, label, rgb, dashed)]."""
     h, w = size
     img = np.full((h, w, 3), 255, np.uint8)
@@ -235,11 +235,11 @@ def render_log(records: dict[str, list[dict]]) -> np.ndarray:
         loss.append((*_series(val, "total"), "val loss", (214, 39, 40), False))
     elif any("SF" in r for r in val):  # fine-tuning validates SF-all (%)
         loss.append((*_series(val, "SF"), "val SF-all (%)", (214, 39, 40), True))
-    panels = [_panel(loss, title="loss (log scale)", x_range=x_range, log_y=True)]
+    panels = [chart(loss, title="loss (log scale)", x_range=x_range, log_y=True)]
     if evals:
         curves = [(*_series(evals, key), label, rgb, dashed) for key, label, rgb, dashed in EVAL_CURVES
                   if any(key in r for r in evals)]
-        panels.append(_panel(curves, title="KITTI devkit outliers (occ GT, %), held-out images",
+        panels.append(chart(curves, title="KITTI devkit outliers (occ GT, %), held-out images",
                              x_range=x_range, y_range=(0.0, 100.0)))
     return np.concatenate(panels, axis=0)
 
