@@ -134,7 +134,8 @@ def _mean_spread(values: list[float]) -> str:
 
 
 def table(result: dict) -> str:
-    """Markdown: per setting the mean over seeds (± half the range for 2 seeds) of the final metrics."""
+    """Markdown: per setting the mean over seeds (± half their range) of the final metrics (or, for runs
+    without a final evaluation, of the learning curve's last point on the held-out images)."""
     lines = ["| setting | overrides | seeds | D1-all | Fl-all | Fl-all middle step | SF-all | Fl margin over "
              "zero motion | flow length / GT (held-out, last point) |",
              "|---|---|---|---|---|---|---|---|---|"]
@@ -143,15 +144,20 @@ def table(result: dict) -> str:
         if not runs:
             continue
 
-        def col(key, runs=runs):
-            return [r["final"][key] for r in runs if key in r["final"]]
+        def scores(run):  # the final evaluation, else the learning curve's last point
+            return run["final"] or (run["curve"][-1] if run["curve"] else {})
 
-        margins = [r["final"]["Fl_zero_motion"] - r["final"]["Fl"] for r in runs
-                   if "Fl" in r["final"] and "Fl_zero_motion" in r["final"]]
+        def col(key, runs=runs):
+            return [scores(r)[key] for r in runs if key in scores(r)]
+
+        margins = [scores(r)["Fl_zero_motion"] - scores(r)["Fl"] for r in runs
+                   if "Fl" in scores(r) and "Fl_zero_motion" in scores(r)]
+        steps = sorted({str(r["curve"][-1]["step"]) for r in runs if r["curve"]})
         ratio = [r["curve"][-1]["flow_len_ratio"] for r in runs
                  if r["curve"] and "flow_len_ratio" in r["curve"][-1]]
         overrides = json.dumps(entry["overrides"], separators=(",", ":")) if entry["overrides"] else "–"
-        lines.append(f"| {name} | `{overrides}` | {len(runs)} | {_mean_spread(col('D1'))} | "
+        where = "final" if all(r["final"] for r in runs) else f"step {'/'.join(steps)}, held-out"
+        lines.append(f"| {name} | `{overrides}` | {len(runs)} ({where}) | {_mean_spread(col('D1'))} | "
                      f"{_mean_spread(col('Fl'))} | {_mean_spread(col('Fl_middle'))} | "
                      f"{_mean_spread(col('SF'))} | "
                      f"{_mean_spread(margins)} | {_mean_spread(ratio)} |")
