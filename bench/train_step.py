@@ -2,7 +2,8 @@
 
 Measures, side by side in one run on the same random clip: a self-supervised step (left pass with
 gradients + right-view pass under no_grad + loss + backward + Adam) and a fine-tuning step on a clip with
-ground truth (the same plus the flipped pass with gradients and the supervised terms).
+ground truth (the same plus the flipped pass with gradients and the supervised terms); then the split of
+the self-supervised step into its parts (the same calls as ``SelfSupStep``, timed one by one).
 
     .venv/bin/python bench/train_step.py [--steps 3] [--threads N] [--config EXPERIMENT.yaml]
 """
@@ -17,9 +18,11 @@ import torch
 
 from mmsf.config import load_config
 from mmsf.data.loading.batch import ClipBatch, KittiGT
-from mmsf.losses import FinetuneLossConfig
+from mmsf.losses import FinetuneLossConfig, selfsup_loss
 from mmsf.models import build_model
+from mmsf.models.postprocess import flipped_forward
 from mmsf.training.config import ExperimentConfig
+from mmsf.training.fit import as_float32
 from mmsf.training.self_supervised import SelfSupStep
 from mmsf.training.semi_supervised import FinetuneStep
 
@@ -76,6 +79,35 @@ def seconds_per_step(step_module, batch, steps: int) -> float:
     return (time.perf_counter() - start) / steps
 
 
+def selfsup_split(model, loss_config, batch: ClipBatch, steps: int) -> dict[str, float]:
+    """Mean seconds of each part of a self-supervised step: left forward (with gradients), right-view
+    forward (no_grad), loss, backward, Adam update."""
+    optimizer = torch.optim.Adam(model.parameters(), lr=1e-5)
+    parts: dict[str, float] = {}
+
+    def timed(name, fn):
+        start = time.perf_counter()
+        out = fn()
+        parts[name] = parts.get(name, 0.0) + time.perf_counter() - start
+        return out
+
+    for i in range(steps + 1):
+        if i == 1:  # the first round is the warm-up
+            parts.clear()
+        optimizer.zero_grad(set_to_none=True)
+        output = timed("forward (left, with gradients)", lambda: as_float32(model(batch.left, batch.k_left)))
+        with torch.no_grad():
+            right = timed("forward (right view, no_grad)",
+                          lambda: flipped_forward(model, batch.right, batch.k_right))
+        total, _ = timed("loss", lambda out=output, r=right: selfsup_loss(
+            left=batch.left, right=batch.right, k_left=batch.k_left, output=out,
+            disparity_right=[d.float() for d in r.disparity], baseline=batch.baseline,
+            detach_disparity=False, config=loss_config))
+        timed("backward", total.backward)
+        timed("optimizer", optimizer.step)
+    return {name: t / steps for name, t in parts.items()}
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=ROOT / "configs/experiments/synthetic_selfsup.yaml")
@@ -100,6 +132,11 @@ def main() -> None:
     print(f"self-supervised step: {selfsup:.3f} s ({1 / selfsup:.2f} steps/s)")
     print(f"fine-tuning step (KITTI clip): {finetune:.3f} s ({1 / finetune:.2f} steps/s)")
     print(f"ratio fine-tuning / self-supervised: {finetune / selfsup:.2f}")
+    split = selfsup_split(model, cfg.loss, clip(h, w, with_gt=False), args.steps)
+    whole = sum(split.values())
+    print(f"self-supervised step, split ({whole:.3f} s in all):")
+    for name, t in split.items():
+        print(f"  {name:32s} {t:.3f} s  {100 * t / whole:5.1f} %")
 
 
 if __name__ == "__main__":
