@@ -1,12 +1,12 @@
-# The synthetic recipe's study (README "Results"): each setting twice, seed pairs (run.seed, loader
+# The synthetic recipe's study (README "Results"): each setting with the seed pairs (run.seed, loader
 # seed) (1, 2) and (2, 3); 600 steps; learning curve every 150 steps on the 7 held-out ids, final
-# evaluation on all 40 KITTI 2015-style scenes.
+# evaluation on all 40 KITTI 2015-style scenes:
 #   .venv/bin/python bench/selfsup_study.py --study configs/study/synthetic_selfsup.yaml \
 #       --shards results/synthetic/shards --out results/study/synthetic_selfsup \
 #       --zero-motion results/synthetic/eval/baseline_constant/all/metrics.json --parallel 2
 base: configs/experiments/synthetic_selfsup.yaml
 seeds: [[1, 2], [2, 3]]
 settings:
-  recipe: {}
-  level_loss: {loss: {photometric_resolution: level}}
-  released_loss: {loss: {outer_flow_weight: 0.0}}
+  recipe: {}                                      # detach for the whole run
+  paper_detach: {detach_steps: 150}               # the paper's window ("the first 2 epochs")
+  released_loss: {loss: {outer_flow_weight: 0.0}} # without the outer-flow term

@@ -266,9 +266,14 @@ def sceneflow_terms(
 
     smooth = None
     if with_smoothness:
-        smooth = edge_aware_smoothness(field=sf_forward, image=image_src, beta=beta, norm=norm_src) + (
-            edge_aware_smoothness(field=sf_backward, image=image_tgt, beta=beta, norm=norm_tgt))
+        smooth = _both_smoothness(sf_forward, sf_backward, image_src, image_tgt, norm_src, norm_tgt, beta)
     return photo, point, smooth
+
+
+def _both_smoothness(sf_forward, sf_backward, image_src, image_tgt, norm_src, norm_tgt, beta) -> torch.Tensor:
+    """3D smoothness of both directions, each normalised by its source points' distance."""
+    return edge_aware_smoothness(field=sf_forward, image=image_src, beta=beta, norm=norm_src) + (
+        edge_aware_smoothness(field=sf_backward, image=image_tgt, beta=beta, norm=norm_tgt))
 
 
 def sceneflow_smoothness(
@@ -288,8 +293,7 @@ def sceneflow_smoothness(
     fx = k[:, 0, 0]
     norm_src = backproject(disp_to_depth(disparity_src * w, fx, baseline), k).norm(dim=1, keepdim=True)
     norm_tgt = backproject(disp_to_depth(disparity_tgt * w, fx, baseline), k).norm(dim=1, keepdim=True)
-    return edge_aware_smoothness(field=sf_forward, image=image_src, beta=beta, norm=norm_src) + (
-        edge_aware_smoothness(field=sf_backward, image=image_tgt, beta=beta, norm=norm_tgt))
+    return _both_smoothness(sf_forward, sf_backward, image_src, image_tgt, norm_src, norm_tgt, beta)
 
 
 def outer_flow_terms(
