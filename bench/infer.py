@@ -26,21 +26,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+from common import parse_size, sync  # bench/common.py
 
 from mmsf.evaluation import infer_engine, inference
 from mmsf.models import build_model
 from mmsf.synth.render import render_image
 from mmsf.synth.scene import make_drive_scene
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    h, w = text.lower().split("x")
-    return int(h), int(w)
-
-
-def sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
 
 
 def write_sequence(folder: Path, *, frames: int, hw: tuple[int, int]) -> np.ndarray:

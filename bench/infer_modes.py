@@ -24,16 +24,12 @@ import cv2
 import h5py
 import numpy as np
 import torch
+from common import parse_size  # bench/common.py
 
 from mmsf.evaluation import infer_engine, inference, metrics, model_and_data
 from mmsf.evaluation.temporal import temporal_consistency_sums
 from mmsf.synth.render import render_image, scene_flow_ground_truth
 from mmsf.synth.scene import make_drive_scene
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    h, w = text.lower().split("x")
-    return int(h), int(w)
 
 
 def frame_gt(gt) -> metrics.FrameGT:

@@ -17,19 +17,10 @@ import resource
 import time
 
 import torch
+from common import parse_size, sync  # bench/common.py
 from torch import nn
 
 from mmsf.models import build_model
-
-
-def parse_size(text: str) -> tuple[int, int]:
-    h, w = text.lower().split("x")
-    return int(h), int(w)
-
-
-def sync(device: torch.device) -> None:
-    if device.type == "cuda":
-        torch.cuda.synchronize()
 
 
 def timed_pair(fn_a, fn_b, device: torch.device, repeats: int) -> tuple[float, float, float]:
