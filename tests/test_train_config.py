@@ -59,6 +59,20 @@ def test_synthetic_recipes_load():
     assert selfsup.train_data.height * selfsup.train_data.width <= 96 * 320
 
 
+def test_long_recipe_is_the_main_recipe_run_longer():
+    """configs/pipeline_long.yaml's experiment differs from the main one only in length and cadence."""
+    main = load_config(EXPERIMENTS / "synthetic_selfsup.yaml", ExperimentConfig)
+    long = load_config(EXPERIMENTS / "synthetic_selfsup_long.yaml", ExperimentConfig)
+    assert long.schedule.total_steps == 5 * main.schedule.total_steps
+    assert long.schedule.milestones == tuple(5 * m for m in main.schedule.milestones)
+    assert long.detach_steps == long.schedule.total_steps and main.detach_steps == main.schedule.total_steps
+    assert (long.model, long.loss, long.optimizer, long.train_data) == (
+        main.model, main.loss, main.optimizer, main.train_data,
+    )
+    pipeline = yaml.safe_load((EXPERIMENTS.parent / "pipeline_long.yaml").read_text())
+    assert pipeline["train"]["experiment"] == "configs/experiments/synthetic_selfsup_long.yaml"
+
+
 def test_unknown_key_names_the_key_and_file(tmp_path):
     data = yaml.safe_load((EXPERIMENTS / "synthetic_selfsup.yaml").read_text())
     data["run"]["ckpt_every"] = 5

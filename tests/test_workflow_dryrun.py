@@ -7,7 +7,7 @@ import re
 import pytest
 from workflow_helpers import CONFIGS, REPO, job_counts, snakemake, write_config
 
-PIPELINE_CONFIGS = ["pipeline.yaml", "pipeline_kitti.yaml", "pipeline_test.yaml"]
+PIPELINE_CONFIGS = ["pipeline.yaml", "pipeline_long.yaml", "pipeline_kitti.yaml", "pipeline_test.yaml"]
 
 
 def shell_commands(stdout: str) -> list[str]:

@@ -1,5 +1,5 @@
 # Semi-supervised fine-tuning on the synthetic world's KITTI 2015-layout set, sized for a 2-core CPU
-# (64x208 network input, 300 iterations; the paper's 45k-step schedule shape and learning rate). A
+# (64x208 network input, 200 iterations; the paper's 45k-step schedule shape and learning rate). A
 # higher rate (2e-4) collapsed the finest disparity to zero within 100 steps in our runs.
 # Loaded strictly by `mmsf finetune --config` (mmsf.training.config.FinetuneConfig).
 
@@ -79,8 +79,8 @@ optimizer:
   weight_decay: 0.0
 
 schedule:                 # the paper's 10/45, 20/45, 30/45, 35/45, 40/45 milestones
-  total_steps: 300
-  milestones: [67, 133, 200, 233, 267]
+  total_steps: 200
+  milestones: [44, 89, 133, 156, 178]
   gamma: 0.5
 
 detach_steps: 0

@@ -1,7 +1,7 @@
 # Self-supervised training on the embedded synthetic world (configs/pipeline.yaml), sized for a 2-core
 # CPU: the paper's recipe (model, loss, optimizer, schedule shape) at half the synthetic resolution
-# (128x416 rendered -> 64x208 network input) and 600 of the paper's 400k iterations (~3 s/step on a
-# busy 2-core CPU with --threads 1, so ~30 min). Loaded strictly by
+# (128x416 rendered -> 64x208 network input) and 600 of the paper's 400k iterations (~1.2 s/step on
+# 2 quiet cores with --threads 2, about 13 min with the learning curve). Loaded strictly by
 # `mmsf train --config` (mmsf.training.config.ExperimentConfig).
 
 model:
