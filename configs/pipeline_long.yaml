@@ -1,7 +1,8 @@
 # mmsf pipeline configuration: the long run on the embedded synthetic world, for a 2-core CPU that can be
 # left running (`bash scripts/pipeline.sh --configfile configs/pipeline_long.yaml`, about 1.5 hours):
 # the default run (configs/pipeline.yaml) with 14 instead of 10 raw drives and 3000 instead of 600
-# self-supervised steps (configs/experiments/synthetic_selfsup_long.yaml).
+# self-supervised steps (configs/experiments/synthetic_selfsup_long.yaml), and 240 instead of 24 steps of
+# training in the wild (configs/experiments/wild_synthetic_long*.yaml).
 # Validated against workflow/schemas/pipeline.schema.yaml (unknown keys are errors).
 # It only says which data feed which experiments; hyperparameters live in configs/experiments/.
 # Relative repository paths (experiments, manifests, scene lists) resolve against the repository;
@@ -131,9 +132,9 @@ wild:
   # assumed 0.54 m / f = 700 px camera (R/models/wild_assumed); both and the self-supervised model are
   # evaluated on videos of unknown calibration (R/eval/wild/metrics.json). Needs wsvd.enabled.
   enabled: true
-  experiment: configs/experiments/wild_synthetic.yaml
+  experiment: configs/experiments/wild_synthetic_long.yaml
   # The assumed-camera reference run (null = none).
-  reference_experiment: configs/experiments/wild_synthetic_assumed.yaml
+  reference_experiment: configs/experiments/wild_synthetic_long_assumed.yaml
   test:
     # synthetic: held-out videos rendered with their own seed, a random camera each, and ground truth;
     # folder: `path` holds videos/<id>.mp4 (side by side) and gt/<id>.npz; none: no evaluation.

@@ -8,8 +8,15 @@ import torch
 
 from mmsf.losses import SelfSupLossConfig, selfsup_loss
 from mmsf.models import build_model
-from mmsf.models.checkpoint import save_checkpoint
-from mmsf.models.wild import convention_intrinsics, inference_camera, is_up_to_scale, stereo_pseudo_disparity
+from mmsf.models.checkpoint import read_checkpoint, save_checkpoint
+from mmsf.models.wild import (
+    convention_intrinsics,
+    inference_camera,
+    is_up_to_scale,
+    logit_statistics,
+    set_normalization,
+    stereo_pseudo_disparity,
+)
 
 H, W = 32, 64
 
@@ -25,15 +32,47 @@ def test_wild_preset_normalises_the_disparity_logit_per_image():
     wild.load_state_dict(plain.state_dict())  # same weights: --init from a self-supervised model works
     spread, centre = torch.tensor([5.0, 0.2]).view(2, 1, 1, 1), torch.tensor([3.0, -1.0]).view(2, 1, 1, 1)
     logit = torch.randn(2, 1, 8, 12) * spread + centre
-    norm = torch.logit(wild._disparity(logit) / 0.3, eps=0).double()
+    norm = torch.logit(wild._disparity(logit, 0) / 0.3, eps=0).double()
     assert torch.allclose(norm.mean(dim=(1, 2, 3)), torch.zeros(2, dtype=torch.float64), atol=1e-4)
     std = norm.std(dim=(1, 2, 3), unbiased=False)
     assert torch.allclose(std, torch.ones(2, dtype=torch.float64), atol=1e-3)
     assert torch.equal(norm.flatten(1).argsort(dim=1), logit.flatten(1).argsort(dim=1))  # order kept
-    assert torch.allclose(plain._disparity(logit), torch.sigmoid(logit) * 0.3)
+    assert torch.allclose(plain._disparity(logit, 0), torch.sigmoid(logit) * 0.3)
     frames = torch.rand(1, 3, 3, H, W)
     with torch.no_grad():
         assert not torch.allclose(wild(frames, _k(1)).disparity[0], plain(frames, _k(1)).disparity[0])
+
+
+def test_calibration_starts_the_wild_model_from_its_initialising_model(tmp_path):
+    torch.manual_seed(0)
+    plain, wild = build_model("mmsf"), build_model("wild")
+    wild.load_state_dict(plain.state_dict())  # no affine in the plain weights: the released (1, 0)
+    assert torch.equal(wild.disparity_logit_affine, torch.tensor([[1.0, 0.0]]).repeat(len(wild.decoders), 1))
+    frames, k = torch.rand(2, 5, 3, H, W), _k(2)
+    sums = logit_statistics(wild, frames, k)
+    assert wild.disparity_normalization  # switched back on after the probe
+    assert {n for n in sums} == {f"{s}/{lvl}" for s in ("std", "mean") for lvl in range(len(wild.decoders))}
+    assert all(count == 2 * 3 for _, count in sums.values())  # 2 clips x 3 triplets per level
+
+    def log_error(model):
+        with torch.no_grad():
+            ref, out = plain(frames, k).disparity, model(frames, k).disparity
+        return [float((torch.log(o) - torch.log(r)).abs().mean()) for o, r in zip(out, ref)]
+
+    before = log_error(wild)
+    affine = set_normalization(wild, {n: total / count for n, (total, count) in sums.items()})
+    after = log_error(wild)
+    assert (affine[:, 0] > 0).all() and not torch.equal(affine, torch.tensor([[1.0, 0.0]]).repeat(4, 1))
+    assert all(a < 0.35 * b for a, b in zip(after, before)), (before, after)  # finest 0.29 -> 0.08
+    save_checkpoint(path=tmp_path / "w.ckpt", model=wild)  # the affine is part of the weights
+    again = build_model("wild")
+    again.load_state_dict(read_checkpoint(tmp_path / "w.ckpt")["state_dict"])
+    assert torch.equal(again.disparity_logit_affine, affine)
+    bad = {n: (total / count) * (-1 if n.startswith("std") else 1) for n, (total, count) in sums.items()}
+    with pytest.raises(ValueError, match="not usable"):
+        set_normalization(wild, bad)
+    with pytest.raises(ValueError, match="no disparity normalisation"):
+        logit_statistics(plain, frames, k)
 
 
 def test_is_up_to_scale_for_models_specs_and_checkpoints(tmp_path):

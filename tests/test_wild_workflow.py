@@ -7,7 +7,10 @@ from __future__ import annotations
 import json
 
 import pytest
+import torch
 from workflow_helpers import job_counts, snakemake, write_config
+
+from mmsf.models.checkpoint import read_checkpoint
 
 WSVD = {"enabled": True, "source": "synthetic", "path": None, "clips": None,
         "config": "configs/curation/wsvd_synthetic.yaml", "shards": 1, "seed": 0, "jobs": 1,
@@ -71,5 +74,7 @@ def test_wild_rules_run_for_real(tmp_path):
     log_lines = (run / "models" / "wild" / "train_log.jsonl").read_text().splitlines()
     wild_log = [json.loads(line) for line in log_lines]
     assert any("fit_a" in entry for entry in wild_log)  # the disparity scale fit ran in training
+    affine = read_checkpoint(run / "models" / "wild" / "final.ckpt")["state_dict"]["disparity_logit_affine"]
+    assert affine.shape == (4, 2) and not torch.equal(affine[:, 0], torch.ones(4))  # calibrated at --init
     again = snakemake("--cores", "1", target, workdir=tmp_path, configfile=config)
     assert "Nothing to be done" in again.stdout + again.stderr

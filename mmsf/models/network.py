@@ -128,6 +128,14 @@ class _SceneFlowBase(nn.Module):
         # ``--calculate_disparity_scale``): the disparity logit is layer-normalised over (C, H, W) per sample
         # before the sigmoid, so the output is on a fixed, normalised scale (``mmsf.models.wild``).
         self.disparity_normalization = disparity_normalization
+        if disparity_normalization:
+            # Per decoding level (coarsest first) the fixed (std, mean) the normalised logit is given:
+            # (1, 0) is the released layer norm; ``mmsf.models.wild.calibrate_normalization`` sets the
+            # initialising model's logit statistics, so that a model initialised from one trained without
+            # the normalisation starts from what that model predicts (README "Deviations").
+            affine = torch.tensor([[1.0, 0.0]]).repeat(len(decoders), 1)
+            self.register_buffer("disparity_logit_affine", affine)
+            self._register_load_state_dict_pre_hook(_identity_affine_if_missing, with_module=True)
 
     def _check_inputs(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> None:
         if not isinstance(frames, torch.Tensor) or frames.ndim != 5 or frames.shape[2] != 3:
@@ -203,12 +211,20 @@ class _SceneFlowBase(nn.Module):
         (warped_n,) = normalize_features([warped])
         return self._correlate(_cat(*reference_n), warped_n), (sf, disp, feat)
 
-    def _disparity(self, logit: torch.Tensor) -> torch.Tensor:
+    def _disparity(self, logit: torch.Tensor, lvl: int) -> torch.Tensor:
         logit = at_least_float32(logit)
         if self.disparity_normalization:
             # released run_multi: nn.LayerNorm(dp_1.size()[1:], elementwise_affine=False) (eps 1e-5)
-            logit = F.layer_norm(logit, logit.shape[1:])
+            std, mean = self.disparity_logit_affine[lvl]
+            logit = F.layer_norm(logit, logit.shape[1:]) * std + mean
         return torch.sigmoid(logit) * self.disparity_scale
+
+
+def _identity_affine_if_missing(module: _SceneFlowBase, state_dict, prefix, *_args) -> None:
+    """Weights of a model without ``disparity_logit_affine`` (trained without the normalisation, or with
+    the released layer norm) load into a normalised one with the identity (1, 0) of every level."""
+    identity = torch.tensor([[1.0, 0.0]]).repeat(len(module.decoders), 1)
+    state_dict.setdefault(prefix + "disparity_logit_affine", identity)
 
 
 def _stack(steps: list[list[torch.Tensor]]) -> list[torch.Tensor]:
@@ -351,7 +367,7 @@ class MultiFrameSceneFlow(_SceneFlowBase):
             # Estimates stay float32 under autocast: they feed geometry and the losses.
             res = at_least_float32(res)
             sf = res if lvl == 0 else sf + res
-            disp = self._disparity((logit[:b] + logit[b:]) / 2)
+            disp = self._disparity((logit[:b] + logit[b:]) / 2, lvl)
             out_sf.append(sf)
             out_d.append(disp)
             levels.append(_LevelState(hidden=feat, cell=cell) if decoder.recurrent else None)
@@ -419,7 +435,7 @@ class TwoFrameSceneFlow(_SceneFlowBase):
             # Estimates stay float32 under autocast: they feed geometry and the losses.
             res = at_least_float32(res)
             sf = res if lvl == 0 else sf + res
-            disp = self._disparity(logit)
+            disp = self._disparity(logit, lvl)
             for acc, x in zip(out, (sf[:b], sf[b:], disp[:b], disp[b:])):
                 acc.append(x)
         return out

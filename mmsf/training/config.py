@@ -23,6 +23,15 @@ class ModelConfig:
 
     preset: str = "mmsf"
     overrides: dict[str, Any] = field(default_factory=dict)
+    # A model with the disparity normalisation (preset ``wild``) initialised (--init) from one without it:
+    # the normalised logit gets the initialising model's per-level logit std and mean, measured on this
+    # many training clips (mmsf.models.wild.logit_statistics / set_normalization); 0 = the released (1, 0).
+    normalization_calibration_clips: int = 16
+
+    def __post_init__(self) -> None:
+        if self.normalization_calibration_clips < 0:
+            raise ValueError(f"model.normalization_calibration_clips must be >= 0, "
+                             f"got {self.normalization_calibration_clips}")
 
 
 @dataclass(frozen=True)

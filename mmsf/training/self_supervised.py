@@ -25,7 +25,7 @@ from mmsf.losses import SelfSupLossConfig, selfsup_loss
 from mmsf.losses.selfsup import disparity_frames
 from mmsf.models import build_model
 from mmsf.models.postprocess import flipped_forward
-from mmsf.models.wild import fit_batch_scale
+from mmsf.models.wild import fit_batch_scale, is_up_to_scale, logit_statistics, set_normalization
 from mmsf.training.config import ExperimentConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects
 from mmsf.training.fit import (
@@ -153,6 +153,15 @@ def train(
     if init is not None:
         init_weights(model, init)  # initialising is not resuming: the schedule starts at step 0
     model = place_model(model, info.device, channels_last=channels_last)
+    clips = config.model.normalization_calibration_clips
+    if init is not None and clips > 0 and is_up_to_scale(model) and not is_up_to_scale(init):
+        # mmsf.models.wild: start the normalised model from what the initialising model predicts
+        means = mean_over_clips(shard_urls(train_shards), config.val_data,
+                                lambda batch: logit_statistics(model, batch.left, batch.k_left),
+                                max_clips=clips, info=info)
+        affine = set_normalization(model, means)
+        log.info("disparity normalisation calibrated on %d clips of %s: per-level logit (std, mean) %s",
+                 clips, train_shards, [(round(a, 3), round(b, 3)) for a, b in affine.tolist()])
     step_module = SelfSupStep(model, loss_config=config.loss, amp=amp)
 
     validate = None

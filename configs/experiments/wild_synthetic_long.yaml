@@ -1,0 +1,84 @@
+# The long pipeline's training in the wild (configs/pipeline_long.yaml): wild_synthetic.yaml for 240
+# instead of 24 steps (20 passes over its dozen curated clips), the milestone scaled. A layer-
+# normalised disparity forces every decoding level's logit to one fixed mean and spread, which the
+# initialising model's intermediate levels are far from; the network needs steps to adapt (README
+# "Results"). `wild_synthetic_long_assumed.yaml` is its assumed-camera reference.
+
+model:
+  preset: wild            # mmsf + layer-normalised disparity logits (disparity up to scale)
+  overrides: {}
+
+train_data:               # mmsf.data.loading.loader.LoaderConfig
+  frames: 5
+  height: 64
+  width: 96
+  crop_hw: null
+  augment: true
+  photometric_p: 0.5
+  scale_range: [0.93, 1.0]
+  max_translation: 0.07
+  flip_p: 0.5
+  shuffle_buffer: 20
+  batch_size: 1
+  num_workers: 1
+  resampled: true
+  epoch_samples: 12       # the curated synthetic set holds a dozen 5-frame sequences
+  strict: true
+  seed: 2
+
+val_data:                 # unused: the curated videos have no validation split (no --val-shards)
+  frames: 5
+  height: 64
+  width: 96
+  crop_hw: null
+  augment: false
+  photometric_p: 0.0
+  scale_range: [1.0, 1.0]
+  max_translation: 0.0
+  flip_p: 0.0
+  shuffle_buffer: 0
+  batch_size: 1
+  num_workers: 0
+  resampled: false
+  epoch_samples: null
+  strict: true
+  seed: 0
+
+loss:                     # mmsf.losses.SelfSupLossConfig
+  photometric: occ_census
+  occlusion: disocclusion
+  scale_weights: [4.0, 2.0, 1.0, 1.0]
+  disp_smooth_weight: 0.1
+  point_weight: 0.2
+  sf_smooth_weight: 1000.0
+  smooth_beta: 150.0
+  census_border: 3
+  official_border_propagation: false
+  outer_flow_weight: 1.0  # as the synthetic self-supervised recipe (README "Deviations")
+  # The in-the-wild switch: the disparity term sees a * d + b, fitted per stereo pair against the
+  # network's own left -> right flow; the scene-flow terms use the normalised d with the assumed camera.
+  disparity_fit: true
+  fit_min_pixels: 64
+
+optimizer:
+  lr: 1.0e-4
+  betas: [0.9, 0.999]
+  eps: 1.0e-8
+  weight_decay: 0.0
+
+schedule:
+  total_steps: 240
+  milestones: [180]
+  gamma: 0.5
+
+detach_steps: 240          # the whole run, as the synthetic self-supervised recipe (README "Results")
+
+run:
+  seed: 1
+  log_interval: 20
+  ckpt_interval: 60
+  val_interval: 0
+  val_clips: null
+  image_every: 0
+  amp: null
+  channels_last: null
