@@ -89,12 +89,14 @@ class PredictionWriter:
     ``attrs``: file attributes, set at once (``update_attrs`` adds more before ``close``).
     ``compression``: "gzip" (shuffle + deflate at ``compression_level`` 0-9, readable by any HDF5 reader),
     "lzf" (h5py's own filter: ~2x faster, readable wherever h5py is) or None (uncompressed, fastest).
-    ``threads``: gzip compression threads per frame. Use as a context manager, or call ``close()`` (keeps
+    ``threads``: gzip compression threads per frame (None: the CPUs this process may use minus one for
+    the caller, at least 1 and at most 4: on 2 cores more threads take the CPU from the network's thread
+    instead of using a free one). Use as a context manager, or call ``close()`` (keeps
     the file) / ``abort()`` (removes the temporary file); leaving the block with an exception aborts.
     """
 
     def __init__(self, path: str | os.PathLike, *, attrs: dict | None = None, compression_level: int = 1,
-                 threads: int = 4, compression: str | None = "gzip") -> None:
+                 threads: int | None = None, compression: str | None = "gzip") -> None:
         if not 0 <= compression_level <= 9:
             raise ValueError(f"compression_level must be 0..9, got {compression_level}")
         if compression not in ("gzip", "lzf", None):
@@ -106,11 +108,14 @@ class PredictionWriter:
         os.close(fd)
         self.tmp_path = Path(tmp)
         self._level = compression_level
+        if threads is None:
+            threads = min(4, max(1, len(os.sched_getaffinity(0)) - 1))
         self._pool = ThreadPoolExecutor(max_workers=max(1, threads), thread_name_prefix="h5io")
         self._file = h5py.File(self.tmp_path, "w")
         self._file.attrs["format"] = FORMAT
         self._file.attrs["format_version"] = FORMAT_VERSION
         self._keys: dict[str, str] | None = None  # dataset name -> "array" | "str" | "int"
+        self._datasets: dict[str, h5py.Dataset] = {}  # open handles (a lookup by name costs ~30 us)
         self._hw: tuple[int, int] | None = None  # frame size of the chunks
         self._dtypes: dict[str, np.dtype] = {}  # stored dtype of each map
         self.frames = 0
@@ -139,14 +144,14 @@ class PredictionWriter:
             typed = [a.astype(self._dtypes[k], copy=False) for k, a in arrays.items()]
             compressed = dict(zip(arrays, self._pool.map(lambda a: _shuffle_deflate(a, self._level), typed)))
         for name, kind in self._keys.items():
-            ds = self._file[name]
+            ds = self._datasets[name]
             ds.resize(row + 1, axis=0)
             if kind == "array":
                 self._write_array(ds, row, arrays[name], hw, compressed.get(name))
             else:
                 ds[row] = frame[name]
-        self._file[SIZE_KEY].resize(row + 1, axis=0)
-        self._file[SIZE_KEY][row] = hw
+        self._datasets[SIZE_KEY].resize(row + 1, axis=0)
+        self._datasets[SIZE_KEY][row] = hw
         self.frames = row + 1
         self._file.flush()
         return row
@@ -154,6 +159,7 @@ class PredictionWriter:
     def close(self) -> Path:
         """Finish the file, fsync it and rename it to the final name. Returns the final path."""
         self._check_open()
+        self._datasets = {}
         self._file.close()
         self._file = None
         self._pool.shutdown()
@@ -168,6 +174,7 @@ class PredictionWriter:
     def abort(self) -> None:
         """Drop the temporary file (nothing appears under the final name)."""
         if self._file is not None:
+            self._datasets = {}
             with contextlib.suppress(Exception):
                 self._file.close()
             self._file = None
@@ -193,7 +200,7 @@ class PredictionWriter:
         sizes = {k: tuple(a.shape[:2]) for k, a in arrays.items()}
         hw = next(iter(sizes.values()))
         for name, array in arrays.items():
-            ds = self._file[name]
+            ds = self._datasets[name]
             if sizes[name] != hw or array.shape[2:] != ds.shape[3:]:
                 raise ValueError(f"{self.path}: frame {row} {name!r} has shape {array.shape}; expected "
                                  f"{hw + tuple(ds.shape[3:])} like the frame's other maps and earlier frames")
@@ -239,6 +246,7 @@ class PredictionWriter:
                                   chunks=(_SCALAR_CHUNK, 2))
         self._file.attrs["units"] = json.dumps(units, sort_keys=True)
         self._keys = keys
+        self._datasets = {name: self._file[name] for name in (*keys, SIZE_KEY)}
 
     def _write_array(self, ds, row: int, array: np.ndarray, hw: tuple[int, int], chunk: bytes | None) -> None:
         if chunk is not None:
