@@ -19,6 +19,7 @@ import logging
 import sys
 
 from mmsf import __version__
+from mmsf.utils.memory import keep_freed_memory
 from mmsf.utils.threads import set_passive_wait_policy
 
 # name -> (module under mmsf.commands, one-line help)
@@ -64,6 +65,9 @@ def main(argv: list[str] | None = None) -> int:
         faulthandler.enable()
     # Before any command imports torch: idle OpenMP threads sleep rather than spin (mmsf.utils.threads).
     set_passive_wait_policy()
+    # Freed feature maps stay in the heap for the next step instead of page-faulting back in
+    # (mmsf.utils.memory; MMSF_KEEP_FREED_MEMORY=0 turns it off).
+    keep_freed_memory()
     parser = build_parser()
     args = parser.parse_args(argv)
     logging.basicConfig(
