@@ -32,6 +32,7 @@ from mmsf.evaluation import infer_engine, inference
 from mmsf.models import build_model
 from mmsf.synth.render import render_image
 from mmsf.synth.scene import make_drive_scene
+from mmsf.utils.memory import keep_freed_memory
 
 
 def write_sequence(folder: Path, *, frames: int, hw: tuple[int, int]) -> np.ndarray:
@@ -90,6 +91,7 @@ def main() -> None:
     parser.add_argument("--pictures", action="store_true", help="also draw the panel PNG of every frame")
     parser.add_argument("--h5-compression", choices=("gzip", "lzf", "none"), default="gzip")
     args = parser.parse_args()
+    keep_freed_memory()  # as every mmsf command does (mmsf.utils.memory; bench/memory.py)
     device = torch.device(args.device)
     if device.type == "cpu":
         torch.set_num_threads(args.threads)

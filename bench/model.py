@@ -21,6 +21,7 @@ from common import parse_size, sync  # bench/common.py
 from torch import nn
 
 from mmsf.models import build_model
+from mmsf.utils.memory import keep_freed_memory
 
 
 def timed_pair(fn_a, fn_b, device: torch.device, repeats: int) -> tuple[float, float, float]:
@@ -74,6 +75,7 @@ def main() -> None:
     parser.add_argument("--compile", action="store_true", help="wrap the model in torch.compile")
     parser.add_argument("--profile", action="store_true", help="print the top operators by self time")
     args = parser.parse_args()
+    keep_freed_memory()  # as every mmsf command does (mmsf.utils.memory; bench/memory.py)
 
     device = torch.device(args.device)
     if args.threads:

@@ -25,6 +25,7 @@ from mmsf.training.config import ExperimentConfig
 from mmsf.training.fit import as_float32
 from mmsf.training.self_supervised import SelfSupStep
 from mmsf.training.semi_supervised import FinetuneStep
+from mmsf.utils.memory import keep_freed_memory
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -114,6 +115,7 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3)
     parser.add_argument("--threads", type=int, default=None)
     args = parser.parse_args()
+    keep_freed_memory()  # as every mmsf command does (mmsf.utils.memory; bench/memory.py)
     if args.threads:
         torch.set_num_threads(args.threads)
     cfg = load_config(args.config, ExperimentConfig)
