@@ -46,22 +46,14 @@ def child(workload: str, size: tuple[int, int], threads: int, iters: int) -> dic
             with torch.no_grad():
                 model(frames, k)
     else:
-        from train_step import clip  # bench/train_step.py
+        from train_step import clip, optimizer_step  # bench/train_step.py
 
         from mmsf.config import load_config
         from mmsf.training.config import ExperimentConfig
         from mmsf.training.self_supervised import SelfSupStep
 
         cfg = load_config(ROOT / "configs/experiments/synthetic_selfsup.yaml", ExperimentConfig)
-        step = SelfSupStep(model, loss_config=cfg.loss, amp=False)
-        batch = clip(h, w, with_gt=False)
-        optimizer = torch.optim.Adam(step.parameters(), lr=1e-5)
-
-        def one():
-            optimizer.zero_grad(set_to_none=True)
-            total, _, _ = step(batch, False)
-            total.backward()
-            optimizer.step()
+        one = optimizer_step(SelfSupStep(model, loss_config=cfg.loss, amp=False), clip(h, w, with_gt=False))
 
     one()  # warm-up
     faults = resource.getrusage(resource.RUSAGE_SELF).ru_minflt

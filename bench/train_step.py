@@ -64,7 +64,8 @@ def clip(height: int, width: int, *, with_gt: bool) -> ClipBatch:
     )
 
 
-def seconds_per_step(step_module, batch, steps: int) -> float:
+def optimizer_step(step_module, batch):
+    """A function doing one training step (loss, backward, Adam) of ``step_module`` on ``batch``."""
     optimizer = torch.optim.Adam(step_module.parameters(), lr=1e-5)
 
     def one():
@@ -73,6 +74,11 @@ def seconds_per_step(step_module, batch, steps: int) -> float:
         total.backward()
         optimizer.step()
 
+    return one
+
+
+def seconds_per_step(step_module, batch, steps: int) -> float:
+    one = optimizer_step(step_module, batch)
     one()  # warm-up
     start = time.perf_counter()
     for _ in range(steps):
