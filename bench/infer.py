@@ -13,7 +13,9 @@ shared machine's load drifts affect all alike); the ratios are per round, then t
   PNGs with ``--pictures``), no flip post-processing;
 * window: the same in window mode (5 encoder passes and 3 time steps per frame).
 
-Targets: stream / bare >= 0.8, stream / window >= 2.5.
+Targets: stream / bare >= 0.8, stream / window >= 2.5. Frames/s count input frames; on a short sequence
+window mode's 4 warm-up frames (no result before the 5th) flatter it, so the ratio per result frame is
+printed as well, and ``--frames 100`` gives the rate of a video.
 """
 
 from __future__ import annotations
@@ -75,6 +77,7 @@ def engine_run(model, folder: Path, out: Path, k_image, *, hw, device, mode, pic
                                         calib=None, options=options)
     sync(device)
     assert result.frames_in == len(list(folder.glob("*.png")))
+    assert result.frames_out == result.frames_in - (2 if mode == "stream" else 4)  # warm-up frames
     return time.perf_counter() - start
 
 
@@ -134,6 +137,9 @@ def main() -> None:
         print(f"  {name:7s} {fps[name]:8.2f} frames/s")
     print(f"  stream / bare time step: {vs_bare:.2f}x (target >= 0.8)")
     print(f"  stream / window:         {vs_window:.2f}x (target >= 2.5)")
+    # per result: stream mode's first result comes with frame 3, window mode's with frame 5
+    per_result = vs_window * (n - 2) / (n - 4)
+    print(f"  stream / window, per result frame: {per_result:.2f}x ({n - 2} vs {n - 4} results)")
 
 
 if __name__ == "__main__":
