@@ -160,7 +160,7 @@ def train(
                                 lambda batch: logit_statistics(model, batch.left, batch.k_left),
                                 max_clips=clips, info=info)
         affine = set_normalization(model, means)
-        log.info("disparity normalisation calibrated on %d clips of %s: per-level logit (std, mean) %s",
+        log.info("disparity normalisation calibrated on up to %d clips of %s: per-level logit (std, mean) %s",
                  clips, train_shards, [(round(a, 3), round(b, 3)) for a, b in affine.tolist()])
     step_module = SelfSupStep(model, loss_config=config.loss, amp=amp)
 
