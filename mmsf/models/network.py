@@ -130,7 +130,7 @@ class _SceneFlowBase(nn.Module):
         self.disparity_normalization = disparity_normalization
         if disparity_normalization:
             # Per decoding level (coarsest first) the fixed (std, mean) the normalised logit is given:
-            # (1, 0) is the released layer norm; ``mmsf.models.wild.calibrate_normalization`` sets the
+            # (1, 0) is the released layer norm; ``mmsf.models.wild.set_normalization`` sets it to the
             # initialising model's logit statistics, so that a model initialised from one trained without
             # the normalisation starts from what that model predicts (README "Deviations").
             affine = torch.tensor([[1.0, 0.0]]).repeat(len(decoders), 1)

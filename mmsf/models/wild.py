@@ -14,7 +14,8 @@ the released ``find_disparity_scale``).
 A model initialised from one trained without the normalisation would start far from it (measured: a
 median-scaled abs rel of 0.31 becomes 0.56 by switching the layer norm on), so the normalised logit is
 given a fixed per-level (std, mean) (``disparity_logit_affine``; (1, 0) is the released layer norm), and
-``calibrate_normalization`` sets it to the initialising model's logit statistics on the training data.
+``logit_statistics`` / ``set_normalization`` set it to the initialising model's logit statistics on the
+training data (``mmsf train`` does, at ``--init``).
 
 ``is_up_to_scale`` tells inference whether a model or checkpoint follows this convention,
 ``inference_camera`` / ``convention_intrinsics`` give the camera to feed it, and ``UP_TO_SCALE_NOTE``
