@@ -44,6 +44,8 @@ from typing import Any
 import h5py
 import numpy as np
 
+from mmsf.utils.threads import usable_cores
+
 FORMAT = "mmsf-predictions"
 FORMAT_VERSION = 1
 UNITS = {
@@ -109,7 +111,7 @@ class PredictionWriter:
         self.tmp_path = Path(tmp)
         self._level = compression_level
         if threads is None:
-            threads = min(4, max(1, len(os.sched_getaffinity(0)) - 1))
+            threads = min(4, max(1, usable_cores() - 1))
         self._pool = ThreadPoolExecutor(max_workers=max(1, threads), thread_name_prefix="h5io")
         self._file = h5py.File(self.tmp_path, "w")
         self._file.attrs["format"] = FORMAT

@@ -29,6 +29,7 @@ from mmsf.models.wild import fit_batch_scale, is_up_to_scale, logit_statistics, 
 from mmsf.training.config import ExperimentConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects
 from mmsf.training.fit import (
+    CHECKPOINTS,
     as_float32,
     autocast,
     fit,
@@ -39,6 +40,7 @@ from mmsf.training.fit import (
     start,
 )
 from mmsf.training.learning_curve import LearningCurve
+from mmsf.training.run_checkpoints import LATEST, LATEST_PREV
 from mmsf.training.streams import DataStream
 
 log = logging.getLogger(__name__)
@@ -154,7 +156,9 @@ def train(
         init_weights(model, init)  # initialising is not resuming: the schedule starts at step 0
     model = place_model(model, info.device, channels_last=channels_last)
     clips = config.model.normalization_calibration_clips
-    if init is not None and clips > 0 and is_up_to_scale(model) and not is_up_to_scale(init):
+    # a resumed run gets its calibrated normalisation back from its own checkpoint
+    resuming = resume and any((out_dir / CHECKPOINTS / name).exists() for name in (LATEST, LATEST_PREV))
+    if init is not None and clips > 0 and not resuming and is_up_to_scale(model) and not is_up_to_scale(init):
         # mmsf.models.wild: start the normalised model from what the initialising model predicts
         means = mean_over_clips(shard_urls(train_shards), config.val_data,
                                 lambda batch: logit_statistics(model, batch.left, batch.k_left),
