@@ -10,3 +10,12 @@ settings:
   recipe: {}                                      # detach for the whole run
   paper_detach: {detach_steps: 150}               # the paper's window ("the first 2 epochs")
   released_loss: {loss: {outer_flow_weight: 0.0}} # without the outer-flow term
+  lr_high: {optimizer: {lr: 4.0e-4}}              # twice the paper's learning rate
+  lr_low: {optimizer: {lr: 1.0e-4}}               # half of it
+  # the paper's resolution for the same CPU time: 4x the pixels, a quarter of the steps (150)
+  input_128x416:
+    train_data: {height: 128, width: 416}
+    val_data: {height: 128, width: 416}
+    schedule: {total_steps: 150, milestones: [56, 94, 112, 131]}
+    detach_steps: 150
+    run: {ckpt_interval: 50, val_interval: 50, image_every: 50, eval_every: 50}
