@@ -137,4 +137,4 @@ wild:
     source: synthetic
     path: null
     # Frames and view size are those of wsvd.synthetic.
-    synthetic: {seed: 1, videos: 2}
+    synthetic: {seed: 1, videos: 6}

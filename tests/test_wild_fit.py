@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from mmsf.losses.disparity_fit import fit_disparity_scale
+from mmsf.losses.disparity_fit import fit_disparity_ratio, fit_disparity_scale
 
 
 def _pairs(a, b, n=500, noise=0.0, seed=0):
@@ -66,3 +66,34 @@ def test_shape_errors_name_the_inputs():
     with pytest.raises(ValueError, match="min_pixels"):
         fit_disparity_scale(torch.ones(2, 3), torch.ones(2, 3), torch.ones(2, 3, dtype=torch.bool),
                             min_pixels=1)
+
+
+def test_ratio_fit_recovers_the_scale_where_least_squares_is_diluted():
+    # x a noisy estimate of the pseudo disparity y = 1.8 x_true: the least-squares slope shrinks and an
+    # intercept appears (regression dilution); the median ratio stays at the scale, b = 0
+    g = torch.Generator().manual_seed(3)
+    x_true = torch.rand(2, 4000, generator=g) * 0.03 + 0.005
+    x = x_true * torch.exp(0.4 * torch.randn(x_true.shape, generator=g))
+    y = torch.tensor([[1.8], [0.6]]) * x_true
+    valid = torch.ones_like(x, dtype=torch.bool)
+    line = fit_disparity_scale(x, y, valid)
+    ratio = fit_disparity_ratio(x, y, valid)
+    assert (line.a < torch.tensor([1.8, 0.6]) * 0.8).all() and (line.b > 0).all()
+    assert torch.allclose(ratio.a, torch.tensor([1.8, 0.6]), rtol=0.05)
+    assert torch.equal(ratio.b, torch.zeros(2)) and not ratio.fallback.any()
+
+
+def test_ratio_fit_uses_only_valid_positive_pixels_and_falls_back_to_one():
+    x = torch.full((3, 100), 0.01)
+    y = x * 2.0
+    valid = torch.ones_like(x, dtype=torch.bool)
+    y[0, :40], valid[0, 40:60] = -5.0, False  # non-positive and masked pixels are not used
+    x[0, 60:70] = 0.0
+    valid[1] = False  # no pixel: a = 1, flagged
+    y[2, :] = 0.0  # no positive pseudo disparity: a = 1, flagged
+    fit = fit_disparity_ratio(x, y, valid, min_pixels=10)
+    assert torch.allclose(fit.a, torch.tensor([2.0, 1.0, 1.0]))
+    assert fit.fallback.tolist() == [False, True, True]
+    assert fit.pixels.tolist() == [30, 0, 0]
+    with pytest.raises(ValueError, match="x, y and valid"):
+        fit_disparity_ratio(torch.ones(2, 3), torch.ones(2, 4), torch.ones(2, 3, dtype=torch.bool))

@@ -15,6 +15,7 @@ from mmsf.models.wild import (
     is_up_to_scale,
     logit_statistics,
     set_normalization,
+    sgbm_pseudo_disparity,
     stereo_pseudo_disparity,
 )
 
@@ -41,6 +42,44 @@ def test_wild_preset_normalises_the_disparity_logit_per_image():
     frames = torch.rand(1, 3, 3, H, W)
     with torch.no_grad():
         assert not torch.allclose(wild(frames, _k(1)).disparity[0], plain(frames, _k(1)).disparity[0])
+
+
+def test_mean_mode_replaces_only_the_per_image_mean_of_the_logit():
+    wild = build_model("wild", disparity_normalization_mode="mean")
+    wild.disparity_logit_affine[0] = torch.tensor([0.7, -2.0])  # the std entry is not used in this mode
+    spread, centre = torch.tensor([5.0, 0.2]).view(2, 1, 1, 1), torch.tensor([3.0, -1.0]).view(2, 1, 1, 1)
+    logit = torch.randn(2, 1, 8, 12, generator=torch.Generator().manual_seed(1)) * spread + centre
+    out = torch.logit(wild._disparity(logit, 0) / 0.3, eps=0).double()
+    assert torch.allclose(out.mean(dim=(1, 2, 3)), torch.full((2,), -2.0, dtype=torch.float64), atol=1e-3)
+    # the spread (the scene's log-disparity contrast) is kept: out = logit - its mean - 2
+    expected = logit.double() - logit.double().mean(dim=(1, 2, 3), keepdim=True) - 2.0
+    assert torch.allclose(out, expected, atol=1e-3)
+    assert is_up_to_scale(wild) and wild.spec["overrides"] == {"disparity_normalization_mode": "mean"}
+    with pytest.raises(ValueError, match="disparity_normalization_mode must be 'layer' or 'mean'"):
+        build_model("wild", disparity_normalization_mode="median")
+
+
+def test_sgbm_pseudo_disparity_measures_a_known_shift():
+    # a textured left image and its right view shifted by 3 px (a point at x in the left is at x - 3 in
+    # the right): block matching finds 3 px on most of the image, as a fraction of the width
+    g = torch.Generator().manual_seed(0)
+    base = torch.nn.functional.interpolate(torch.rand(2, 3, 16, 40, generator=g), size=(64, 100), mode="bicubic",
+                                           align_corners=False).clamp(0, 1)
+    left, right = base[..., :96], base[..., 3:99]
+    pseudo, valid = sgbm_pseudo_disparity(left, right)
+    assert pseudo.shape == valid.shape == (2, 1, 64, 96) and valid.dtype == torch.bool
+    assert valid.float().mean() > 0.5
+    px = pseudo[valid] * 96
+    assert abs(float(px.median()) - 3.0) < 0.1 and float((px - 3.0).abs().lt(0.5).float().mean()) > 0.9
+    with pytest.raises(ValueError, match=r"\(N, 3, H, W\)"):
+        sgbm_pseudo_disparity(left, right[..., :90])
+
+
+def test_the_fit_options_are_checked():
+    with pytest.raises(ValueError, match="loss.pseudo_disparity must be 'network' or 'sgbm'"):
+        SelfSupLossConfig(disparity_fit=True, pseudo_disparity="flow")
+    with pytest.raises(ValueError, match="loss.disparity_fit_mode must be 'affine' or 'ratio'"):
+        SelfSupLossConfig(disparity_fit=True, disparity_fit_mode="median")
 
 
 def test_calibration_starts_the_wild_model_from_its_initialising_model(tmp_path):
@@ -145,13 +184,15 @@ def test_disparity_fit_scales_only_the_disparity_term():
         selfsup_loss(output=out, config=fit_cfg, disparity_scale=(ones[:2], zeros[:2]), **kw)
 
 
-def test_training_step_fits_and_backpropagates():
+@pytest.mark.parametrize(("mode", "pseudo", "fit"), [("layer", "network", "affine"), ("mean", "sgbm", "ratio")])
+def test_training_step_fits_and_backpropagates(mode, pseudo, fit):
     from mmsf.data.loading.batch import ClipBatch
     from mmsf.training.self_supervised import SelfSupStep
 
     torch.manual_seed(2)
-    model = build_model("wild")
-    cfg = SelfSupLossConfig(disparity_fit=True, fit_min_pixels=16)
+    model = build_model("wild", disparity_normalization_mode=mode)
+    cfg = SelfSupLossConfig(disparity_fit=True, fit_min_pixels=16, pseudo_disparity=pseudo,
+                            disparity_fit_mode=fit)
     step = SelfSupStep(model, loss_config=cfg, amp=False)
     b, t = 1, 4
     left = torch.rand(b, t, 3, H, W)
@@ -161,4 +202,6 @@ def test_training_step_fits_and_backpropagates():
     total.backward()
     assert torch.isfinite(total) and "fit_a" in parts and float(parts["fit_a"]) > 0
     assert 0.0 <= float(parts["fit_fallback"]) <= 1.0
+    if pseudo == "sgbm":  # the 2 px shift of the random texture is matched in every pair: no fallback
+        assert float(parts["fit_fallback"]) == 0.0 and float(parts["fit_b"]) == 0.0
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)

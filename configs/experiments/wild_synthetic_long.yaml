@@ -5,8 +5,11 @@
 # "Results"). `wild_synthetic_long_assumed.yaml` is its assumed-camera reference.
 
 model:
-  preset: wild            # mmsf + layer-normalised disparity logits (disparity up to scale)
-  overrides: {}
+  preset: wild            # mmsf + normalised disparity logits (disparity up to scale)
+  # Only the per-image mean of the logit is normalised, not its spread (README "Deviations"): measured
+  # on the held-out videos before any step, the released layer norm moves the initialising model's
+  # abs rel from 0.31 to 0.61, this to 0.36.
+  overrides: {disparity_normalization_mode: mean}
 
 train_data:               # mmsf.data.loading.loader.LoaderConfig
   frames: 5
@@ -59,6 +62,12 @@ loss:                     # mmsf.losses.SelfSupLossConfig
   # network's own left -> right flow; the scene-flow terms use the normalised d with the assumed camera.
   disparity_fit: true
   fit_min_pixels: 64
+  # The pseudo disparity by block matching and a scale-only (median ratio) fit (README "Deviations"):
+  # the self-supervised model's own stereo flow passes the forward-backward check on 0-1 % of the
+  # pixels at 10-27 % of the true disparity; block matching on 40 % at a median of 1.00. A least-squares
+  # line against it is diluted by the network's noise (a 1.5 px intercept, depth stretched).
+  pseudo_disparity: sgbm
+  disparity_fit_mode: ratio
 
 optimizer:
   lr: 1.0e-4

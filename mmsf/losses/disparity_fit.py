@@ -69,3 +69,32 @@ def fit_disparity_scale(x: torch.Tensor, y: torch.Tensor, valid: torch.Tensor, *
     a = torch.where(line_ok, a_line, a_ratio)
     b = torch.where(line_ok, b_line, torch.zeros_like(b_line))
     return DisparityFit(a=a.to(x.dtype), b=b.to(x.dtype), pixels=n.to(torch.int64), fallback=~line_ok)
+
+
+@torch.no_grad()
+def fit_disparity_ratio(x: torch.Tensor, y: torch.Tensor, valid: torch.Tensor, *,
+                        min_pixels: int = MIN_PIXELS) -> DisparityFit:
+    """Scale-only fit ``y ~ a x`` per row (b = 0): a = exp(median(log y - log x)) over the valid pixels
+    where both are positive (the median scaling of monocular depth evaluation, applied to disparity).
+
+    Not in the paper (``loss.disparity_fit_mode: ratio``, README "Deviations"): when x is a noisy
+    estimate of y, the least-squares slope is attenuated towards 0 and the intercept takes up the rest
+    (regression dilution), and the disparity term then stretches x by 1 / a about that intercept; a
+    median ratio has no intercept to absorb and does not shrink with the noise. Rows with fewer than
+    ``min_pixels`` usable pixels fall back to a = 1 (``fallback`` True).
+    """
+    if x.shape != y.shape or x.shape != valid.shape or x.ndim < 1:
+        raise ValueError(f"fit_disparity_ratio: x, y and valid must have one shape (N, ...), got "
+                         f"{tuple(x.shape)}, {tuple(y.shape)}, {tuple(valid.shape)}")
+    if min_pixels < 1:
+        raise ValueError(f"fit_disparity_ratio: min_pixels must be >= 1, got {min_pixels}")
+    n_rows = x.shape[0]
+    xd, yd = x.reshape(n_rows, -1).double(), y.reshape(n_rows, -1).double()
+    m = valid.reshape(n_rows, -1).bool() & torch.isfinite(xd) & torch.isfinite(yd) & (xd > 0) & (yd > 0)
+    a, pixels = torch.ones(n_rows, dtype=torch.float64, device=x.device), m.sum(dim=1)
+    for row in range(n_rows):  # medians of ragged rows (a handful of stereo pairs per step)
+        if pixels[row] >= min_pixels:
+            a[row] = torch.exp(torch.median(torch.log(yd[row, m[row]]) - torch.log(xd[row, m[row]])))
+    ok = pixels >= min_pixels
+    return DisparityFit(a=a.to(x.dtype), b=torch.zeros_like(a, dtype=x.dtype), pixels=pixels.to(torch.int64),
+                        fallback=~ok)

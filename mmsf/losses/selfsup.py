@@ -94,6 +94,16 @@ class SelfSupLossConfig:
     # pseudo-disparity pixels than this give the scale-only fallback (mmsf.losses.disparity_fit).
     disparity_fit: bool = False
     fit_min_pixels: int = 64
+    # Where the fit's pseudo disparity comes from. "network" (supplementary, released
+    # find_disparity_scale): the network's own left -> right optical flow. "sgbm" (not in the paper,
+    # README "Deviations"): OpenCV's semi-global block matching on the same stereo pair
+    # (mmsf.models.wild.sgbm_pseudo_disparity), for a network whose optical flow is still too short to
+    # measure the disparity (a model initialised from a short self-supervised run).
+    pseudo_disparity: Literal["network", "sgbm"] = "network"
+    # How (a, b) are fitted. "affine" (supplementary eq. 15, released compute_disparity_scale): least
+    # squares of d_pseudo ~ a d + b. "ratio" (not in the paper, README "Deviations"): b = 0 and a the
+    # median of d_pseudo / d (mmsf.losses.disparity_fit.fit_disparity_ratio).
+    disparity_fit_mode: Literal["affine", "ratio"] = "affine"
     # Not in the paper (README "Deviations"): where the image terms (photometric, 3D point, occlusion
     # masks) of each scale are computed. "level" (paper, released): at the scale's own resolution, the
     # images downsampled to it. "input": at the network-input resolution, the scale's disparity and scene
@@ -108,6 +118,10 @@ class SelfSupLossConfig:
             raise ValueError(f"loss.inside_tolerance must be in [0, 1), got {self.inside_tolerance}")
         if self.fit_min_pixels < 2:
             raise ValueError(f"loss.fit_min_pixels must be >= 2, got {self.fit_min_pixels}")
+        if self.disparity_fit_mode not in ("affine", "ratio"):
+            raise ValueError(f"loss.disparity_fit_mode must be 'affine' or 'ratio', got {self.disparity_fit_mode!r}")
+        if self.pseudo_disparity not in ("network", "sgbm"):
+            raise ValueError(f"loss.pseudo_disparity must be 'network' or 'sgbm', got {self.pseudo_disparity!r}")
         if self.photometric_resolution not in ("level", "input"):
             raise ValueError(f"loss.photometric_resolution must be 'level' or 'input', got "
                              f"{self.photometric_resolution!r}")

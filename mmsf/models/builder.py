@@ -61,6 +61,11 @@ _PAPER = {
     # Training in the wild (supplementary; released --calculate_disparity_scale): layer-normalised
     # disparity logits, so disparity, depth and scene flow are up to an unknown scale (mmsf.models.wild).
     "disparity_normalization": False,
+    # What the normalisation removes per image: "layer" (released nn.LayerNorm) the logit's mean and
+    # spread; "mean" (not in the paper, README "Deviations") its mean only, the per-image shift of the
+    # log-disparity that an unknown focal length x baseline causes, keeping the spread (the scene's depth
+    # contrast) that a model initialised without the normalisation learnt.
+    "disparity_normalization_mode": "layer",
 }
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -139,7 +144,8 @@ def build_model(preset: str = "mmsf", **overrides: Any) -> nn.Module:
     common = dict(encoder=encoder, decoders=decoders, upconvs=upconvs, max_displacement=v["max_displacement"],
                   disparity_scale=v["disparity_scale"], baseline=v["baseline"],
                   released_flip_intrinsics=v["released_flip_intrinsics"],
-                  disparity_normalization=v["disparity_normalization"])
+                  disparity_normalization=v["disparity_normalization"],
+                  disparity_normalization_mode=v["disparity_normalization_mode"])
     if v["frames_per_step"] == 2:
         model = TwoFrameSceneFlow(**common)
     else:

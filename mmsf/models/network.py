@@ -108,8 +108,12 @@ class _SceneFlowBase(nn.Module):
         baseline: float = geometry.KITTI_BASELINE,
         released_flip_intrinsics: bool = False,
         disparity_normalization: bool = False,
+        disparity_normalization_mode: str = "layer",
     ) -> None:
         super().__init__()
+        if disparity_normalization_mode not in ("layer", "mean"):
+            raise ValueError(f"disparity_normalization_mode must be 'layer' or 'mean', got "
+                             f"{disparity_normalization_mode!r}")
         if len(upconvs) != len(decoders) - 1:
             raise ValueError(f"need one upconv per level transition: {len(decoders)} decoders, "
                              f"{len(upconvs)} upconvs")
@@ -128,6 +132,7 @@ class _SceneFlowBase(nn.Module):
         # ``--calculate_disparity_scale``): the disparity logit is layer-normalised over (C, H, W) per sample
         # before the sigmoid, so the output is on a fixed, normalised scale (``mmsf.models.wild``).
         self.disparity_normalization = disparity_normalization
+        self.disparity_normalization_mode = disparity_normalization_mode
         if disparity_normalization:
             # Per decoding level (coarsest first) the fixed (std, mean) the normalised logit is given:
             # (1, 0) is the released layer norm; ``mmsf.models.wild.set_normalization`` sets it to the
@@ -216,7 +221,10 @@ class _SceneFlowBase(nn.Module):
         if self.disparity_normalization:
             # released run_multi: nn.LayerNorm(dp_1.size()[1:], elementwise_affine=False) (eps 1e-5)
             std, mean = self.disparity_logit_affine[lvl]
-            logit = F.layer_norm(logit, logit.shape[1:]) * std + mean
+            if self.disparity_normalization_mode == "layer":
+                logit = F.layer_norm(logit, logit.shape[1:]) * std + mean
+            else:  # "mean": only the per-image mean is replaced (the std entry is not used)
+                logit = logit - logit.mean(dim=tuple(range(1, logit.ndim)), keepdim=True) + mean
         return torch.sigmoid(logit) * self.disparity_scale
 
 

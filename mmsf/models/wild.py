@@ -25,16 +25,18 @@ is the sentence to put in its output.
 from __future__ import annotations
 
 import contextlib
+import math
 import os
 from collections.abc import Iterator
 from typing import Any
 
+import cv2
 import numpy as np
 import torch
 from torch import nn
 
 from mmsf.geometry import pixel_grid
-from mmsf.losses.disparity_fit import MIN_PIXELS, DisparityFit, fit_disparity_scale
+from mmsf.losses.disparity_fit import MIN_PIXELS, DisparityFit, fit_disparity_ratio, fit_disparity_scale
 from mmsf.losses.warp import sample
 from mmsf.models.builder import PRESETS
 from mmsf.models.checkpoint import CheckpointRecord, read_record
@@ -125,17 +127,64 @@ def stereo_pseudo_disparity(model: nn.Module, left: torch.Tensor, right: torch.T
     return pseudo, valid
 
 
+SGBM_MAX_DISPARITY = 0.15  # search range as a fraction of the width (web stereo: a few % of it)
+SGBM_BLOCK = 5
+
+
+def sgbm_pseudo_disparity(left: torch.Tensor, right: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Pseudo disparity of each left image by semi-global block matching (OpenCV ``StereoSGBM``, Hirschmueller
+    PAMI 2008) of the rectified pair, on the grey images: the same quantity as
+    ``stereo_pseudo_disparity`` (the horizontal correspondence between the two views), measured instead
+    of predicted (``loss.pseudo_disparity: sgbm``, README "Deviations").
+
+    left, right ``(N, 3, H, W)`` in [0, 1]. Search range 0 .. ``SGBM_MAX_DISPARITY`` W (at least 16 px),
+    sub-pixel (1/16), with OpenCV's uniqueness and left-right checks. Returns (pseudo disparity ``(N, 1,
+    H, W)`` as a fraction of the width, valid ``(N, 1, H, W)`` bool: matched and positive) on left's device.
+    """
+    if left.shape != right.shape or left.ndim != 4 or left.shape[1] != 3:
+        raise ValueError(f"sgbm_pseudo_disparity: left and right must be (N, 3, H, W) of one shape, got "
+                         f"{tuple(left.shape)} and {tuple(right.shape)}")
+    n, _, h, w = left.shape
+    num = 16 * max(1, math.ceil(SGBM_MAX_DISPARITY * w / 16))
+    area = SGBM_BLOCK * SGBM_BLOCK
+    matcher = cv2.StereoSGBM_create(minDisparity=0, numDisparities=num, blockSize=SGBM_BLOCK, P1=8 * area,
+                                    P2=32 * area, disp12MaxDiff=1, uniquenessRatio=10,
+                                    mode=cv2.STEREO_SGBM_MODE_HH)
+    weights = torch.tensor([0.299, 0.587, 0.114], dtype=torch.float32).view(1, 3, 1, 1)
+
+    def grey(images: torch.Tensor) -> np.ndarray:
+        g = (images.detach().float().cpu() * weights).sum(1).mul(255.0).round().clamp(0, 255)
+        return g.to(torch.uint8).numpy()
+
+    gl, gr = grey(left), grey(right)
+    disp = np.stack([matcher.compute(gl[i], gr[i]) for i in range(n)]).astype(np.float32) / 16.0
+    disp = torch.from_numpy(disp)[:, None].to(left.device)
+    return disp / w, disp > 0
+
+
 @torch.no_grad()
 def fit_batch_scale(model: nn.Module, *, left: torch.Tensor, right: torch.Tensor, k: torch.Tensor,
-                    disparity: torch.Tensor, min_pixels: int = MIN_PIXELS) -> DisparityFit:
+                    disparity: torch.Tensor, min_pixels: int = MIN_PIXELS,
+                    pseudo_disparity: str = "network", mode: str = "affine") -> DisparityFit:
     """(a, b) per stereo pair: ``disparity (N, 1, h, w)`` (the network's normalised disparity of the left
     images, any scale of the output pyramid) against the pseudo disparity of ``left``/``right`` ``(N, 3,
-    H, W)`` with ``k (N, 3, 3)``. Both as fractions of the width, so b is one too."""
-    pseudo, valid = stereo_pseudo_disparity(model, left, right, k)
+    H, W)`` with ``k (N, 3, 3)``: the network's stereo flow (``"network"``) or block matching
+    (``"sgbm"``); ``mode`` "affine" (least squares, the paper) or "ratio" (``fit_disparity_ratio``). Both
+    as fractions of the width, so b is one too."""
+    if pseudo_disparity == "network":
+        pseudo, valid = stereo_pseudo_disparity(model, left, right, k)
+    elif pseudo_disparity == "sgbm":
+        pseudo, valid = sgbm_pseudo_disparity(left, right)
+    else:
+        raise ValueError(f"fit_batch_scale: pseudo_disparity must be 'network' or 'sgbm', got "
+                         f"{pseudo_disparity!r}")
     x = disparity.detach().float()
     if x.shape[-2:] != pseudo.shape[-2:]:
         x = torch.nn.functional.interpolate(x, size=pseudo.shape[-2:], mode="bilinear", align_corners=True)
-    return fit_disparity_scale(x.flatten(1), pseudo.flatten(1), valid.flatten(1), min_pixels=min_pixels)
+    if mode not in ("affine", "ratio"):
+        raise ValueError(f"fit_batch_scale: mode must be 'affine' or 'ratio', got {mode!r}")
+    fit = fit_disparity_scale if mode == "affine" else fit_disparity_ratio
+    return fit(x.flatten(1), pseudo.flatten(1), valid.flatten(1), min_pixels=min_pixels)
 
 
 LN_EPS = 1e-5  # F.layer_norm's default, as the released nn.LayerNorm

@@ -90,7 +90,8 @@ class SelfSupStep(nn.Module):
                 right=batch.right[:, frames].reshape(n, *batch.right.shape[2:]),
                 k=batch.k_left.repeat_interleave(len(frames), dim=0),
                 disparity=disparity.reshape(n, *disparity.shape[2:]),
-                min_pixels=self.loss_config.fit_min_pixels)
+                min_pixels=self.loss_config.fit_min_pixels,
+                pseudo_disparity=self.loss_config.pseudo_disparity, mode=self.loss_config.disparity_fit_mode)
         return fit
 
     def forward(self, batch: ClipBatch, detach_disparity: bool = False):
