@@ -63,8 +63,9 @@ def test_sgbm_pseudo_disparity_measures_a_known_shift():
     # a textured left image and its right view shifted by 3 px (a point at x in the left is at x - 3 in
     # the right): block matching finds 3 px on most of the image, as a fraction of the width
     g = torch.Generator().manual_seed(0)
-    base = torch.nn.functional.interpolate(torch.rand(2, 3, 16, 40, generator=g), size=(64, 100), mode="bicubic",
-                                           align_corners=False).clamp(0, 1)
+    noise = torch.rand(2, 3, 16, 40, generator=g)
+    base = torch.nn.functional.interpolate(noise, size=(64, 100), mode="bicubic", align_corners=False)
+    base = base.clamp(0, 1)
     left, right = base[..., :96], base[..., 3:99]
     pseudo, valid = sgbm_pseudo_disparity(left, right)
     assert pseudo.shape == valid.shape == (2, 1, 64, 96) and valid.dtype == torch.bool
@@ -184,7 +185,8 @@ def test_disparity_fit_scales_only_the_disparity_term():
         selfsup_loss(output=out, config=fit_cfg, disparity_scale=(ones[:2], zeros[:2]), **kw)
 
 
-@pytest.mark.parametrize(("mode", "pseudo", "fit"), [("layer", "network", "affine"), ("mean", "sgbm", "ratio")])
+@pytest.mark.parametrize(("mode", "pseudo", "fit"),
+                         [("layer", "network", "affine"), ("mean", "sgbm", "ratio")])
 def test_training_step_fits_and_backpropagates(mode, pseudo, fit):
     from mmsf.data.loading.batch import ClipBatch
     from mmsf.training.self_supervised import SelfSupStep

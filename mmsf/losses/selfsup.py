@@ -119,9 +119,11 @@ class SelfSupLossConfig:
         if self.fit_min_pixels < 2:
             raise ValueError(f"loss.fit_min_pixels must be >= 2, got {self.fit_min_pixels}")
         if self.disparity_fit_mode not in ("affine", "ratio"):
-            raise ValueError(f"loss.disparity_fit_mode must be 'affine' or 'ratio', got {self.disparity_fit_mode!r}")
+            raise ValueError(f"loss.disparity_fit_mode must be 'affine' or 'ratio', got "
+                             f"{self.disparity_fit_mode!r}")
         if self.pseudo_disparity not in ("network", "sgbm"):
-            raise ValueError(f"loss.pseudo_disparity must be 'network' or 'sgbm', got {self.pseudo_disparity!r}")
+            raise ValueError(f"loss.pseudo_disparity must be 'network' or 'sgbm', got "
+                             f"{self.pseudo_disparity!r}")
         if self.photometric_resolution not in ("level", "input"):
             raise ValueError(f"loss.photometric_resolution must be 'level' or 'input', got "
                              f"{self.photometric_resolution!r}")
