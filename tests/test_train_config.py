@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 from pathlib import Path
 
 import pytest
@@ -71,6 +72,31 @@ def test_long_recipe_is_the_main_recipe_run_longer():
     )
     pipeline = yaml.safe_load((EXPERIMENTS.parent / "pipeline_long.yaml").read_text())
     assert pipeline["train"]["experiment"] == "configs/experiments/synthetic_selfsup_long.yaml"
+
+
+def test_wild_recipes_differ_from_their_references_only_in_the_in_the_wild_switches():
+    """wild_synthetic{,_long}.yaml against their assumed-camera references and each other: the same data,
+    optimiser and schedule; the in-the-wild runs alone normalise the disparity and fit its scale, with
+    the synthetic recipe's options (mean normalisation, block matching, ratio fit)."""
+    runs = {name: load_config(EXPERIMENTS / f"{name}.yaml", ExperimentConfig)
+            for name in ("wild_synthetic", "wild_synthetic_assumed", "wild_synthetic_long",
+                         "wild_synthetic_long_assumed")}
+    for wild, ref in (("wild_synthetic", "wild_synthetic_assumed"),
+                      ("wild_synthetic_long", "wild_synthetic_long_assumed")):
+        w, r = runs[wild], runs[ref]
+        assert (w.model.preset, w.model.overrides) == ("wild", {"disparity_normalization_mode": "mean"})
+        assert (r.model.preset, r.model.overrides) == ("mmsf", {})
+        assert w.loss.disparity_fit and not r.loss.disparity_fit
+        assert (w.loss.pseudo_disparity, w.loss.disparity_fit_mode) == ("sgbm", "ratio")
+        same = dataclasses.replace(w.loss, disparity_fit=False, pseudo_disparity="network",
+                                   disparity_fit_mode="affine")
+        assert same == r.loss
+        assert (w.train_data, w.optimizer, w.schedule, w.detach_steps) == (
+            r.train_data, r.optimizer, r.schedule, r.detach_steps)
+    main, long = runs["wild_synthetic"], runs["wild_synthetic_long"]
+    assert long.schedule.total_steps == 10 * main.schedule.total_steps
+    assert (long.model, long.loss, long.train_data, long.optimizer) == (
+        main.model, main.loss, main.train_data, main.optimizer)
 
 
 def test_unknown_key_names_the_key_and_file(tmp_path):
