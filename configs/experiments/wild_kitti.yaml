@@ -62,6 +62,11 @@ loss:                     # mmsf.losses.SelfSupLossConfig (paper Sec. 3.3; relea
   # network's own left -> right flow); the scene-flow terms use the normalised d with the assumed camera.
   disparity_fit: true
   fit_min_pixels: 64
+  # The released pseudo disparity and fit: from a KITTI model the network's own stereo flow is good
+  # (Fl 19 %). The synthetic recipe's alternatives (README "Deviations"): sgbm / ratio, and the model
+  # override disparity_normalization_mode: mean.
+  pseudo_disparity: network
+  disparity_fit_mode: affine
 
 optimizer:                # Adam, torch defaults, no weight decay (supplementary)
   lr: 2.0e-4
