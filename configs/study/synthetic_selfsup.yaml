@@ -10,6 +10,7 @@ settings:
   recipe: {}                                      # detach for the whole run
   paper_detach: {detach_steps: 150}               # the paper's window ("the first 2 epochs")
   released_loss: {loss: {outer_flow_weight: 0.0}} # without the outer-flow term
+  outer_x4: {loss: {outer_flow_weight: 4.0}}      # the outer-flow term 4x stronger
   lr_high: {optimizer: {lr: 4.0e-4}}              # twice the paper's learning rate
   lr_low: {optimizer: {lr: 1.0e-4}}               # half of it
   # the paper's resolution for the same CPU time: 4x the pixels, a quarter of the steps (150)
