@@ -11,6 +11,7 @@ from mmsf.models import build_model
 from mmsf.models.checkpoint import read_checkpoint, save_checkpoint
 from mmsf.models.wild import (
     convention_intrinsics,
+    fit_batch_scale,
     inference_camera,
     is_up_to_scale,
     logit_statistics,
@@ -81,6 +82,12 @@ def test_the_fit_options_are_checked():
         SelfSupLossConfig(disparity_fit=True, pseudo_disparity="flow")
     with pytest.raises(ValueError, match="loss.disparity_fit_mode must be 'affine' or 'ratio'"):
         SelfSupLossConfig(disparity_fit=True, disparity_fit_mode="median")
+    pair = dict(left=torch.rand(1, 3, H, W), right=torch.rand(1, 3, H, W), k=_k(1),
+                disparity=torch.rand(1, 1, H, W))
+    with pytest.raises(ValueError, match="mode must be 'affine' or 'ratio'"):
+        fit_batch_scale(build_model("wild"), **pair, mode="median")
+    with pytest.raises(ValueError, match="pseudo_disparity must be 'network' or 'sgbm'"):
+        fit_batch_scale(build_model("wild"), **pair, pseudo_disparity="flow")
 
 
 def test_calibration_starts_the_wild_model_from_its_initialising_model(tmp_path):

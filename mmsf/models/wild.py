@@ -9,7 +9,9 @@ arbitrary unit: **up to scale** — an unknown factor per image, the same for de
 leaves the optical flow they induce unchanged. Only the disparity term sees each pair's real scale,
 through d = a d_norm + b with a, b fitted by least squares (``mmsf.losses.disparity_fit``) against a pseudo
 disparity: the horizontal part of the network's own left -> right optical flow (``stereo_pseudo_disparity``,
-the released ``find_disparity_scale``).
+the released ``find_disparity_scale``) or, with ``loss.pseudo_disparity: sgbm``, block matching of the
+pair (``sgbm_pseudo_disparity``); ``loss.disparity_fit_mode: ratio`` fits a alone (b = 0). The model
+override ``disparity_normalization_mode: mean`` normalises only the logit's mean (README "Deviations").
 
 A model initialised from one trained without the normalisation would start far from it (measured: a
 median-scaled abs rel of 0.31 becomes 0.56 by switching the layer norm on), so the normalised logit is
@@ -140,6 +142,7 @@ def sgbm_pseudo_disparity(left: torch.Tensor, right: torch.Tensor) -> tuple[torc
     left, right ``(N, 3, H, W)`` in [0, 1]. Search range 0 .. ``SGBM_MAX_DISPARITY`` W (at least 16 px),
     sub-pixel (1/16), with OpenCV's uniqueness and left-right checks. Returns (pseudo disparity ``(N, 1,
     H, W)`` as a fraction of the width, valid ``(N, 1, H, W)`` bool: matched and positive) on left's device.
+    Runs on the CPU (a GPU batch is copied there and back: a few stereo pairs per step).
     """
     if left.shape != right.shape or left.ndim != 4 or left.shape[1] != 3:
         raise ValueError(f"sgbm_pseudo_disparity: left and right must be (N, 3, H, W) of one shape, got "
@@ -171,6 +174,8 @@ def fit_batch_scale(model: nn.Module, *, left: torch.Tensor, right: torch.Tensor
     H, W)`` with ``k (N, 3, 3)``: the network's stereo flow (``"network"``) or block matching
     (``"sgbm"``); ``mode`` "affine" (least squares, the paper) or "ratio" (``fit_disparity_ratio``). Both
     as fractions of the width, so b is one too."""
+    if mode not in ("affine", "ratio"):
+        raise ValueError(f"fit_batch_scale: mode must be 'affine' or 'ratio', got {mode!r}")
     if pseudo_disparity == "network":
         pseudo, valid = stereo_pseudo_disparity(model, left, right, k)
     elif pseudo_disparity == "sgbm":
@@ -181,8 +186,6 @@ def fit_batch_scale(model: nn.Module, *, left: torch.Tensor, right: torch.Tensor
     x = disparity.detach().float()
     if x.shape[-2:] != pseudo.shape[-2:]:
         x = torch.nn.functional.interpolate(x, size=pseudo.shape[-2:], mode="bilinear", align_corners=True)
-    if mode not in ("affine", "ratio"):
-        raise ValueError(f"fit_batch_scale: mode must be 'affine' or 'ratio', got {mode!r}")
     fit = fit_disparity_scale if mode == "affine" else fit_disparity_ratio
     return fit(x.flatten(1), pseudo.flatten(1), valid.flatten(1), min_pixels=min_pixels)
 
