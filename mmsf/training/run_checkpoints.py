@@ -152,14 +152,18 @@ def checkpoint_extra(payload: dict, path: Path) -> dict[str, Any]:
     return payload
 
 
+def resume_candidates(ckpt_dir: Path) -> list[Path]:
+    """The resume checkpoints present in ``ckpt_dir`` (``latest``, then ``latest.prev``), read or not."""
+    return [p for p in (ckpt_dir / LATEST, ckpt_dir / LATEST_PREV) if p.exists()]
+
+
 def find_resume_checkpoint(ckpt_dir: Path) -> tuple[Path, dict] | None:
     """The newest readable resume checkpoint as (path, payload), or None if the directory holds none.
 
     A corrupt or truncated ``latest`` is reported and ``latest.prev`` tried; if checkpoint files exist
     but none can be read this raises RuntimeError: a run never silently restarts from scratch.
     """
-    candidates = [ckpt_dir / LATEST, ckpt_dir / LATEST_PREV]
-    present = [p for p in candidates if p.exists()]
+    present = resume_candidates(ckpt_dir)
     if not present:
         return None
     problems = []

@@ -40,7 +40,7 @@ from mmsf.training.fit import (
     start,
 )
 from mmsf.training.learning_curve import LearningCurve
-from mmsf.training.run_checkpoints import LATEST, LATEST_PREV
+from mmsf.training.run_checkpoints import resume_candidates
 from mmsf.training.streams import DataStream
 
 log = logging.getLogger(__name__)
@@ -158,7 +158,7 @@ def train(
     model = place_model(model, info.device, channels_last=channels_last)
     clips = config.model.normalization_calibration_clips
     # a resumed run gets its calibrated normalisation back from its own checkpoint
-    resuming = resume and any((out_dir / CHECKPOINTS / name).exists() for name in (LATEST, LATEST_PREV))
+    resuming = resume and bool(resume_candidates(out_dir / CHECKPOINTS))
     if init is not None and clips > 0 and not resuming and is_up_to_scale(model) and not is_up_to_scale(init):
         # mmsf.models.wild: start the normalised model from what the initialising model predicts
         means = mean_over_clips(shard_urls(train_shards), config.val_data,
