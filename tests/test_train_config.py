@@ -99,6 +99,19 @@ def test_wild_recipes_differ_from_their_references_only_in_the_in_the_wild_switc
         main.model, main.loss, main.train_data, main.optimizer)
 
 
+@pytest.mark.parametrize(("overrides", "message"), [
+    ({"disparity_normalization_mode": "median"}, "disparity_normalization_mode must be 'layer' or 'mean'"),
+    ({"no_such_option": 1}, r"unknown model option\(s\) \['no_such_option'\]"),
+])
+def test_bad_model_overrides_are_refused_at_load_naming_the_file(tmp_path, overrides, message):
+    data = yaml.safe_load((EXPERIMENTS / "wild_synthetic.yaml").read_text())
+    data["model"]["overrides"] = overrides
+    path = tmp_path / "bad_model.yaml"
+    path.write_text(yaml.safe_dump(data))
+    with pytest.raises(ConfigError, match=rf"bad_model\.yaml: model: .*{message}"):
+        load_config(path, ExperimentConfig)
+
+
 def test_unknown_key_names_the_key_and_file(tmp_path):
     data = yaml.safe_load((EXPERIMENTS / "synthetic_selfsup.yaml").read_text())
     data["run"]["ckpt_every"] = 5

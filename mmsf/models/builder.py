@@ -94,6 +94,9 @@ def resolve_preset(preset: str, overrides: dict[str, Any]) -> dict[str, Any]:
         raise ValueError(f"frames_per_step must be 2 or 3, got {values['frames_per_step']}")
     if values["frames_per_step"] == 2 and values["lstm"]:
         raise ValueError("the two-frame model has no LSTM (set lstm=False)")
+    if values["disparity_normalization_mode"] not in ("layer", "mean"):
+        raise ValueError(f"disparity_normalization_mode must be 'layer' or 'mean', got "
+                         f"{values['disparity_normalization_mode']!r}")
     depth = len(values["encoder_channels"])
     if not 2 <= values["num_levels"] < depth:
         raise ValueError(f"num_levels must be in [2, {depth}), got {values['num_levels']}")

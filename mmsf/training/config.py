@@ -14,6 +14,7 @@ from typing import Any
 
 from mmsf.data.loading.config import LoaderConfig
 from mmsf.losses import FinetuneLossConfig, SelfSupLossConfig
+from mmsf.models.builder import resolve_preset
 from mmsf.training.schedule import check_milestones
 
 
@@ -29,6 +30,8 @@ class ModelConfig:
     normalization_calibration_clips: int = 16
 
     def __post_init__(self) -> None:
+        if self.preset != "constant":  # the reference predictor has no preset values to check
+            resolve_preset(self.preset, self.overrides)  # unknown presets, options, bad values: at load
         if self.normalization_calibration_clips < 0:
             raise ValueError(f"model.normalization_calibration_clips must be >= 0, "
                              f"got {self.normalization_calibration_clips}")
