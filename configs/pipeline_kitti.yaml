@@ -119,5 +119,8 @@ wild:
   experiment: configs/experiments/wild_kitti.yaml
   # The assumed-camera reference run (null = none).
   reference_experiment: null
+  # Training runs of each model (run k: the experiment's seeds + k - 1); with several, metrics.json's
+  # "summary" holds each model's mean and range over its runs.
+  seeds: 1
   # Real web videos have no ground truth: none, or a folder with videos/<id>.mp4 and gt/<id>.npz.
   test: {source: none, path: null, synthetic: {seed: 1, videos: 2}}

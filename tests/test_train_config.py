@@ -77,7 +77,7 @@ def test_long_recipe_is_the_main_recipe_run_longer():
 def test_wild_recipes_differ_from_their_references_only_in_the_in_the_wild_switches():
     """wild_synthetic{,_long}.yaml against their assumed-camera references and each other: the same data,
     optimiser and schedule; the in-the-wild runs alone normalise the disparity and fit its scale, with
-    the synthetic recipe's options (mean normalisation, block matching, ratio fit)."""
+    the synthetic recipe's options (mean normalisation, the scale searched on the disparity term)."""
     runs = {name: load_config(EXPERIMENTS / f"{name}.yaml", ExperimentConfig)
             for name in ("wild_synthetic", "wild_synthetic_assumed", "wild_synthetic_long",
                          "wild_synthetic_long_assumed")}
@@ -87,9 +87,8 @@ def test_wild_recipes_differ_from_their_references_only_in_the_in_the_wild_switc
         assert (w.model.preset, w.model.overrides) == ("wild", {"disparity_normalization_mode": "mean"})
         assert (r.model.preset, r.model.overrides) == ("mmsf", {})
         assert w.loss.disparity_fit and not r.loss.disparity_fit
-        assert (w.loss.pseudo_disparity, w.loss.disparity_fit_mode) == ("sgbm", "ratio")
-        same = dataclasses.replace(w.loss, disparity_fit=False, pseudo_disparity="network",
-                                   disparity_fit_mode="affine")
+        assert w.loss.disparity_fit_mode == "search"
+        same = dataclasses.replace(w.loss, disparity_fit=False, disparity_fit_mode="affine")
         assert same == r.loss
         assert (w.train_data, w.optimizer, w.schedule, w.detach_steps) == (
             r.train_data, r.optimizer, r.schedule, r.detach_steps)
@@ -135,3 +134,16 @@ def test_bad_values_are_rejected(tmp_path, section, key, value, message):
     path.write_text(yaml.safe_dump(data))
     with pytest.raises(ConfigError, match=message):
         load_config(path, ExperimentConfig)
+
+
+def test_seed_offset_moves_both_seeds_and_nothing_else():
+    from mmsf.commands.train import offset_seeds
+
+    base = load_config(EXPERIMENTS / "wild_synthetic.yaml", ExperimentConfig)
+    assert offset_seeds(base, 0) is base
+    moved = offset_seeds(base, 2)
+    assert (moved.run.seed, moved.train_data.seed) == (base.run.seed + 2, base.train_data.seed + 2)
+    assert moved.val_data == base.val_data  # the validation pass stays the same for every replica
+    assert dataclasses.replace(moved, run=base.run, train_data=base.train_data) == base
+    with pytest.raises(ValueError, match="--seed-offset must be >= 0"):
+        offset_seeds(base, -1)

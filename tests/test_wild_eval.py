@@ -7,6 +7,7 @@ import json
 
 import numpy as np
 import pytest
+import torch
 
 from mmsf.cli import main
 from mmsf.evaluation.wild import load_ground_truth, score_video
@@ -121,3 +122,36 @@ def test_evaluate_wild_command_on_a_rendered_video(tmp_path, capsys):
     assert "abs_rel" in capsys.readouterr().out
     assert main(["evaluate-wild", "--checkpoint", f"a={tmp_path / 'w.ckpt'}", "--videos", str(tmp_path),
                  "--gt", str(tmp_path / "nothing"), "--out", str(out)]) == 2
+
+
+def test_seed_replicas_are_summarised_per_model(tmp_path, capsys):
+    from mmsf.models import build_model
+    from mmsf.models.checkpoint import save_checkpoint
+
+    make_synthetic_wsvd(tmp_path / "v", seed=4, frames=9, height=32, width=48, defects=("clean",),
+                        clean_videos=1, layout="videos", calibration="random", ground_truth=True, gt_step=2,
+                        progress=False)
+    for i in (1, 2):
+        torch.manual_seed(i)  # two different initialisations: two runs of one model
+        save_checkpoint(tmp_path / f"w{i}.ckpt", model=build_model("wild"))
+    out = tmp_path / "metrics.json"
+    common = ["--videos", str(tmp_path / "v" / "videos"), "--gt", str(tmp_path / "v" / "gt"),
+              "--out", str(out), "--height", "32", "--width", "48", "--threads", "1", "--no-flip-pp"]
+    code = main(["evaluate-wild", "--checkpoint", f"wild@1={tmp_path / 'w1.ckpt'}", "--checkpoint",
+                 f"wild@2={tmp_path / 'w2.ckpt'}", "--checkpoint", f"one={tmp_path / 'w1.ckpt'}",
+                 "--infer-camera", "wild", *common])
+    assert code == 0
+    metrics = json.loads(out.read_text())
+    runs = [metrics["models"][n] for n in ("wild@1", "wild@2")]
+    assert all(r["camera"] == "infer" for r in runs) and metrics["models"]["one"]["camera"] == "convention"
+    summary = metrics["summary"]
+    assert summary["wild"]["runs"] == ["wild@1", "wild@2"] and summary["one"]["runs"] == ["one"]
+    for c in ("abs_rel", "Fl", "EPE"):
+        values = [r[c] for r in runs]
+        assert summary["wild"]["mean"][c] == pytest.approx(np.mean(values))
+        assert (summary["wild"]["min"][c], summary["wild"]["max"][c]) == (min(values), max(values))
+        assert summary["one"]["mean"][c] == metrics["models"]["one"][c]
+    assert runs[0]["abs_rel"] != runs[1]["abs_rel"]
+    assert "wild (2 runs)" in capsys.readouterr().out
+    assert main(["evaluate-wild", "--checkpoint", f"wild@x={tmp_path / 'w1.ckpt'}", *common]) == 2
+    assert "NAME@K with an integer K" in capsys.readouterr().err

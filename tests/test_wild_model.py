@@ -80,7 +80,7 @@ def test_sgbm_pseudo_disparity_measures_a_known_shift():
 def test_the_fit_options_are_checked():
     with pytest.raises(ValueError, match="loss.pseudo_disparity must be 'network' or 'sgbm'"):
         SelfSupLossConfig(disparity_fit=True, pseudo_disparity="flow")
-    with pytest.raises(ValueError, match="loss.disparity_fit_mode must be 'affine' or 'ratio'"):
+    with pytest.raises(ValueError, match="loss.disparity_fit_mode must be 'affine', 'ratio' or 'search'"):
         SelfSupLossConfig(disparity_fit=True, disparity_fit_mode="median")
     pair = dict(left=torch.rand(1, 3, H, W), right=torch.rand(1, 3, H, W), k=_k(1),
                 disparity=torch.rand(1, 1, H, W))
@@ -193,7 +193,8 @@ def test_disparity_fit_scales_only_the_disparity_term():
 
 
 @pytest.mark.parametrize(("mode", "pseudo", "fit"),
-                         [("layer", "network", "affine"), ("mean", "sgbm", "ratio")])
+                         [("layer", "network", "affine"), ("mean", "sgbm", "ratio"),
+                          ("mean", "network", "search")])
 def test_training_step_fits_and_backpropagates(mode, pseudo, fit):
     from mmsf.data.loading.batch import ClipBatch
     from mmsf.training.self_supervised import SelfSupStep
@@ -213,4 +214,49 @@ def test_training_step_fits_and_backpropagates(mode, pseudo, fit):
     assert 0.0 <= float(parts["fit_fallback"]) <= 1.0
     if pseudo == "sgbm":  # the 2 px shift of the random texture is matched in every pair: no fallback
         assert float(parts["fit_fallback"]) == 0.0 and float(parts["fit_b"]) == 0.0
+    if fit == "search":
+        assert float(parts["fit_b"]) == 0.0
     assert all(torch.isfinite(p.grad).all() for p in model.parameters() if p.grad is not None)
+
+
+def test_scale_search_recovers_the_scale_of_a_known_shift():
+    # the right view is the left shifted by 3 px; the "network" says a constant disparity of 3 / (k W)
+    # with a different k per stereo pair: the disparity term is lowest at a = k, and the search finds it
+    from mmsf.losses.selfsup import disparity_scale_search
+    from mmsf.models.outputs import SceneFlowOutput
+
+    g = torch.Generator().manual_seed(0)
+    frames = []
+    for _ in range(4):
+        noise = torch.rand(1, 3, 16, 40, generator=g)
+        frames.append(torch.nn.functional.interpolate(noise, size=(64, 100), mode="bicubic").clamp(0, 1))
+    base = torch.stack(frames, dim=1)  # (1, 4, 3, 64, 100)
+    left, right = base[..., :96], base[..., 3:99]
+    k = torch.tensor([0.5, 2.2])  # one per stereo pair (frames 1 and 2 of the 4-frame clip)
+    disp = (3.0 / 96 / k).view(1, 2, 1, 1, 1).expand(1, 2, 1, 64, 96).contiguous()
+    sf = torch.zeros(1, 2, 3, 64, 96)
+    out = SceneFlowOutput(disparity=[disp], sceneflow_forward=[sf], sceneflow_backward=[sf])
+    fit = disparity_scale_search(left=left, right=right, output=out, disparity_right=[disp],
+                                 config=SelfSupLossConfig(disparity_fit=True, disparity_fit_mode="search"))
+    assert fit.a.shape == (2,) and not fit.fallback.any() and torch.equal(fit.b, torch.zeros(2))
+    assert torch.allclose(fit.a, k, rtol=0.05), fit.a
+
+
+def test_scale_search_edges_and_bad_losses_fall_back():
+    from mmsf.losses.disparity_fit import search_disparity_scale
+
+    target = torch.tensor([0.3, 1.0, 2.7, 20.0, 1.0])
+
+    def loss_at(a):
+        loss = (torch.log(a) - torch.log(target)) ** 2
+        loss[4] = float("nan")  # a pair whose loss is never finite
+        return loss
+
+    fit = search_disparity_scale(loss_at, 5)
+    assert torch.allclose(fit.a[:3], target[:3], rtol=1e-4)  # a parabola in log a is found exactly
+    assert fit.a[3] == pytest.approx(8.0) and fit.a[4] == 1.0  # the grid's end; no finite loss: 1
+    assert fit.fallback.tolist() == [False, False, False, True, True]
+    with pytest.raises(ValueError, match=r"loss_at must return \(5,\)"):
+        search_disparity_scale(lambda a: a[:2], 5)
+    with pytest.raises(ValueError, match="steps >= 3"):
+        search_disparity_scale(loss_at, 5, steps=2)

@@ -47,6 +47,23 @@ def test_wild_stage_dry_run_commands(tmp_path):
     assert "--calibration random" in synth and "--clean 2" in synth
 
 
+def test_wild_seeds_train_replicas_and_evaluate_them_as_runs_of_one_model(tmp_path):
+    config = write_config(tmp_path / "wild.yaml", "pipeline_test.yaml", wsvd=WSVD, wild={**WILD, "seeds": 2})
+    result = snakemake("-n", "-p", "--cores", "1", workdir=tmp_path, configfile=config)
+    assert result.returncode == 0, result.stdout + result.stderr
+    assert job_counts(result)["train_wild"] == 4
+    commands = _commands(result)
+    trains = {c.split("--out ")[1].split()[0]: c for c in commands if "train --config" in c and "wild" in c}
+    for name in ("wild", "wild_assumed"):
+        assert "--seed-offset 0" in trains[f"results/test/models/{name}"]
+        assert "--seed-offset 1" in trains[f"results/test/models/{name}_seed2"]
+    (evaluate,) = [c for c in commands if "evaluate-wild" in c]
+    for name in ("wild", "wild_assumed"):
+        assert f"--checkpoint {name}@1=results/test/models/{name}/final.ckpt" in evaluate
+        assert f"--checkpoint {name}@2=results/test/models/{name}_seed2/final.ckpt" in evaluate
+    assert "--checkpoint before=results/test/models/selfsup/final.ckpt" in evaluate
+
+
 def test_wild_needs_the_curated_videos(tmp_path):
     config = write_config(tmp_path / "bad.yaml", "pipeline_test.yaml", wsvd={**WSVD, "enabled": False},
                           wild=WILD)

@@ -58,16 +58,15 @@ loss:                     # mmsf.losses.SelfSupLossConfig
   census_border: 3
   official_border_propagation: false
   outer_flow_weight: 1.0  # as the synthetic self-supervised recipe (README "Deviations")
-  # The in-the-wild switch: the disparity term sees a * d + b, fitted per stereo pair against the
-  # network's own left -> right flow; the scene-flow terms use the normalised d with the assumed camera.
+  # The in-the-wild switch: the disparity term sees a * d + b per stereo pair; the scene-flow terms use
+  # the normalised d with the assumed camera.
   disparity_fit: true
   fit_min_pixels: 64
-  # The pseudo disparity by block matching and a scale-only (median ratio) fit (README "Deviations"):
-  # the self-supervised model's own stereo flow passes the forward-backward check on 0-1 % of the
-  # pixels at 10-27 % of the true disparity; block matching on 40 % at a median of 1.00. A least-squares
-  # line against it is diluted by the network's noise (a 1.5 px intercept, depth stretched).
-  pseudo_disparity: sgbm
-  disparity_fit_mode: ratio
+  # a from a 1-D search of the disparity term's own photometric loss, b = 0 (README "Deviations"): the
+  # self-supervised model's stereo flow is too short to serve as the pseudo disparity, and a scale
+  # fitted against block matching is not the term's optimum; measured over 5 seeds on the held-out
+  # videos: abs rel 0.310 (search), 0.361 (block matching + median ratio), 0.335 (assumed camera).
+  disparity_fit_mode: search
 
 optimizer:
   lr: 1.0e-4

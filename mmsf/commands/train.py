@@ -3,9 +3,11 @@
 from __future__ import annotations
 
 import argparse
+import dataclasses
 import functools
 from collections.abc import Callable
 from pathlib import Path
+from typing import Any
 
 
 def add_run_arguments(parser: argparse.ArgumentParser) -> None:
@@ -73,6 +75,13 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=None,
         help="initialise the weights from this checkpoint (not a resume: the schedule starts at 0)",
     )
+    parser.add_argument(
+        "--seed-offset",
+        type=int,
+        default=0,
+        help="add K to the experiment's run.seed and train_data.seed: replica K of one experiment (the "
+        "pipeline's wild.seeds); OUT/config.yaml records the seeds used (default 0)",
+    )
 
 
 def apply_run_arguments(args: argparse.Namespace) -> None:
@@ -92,8 +101,20 @@ def settle_run_directory(args: argparse.Namespace, *, config, info) -> None:
         settle_config_change(args.out, config=config, info=info, on_config_change=args.on_config_change)
 
 
+def offset_seeds(config, offset: int):
+    """``config`` (an ``ExperimentConfig``) with ``offset`` added to run.seed and train_data.seed."""
+    if offset < 0:
+        raise ValueError(f"--seed-offset must be >= 0, got {offset}")
+    if offset == 0:
+        return config
+    return dataclasses.replace(
+        config, run=dataclasses.replace(config.run, seed=config.run.seed + offset),
+        train_data=dataclasses.replace(config.train_data, seed=config.train_data.seed + offset))
+
+
 def run_experiment(args: argparse.Namespace, *, name: str, config_type: type, launch: Callable,
-                   check: Callable[[], None] | None = None) -> int:
+                   check: Callable[[], None] | None = None,
+                   adjust: Callable[[Any], Any] | None = None) -> int:
     """What ``train`` and ``finetune`` share around their training function: the run-level flags, the
     experiment config (``config_type`` from --config), ``check`` (before any process group exists), the
     process group, --on-config-change, then ``launch`` with the config, the process group and the
@@ -103,6 +124,8 @@ def run_experiment(args: argparse.Namespace, *, name: str, config_type: type, la
 
     apply_run_arguments(args)
     config = load_config(args.config, config_type)
+    if adjust is not None:
+        config = adjust(config)
     if check is not None:
         check()
     info = init_distributed(device_choice=args.device)
@@ -123,4 +146,5 @@ def run(args: argparse.Namespace) -> int:
 
     launch = functools.partial(train, train_shards=args.train_shards, val_shards=args.val_shards,
                                init=args.init, eval_shards=args.eval_shards)
-    return run_experiment(args, name="train", config_type=ExperimentConfig, launch=launch)
+    return run_experiment(args, name="train", config_type=ExperimentConfig, launch=launch,
+                          adjust=functools.partial(offset_seeds, offset=args.seed_offset))

@@ -250,13 +250,14 @@ def evaluate_wild(
             "step": int(gt["step"]),
             "windows": len(frames) - CLIP_FRAMES + 1,
         }
-    unknown = sorted(set(infer_camera) - set(checkpoints))
+    groups = {name: run_group(name) for name in checkpoints}
+    unknown = sorted(set(infer_camera) - set(checkpoints) - set(groups.values()))
     if unknown:
         raise ValueError(
             f"--infer-camera names no evaluated model: {unknown} (models: {sorted(checkpoints)})"
         )
     for name, ckpt in tqdm(checkpoints.items(), desc="evaluate-wild", unit="model", disable=not progress):
-        kind = "infer" if name in infer_camera else "convention"
+        kind = "infer" if name in infer_camera or groups[name] in infer_camera else "convention"
         model, checkpoint = model_and_data.load_model(ckpt, device)
         net_hw = hw or model_and_data.network_hw(checkpoint.extra, height=None, width=None, checkpoint=ckpt)
         per_video = {}
@@ -279,12 +280,46 @@ def evaluate_wild(
                 for vid, s in per_video.items()
             },
         }
+    record["summary"] = summarize_runs(record["models"])
     return record
 
 
+SUMMARY_METRICS = ("abs_rel", "sq_rel", "rmse", "a1", "abs_rel_frame", "Fl", "EPE")
+
+
+def run_group(name: str) -> str:
+    """The model a run belongs to: ``NAME@K`` is training run (seed replica) K of model NAME; a name
+    without ``@`` is a model of one run."""
+    base, sep, seed = name.partition("@")
+    if sep and (not base or not seed.isdigit()):
+        raise ValueError(f"model name {name!r}: expected NAME or NAME@K with an integer K (a seed replica)")
+    return base
+
+
+def summarize_runs(models: dict[str, dict]) -> dict[str, dict]:
+    """Per model (``run_group``): its runs, and the mean, min and max of every ``SUMMARY_METRICS`` over
+    them (one run: all three are its value)."""
+    groups: dict[str, list[str]] = {}
+    for name in models:
+        groups.setdefault(run_group(name), []).append(name)
+    out = {}
+    for base, names in groups.items():
+        values = {c: [float(models[n][c]) for n in names] for c in SUMMARY_METRICS}
+        out[base] = {"runs": names,
+                     "mean": {c: float(np.mean(v)) for c, v in values.items()},
+                     "min": {c: float(np.min(v)) for c, v in values.items()},
+                     "max": {c: float(np.max(v)) for c, v in values.items()}}
+    return out
+
+
 def format_table(record: dict) -> str:
-    cols = ("abs_rel", "sq_rel", "rmse", "a1", "abs_rel_frame", "Fl", "EPE")
-    lines = [f"{'model':14s}" + "".join(f"{c:>14s}" for c in cols)]
+    """Every run, then (where a model has several runs) its mean ± half the range over them."""
+    cols = SUMMARY_METRICS
+    lines = [f"{'model':18s}" + "".join(f"{c:>16s}" for c in cols)]
     for name, m in record["models"].items():
-        lines.append(f"{name:14s}" + "".join(f"{m[c]:14.4f}" for c in cols))
+        lines.append(f"{name:18s}" + "".join(f"{m[c]:16.4f}" for c in cols))
+    for base, g in record.get("summary", {}).items():
+        if len(g["runs"]) > 1:
+            cells = "".join(f"{g['mean'][c]:9.4f} ±{(g['max'][c] - g['min'][c]) / 2:<6.3f}" for c in cols)
+            lines.append(f"{base + ' (' + str(len(g['runs'])) + ' runs)':18s}{cells}")
     return "\n".join(lines)

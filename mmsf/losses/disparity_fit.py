@@ -16,6 +16,7 @@ fit a = mean(y) / mean(x), b = 0, and to a = 1, b = 0 when even that is undefine
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import torch
@@ -98,3 +99,52 @@ def fit_disparity_ratio(x: torch.Tensor, y: torch.Tensor, valid: torch.Tensor, *
     ok = pixels >= min_pixels
     return DisparityFit(a=a.to(x.dtype), b=torch.zeros_like(a, dtype=x.dtype), pixels=pixels.to(torch.int64),
                         fallback=~ok)
+
+
+SEARCH_LOG2_RANGE = 3.0  # a in [1/8, 8]: web stereo's disparity scale against the normalised one
+SEARCH_STEPS = 25  # grid points, 2^(1/4) apart
+
+
+@torch.no_grad()
+def search_disparity_scale(loss_at: Callable[[torch.Tensor], torch.Tensor], num_rows: int, *,
+                           device: torch.device | str = "cpu", log2_range: float = SEARCH_LOG2_RANGE,
+                           steps: int = SEARCH_STEPS) -> DisparityFit:
+    """Scale-only fit (b = 0) per row by a 1-D search: the a that minimises ``loss_at(a)`` (``(N,)`` ->
+    ``(N,)`` loss per row) over the log grid 2^[-log2_range, log2_range] of ``steps`` points, refined by
+    the parabola through the best point and its two neighbours in log a.
+
+    Not in the paper (``loss.disparity_fit_mode: search``, README "Deviations"): the supplementary fits a
+    and b against a pseudo disparity; this takes a from the disparity term itself, so the term is at its
+    own optimum along the scale and trains only the shape of the normalised disparity. Rows whose best
+    point is an end of the grid (the optimum may lie outside it) or whose losses are all non-finite keep
+    that end or a = 1 and are marked ``fallback``; ``pixels`` is 0 (no pixel selection).
+    """
+    if steps < 3 or log2_range <= 0:
+        raise ValueError(f"search_disparity_scale: need steps >= 3 and log2_range > 0, got {steps}, "
+                         f"{log2_range}")
+    logs = torch.linspace(-log2_range, log2_range, steps, dtype=torch.float64, device=device)
+    rows = []
+    for log_a in logs:
+        loss = torch.as_tensor(loss_at(torch.full((num_rows,), float(2.0**log_a), device=device)))
+        if loss.shape != (num_rows,):
+            raise ValueError(f"search_disparity_scale: loss_at must return ({num_rows},), got "
+                             f"{tuple(loss.shape)}")
+        rows.append(loss.double().to(device))
+    losses = torch.stack(rows, dim=1)  # (N, steps)
+    finite = torch.isfinite(losses)
+    losses = torch.where(finite, losses, torch.full_like(losses, float("inf")))
+    best = losses.argmin(dim=1)
+    log_a = logs[best]
+    inner = (best > 0) & (best < steps - 1)
+    lo, mid, hi = (losses.gather(1, (best + o).clamp(0, steps - 1)[:, None])[:, 0] for o in (-1, 0, 1))
+    curvature = lo - 2 * mid + hi
+    ok = inner & torch.isfinite(curvature) & (curvature > 0)
+    offset = torch.where(ok, 0.5 * (lo - hi) / torch.where(ok, curvature, torch.ones_like(curvature)),
+                         torch.zeros_like(curvature)).clamp(-0.5, 0.5)
+    step = float(logs[1] - logs[0])
+    a = 2.0 ** (log_a + offset * step)
+    none = ~finite.any(dim=1)
+    a = torch.where(none, torch.ones_like(a), a)
+    pixels = torch.zeros(num_rows, dtype=torch.int64, device=device)
+    return DisparityFit(a=a.float(), b=torch.zeros_like(a, dtype=torch.float32), pixels=pixels,
+                        fallback=~inner | none)

@@ -33,6 +33,7 @@ import torch.nn.functional as F
 
 from mmsf.geometry import backproject, disp_to_depth, pixel_grid, project, scale_intrinsics
 from mmsf.losses.census import census_loss, masked_mean, occlusion_aware_census_loss, zero_border
+from mmsf.losses.disparity_fit import DisparityFit, search_disparity_scale
 from mmsf.losses.occlusion import OCCLUSION_MASKS, stereo_disocclusion_mask
 from mmsf.losses.photometric import brightness_ssim_loss
 from mmsf.losses.smoothness import edge_aware_smoothness
@@ -102,8 +103,11 @@ class SelfSupLossConfig:
     pseudo_disparity: Literal["network", "sgbm"] = "network"
     # How (a, b) are fitted. "affine" (supplementary eq. 15, released compute_disparity_scale): least
     # squares of d_pseudo ~ a d + b. "ratio" (not in the paper, README "Deviations"): b = 0 and a the
-    # median of d_pseudo / d (mmsf.losses.disparity_fit.fit_disparity_ratio).
-    disparity_fit_mode: Literal["affine", "ratio"] = "affine"
+    # median of d_pseudo / d (mmsf.losses.disparity_fit.fit_disparity_ratio). "search" (not in the paper,
+    # README "Deviations"): b = 0 and a the minimiser of the disparity term's own photometric loss at the
+    # finest scale over a log grid (``disparity_scale_search``); no pseudo disparity (pseudo_disparity
+    # is not used).
+    disparity_fit_mode: Literal["affine", "ratio", "search"] = "affine"
     # Not in the paper (README "Deviations"): where the image terms (photometric, 3D point, occlusion
     # masks) of each scale are computed. "level" (paper, released): at the scale's own resolution, the
     # images downsampled to it. "input": at the network-input resolution, the scale's disparity and scene
@@ -118,8 +122,8 @@ class SelfSupLossConfig:
             raise ValueError(f"loss.inside_tolerance must be in [0, 1), got {self.inside_tolerance}")
         if self.fit_min_pixels < 2:
             raise ValueError(f"loss.fit_min_pixels must be >= 2, got {self.fit_min_pixels}")
-        if self.disparity_fit_mode not in ("affine", "ratio"):
-            raise ValueError(f"loss.disparity_fit_mode must be 'affine' or 'ratio', got "
+        if self.disparity_fit_mode not in ("affine", "ratio", "search"):
+            raise ValueError(f"loss.disparity_fit_mode must be 'affine', 'ratio' or 'search', got "
                              f"{self.disparity_fit_mode!r}")
         if self.pseudo_disparity not in ("network", "sgbm"):
             raise ValueError(f"loss.pseudo_disparity must be 'network' or 'sgbm', got "
@@ -535,6 +539,41 @@ def selfsup_loss(
     if scale is not None:
         parts["fit_a"], parts["fit_b"] = scale[0].mean().detach(), scale[1].mean().detach()
     return total, parts
+
+
+@torch.no_grad()
+def disparity_scale_search(
+    *,
+    left: torch.Tensor,
+    right: torch.Tensor,
+    output: Any,
+    disparity_right: Sequence[torch.Tensor],
+    disparity_right_next: Sequence[torch.Tensor] | None = None,
+    config: SelfSupLossConfig,
+) -> DisparityFit:
+    """``loss.disparity_fit_mode: search``: per stereo pair of ``disparity_frames`` (flattened
+    sample-major, as ``selfsup_loss(disparity_scale=...)`` expects), the a (b = 0) that minimises the
+    photometric part of the disparity term at the finest scale, with a * d for both views
+    (``mmsf.losses.disparity_fit.search_disparity_scale``). Arguments as ``selfsup_loss``; one
+    photometric evaluation per pair and grid point (the term pools over its batch)."""
+    disps, disps_r = _stack_views(output, disparity_right, disparity_right_next)
+    b, t = left.shape[:2]
+    layout = _layout(t, output.sceneflow_forward[0].shape[1], output.disparity_next is not None)
+    d, d_r = _flat(disps[0]).detach().float(), _flat(disps_r[0]).detach().float()
+    hw = tuple(d.shape[-2:])
+    images_l = _resize(_flat(left[:, layout.frames]).float(), hw)
+    images_r = _resize(_flat(right[:, layout.frames]).float(), hw)
+    photometric = PHOTOMETRIC_LOSSES[config.photometric]
+
+    def loss_at(a: torch.Tensor) -> torch.Tensor:
+        return torch.stack([
+            disparity_terms(left=images_l[i:i + 1], right=images_r[i:i + 1], disparity=d[i:i + 1],
+                            disparity_right=d_r[i:i + 1], photometric=photometric, beta=config.smooth_beta,
+                            border=config.census_border, released_shift=config.released_disparity_warp,
+                            scale=(a[i:i + 1], torch.zeros_like(a[i:i + 1])), with_smoothness=False)[0]
+            for i in range(d.shape[0])])
+
+    return search_disparity_scale(loss_at, d.shape[0], device=d.device)
 
 
 def disparity_frames(num_frames: int, output: Any) -> list[int]:

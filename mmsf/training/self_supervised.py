@@ -22,7 +22,7 @@ from mmsf.data.loading.config import LoaderConfig
 from mmsf.data.loading.loader import make_loader
 from mmsf.data.shards.index import shard_urls
 from mmsf.losses import SelfSupLossConfig, selfsup_loss
-from mmsf.losses.selfsup import disparity_frames
+from mmsf.losses.selfsup import disparity_frames, disparity_scale_search
 from mmsf.models import build_model
 from mmsf.models.postprocess import flipped_forward
 from mmsf.models.wild import fit_batch_scale, is_up_to_scale, logit_statistics, set_normalization
@@ -60,13 +60,14 @@ class SelfSupStep(nn.Module):
             with torch.no_grad():
                 right = flipped_forward(self.model, batch.right, batch.k_right)
         output = as_float32(output)
-        fit = self.disparity_scale(batch, output) if self.loss_config.disparity_fit else None
+        disparity_right = [d.float() for d in right.disparity]
+        fit = self.disparity_scale(batch, output, disparity_right) if self.loss_config.disparity_fit else None
         total, parts = selfsup_loss(
             left=batch.left,
             right=batch.right,
             k_left=batch.k_left,
             output=output,
-            disparity_right=[d.float() for d in right.disparity],
+            disparity_right=disparity_right,
             baseline=batch.baseline,
             detach_disparity=detach_disparity,
             config=self.loss_config,
@@ -76,9 +77,16 @@ class SelfSupStep(nn.Module):
             parts["fit_fallback"] = fit.fallback.float().mean()
         return total, parts, output
 
-    def disparity_scale(self, batch: ClipBatch, output):
+    def disparity_scale(self, batch: ClipBatch, output, disparity_right):
         """Training in the wild (``loss.disparity_fit``): the ``DisparityFit`` (a, b per stereo pair of the
-        disparity term) against the network's own stereo flow (mmsf.models.wild)."""
+        disparity term) against the pseudo disparity (mmsf.models.wild), or, with ``disparity_fit_mode:
+        search``, the disparity term's own optimum along the scale (``disparity_scale_search``)."""
+        if self.loss_config.disparity_fit_mode == "search":
+            if output.disparity_next is not None:
+                raise ValueError("loss.disparity_fit_mode: search is not available for the two-frame "
+                                 "baseline (its right view has no disparity_next here)")
+            return disparity_scale_search(left=batch.left, right=batch.right, output=output,
+                                          disparity_right=disparity_right, config=self.loss_config)
         frames = disparity_frames(batch.left.shape[1], output)
         disparity = output.disparity[0]
         if output.disparity_next is not None:

@@ -7,7 +7,7 @@
 # (paths and input functions: wild_common.smk)
 
 wildcard_constraints:
-    wild_model="|".join(WILD_EXPERIMENTS),
+    wild_model="|".join(WILD_RUNS),
 
 
 rule synth_wsvd_test:
@@ -31,7 +31,7 @@ rule synth_wsvd_test:
 
 rule train_wild:
     input:
-        experiment=lambda wildcards: repo_path(WILD_EXPERIMENTS[wildcards.wild_model]),
+        experiment=lambda wildcards: repo_path(WILD_RUNS[wildcards.wild_model][1]),
         init=model_checkpoint("selfsup"),
         shards=shard_index("wsvd"),
     output:
@@ -41,6 +41,7 @@ rule train_wild:
         max_steps=max_steps_flag,
         out=dir_of("checkpoint"),
         shards=dir_of("shards"),
+        seed_offset=lambda wildcards: WILD_RUNS[wildcards.wild_model][2],
     log:
         log_file("train_{wild_model}.log"),
     conda:
@@ -50,8 +51,8 @@ rule train_wild:
         gpu=config["train"]["gpus"],
     shell:
         "{params.launch} train --config {input.experiment:q} --init {input.init:q} --out {params.out:q}"
-        " --threads {threads} --train-shards {params.shards:q} --resume --on-config-change restart"
-        " {params.max_steps} > {log:q} 2>&1"
+        " --threads {threads} --train-shards {params.shards:q} --seed-offset {params.seed_offset}"
+        " --resume --on-config-change restart {params.max_steps} > {log:q} 2>&1"
 
 
 rule evaluate_wild:

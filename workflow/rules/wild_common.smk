@@ -16,12 +16,25 @@ WILD_EXPERIMENTS = {"wild": WILD["experiment"]}
 if WILD["reference_experiment"]:
     WILD_EXPERIMENTS["wild_assumed"] = WILD["reference_experiment"]
 
+# wild.seeds training runs of each model: run k (seed offset k - 1, `mmsf train --seed-offset`) in
+# R/models/<model> (k = 1) or R/models/<model>_seed<k>; evaluated as <model>@<k> when there are several,
+# so that metrics.json's "summary" holds each model's mean and range over its runs.
+WILD_RUNS = {}  # run folder name -> (model, experiment, seed offset)
+for _model, _experiment in WILD_EXPERIMENTS.items():
+    for _k in range(1, WILD["seeds"] + 1):
+        WILD_RUNS[_model if _k == 1 else f"{_model}_seed{_k}"] = (_model, _experiment, _k - 1)
+
+
+def wild_eval_name(run):
+    model, _, offset = WILD_RUNS[run]
+    return model if WILD["seeds"] == 1 else f"{model}@{offset + 1}"
+
 
 def wild_targets():
     if not WILD["enabled"]:
         return []
     if WILD["test"]["source"] == "none":
-        return [model_checkpoint(name) for name in WILD_EXPERIMENTS]
+        return [model_checkpoint(name) for name in WILD_RUNS]
     return [results("eval", "wild", "metrics.json")]
 
 
@@ -32,7 +45,7 @@ def wild_test_dirs(wildcards):
 
 
 def get_wild_eval_input(wildcards):
-    inputs = {name: model_checkpoint(name) for name in WILD_EXPERIMENTS}
+    inputs = {name: model_checkpoint(name) for name in WILD_RUNS}
     inputs["before"] = model_checkpoint("selfsup")
     inputs["experiment"] = repo_path(WILD["experiment"])
     if WILD["test"]["source"] == "synthetic":
@@ -41,8 +54,8 @@ def get_wild_eval_input(wildcards):
 
 
 def wild_checkpoint_flags(wildcards, input):
-    names = [*WILD_EXPERIMENTS, "before"]
-    flags = [f"--checkpoint {name}={shlex.quote(input[name])}" for name in names]
+    flags = [f"--checkpoint {wild_eval_name(run)}={shlex.quote(input[run])}" for run in WILD_RUNS]
+    flags.append(f"--checkpoint before={shlex.quote(input['before'])}")
     # the self-supervised model was trained on a calibrated KITTI-like camera: it gets the camera
     # `mmsf infer` assumes for it without intrinsics; the wild runs the curated videos' 700 px convention
     return " ".join([*flags, "--infer-camera before"])

@@ -219,6 +219,12 @@ properties:
       reference_experiment:
         description: the same run with the assumed camera (null = no reference run)
         anyOf: [{$ref: "#/$defs/path"}, {type: "null"}]
+      seeds:
+        description: training runs of each model, run k with the experiment's seeds + (k - 1); the
+          metrics file's "summary" holds each model's mean and range over them
+        type: integer
+        minimum: 1
+        default: 1
       test:
         type: object
         additionalProperties: false
