@@ -65,7 +65,7 @@ loss:                     # mmsf.losses.SelfSupLossConfig
   # a from a 1-D search of the disparity term's own photometric loss, b = 0 (README "Deviations"): the
   # self-supervised model's stereo flow is too short to serve as the pseudo disparity, and a scale
   # fitted against block matching is not the term's optimum; measured over 5 seeds on the held-out
-  # videos: abs rel 0.310 (search), 0.361 (block matching + median ratio), 0.335 (assumed camera).
+  # videos: abs rel 0.310 (search), 0.360 (block matching + median ratio), 0.335 (assumed camera).
   disparity_fit_mode: search
 
 optimizer:
