@@ -31,8 +31,9 @@ def test_default_dry_run_plans_the_whole_synthetic_pipeline(tmp_path):
         "shard_kitti2015": 3,  # all (self-supervised eval, baselines), train + val (fine-tuning)
         "train": 1, "finetune": 1, "make_baseline": 2, "export": 1, "all": 1,
         "synth_wsvd": 1, "curate_wsvd": 1,  # the WSVD curation on the synthetic stereo videos
-        # training in the wild: the in-the-wild run + its assumed-camera reference, held-out test videos
-        "train_wild": 2, "synth_wsvd_test": 1, "evaluate_wild": 1,
+        # training in the wild: 3 runs (wild.seeds) of the in-the-wild model and of its assumed-camera
+        # reference, held-out test videos
+        "train_wild": 6, "synth_wsvd_test": 1, "evaluate_wild": 1,
         "evaluate": 6,  # selfsup (all ids), finetuned (val ids), both baselines on all and on val
     }
     commands = shell_commands(result.stdout)
