@@ -198,3 +198,26 @@ def test_estimates_are_float32_under_autocast():
         out = model(frames, k)
     maps = out.disparity + out.sceneflow_forward + out.sceneflow_backward
     assert {x.dtype for x in maps} == {torch.float32}
+
+
+def test_sceneflow_init_scale_scales_only_the_scene_flow_output_layers():
+    torch.manual_seed(0)
+    plain = build_model("mmsf")
+    torch.manual_seed(0)
+    scaled = build_model("mmsf", sceneflow_init_scale=0.1)
+    heads = {f"decoders.{i}.sceneflow_head.{len(d.sceneflow_head) - 1}.conv.weight"
+             for i, d in enumerate(plain.decoders)}
+    ref, new = plain.state_dict(), scaled.state_dict()
+    for key in ref:
+        if key in heads:
+            assert torch.allclose(new[key], 0.1 * ref[key])
+        else:
+            assert torch.equal(new[key], ref[key]), key
+    frames, k = torch.rand(1, 3, 3, 64, 64), torch.tensor([[[60.0, 0, 32], [0, 60, 32], [0, 0, 1]]])
+    with torch.no_grad():
+        sf_plain = plain(frames, k).sceneflow_forward[0].abs().mean()
+        sf_scaled = scaled(frames, k).sceneflow_forward[0].abs().mean()
+    assert sf_scaled < 0.5 * sf_plain  # the untrained scene flow starts smaller
+    assert scaled.spec["overrides"] == {"sceneflow_init_scale": 0.1}
+    with pytest.raises(ValueError, match="sceneflow_init_scale must be > 0"):
+        build_model("mmsf", sceneflow_init_scale=0.0)

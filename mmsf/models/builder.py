@@ -27,6 +27,7 @@ from __future__ import annotations
 import copy
 from typing import Any
 
+import torch
 from torch import nn
 
 from mmsf.geometry import KITTI_BASELINE
@@ -66,6 +67,11 @@ _PAPER = {
     # log-disparity that an unknown focal length x baseline causes, keeping the spread (the scene's depth
     # contrast) that a model initialised without the normalisation learnt.
     "disparity_normalization_mode": "layer",
+    # Not in the paper (README "Deviations"): the scene-flow output layer of every decoder starts with
+    # its MSRA weights times this factor (1.0: the released initialisation). The untrained network's
+    # flow is 4.7x the ground truth's length at 64x208 input, and a self-supervised run can overshoot
+    # from there (911x by step 150) and never recover; 0.1 starts it below the true motion.
+    "sceneflow_init_scale": 1.0,
 }
 
 PRESETS: dict[str, dict[str, Any]] = {
@@ -94,6 +100,8 @@ def resolve_preset(preset: str, overrides: dict[str, Any]) -> dict[str, Any]:
         raise ValueError(f"frames_per_step must be 2 or 3, got {values['frames_per_step']}")
     if values["frames_per_step"] == 2 and values["lstm"]:
         raise ValueError("the two-frame model has no LSTM (set lstm=False)")
+    if not values["sceneflow_init_scale"] > 0:
+        raise ValueError(f"sceneflow_init_scale must be > 0, got {values['sceneflow_init_scale']!r}")
     if values["disparity_normalization_mode"] not in ("layer", "mean"):
         raise ValueError(f"disparity_normalization_mode must be 'layer' or 'mean', got "
                          f"{values['disparity_normalization_mode']!r}")
@@ -154,6 +162,10 @@ def build_model(preset: str = "mmsf", **overrides: Any) -> nn.Module:
     else:
         model = MultiFrameSceneFlow(shared_cell_state=v["shared_cell_state"], **common)
     initialize_msra(model)
+    if v["sceneflow_init_scale"] != 1.0:
+        with torch.no_grad():
+            for decoder in decoders:
+                decoder.sceneflow_head[-1].conv.weight.mul_(v["sceneflow_init_scale"])
     model.spec = {"preset": preset, "overrides": {k: list(x) if isinstance(x, tuple) else x
                                                   for k, x in overrides.items()}}
     return model
