@@ -6,7 +6,11 @@
 
 model:
   preset: mmsf
-  overrides: {}
+  # The scene-flow output layers start at 0.1 x their MSRA weights (README "Deviations"): with the
+  # released initialisation the untrained flow is 4.7x the true length and a run can overshoot (911x by
+  # step 150) and never recover: on machine A, seed 2 ends at Fl 99.93 with the released initialisation
+  # and at 70.09 with this one.
+  overrides: {sceneflow_init_scale: 0.1}
 
 train_data:               # mmsf.data.loading.loader.LoaderConfig
   frames: 5
