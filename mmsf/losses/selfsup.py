@@ -557,8 +557,7 @@ def disparity_scale_search(
     (``mmsf.losses.disparity_fit.search_disparity_scale``). Arguments as ``selfsup_loss``; one
     photometric evaluation per pair and grid point (the term pools over its batch)."""
     disps, disps_r = _stack_views(output, disparity_right, disparity_right_next)
-    b, t = left.shape[:2]
-    layout = _layout(t, output.sceneflow_forward[0].shape[1], output.disparity_next is not None)
+    layout = _layout(left.shape[1], output.sceneflow_forward[0].shape[1], output.disparity_next is not None)
     d, d_r = _flat(disps[0]).detach().float(), _flat(disps_r[0]).detach().float()
     hw = tuple(d.shape[-2:])
     images_l = _resize(_flat(left[:, layout.frames]).float(), hw)

@@ -82,9 +82,6 @@ class SelfSupStep(nn.Module):
         disparity term) against the pseudo disparity (mmsf.models.wild), or, with ``disparity_fit_mode:
         search``, the disparity term's own optimum along the scale (``disparity_scale_search``)."""
         if self.loss_config.disparity_fit_mode == "search":
-            if output.disparity_next is not None:
-                raise ValueError("loss.disparity_fit_mode: search is not available for the two-frame "
-                                 "baseline (its right view has no disparity_next here)")
             return disparity_scale_search(left=batch.left, right=batch.right, output=output,
                                           disparity_right=disparity_right, config=self.loss_config)
         frames = disparity_frames(batch.left.shape[1], output)
