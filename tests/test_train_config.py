@@ -77,14 +77,16 @@ def test_long_recipe_is_the_main_recipe_run_longer():
 def test_wild_recipes_differ_from_their_references_only_in_the_in_the_wild_switches():
     """wild_synthetic{,_long}.yaml against their assumed-camera references and each other: the same data,
     optimiser and schedule; the in-the-wild runs alone normalise the disparity and fit its scale, with
-    the synthetic recipe's options (mean normalisation, the scale searched on the disparity term)."""
+    the synthetic recipe's options (mean normalisation, the scale searched on the disparity term, the
+    f = 0.58 W convention camera)."""
     runs = {name: load_config(EXPERIMENTS / f"{name}.yaml", ExperimentConfig)
             for name in ("wild_synthetic", "wild_synthetic_assumed", "wild_synthetic_long",
                          "wild_synthetic_long_assumed")}
     for wild, ref in (("wild_synthetic", "wild_synthetic_assumed"),
                       ("wild_synthetic_long", "wild_synthetic_long_assumed")):
         w, r = runs[wild], runs[ref]
-        assert (w.model.preset, w.model.overrides) == ("wild", {"disparity_normalization_mode": "mean"})
+        assert (w.model.preset, w.model.overrides) == (
+            "wild", {"disparity_normalization_mode": "mean", "convention_focal_per_width": 0.5809})
         assert (r.model.preset, r.model.overrides) == ("mmsf", {})
         assert w.loss.disparity_fit and not r.loss.disparity_fit
         assert w.loss.disparity_fit_mode == "search"
@@ -101,6 +103,7 @@ def test_wild_recipes_differ_from_their_references_only_in_the_in_the_wild_switc
 @pytest.mark.parametrize(("overrides", "message"), [
     ({"disparity_normalization_mode": "median"}, "disparity_normalization_mode must be 'layer' or 'mean'"),
     ({"no_such_option": 1}, r"unknown model option\(s\) \['no_such_option'\]"),
+    ({"convention_focal_per_width": -1}, "convention_focal_per_width must be None or > 0"),
 ])
 def test_bad_model_overrides_are_refused_at_load_naming_the_file(tmp_path, overrides, message):
     data = yaml.safe_load((EXPERIMENTS / "wild_synthetic.yaml").read_text())

@@ -104,24 +104,44 @@ def test_evaluate_wild_command_on_a_rendered_video(tmp_path, capsys):
     (video,) = record["videos"].values()
     assert record["ground_truth"] == {"folder": "gt", "step": 2} and video["filter"] is None
     assert 0.625 * 48 <= video["focal_px"] <= 1.875 * 48
-    save_checkpoint(tmp_path / "w.ckpt", model=build_model("wild"))
-    save_checkpoint(tmp_path / "m.ckpt", model=build_model("mmsf"))
+    wild = build_model("wild")
+    save_checkpoint(tmp_path / "w.ckpt", model=wild)
+    save_checkpoint(tmp_path / "m.ckpt", model=build_model("mmsf"))  # named "mmsf" below
+    conv = build_model("wild", convention_focal_per_width=0.5)  # the same weights, its own camera
+    conv.load_state_dict(wild.state_dict())
+    save_checkpoint(tmp_path / "c.ckpt", model=conv)
     out = tmp_path / "metrics.json"
-    code = main(["evaluate-wild", "--checkpoint", f"wild={tmp_path / 'w.ckpt'}", "--checkpoint",
-                 f"plain={tmp_path / 'm.ckpt'}", "--videos", str(tmp_path / "v" / "videos"), "--gt",
-                 str(tmp_path / "v" / "gt"), "--out", str(out), "--height", "32", "--width", "48",
-                 "--threads", "1", "--no-flip-pp", "--infer-camera", "plain"])
+    checkpoints = [f"{name}={tmp_path / f'{name[0]}.ckpt'}" for name in ("wild", "mmsf", "conv")]
+    code = main(["evaluate-wild", *[x for c in checkpoints for x in ("--checkpoint", c)], "--videos",
+                 str(tmp_path / "v" / "videos"), "--gt", str(tmp_path / "v" / "gt"), "--out", str(out),
+                 "--height", "32", "--width", "48", "--threads", "1", "--no-flip-pp",
+                 "--infer-camera", "mmsf"])
     assert code == 0
     metrics = json.loads(out.read_text())
-    assert metrics["models"]["wild"]["up_to_scale"] and not metrics["models"]["plain"]["up_to_scale"]
+    assert metrics["models"]["wild"]["up_to_scale"] and not metrics["models"]["mmsf"]["up_to_scale"]
     assert metrics["models"]["wild"]["camera"] == "convention"
-    assert metrics["models"]["plain"]["camera"] == "infer"
+    assert metrics["models"]["mmsf"]["camera"] == "infer"
+    assert metrics["models"]["conv"]["convention_focal_per_width"] == 0.5
+    assert metrics["models"]["wild"]["convention_focal_per_width"] is None  # 700 px, the shards' camera
+    assert metrics["models"]["conv"]["EPE"] != metrics["models"]["wild"]["EPE"]
     assert metrics["videos"]["clean_0"]["windows"] == 1 and metrics["videos"]["clean_0"]["step"] == 2
     for m in metrics["models"].values():
         assert np.isfinite(m["abs_rel"]) and 0 <= m["Fl"] <= 100 and m["depth_pixels"] > 0
     assert "abs_rel" in capsys.readouterr().out
     assert main(["evaluate-wild", "--checkpoint", f"a={tmp_path / 'w.ckpt'}", "--videos", str(tmp_path),
                  "--gt", str(tmp_path / "nothing"), "--out", str(out)]) == 2
+
+
+def test_the_convention_camera_is_the_models_own():
+    from mmsf.evaluation.wild import camera
+    from mmsf.models import build_model
+
+    conv = build_model("wild", convention_focal_per_width=0.5)
+    assert camera("convention", height=64, width=96, model=conv).tolist() == [
+        [48.0, 0.0, 48.0], [0.0, 48.0, 32.0], [0.0, 0.0, 1.0]]
+    for model in (None, build_model("wild"), build_model("mmsf")):  # the curated shards' 700 px
+        assert camera("convention", height=64, width=96, model=model)[0, 0] == 700.0
+    assert camera("infer", height=64, width=96, model=conv)[0, 0] == pytest.approx(0.5809 * 96, abs=0.01)
 
 
 def test_seed_replicas_are_summarised_per_model(tmp_path, capsys):

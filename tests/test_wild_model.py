@@ -8,8 +8,9 @@ import torch
 
 from mmsf.losses import SelfSupLossConfig, selfsup_loss
 from mmsf.models import build_model
-from mmsf.models.checkpoint import read_checkpoint, save_checkpoint
+from mmsf.models.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
 from mmsf.models.wild import (
+    convention_focal_per_width,
     convention_intrinsics,
     fit_batch_scale,
     inference_camera,
@@ -18,6 +19,7 @@ from mmsf.models.wild import (
     set_normalization,
     sgbm_pseudo_disparity,
     stereo_pseudo_disparity,
+    with_convention_camera,
 )
 
 H, W = 32, 64
@@ -135,6 +137,56 @@ def test_is_up_to_scale_for_models_specs_and_checkpoints(tmp_path):
     k = inference_camera(build_model("wild"), image_hw=(360, 640))
     assert k.tolist() == [[700.0, 0.0, 320.0], [0.0, 700.0, 180.0], [0.0, 0.0, 1.0]]
     assert inference_camera(build_model("mmsf"), image_hw=(360, 640)) is None
+
+
+def test_convention_focal_is_a_model_option_that_inference_and_checkpoints_keep(tmp_path):
+    model = build_model("wild", convention_focal_per_width=0.58)
+    assert convention_focal_per_width(model) == 0.58 and convention_focal_per_width(model.spec) == 0.58
+    save_checkpoint(path=tmp_path / "c.ckpt", model=model)
+    assert convention_focal_per_width(tmp_path / "c.ckpt") == 0.58
+    assert convention_focal_per_width(load_checkpoint(tmp_path / "c.ckpt")) == 0.58  # rebuilt from its spec
+    assert convention_focal_per_width(build_model("wild")) is None  # the data's camera (700 px shards)
+    assert convention_focal_per_width(build_model("mmsf")) is None
+    # f = 0.58 W at any resolution, principal point at the centre
+    assert inference_camera(model, image_hw=(360, 640)).tolist() == [
+        [0.58 * 640, 0.0, 320.0], [0.0, 0.58 * 640, 180.0], [0.0, 0.0, 1.0]]
+    assert convention_intrinsics(height=64, width=96, focal_per_width=0.5)[0, 0] == 48.0
+    for bad in (0, -0.5, "0.58", True):
+        with pytest.raises(ValueError, match="convention_focal_per_width must be None or > 0"):
+            build_model("wild", convention_focal_per_width=bad)
+    with pytest.raises(ValueError, match="only with disparity_normalization"):
+        build_model("mmsf", convention_focal_per_width=0.58)  # a metric model uses the real camera
+
+
+def test_a_convention_model_trains_with_its_camera_whatever_the_shards_assume():
+    from mmsf.data.loading.batch import ClipBatch
+    from mmsf.training.self_supervised import SelfSupStep
+
+    b, t = 1, 4
+    left = torch.rand(b, t, 3, H, W, generator=torch.Generator().manual_seed(5))
+
+    def batch(k):
+        k = k.expand(b, 3, 3).clone()
+        k[:, 0, 2], k[:, 1, 2] = 30.5, 15.0  # a crop moved the principal point: kept
+        return ClipBatch(left=left, right=torch.roll(left, -2, dims=-1), k_left=k, k_right=k.clone(),
+                         baseline=torch.full((b,), 0.54), keys=["clip"])
+
+    shards, other = batch(_k(1)), batch(_k(1) * torch.tensor([[3.0], [3.0], [1.0]]))  # f 700 / 2100 px
+    converted = with_convention_camera(build_model("wild", convention_focal_per_width=0.5), shards)
+    assert converted.k_left[0].tolist() == [[32.0, 0.0, 30.5], [0.0, 32.0, 15.0], [0.0, 0.0, 1.0]]
+    assert torch.equal(converted.k_right, converted.k_left) and shards.k_left[0, 0, 0] == 700.0
+    again = with_convention_camera(build_model("wild", convention_focal_per_width=0.5), converted)
+    assert torch.equal(again.k_left, converted.k_left)  # idempotent
+    assert with_convention_camera(build_model("wild"), shards) is shards
+    cfg = SelfSupLossConfig(disparity_fit=True, disparity_fit_mode="search")
+    totals = {}
+    for name, focal in (("convention", 0.5), ("data", None)):
+        torch.manual_seed(2)
+        step = SelfSupStep(build_model("wild", convention_focal_per_width=focal), loss_config=cfg, amp=False)
+        with torch.no_grad():
+            totals[name] = [float(step(x)[0]) for x in (shards, other)]
+    assert totals["convention"][0] == totals["convention"][1]  # the shards' camera no longer matters
+    assert totals["data"][0] != totals["data"][1]
 
 
 @pytest.mark.parametrize("preset", ["wild", "baseline_2frame"])

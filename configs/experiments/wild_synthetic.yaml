@@ -11,7 +11,10 @@ model:
   # Only the per-image mean of the logit is normalised, not its spread (README "Deviations"): measured
   # on the held-out videos before any step, the released layer norm moves the initialising model's
   # abs rel from 0.31 to 0.61, this to 0.36.
-  overrides: {disparity_normalization_mode: mean}
+  # convention_focal_per_width: the camera it trains and runs with is f = 0.58 W (KITTI's f/W) instead
+  # of the shards' 700 px, which is 7.3 W at the videos' 96 px (README "Deviations"): measured over 3 runs
+  # of 24 steps, Fl 72.00 against 72.87 (the model before: 72.64).
+  overrides: {disparity_normalization_mode: mean, convention_focal_per_width: 0.5809}
 
 train_data:               # mmsf.data.loading.loader.LoaderConfig
   frames: 5

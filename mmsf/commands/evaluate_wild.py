@@ -55,7 +55,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
         default=[],
         metavar="NAME",
         help="give model NAME the camera `mmsf infer` assumes without intrinsics (f = 0.58 W, KITTI's) "
-        "instead of the 700 px convention of the curated videos (repeatable)",
+        "instead of its convention camera (the curated videos' 700 px unless it has its own; repeatable)",
     )
     parser.add_argument("--quiet", action="store_true", help="no progress bar and no table")
 

@@ -4,12 +4,12 @@ video, with the ground truth of ``mmsf synth-wsvd --ground-truth`` (``gt/<id>.np
 
 Protocol. Every model sees each video as an uncalibrated one: the frames the curation samples (every
 ``step``-th, the GT's frames), in 5-frame windows, resized to the network resolution, with the
-convention camera f = 700 px at the video's resolution and principal point at the centre
-(``mmsf.models.wild.convention_intrinsics``, what the curated shards assume and what the in-the-wild and
-assumed-camera models were trained with) or, for the models named in ``infer_camera``, the camera
-``mmsf infer`` gives a model without intrinsics (KITTI's f = 0.58 W: a model trained on KITTI-like data
-sees the geometry it knows); flip post-processed. The last time step of a window (centre = its 4th
-frame, flow to the 5th) is scored, as ``mmsf evaluate``.
+convention camera of the model (``mmsf.models.wild.convention_intrinsics``, principal point at the
+centre: the camera it was trained with; f = 700 px at the video's resolution, what the curated shards
+assume, unless the model was trained with its own ``convention_focal_per_width``) or, for the models
+named in ``infer_camera``, the camera ``mmsf infer`` gives a model without intrinsics (KITTI's
+f = 0.58 W: a model trained on KITTI-like data sees the geometry it knows); flip post-processed. The
+last time step of a window (centre = its 4th frame, flow to the 5th) is scored, as ``mmsf evaluate``.
 
 * **scale-invariant depth**: the depth of a model is right only up to an unknown factor (the camera is
   unknown), so the factor is recovered per video as median(GT) / median(prediction) over all of the
@@ -35,7 +35,7 @@ from mmsf import geometry
 from mmsf.evaluation import model_and_data
 from mmsf.evaluation.evaluator import run_model
 from mmsf.evaluation.inference import DEFAULT_FX_PER_WIDTH
-from mmsf.models.wild import convention_intrinsics, is_up_to_scale
+from mmsf.models.wild import convention_focal_per_width, convention_intrinsics, is_up_to_scale
 
 CLIP_FRAMES = 5
 A1_THRESHOLD = 1.25
@@ -96,10 +96,12 @@ def find_video(videos: Path, video_id: str) -> Path:
     return found[0]
 
 
-def camera(kind: str, *, height: int, width: int) -> np.ndarray:
-    """K (3, 3) at (height, width): ``convention`` (700 px) or ``infer`` (``mmsf infer``'s default)."""
+def camera(kind: str, *, height: int, width: int, model=None) -> np.ndarray:
+    """K (3, 3) at (height, width): ``convention`` (``model``'s convention camera, 700 px without one) or
+    ``infer`` (``mmsf infer``'s default)."""
     if kind == "convention":
-        return convention_intrinsics(height=height, width=width)
+        focal = None if model is None else convention_focal_per_width(model)
+        return convention_intrinsics(height=height, width=width, focal_per_width=focal)
     if kind == "infer":
         f = DEFAULT_FX_PER_WIDTH * width
         return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]])
@@ -119,9 +121,8 @@ def predict_video(
     """(index of the scored sampled frame, depth (H, W), flow (H, W, 2)) per 5-frame window, at the
     video's resolution, in the model's own units (``camera_kind``: see ``camera``)."""
     h0, w0 = frames[0].shape[:2]
-    k_orig = torch.as_tensor(camera(camera_kind, height=h0, width=w0), dtype=torch.float32, device=device)[
-        None
-    ]
+    k_orig = camera(camera_kind, height=h0, width=w0, model=model)
+    k_orig = torch.as_tensor(k_orig, dtype=torch.float32, device=device)[None]
     k_net = torch.as_tensor(
         geometry.resize_intrinsics(k_orig[0].cpu().numpy(), (h0, w0), hw), dtype=torch.float32, device=device
     )[None]
@@ -271,6 +272,7 @@ def evaluate_wild(
             "up_to_scale": is_up_to_scale(model),
             "network_hw": list(net_hw),
             "camera": kind,
+            "convention_focal_per_width": convention_focal_per_width(model),
             **_rates(list(per_video.values())),
             "per_video": {
                 vid: {

@@ -67,6 +67,12 @@ _PAPER = {
     # log-disparity that an unknown focal length x baseline causes, keeping the spread (the scene's depth
     # contrast) that a model initialised without the normalisation learnt.
     "disparity_normalization_mode": "layer",
+    # The camera an up-to-scale model is trained and run with, as f / W at whatever resolution it sees
+    # (principal point as given, square pixels); None: the data's camera, for curated shards their
+    # assumed f = 700 px at the video's resolution (released datasets/wsvd.py). Not in the paper (README
+    # "Deviations"): 700 px is 0.36-0.55 W on the released code's 1280-1920 px web videos, but 7.3 W on
+    # 96 px ones, a field of view of 8 degrees, under which the synthetic recipe learnt no optical flow.
+    "convention_focal_per_width": None,
     # Not in the paper (README "Deviations"): the scene-flow output layer of every decoder starts with
     # its MSRA weights times this factor (1.0: the released initialisation). The untrained network's
     # flow is 4.7x the ground truth's length at 64x208 input, and a self-supervised run can overshoot
@@ -102,6 +108,11 @@ def resolve_preset(preset: str, overrides: dict[str, Any]) -> dict[str, Any]:
         raise ValueError("the two-frame model has no LSTM (set lstm=False)")
     if not values["sceneflow_init_scale"] > 0:
         raise ValueError(f"sceneflow_init_scale must be > 0, got {values['sceneflow_init_scale']!r}")
+    focal = values["convention_focal_per_width"]
+    is_number = isinstance(focal, (int, float)) and not isinstance(focal, bool)
+    if focal is not None and not (values["disparity_normalization"] and is_number and focal > 0):
+        raise ValueError(f"convention_focal_per_width must be None or > 0, and only with "
+                         f"disparity_normalization (an up-to-scale model), got {focal!r}")
     if values["disparity_normalization_mode"] not in ("layer", "mean"):
         raise ValueError(f"disparity_normalization_mode must be 'layer' or 'mean', got "
                          f"{values['disparity_normalization_mode']!r}")
@@ -161,6 +172,7 @@ def build_model(preset: str = "mmsf", **overrides: Any) -> nn.Module:
         model = TwoFrameSceneFlow(**common)
     else:
         model = MultiFrameSceneFlow(shared_cell_state=v["shared_cell_state"], **common)
+    model.convention_focal_per_width = v["convention_focal_per_width"]  # mmsf.models.wild
     initialize_msra(model)
     if v["sceneflow_init_scale"] != 1.0:
         with torch.no_grad():

@@ -27,6 +27,7 @@ is the sentence to put in its output.
 from __future__ import annotations
 
 import contextlib
+import dataclasses
 import math
 import os
 from collections.abc import Iterator
@@ -37,6 +38,7 @@ import numpy as np
 import torch
 from torch import nn
 
+from mmsf.data.loading.batch import ClipBatch
 from mmsf.geometry import pixel_grid
 from mmsf.losses.disparity_fit import MIN_PIXELS, DisparityFit, fit_disparity_ratio, fit_disparity_scale
 from mmsf.losses.warp import sample
@@ -53,27 +55,44 @@ UP_TO_SCALE_NOTE = ("depth and scene flow are up to scale: this model was traine
                     "(their ratios and the optical flow they induce are meaningful; metres are not)")
 
 
-def is_up_to_scale(model_or_spec: Any) -> bool:
-    """True for a model (or its ``spec`` dict, its ``CheckpointRecord`` or a checkpoint path) whose
-    disparity is normalised."""
+def _option(model_or_spec: Any, key: str, caller: str) -> Any:
+    """Builder option ``key`` of a model (or its ``spec`` dict, its ``CheckpointRecord`` or a checkpoint
+    path); a model carries it as an attribute."""
     if isinstance(model_or_spec, (str, os.PathLike)):
         model_or_spec = read_record(model_or_spec)
     if isinstance(model_or_spec, CheckpointRecord):
         model_or_spec = model_or_spec.spec
     if isinstance(model_or_spec, nn.Module):
-        return bool(getattr(model_or_spec, "disparity_normalization", False))
+        model_or_spec = getattr(model_or_spec, "module", model_or_spec)  # DDP
+        return getattr(model_or_spec, key, PRESETS["mmsf"][key])
     if isinstance(model_or_spec, dict) and "preset" in model_or_spec:
-        preset = PRESETS.get(model_or_spec["preset"], {})
+        preset = PRESETS.get(model_or_spec["preset"], PRESETS["mmsf"])
         overrides = model_or_spec.get("overrides", {}) or {}
-        return bool(overrides.get("disparity_normalization", preset.get("disparity_normalization", False)))
-    raise TypeError(f"is_up_to_scale: expected a model, a spec dict, a checkpoint record or path, got "
+        return overrides.get(key, preset.get(key, PRESETS["mmsf"][key]))
+    raise TypeError(f"{caller}: expected a model, a spec dict, a checkpoint record or path, got "
                     f"{type(model_or_spec).__name__}")
 
 
-def convention_intrinsics(*, height: int, width: int) -> np.ndarray:
-    """K (3, 3) float64 at (height, width) of the curated shards' assumed camera: f = 700 px, principal
-    point at the centre (W/2, H/2), as ``mmsf.data.wsvd.curate.assumed_intrinsics``."""
-    f = CONVENTION_FOCAL_PX
+def is_up_to_scale(model_or_spec: Any) -> bool:
+    """True for a model (or its ``spec`` dict, its ``CheckpointRecord`` or a checkpoint path) whose
+    disparity is normalised."""
+    return bool(_option(model_or_spec, "disparity_normalization", "is_up_to_scale"))
+
+
+def convention_focal_per_width(model_or_spec: Any) -> float | None:
+    """f / W of the camera an up-to-scale model was trained with (builder option
+    ``convention_focal_per_width``), or None: the data's camera, f = 700 px for curated shards."""
+    if not is_up_to_scale(model_or_spec):
+        return None
+    value = _option(model_or_spec, "convention_focal_per_width", "convention_focal_per_width")
+    return None if value is None else float(value)
+
+
+def convention_intrinsics(*, height: int, width: int, focal_per_width: float | None = None) -> np.ndarray:
+    """K (3, 3) float64 at (height, width) of the convention camera, principal point at the centre
+    (W/2, H/2): f = ``focal_per_width`` x W, or (None) the curated shards' assumed f = 700 px, as
+    ``mmsf.data.wsvd.curate.assumed_intrinsics``."""
+    f = CONVENTION_FOCAL_PX if focal_per_width is None else focal_per_width * width
     return np.array([[f, 0.0, width / 2.0], [0.0, f, height / 2.0], [0.0, 0.0, 1.0]], dtype=np.float64)
 
 
@@ -83,7 +102,26 @@ def inference_camera(model: Any, *, image_hw: tuple[int, int]) -> np.ndarray | N
     camera), None for a metric model (infer then resolves --intrinsics / --calib / its default)."""
     if not is_up_to_scale(model):
         return None
-    return convention_intrinsics(height=int(image_hw[0]), width=int(image_hw[1]))
+    return convention_intrinsics(height=int(image_hw[0]), width=int(image_hw[1]),
+                                 focal_per_width=convention_focal_per_width(model))
+
+
+def with_convention_camera(model: nn.Module, batch: ClipBatch) -> ClipBatch:
+    """``batch`` as a model with ``convention_focal_per_width`` c trains on it: f_x = f_y = c W at the
+    batch's width, principal points kept (crops and flips move them as the loader computed); the batch
+    unchanged for any other model. Idempotent."""
+    c = convention_focal_per_width(model)
+    if c is None:
+        return batch
+    f = c * batch.left.shape[-1]
+
+    def focal(k: torch.Tensor) -> torch.Tensor:
+        k = k.clone()
+        k[:, 0, 0] = f
+        k[:, 1, 1] = f
+        return k
+
+    return dataclasses.replace(batch, k_left=focal(batch.k_left), k_right=focal(batch.k_right))
 
 
 def _fb_consistent(flow_ab: torch.Tensor, flow_ba: torch.Tensor) -> torch.Tensor:

@@ -23,6 +23,7 @@ from torch import nn
 
 from mmsf.config import save_config, to_dict
 from mmsf.models.checkpoint import read_checkpoint
+from mmsf.models.wild import with_convention_camera
 from mmsf.training import run_checkpoints as ckpt
 from mmsf.training.config import ExperimentConfig, FinetuneConfig, RunConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects, all_reduce_mean, barrier
@@ -405,6 +406,7 @@ def fit(run: Run) -> Path:
             _learning_curve(run, logger, last=False)
         while run.state.step < run.stop_step:
             batch = next(run.streams[run.state.step % len(run.streams)]).to(info.device).normalised()
+            batch = with_convention_camera(run.model, batch)  # the camera its pictures are drawn with
             lr = run.optimizer.param_groups[0]["lr"]  # the rate of this update (logged)
             values, output, applied = train_step(run, batch)
             skips = _check_skips(0 if applied else skips + 1, step=run.state.step, keys=batch.keys)

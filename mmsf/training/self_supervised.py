@@ -25,7 +25,13 @@ from mmsf.losses import SelfSupLossConfig, selfsup_loss
 from mmsf.losses.selfsup import disparity_frames, disparity_scale_search
 from mmsf.models import build_model
 from mmsf.models.postprocess import flipped_forward
-from mmsf.models.wild import fit_batch_scale, is_up_to_scale, logit_statistics, set_normalization
+from mmsf.models.wild import (
+    fit_batch_scale,
+    is_up_to_scale,
+    logit_statistics,
+    set_normalization,
+    with_convention_camera,
+)
 from mmsf.training.config import ExperimentConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects
 from mmsf.training.fit import (
@@ -55,6 +61,7 @@ class SelfSupStep(nn.Module):
 
     def selfsup(self, batch: ClipBatch, *, detach_disparity: bool):
         """-> (total, parts, SceneFlowOutput of the left clip in float32)."""
+        batch = with_convention_camera(self.model, batch)  # a no-op but for models trained in the wild
         with autocast(batch.left.device, self.amp):
             output = self.model(batch.left, batch.k_left)
             with torch.no_grad():
@@ -167,7 +174,8 @@ def train(
     if init is not None and clips > 0 and not resuming and is_up_to_scale(model) and not is_up_to_scale(init):
         # mmsf.models.wild: start the normalised model from what the initialising model predicts
         means = mean_over_clips(shard_urls(train_shards), config.val_data,
-                                lambda batch: logit_statistics(model, batch.left, batch.k_left),
+                                lambda batch: logit_statistics(model, batch.left,
+                                                               with_convention_camera(model, batch).k_left),
                                 max_clips=clips, info=info)
         affine = set_normalization(model, means)
         log.info("disparity normalisation calibrated on up to %d clips of %s: per-level logit (std, mean) %s",
