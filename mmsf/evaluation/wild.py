@@ -237,7 +237,8 @@ def evaluate_wild(
         "models": {},
         "flip_pp": flip_pp,
         "protocol": "left view, frames every GT step, 5-frame windows, last time step scored; camera "
-        "(per model): convention = f 700 px at the video resolution, infer = f 0.58 W (mmsf infer's "
+        "(per model): convention = the model's convention_focal_per_width x W, or f 700 px at the video "
+        "resolution without one, infer = f 0.58 W (mmsf infer's "
         "default), centre principal point; depth median-scaled per video (abs_rel_frame: per frame); "
         "Fl = KITTI outlier rule",
     }

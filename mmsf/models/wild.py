@@ -2,16 +2,18 @@
 supplementary, "Self-Supervised Learning in the Wild"; the released ``--calculate_disparity_scale``).
 
 A model built with ``disparity_normalization`` (preset ``wild``) layer-normalises its disparity logit per
-image, so its disparity is on a fixed, normalised scale. The scene-flow terms of the self-supervised
-loss use that disparity with the videos' *assumed* camera (f = 700 px at the video's resolution, centre
-principal point, 0.54 m: what ``mmsf curate-wsvd`` writes), so depth and scene flow are in one shared,
-arbitrary unit: **up to scale** — an unknown factor per image, the same for depth and scene flow, which
-leaves the optical flow they induce unchanged. Only the disparity term sees each pair's real scale,
-through d = a d_norm + b with a, b fitted by least squares (``mmsf.losses.disparity_fit``) against a pseudo
-disparity: the horizontal part of the network's own left -> right optical flow (``stereo_pseudo_disparity``,
-the released ``find_disparity_scale``) or, with ``loss.pseudo_disparity: sgbm``, block matching of the
-pair (``sgbm_pseudo_disparity``); ``loss.disparity_fit_mode: ratio`` fits a alone (b = 0). The model
-override ``disparity_normalization_mode: mean`` normalises only the logit's mean (README "Deviations").
+image, so its disparity is on a fixed, normalised scale. The scene-flow terms of the self-supervised loss
+use that disparity with a convention camera: the videos' *assumed* one (f = 700 px at the video's
+resolution, centre principal point, 0.54 m: what ``mmsf curate-wsvd`` writes, released) or, with the builder
+option ``convention_focal_per_width`` c, f = c W at any resolution (``with_convention_camera``), so depth
+and scene flow are in one shared, arbitrary unit: **up to scale** — an unknown factor per image, the same
+for depth and scene flow, which leaves the optical flow they induce unchanged. Only the disparity term sees
+each pair's real scale, through d = a d_norm + b with a, b fitted by least squares
+(``mmsf.losses.disparity_fit``) against a pseudo disparity: the horizontal part of the network's own left ->
+right optical flow (``stereo_pseudo_disparity``, the released ``find_disparity_scale``) or, with
+``loss.pseudo_disparity: sgbm``, block matching of the pair (``sgbm_pseudo_disparity``);
+``loss.disparity_fit_mode: ratio`` fits a alone (b = 0). The model override ``disparity_normalization_mode:
+mean`` normalises only the logit's mean (README "Deviations").
 
 A model initialised from one trained without the normalisation would start far from it (measured: a
 median-scaled abs rel of 0.31 becomes 0.56 by switching the layer norm on), so the normalised logit is
