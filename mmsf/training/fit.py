@@ -320,13 +320,14 @@ def _check_skips(skips: int, *, step: int, keys: list[str]) -> int:
     return skips
 
 
-def _pictures(batch, output) -> dict:
-    """Pictures of sample 0's last centre frame (frame T-2 of the clip, output time step -1)."""
+def _pictures(model, batch, output) -> dict:
+    """Pictures of sample 0's last centre frame (frame T-2 of the clip, output time step -1), drawn with the
+    camera the model saw (a model trained in the wild has its own, mmsf.models.wild)."""
     return prediction_pictures(
         image=batch.left[0, -2],
         disparity=output.disparity[0][0, -1],
         sceneflow=output.sceneflow_forward[0][0, -1],
-        intrinsics=batch.k_left[0],
+        intrinsics=with_convention_camera(model, batch).k_left[0],
     )
 
 
@@ -406,7 +407,6 @@ def fit(run: Run) -> Path:
             _learning_curve(run, logger, last=False)
         while run.state.step < run.stop_step:
             batch = next(run.streams[run.state.step % len(run.streams)]).to(info.device).normalised()
-            batch = with_convention_camera(run.model, batch)  # the camera its pictures are drawn with
             lr = run.optimizer.param_groups[0]["lr"]  # the rate of this update (logged)
             values, output, applied = train_step(run, batch)
             skips = _check_skips(0 if applied else skips + 1, step=run.state.step, keys=batch.keys)
@@ -422,7 +422,7 @@ def fit(run: Run) -> Path:
                     step, {**means, "lr": lr, "clips_per_s": logger.throughput(step, clips)}, group="train"
                 )
             if info.is_main and _due(step, cfg.image_every):
-                logger.images(step, _pictures(batch, output))
+                logger.images(step, _pictures(run.model, batch, output))
             if run.validate is not None and (_due(step, cfg.val_interval) or last):
                 _validate(run, logger)
             _learning_curve(run, logger, last=last)
