@@ -2,10 +2,11 @@
 
 A tiny drive is rendered (64x208, 4 frames: centre frames 1 and 2, one scene-flow pair); the exact
 disparity and the exact forward (1 -> 2) and backward (2 -> 1) scene flow come from the scene geometry
-(sky at the 80 m depth clamp). The true scene flow must give a clearly lower scene-flow photometric
-loss than zero flow, than a wrongly scaled / offset flow and than the time-reversed flow; and the
-scene-flow terms must be invariant under a horizontal flip of the whole pair (geometry's flip
-convention). This guards the loss, the geometry, the warping and the time direction end to end.
+(``mmsf.synth.oracle``: sky at the 80 m depth clamp). The true scene flow must give a clearly lower
+scene-flow photometric loss than zero flow, than a wrongly scaled / offset flow and than the
+time-reversed flow; and the scene-flow terms must be invariant under a horizontal flip of the whole pair
+(geometry's flip convention). This guards the loss, the geometry, the warping and the time direction
+end to end.
 """
 
 from __future__ import annotations
@@ -15,36 +16,16 @@ import pytest
 import torch
 import torch.nn.functional as F
 
-from mmsf.geometry import DEPTH_MAX, flip_image, flip_intrinsics, flip_sceneflow
+from mmsf.geometry import flip_image, flip_intrinsics, flip_sceneflow
 from mmsf.losses import SelfSupLossConfig, selfsup_loss
 from mmsf.losses.occlusion import OCCLUSION_MASKS
 from mmsf.losses.selfsup import PHOTOMETRIC_LOSSES, sceneflow_terms
 from mmsf.models.outputs import SceneFlowOutput
-from mmsf.synth.render import FIRST_BOX, cast_rays, render_image
-from mmsf.synth.scene import make_drive_scene, yaw_matrix
+from mmsf.synth.oracle import oracle_clip
+from mmsf.synth.scene import make_drive_scene
 
 H, W, T = 64, 208, 4
 SCALES = 4
-
-
-def _oracle(scene, frame: int, other: int, *, right: bool = False) -> tuple[np.ndarray, np.ndarray]:
-    """Depth ``(H, W)`` (clamped to 80 m) of ``frame`` and its exact scene flow ``(3, H, W)`` to ``other``."""
-    k = scene.k
-    v, u = np.mgrid[0:H, 0:W].astype(np.float32)
-    u, v = u.ravel(), v.ravel()
-    origin, yaw = scene.camera_pose(frame, right=right)
-    hits = cast_rays(scene, frame, origin=origin, yaw=yaw, u=u, v=v, grid=(H, W))
-    z = np.minimum(hits.depth.astype(np.float64), DEPTH_MAX)
-    rays = np.stack([(u - k[0, 2]) / k[0, 0], (v - k[1, 2]) / k[1, 1], np.ones_like(u)], 1)
-    cam = z[:, None] * rays
-    world = origin + cam @ yaw_matrix(yaw).T
-    for i, box in enumerate(scene.boxes):  # box points move rigidly with their box
-        on = hits.surface == FIRST_BOX + i
-        local = (world[on] - box.centres[frame]) @ yaw_matrix(float(box.yaws[frame]))
-        world[on] = box.centres[other] + local @ yaw_matrix(float(box.yaws[other])).T
-    origin_o, yaw_o = scene.camera_pose(other, right=right)
-    cam_o = (world - origin_o) @ yaw_matrix(yaw_o)
-    return z.reshape(H, W), (cam_o - cam).T.reshape(3, H, W)
 
 
 def _pyramid(x: torch.Tensor) -> list[torch.Tensor]:
@@ -62,29 +43,9 @@ def _pyramid(x: torch.Tensor) -> list[torch.Tensor]:
 def world(request):
     scene = make_drive_scene(seed=request.param, drive_index=1, num_frames=T, anchor_frames=(1,),
                              height=H, width=W)
-
-    def frames(right: bool) -> torch.Tensor:
-        imgs = np.stack([render_image(scene, f, right=right) for f in range(T)]).astype(np.float32) / 255
-        return torch.from_numpy(imgs).permute(0, 3, 1, 2)[None]
-
-    fx, base = scene.k[0, 0], scene.baseline
-    disp, disp_r, sf_f, sf_b = [], [], [], []
-    for t in range(1, T - 1):
-        z, forward = _oracle(scene, t, t + 1)
-        _, backward = _oracle(scene, t, t - 1)
-        z_right, _ = _oracle(scene, t, t, right=True)
-        disp.append(fx * base / z / W)
-        disp_r.append(fx * base / z_right / W)
-        sf_f.append(forward)
-        sf_b.append(backward)
-
-    def stack(maps: list[np.ndarray]) -> torch.Tensor:
-        x = torch.tensor(np.stack(maps), dtype=torch.float32)[None]
-        return x[:, :, None] if x.ndim == 4 else x
-
-    return dict(left=frames(False), right=frames(True), k=torch.tensor(scene.k, dtype=torch.float32)[None],
-                baseline=torch.tensor([base], dtype=torch.float32), disp=stack(disp),
-                disp_r=stack(disp_r), sf_f=stack(sf_f), sf_b=stack(sf_b))
+    clip = oracle_clip(scene, 0, T)
+    return dict(left=clip.left, right=clip.right, k=clip.k, baseline=clip.baseline, disp=clip.disparity,
+                disp_r=clip.disparity_right, sf_f=clip.sceneflow_forward, sf_b=clip.sceneflow_backward)
 
 
 def _sf_photo(world, sf_f: torch.Tensor, sf_b: torch.Tensor) -> float:

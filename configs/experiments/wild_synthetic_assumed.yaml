@@ -59,7 +59,7 @@ loss:                     # mmsf.losses.SelfSupLossConfig
   fit_min_pixels: 64
 
 optimizer:
-  lr: 1.0e-4
+  lr: 5.0e-5              # as wild_synthetic.yaml: the reference differs from it only in the camera
   betas: [0.9, 0.999]
   eps: 1.0e-8
   weight_decay: 0.0

@@ -72,7 +72,7 @@ loss:                     # mmsf.losses.SelfSupLossConfig
   disparity_fit_mode: search
 
 optimizer:
-  lr: 1.0e-4
+  lr: 5.0e-5              # as wild_synthetic.yaml
   betas: [0.9, 0.999]
   eps: 1.0e-8
   weight_decay: 0.0

@@ -149,7 +149,8 @@ def _nice_ticks(lo: float, hi: float, count: int = 5) -> list[float]:
     return [first + i * step for i in range(int((hi - first) / step + 1e-9) + 1)]
 
 
-def chart(series, *, title: str, x_range, y_range=None, size=(340, 760), log_y=False) -> np.ndarray:
+def chart(series, *, title: str, x_range, y_range=None, size=(340, 760), log_y=False,
+          x_label: str = "step") -> np.ndarray:
     """One chart (RGB uint8): ``series`` = [(x, y, label, rgb, dashed)]."""
     h, w = size
     img = np.full((h, w, 3), 255, np.uint8)
@@ -194,7 +195,8 @@ def chart(series, *, title: str, x_range, y_range=None, size=(340, 760), log_y=F
         cv2.putText(img, f"{t:g}", (px - 12, top + ph + 16), font, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
     cv2.rectangle(img, (left, top), (left + pw, top + ph), grey, 1)
     cv2.putText(img, title, (left, 20), font, 0.5, (0, 0, 0), 1, cv2.LINE_AA)
-    cv2.putText(img, "step", (left + pw // 2 - 14, h - 8), font, 0.4, (60, 60, 60), 1, cv2.LINE_AA)
+    cv2.putText(img, x_label, (left + pw // 2 - 4 * len(x_label), h - 8), font, 0.4, (60, 60, 60), 1,
+                cv2.LINE_AA)
     for i, (x, y, label, rgb, dashed) in enumerate(series):
         colour = tuple(int(c) for c in rgb)
         ly = top + 14 + 18 * i

@@ -1,0 +1,175 @@
+"""Where the self-supervised scene-flow loss has its optimum, at each network input resolution.
+
+Renders clips of the synthetic world's training drives at each size, with their exact disparity and
+scene flow (``mmsf.synth.oracle``), and scores the experiment's scene-flow loss (``parts["sf"]`` of
+``mmsf.losses.selfsup_loss``: the photometric, 3D point, smoothness and outer-flow terms, every scale of
+the pyramid, the true disparity) on the true scene flow multiplied by a factor s. A loss whose optimum is
+the truth has its minimum at s = 1; a minimum below 1 means that training on it shortens the flow
+however long it runs. With ``--checkpoint``, the model's own outputs on the same clips (at the
+checkpoint's resolution) are scored too, next to the truth's.
+
+    python bench/loss_oracle.py --config configs/experiments/synthetic_selfsup_long.yaml \\
+        --sizes 64x208 128x416 256x832 --clips 6 --out results/bench/loss_oracle
+
+prints one table per size (the loss at each s as a ratio to the loss of the truth) and writes OUT.json
+and OUT.png (loss / loss of the truth against s, one curve per size).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from tqdm import tqdm
+
+REPO = Path(__file__).resolve().parents[1]
+if str(REPO) not in sys.path:  # run from a clone without installing
+    sys.path.insert(0, str(REPO))
+
+from common import parse_size  # noqa: E402
+
+from mmsf.config import load_config  # noqa: E402
+from mmsf.losses import selfsup_loss  # noqa: E402
+from mmsf.models.outputs import SceneFlowOutput  # noqa: E402
+from mmsf.synth.oracle import OracleClip, oracle_clip  # noqa: E402
+from mmsf.synth.scene import make_drive_scene  # noqa: E402
+from mmsf.training.config import ExperimentConfig  # noqa: E402
+from mmsf.training.learning_curve import chart  # noqa: E402
+from mmsf.viz.figures import write_png  # noqa: E402
+
+FACTORS = (0.0, 0.25, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.25, 1.5)
+COLOURS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189)]
+
+
+def pyramid(x: torch.Tensor, levels: int) -> list[torch.Tensor]:
+    """``(B, S, C, H, W)`` -> the network's output sizes, finest first (H / 2^l, W / 2^l; bilinear)."""
+    b, s, c, h, w = x.shape
+    out = [x]
+    for level in range(1, levels):
+        size = (h // 2**level, w // 2**level)
+        out.append(F.interpolate(x.flatten(0, 1), size=size, mode="bilinear", align_corners=True)
+                   .reshape(b, s, c, *size))
+    return out
+
+
+def sf_loss(clip: OracleClip, output: SceneFlowOutput, disparity_right: list[torch.Tensor], loss_config
+            ) -> dict[str, float]:
+    """The scene-flow parts of the self-supervised loss of ``output`` on ``clip``."""
+    _, parts = selfsup_loss(left=clip.left, right=clip.right, k_left=clip.k, output=output,
+                            disparity_right=disparity_right, baseline=clip.baseline, detach_disparity=True,
+                            config=loss_config)
+    return {key: float(value) for key, value in parts.items() if key.startswith("sf")}
+
+
+def truth_scaled(clip: OracleClip, factor: float, levels: int) -> tuple[SceneFlowOutput, list[torch.Tensor]]:
+    output = SceneFlowOutput(disparity=pyramid(clip.disparity, levels),
+                             sceneflow_forward=pyramid(factor * clip.sceneflow_forward, levels),
+                             sceneflow_backward=pyramid(factor * clip.sceneflow_backward, levels))
+    return output, pyramid(clip.disparity_right, levels)
+
+
+def model_outputs(model, clip: OracleClip) -> tuple[SceneFlowOutput, list[torch.Tensor]]:
+    from mmsf.models.postprocess import flipped_forward
+    from mmsf.training.fit import as_float32
+
+    with torch.no_grad():
+        output = as_float32(model(clip.left, clip.k))
+        right = flipped_forward(model, clip.right, clip.k)
+    return output, [d.float() for d in right.disparity]
+
+
+def clips_at(size: tuple[int, int], *, seed: int, drives: int, clips: int, frames: int, world_frames: int):
+    """``clips`` clips of ``frames`` frames spread over drives 1..``drives`` of the world ``seed``."""
+    h, w = size
+    out = []
+    for i in range(clips):
+        drive = 1 + i % drives
+        scene = make_drive_scene(seed=seed, drive_index=drive, num_frames=world_frames, anchor_frames=(),
+                                 height=h, width=w)
+        first = (7 + 11 * (i // drives)) % (world_frames - frames)
+        out.append(oracle_clip(scene, first, frames))
+    return out
+
+
+def main(argv: list[str] | None = None) -> None:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    parser.add_argument("--config", type=Path,
+                        default=REPO / "configs/experiments/synthetic_selfsup_long.yaml",
+                        help="experiment YAML whose loss section is scored")
+    parser.add_argument("--sizes", nargs="+", type=parse_size, default=[(64, 208), (128, 416), (256, 832)])
+    parser.add_argument("--clips", type=int, default=6, help="clips per size")
+    parser.add_argument("--seed", type=int, default=0, help="the synthetic world's seed (the pipeline's: 0)")
+    parser.add_argument("--drives", type=int, default=6, help="drives the clips are spread over")
+    parser.add_argument("--world-frames", type=int, default=40, help="frames per drive (the pipeline's: 40)")
+    parser.add_argument("--factors", nargs="+", type=float, default=list(FACTORS))
+    parser.add_argument("--checkpoint", type=Path, default=None,
+                        help="also score this model's outputs (at its size, which must be in --sizes)")
+    parser.add_argument("--threads", type=int, default=2)
+    parser.add_argument("--out", type=Path, default=REPO / "results/bench/loss_oracle")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(args.threads)
+    experiment = load_config(args.config, ExperimentConfig)
+    loss_config = experiment.loss
+    levels = len(loss_config.scale_weights)
+    frames = experiment.train_data.frames
+    model, model_size = None, None
+    if args.checkpoint is not None:
+        from mmsf.models.checkpoint import load_checkpoint, read_record
+
+        model = load_checkpoint(args.checkpoint).eval()
+        data = (read_record(args.checkpoint).config or {}).get("train_data", {})
+        model_size = (data["height"], data["width"]) if "height" in data else tuple(args.sizes[0])
+        if model_size not in [tuple(s) for s in args.sizes]:
+            parser.error(f"{args.checkpoint} was trained at {model_size[0]}x{model_size[1]}: "
+                         "add that to --sizes")
+
+    factors = sorted(set(args.factors) | {1.0})
+    results = {"config": str(args.config), "clips": args.clips, "factors": factors, "sizes": {}}
+    for size in args.sizes:
+        clips = clips_at(size, seed=args.seed, drives=args.drives, clips=args.clips, frames=frames,
+                         world_frames=args.world_frames)
+        per_clip = []
+        for clip in tqdm(clips, desc=f"{size[0]}x{size[1]}", leave=False):
+            row = {f: sf_loss(clip, *truth_scaled(clip, f, levels), loss_config) for f in factors}
+            if model is not None and tuple(size) == tuple(model_size):
+                row["model"] = sf_loss(clip, *model_outputs(model, clip), loss_config)
+            per_clip.append(row)
+        keys = [f for f in factors] + (["model"] if "model" in per_clip[0] else [])
+        mean = {str(k): {part: float(np.mean([r[k][part] for r in per_clip])) for part in per_clip[0][k]}
+                for k in keys}
+        # per clip, the factor of the lowest loss
+        best = [min(factors, key=lambda f, r=r: r[f]["sf"]) for r in per_clip]
+        results["sizes"][f"{size[0]}x{size[1]}"] = {"mean": mean, "best_factor_per_clip": best}
+        truth = mean["1.0"]["sf"]
+        print(f"\n{size[0]}x{size[1]}: scene-flow loss / the truth's ({args.clips} clips; best s per clip: "
+              f"{', '.join(f'{b:g}' for b in best)})")
+        print("| s | sf | sf_photo | sf_point | sf_smooth | sf_outer |")
+        print("|---|---|---|---|---|---|")
+        for k in keys:
+            m = mean[str(k)]
+            cells = [f"{m['sf'] / truth:.3f}"] + [f"{m.get(p, float('nan')):.4f}"
+                                                  for p in ("sf_photo", "sf_point", "sf_smooth", "sf_outer")]
+            print(f"| {k} | " + " | ".join(cells) + " |")
+
+    args.out.parent.mkdir(parents=True, exist_ok=True)
+    tmp = args.out.with_suffix(".json.tmp")
+    tmp.write_text(json.dumps(results, indent=1))
+    tmp.replace(args.out.with_suffix(".json"))
+    series = []
+    for i, (name, res) in enumerate(results["sizes"].items()):
+        truth = res["mean"]["1.0"]["sf"]
+        ys = np.array([res["mean"][str(f)]["sf"] / truth for f in factors])
+        series.append((np.array(factors), ys, name, COLOURS[i % len(COLOURS)], False))
+    image = chart(series, title="scene-flow loss / the truth's, against flow = s x truth",
+                  x_range=(min(factors), max(factors)), x_label="s (flow / true flow)")
+    write_png(args.out.with_suffix(".png"), image)
+    print(f"\nwrote {args.out.with_suffix('.json')} and {args.out.with_suffix('.png')}")
+
+
+if __name__ == "__main__":
+    main()
