@@ -57,13 +57,14 @@ def pyramid(x: torch.Tensor, levels: int) -> list[torch.Tensor]:
     return out
 
 
-def sf_loss(clip: OracleClip, output: SceneFlowOutput, disparity_right: list[torch.Tensor], loss_config
-            ) -> dict[str, float]:
-    """The scene-flow parts of the self-supervised loss of ``output`` on ``clip``."""
-    _, parts = selfsup_loss(left=clip.left, right=clip.right, k_left=clip.k, output=output,
-                            disparity_right=disparity_right, baseline=clip.baseline, detach_disparity=True,
-                            config=loss_config)
-    return {key: float(value) for key, value in parts.items() if key.startswith("sf")}
+def loss_parts(clip: OracleClip, output: SceneFlowOutput, disparity_right: list[torch.Tensor], loss_config
+               ) -> dict[str, float]:
+    """The parts of the self-supervised loss of ``output`` on ``clip`` (``selfsup_loss``'s ``parts``)."""
+    with torch.no_grad():
+        _, parts = selfsup_loss(left=clip.left, right=clip.right, k_left=clip.k, output=output,
+                                disparity_right=disparity_right, baseline=clip.baseline,
+                                detach_disparity=True, config=loss_config)
+    return {key: float(value) for key, value in parts.items()}
 
 
 def truth_scaled(clip: OracleClip, factor: float, levels: int) -> tuple[SceneFlowOutput, list[torch.Tensor]]:
@@ -73,13 +74,20 @@ def truth_scaled(clip: OracleClip, factor: float, levels: int) -> tuple[SceneFlo
     return output, pyramid(clip.disparity_right, levels)
 
 
-def model_outputs(model, clip: OracleClip) -> tuple[SceneFlowOutput, list[torch.Tensor]]:
+def model_outputs(model, clip: OracleClip, *, true_sceneflow: bool = False, levels: int
+                  ) -> tuple[SceneFlowOutput, list[torch.Tensor]]:
+    """The model's outputs on ``clip``; with ``true_sceneflow``, its disparities with the true scene flow
+    (the loss the best scene flow would reach on the model's depth)."""
     from mmsf.models.postprocess import flipped_forward
     from mmsf.training.fit import as_float32
 
     with torch.no_grad():
         output = as_float32(model(clip.left, clip.k))
         right = flipped_forward(model, clip.right, clip.k)
+    if true_sceneflow:
+        output = SceneFlowOutput(disparity=output.disparity,
+                                 sceneflow_forward=pyramid(clip.sceneflow_forward, levels),
+                                 sceneflow_backward=pyramid(clip.sceneflow_backward, levels))
     return output, [d.float() for d in right.disparity]
 
 
@@ -135,25 +143,28 @@ def main(argv: list[str] | None = None) -> None:
                          world_frames=args.world_frames)
         per_clip = []
         for clip in tqdm(clips, desc=f"{size[0]}x{size[1]}", leave=False):
-            row = {f: sf_loss(clip, *truth_scaled(clip, f, levels), loss_config) for f in factors}
+            row = {f: loss_parts(clip, *truth_scaled(clip, f, levels), loss_config) for f in factors}
             if model is not None and tuple(size) == tuple(model_size):
-                row["model"] = sf_loss(clip, *model_outputs(model, clip), loss_config)
+                row["model"] = loss_parts(clip, *model_outputs(model, clip, levels=levels), loss_config)
+                row["model disparity, true scene flow"] = loss_parts(
+                    clip, *model_outputs(model, clip, true_sceneflow=True, levels=levels), loss_config)
             per_clip.append(row)
-        keys = [f for f in factors] + (["model"] if "model" in per_clip[0] else [])
+        keys = list(factors) + [k for k in per_clip[0] if isinstance(k, str)]
         mean = {str(k): {part: float(np.mean([r[k][part] for r in per_clip])) for part in per_clip[0][k]}
                 for k in keys}
         # per clip, the factor of the lowest loss
         best = [min(factors, key=lambda f, r=r: r[f]["sf"]) for r in per_clip]
         results["sizes"][f"{size[0]}x{size[1]}"] = {"mean": mean, "best_factor_per_clip": best}
-        truth = mean["1.0"]["sf"]
-        print(f"\n{size[0]}x{size[1]}: scene-flow loss / the truth's ({args.clips} clips; best s per clip: "
-              f"{', '.join(f'{b:g}' for b in best)})")
-        print("| s | sf | sf_photo | sf_point | sf_smooth | sf_outer |")
-        print("|---|---|---|---|---|---|")
+        truth, truth_dp = mean["1.0"]["sf"], mean["1.0"]["dp"]
+        print(f"\n{size[0]}x{size[1]}: losses / the truth's ({args.clips} clips; best s per clip: "
+              f"{', '.join(f'{b:g}' for b in best)}); rows: scene flow = s x the truth, true disparity")
+        print("| s | sf / truth | sf_photo | sf_point | sf_smooth | sf_outer | dp / truth |")
+        print("|---|---|---|---|---|---|---|")
         for k in keys:
             m = mean[str(k)]
-            cells = [f"{m['sf'] / truth:.3f}"] + [f"{m.get(p, float('nan')):.4f}"
-                                                  for p in ("sf_photo", "sf_point", "sf_smooth", "sf_outer")]
+            parts = ("sf_photo", "sf_point", "sf_smooth", "sf_outer")
+            cells = ([f"{m['sf'] / truth:.3f}"] + [f"{m.get(p, float('nan')):.4f}" for p in parts]
+                     + [f"{m['dp'] / truth_dp:.3f}"])
             print(f"| {k} | " + " | ".join(cells) + " |")
 
     args.out.parent.mkdir(parents=True, exist_ok=True)

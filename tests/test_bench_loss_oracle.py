@@ -1,0 +1,39 @@
+"""bench/loss_oracle.py end to end at a tiny size: real renders, the real loss, its JSON and picture."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+
+import cv2
+
+BENCH = Path(__file__).resolve().parents[1] / "bench"
+
+
+def _bench():
+    sys.path.insert(0, str(BENCH))
+    try:
+        spec = importlib.util.spec_from_file_location("loss_oracle", BENCH / "loss_oracle.py")
+        module = importlib.util.module_from_spec(spec)
+        spec.loader.exec_module(module)
+        return module
+    finally:
+        sys.path.remove(str(BENCH))
+
+
+def test_loss_oracle_scores_the_truth_below_zero_and_scaled_motion(tmp_path, capsys):
+    out = tmp_path / "oracle"
+    _bench().main(["--sizes", "32x104", "--clips", "2", "--drives", "2", "--factors", "0", "0.5", "1.5",
+                   "--threads", "1", "--out", str(out)])
+    result = json.loads(out.with_suffix(".json").read_text())
+    mean = result["sizes"]["32x104"]["mean"]
+    assert result["factors"] == [0.0, 0.5, 1.0, 1.5]
+    for factor in ("0.0", "0.5", "1.5"):
+        assert mean["1.0"]["sf"] < mean[factor]["sf"], (factor, mean)
+    assert mean["1.0"]["dp"] == mean["0.0"]["dp"]  # the disparity is the truth's in every row
+    assert len(result["sizes"]["32x104"]["best_factor_per_clip"]) == 2
+    image = cv2.imread(str(out.with_suffix(".png")))
+    assert image is not None and image.shape[2] == 3
+    assert "| 1.0 | 1.000 |" in capsys.readouterr().out
