@@ -24,7 +24,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm import tqdm
 
 REPO = Path(__file__).resolve().parents[1]
@@ -36,7 +35,7 @@ from common import parse_size  # noqa: E402
 from mmsf.config import load_config  # noqa: E402
 from mmsf.losses import selfsup_loss  # noqa: E402
 from mmsf.models.outputs import SceneFlowOutput  # noqa: E402
-from mmsf.synth.oracle import OracleClip, oracle_clip  # noqa: E402
+from mmsf.synth.oracle import OracleClip, oracle_clip, output_pyramid  # noqa: E402
 from mmsf.synth.scene import make_drive_scene  # noqa: E402
 from mmsf.training.config import ExperimentConfig  # noqa: E402
 from mmsf.training.learning_curve import chart  # noqa: E402
@@ -44,17 +43,6 @@ from mmsf.viz.figures import write_png  # noqa: E402
 
 FACTORS = (0.0, 0.25, 0.5, 0.6, 0.7, 0.8, 0.9, 1.0, 1.1, 1.25, 1.5)
 COLOURS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189)]
-
-
-def pyramid(x: torch.Tensor, levels: int) -> list[torch.Tensor]:
-    """``(B, S, C, H, W)`` -> the network's output sizes, finest first (H / 2^l, W / 2^l; bilinear)."""
-    b, s, c, h, w = x.shape
-    out = [x]
-    for level in range(1, levels):
-        size = (h // 2**level, w // 2**level)
-        out.append(F.interpolate(x.flatten(0, 1), size=size, mode="bilinear", align_corners=True)
-                   .reshape(b, s, c, *size))
-    return out
 
 
 def loss_parts(clip: OracleClip, output: SceneFlowOutput, disparity_right: list[torch.Tensor], loss_config
@@ -68,10 +56,10 @@ def loss_parts(clip: OracleClip, output: SceneFlowOutput, disparity_right: list[
 
 
 def truth_scaled(clip: OracleClip, factor: float, levels: int) -> tuple[SceneFlowOutput, list[torch.Tensor]]:
-    output = SceneFlowOutput(disparity=pyramid(clip.disparity, levels),
-                             sceneflow_forward=pyramid(factor * clip.sceneflow_forward, levels),
-                             sceneflow_backward=pyramid(factor * clip.sceneflow_backward, levels))
-    return output, pyramid(clip.disparity_right, levels)
+    output = SceneFlowOutput(disparity=output_pyramid(clip.disparity, levels),
+                             sceneflow_forward=output_pyramid(factor * clip.sceneflow_forward, levels),
+                             sceneflow_backward=output_pyramid(factor * clip.sceneflow_backward, levels))
+    return output, output_pyramid(clip.disparity_right, levels)
 
 
 def model_outputs(model, clip: OracleClip, *, true_sceneflow: bool = False, levels: int
@@ -86,8 +74,8 @@ def model_outputs(model, clip: OracleClip, *, true_sceneflow: bool = False, leve
         right = flipped_forward(model, clip.right, clip.k)
     if true_sceneflow:
         output = SceneFlowOutput(disparity=output.disparity,
-                                 sceneflow_forward=pyramid(clip.sceneflow_forward, levels),
-                                 sceneflow_backward=pyramid(clip.sceneflow_backward, levels))
+                                 sceneflow_forward=output_pyramid(clip.sceneflow_forward, levels),
+                                 sceneflow_backward=output_pyramid(clip.sceneflow_backward, levels))
     return output, [d.float() for d in right.disparity]
 
 

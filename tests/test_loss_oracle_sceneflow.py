@@ -14,14 +14,13 @@ from __future__ import annotations
 import numpy as np
 import pytest
 import torch
-import torch.nn.functional as F
 
 from mmsf.geometry import flip_image, flip_intrinsics, flip_sceneflow
 from mmsf.losses import SelfSupLossConfig, selfsup_loss
 from mmsf.losses.occlusion import OCCLUSION_MASKS
 from mmsf.losses.selfsup import PHOTOMETRIC_LOSSES, sceneflow_terms
 from mmsf.models.outputs import SceneFlowOutput
-from mmsf.synth.oracle import oracle_clip
+from mmsf.synth.oracle import oracle_clip, output_pyramid
 from mmsf.synth.scene import make_drive_scene
 
 H, W, T = 64, 208, 4
@@ -29,14 +28,7 @@ SCALES = 4
 
 
 def _pyramid(x: torch.Tensor) -> list[torch.Tensor]:
-    """(B, S, C, H, W) -> the SCALES output sizes, finest first (bilinear, align_corners=True)."""
-    b, s, c = x.shape[:3]
-    out = [x]
-    for i in range(1, SCALES):
-        size = (H // 2**i, W // 2**i)
-        out.append(F.interpolate(x.flatten(0, 1), size=size, mode="bilinear", align_corners=True)
-                   .reshape(b, s, c, *size))
-    return out
+    return output_pyramid(x, SCALES)
 
 
 @pytest.fixture(scope="module", params=[5, 7])

@@ -14,6 +14,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from mmsf.geometry import DEPTH_MAX
 from mmsf.synth.render import FIRST_BOX, cast_rays, render_image
@@ -90,3 +91,15 @@ def oracle_clip(scene: DriveScene, first: int, frames: int) -> OracleClip:
                       baseline=torch.tensor([base], dtype=torch.float32), disparity=stack(disp),
                       disparity_right=stack(disp_r), sceneflow_forward=stack(sf_f),
                       sceneflow_backward=stack(sf_b))
+
+
+def output_pyramid(x: torch.Tensor, levels: int) -> list[torch.Tensor]:
+    """``(B, S, C, H, W)`` -> the network's ``levels`` output sizes, finest first (H / 2^l x W / 2^l),
+    bilinear with aligned corners: how the exact maps of an ``OracleClip`` become a ``SceneFlowOutput``."""
+    b, s, c, h, w = x.shape
+    out = [x]
+    for level in range(1, levels):
+        size = (h // 2**level, w // 2**level)
+        out.append(F.interpolate(x.flatten(0, 1), size=size, mode="bilinear", align_corners=True)
+                   .reshape(b, s, c, *size))
+    return out
