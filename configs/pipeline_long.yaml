@@ -1,7 +1,7 @@
 # mmsf pipeline configuration: the long run on the embedded synthetic world, for a 2-core CPU that can be
-# left running (`bash scripts/pipeline.sh --configfile configs/pipeline_long.yaml`, about 1.6 hours):
+# left running (`bash scripts/pipeline.sh --configfile configs/pipeline_long.yaml`, about 2 hours):
 # the default run (configs/pipeline.yaml) with 14 instead of 10 raw drives and 3000 instead of 600
-# self-supervised steps (configs/experiments/synthetic_selfsup_long.yaml), and 240 instead of 24 steps of
+# self-supervised steps (configs/experiments/synthetic_selfsup_long.yaml), and 96 instead of 24 steps of
 # training in the wild (configs/experiments/wild_synthetic_long*.yaml).
 # Validated against workflow/schemas/pipeline.schema.yaml (unknown keys are errors).
 # It only says which data feed which experiments; hyperparameters live in configs/experiments/.

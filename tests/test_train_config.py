@@ -95,7 +95,7 @@ def test_wild_recipes_differ_from_their_references_only_in_the_in_the_wild_switc
         assert (w.train_data, w.optimizer, w.schedule, w.detach_steps) == (
             r.train_data, r.optimizer, r.schedule, r.detach_steps)
     main, long = runs["wild_synthetic"], runs["wild_synthetic_long"]
-    assert long.schedule.total_steps == 10 * main.schedule.total_steps
+    assert long.schedule.total_steps == 4 * main.schedule.total_steps
     assert (long.model, long.loss, long.train_data, long.optimizer) == (
         main.model, main.loss, main.train_data, main.optimizer)
 

@@ -1,5 +1,7 @@
-# The long pipeline's training in the wild (configs/pipeline_long.yaml): wild_synthetic.yaml for 240
-# instead of 24 steps (20 passes over its dozen curated clips), the milestone scaled. A layer-
+# The long pipeline's training in the wild (configs/pipeline_long.yaml): wild_synthetic.yaml for 96
+# instead of 24 steps (8 passes over its dozen curated clips), the milestone scaled. Measured from the
+# long self-supervised model (one run each, README "Results"): 96 steps Fl 63.56, EPE 8.2 px; 240 steps
+# Fl 67.49 with the flow diverging on 4 of the 6 held-out videos (EPE 211 px; at lr 2.5e-5: 57.6 px). A layer-
 # normalised disparity forces every decoding level's logit to one fixed mean and spread, which the
 # initialising model's intermediate levels are far from; the network needs steps to adapt (README
 # "Results"). `wild_synthetic_long_assumed.yaml` is its assumed-camera reference.
@@ -78,11 +80,11 @@ optimizer:
   weight_decay: 0.0
 
 schedule:
-  total_steps: 240
-  milestones: [180]
+  total_steps: 96
+  milestones: [72]
   gamma: 0.5
 
-detach_steps: 240          # the whole run, as the synthetic self-supervised recipe (README "Results")
+detach_steps: 96           # the whole run, as the synthetic self-supervised recipe (README "Results")
 
 run:
   seed: 1

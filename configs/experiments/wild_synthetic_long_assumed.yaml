@@ -1,5 +1,5 @@
 # Reference for the long training in the wild (wild_synthetic_long.yaml): wild_synthetic_assumed.yaml
-# for the same 240 steps.
+# for the same 96 steps.
 
 model:
   preset: mmsf            # the plain network: disparity in pixels of the assumed camera
@@ -64,11 +64,11 @@ optimizer:
   weight_decay: 0.0
 
 schedule:
-  total_steps: 240
-  milestones: [180]
+  total_steps: 96
+  milestones: [72]
   gamma: 0.5
 
-detach_steps: 240          # the whole run, as the synthetic self-supervised recipe (README "Results")
+detach_steps: 96           # the whole run, as the synthetic self-supervised recipe (README "Results")
 
 run:
   seed: 1
