@@ -62,21 +62,22 @@ def truth_scaled(clip: OracleClip, factor: float, levels: int) -> tuple[SceneFlo
     return output, output_pyramid(clip.disparity_right, levels)
 
 
-def model_outputs(model, clip: OracleClip, *, true_sceneflow: bool = False, levels: int
-                  ) -> tuple[SceneFlowOutput, list[torch.Tensor]]:
-    """The model's outputs on ``clip``; with ``true_sceneflow``, its disparities with the true scene flow
-    (the loss the best scene flow would reach on the model's depth)."""
+def model_outputs(model, clip: OracleClip) -> tuple[SceneFlowOutput, list[torch.Tensor]]:
+    """The model's outputs on ``clip`` and its right-view disparities (as the training step)."""
     from mmsf.models.postprocess import flipped_forward
     from mmsf.training.fit import as_float32
 
     with torch.no_grad():
         output = as_float32(model(clip.left, clip.k))
         right = flipped_forward(model, clip.right, clip.k)
-    if true_sceneflow:
-        output = SceneFlowOutput(disparity=output.disparity,
-                                 sceneflow_forward=output_pyramid(clip.sceneflow_forward, levels),
-                                 sceneflow_backward=output_pyramid(clip.sceneflow_backward, levels))
     return output, [d.float() for d in right.disparity]
+
+
+def with_true_sceneflow(output: SceneFlowOutput, clip: OracleClip, levels: int) -> SceneFlowOutput:
+    """``output``'s disparities with the true scene flow: what the best scene flow scores on that depth."""
+    return SceneFlowOutput(disparity=output.disparity,
+                           sceneflow_forward=output_pyramid(clip.sceneflow_forward, levels),
+                           sceneflow_backward=output_pyramid(clip.sceneflow_backward, levels))
 
 
 def clips_at(size: tuple[int, int], *, seed: int, drives: int, clips: int, frames: int, world_frames: int):
@@ -133,9 +134,10 @@ def main(argv: list[str] | None = None) -> None:
         for clip in tqdm(clips, desc=f"{size[0]}x{size[1]}", leave=False):
             row = {f: loss_parts(clip, *truth_scaled(clip, f, levels), loss_config) for f in factors}
             if model is not None and tuple(size) == tuple(model_size):
-                row["model"] = loss_parts(clip, *model_outputs(model, clip, levels=levels), loss_config)
+                output, disparity_right = model_outputs(model, clip)
+                row["model"] = loss_parts(clip, output, disparity_right, loss_config)
                 row["model disparity, true scene flow"] = loss_parts(
-                    clip, *model_outputs(model, clip, true_sceneflow=True, levels=levels), loss_config)
+                    clip, with_true_sceneflow(output, clip, levels), disparity_right, loss_config)
             per_clip.append(row)
         keys = list(factors) + [k for k in per_clip[0] if isinstance(k, str)]
         mean = {str(k): {part: float(np.mean([r[k][part] for r in per_clip])) for part in per_clip[0][k]}

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import importlib.util
 import json
+import subprocess
 import sys
 from pathlib import Path
 
@@ -37,3 +38,17 @@ def test_loss_oracle_scores_the_truth_below_zero_and_scaled_motion(tmp_path, cap
     image = cv2.imread(str(out.with_suffix(".png")))
     assert image is not None and image.shape[2] == 3
     assert "| 1.0 | 1.000 |" in capsys.readouterr().out
+
+
+def test_loss_oracle_scores_a_models_own_outputs(tmp_path):
+    ckpt = tmp_path / "untrained.ckpt"
+    subprocess.run([sys.executable, "-m", "mmsf", "make-baseline", "--kind", "untrained", "--out", str(ckpt),
+                    "--height", "64", "--width", "208", "--preset", "mmsf"], check=True, capture_output=True)
+    out = tmp_path / "oracle"
+    _bench().main(["--sizes", "64x208", "--clips", "1", "--drives", "1", "--factors", "0", "--threads", "1",
+                   "--checkpoint", str(ckpt), "--out", str(out)])
+    mean = json.loads(out.with_suffix(".json").read_text())["sizes"]["64x208"]["mean"]
+    # the untrained network's scene flow scores worse than the truth, and its own disparity does too
+    assert mean["model"]["sf"] > mean["1.0"]["sf"] and mean["model"]["dp"] > mean["1.0"]["dp"]
+    hybrid = mean["model disparity, true scene flow"]
+    assert hybrid["dp"] == mean["model"]["dp"] and hybrid["sf"] != mean["model"]["sf"]
