@@ -14,7 +14,14 @@ from snakemake.utils import min_version
 min_version("9.0")
 
 
-configfile: "configs/pipeline.yaml"
+# configs/pipeline.yaml is the config unless --configfile names others: those are then the whole config
+# (Snakemake would merge them over this default, so that a section missing from the user's file silently
+# came from the synthetic recipe; the schema names it instead). --config KEY=VALUE applies on top either
+# way. Snakemake lists the --configfile files in workflow.configfiles before any `configfile:` is read.
+COMMAND_LINE_CONFIGFILES = list(workflow.configfiles)
+if not COMMAND_LINE_CONFIGFILES:
+
+    configfile: "configs/pipeline.yaml"
 
 
 # `snakemake --report report.html` (after a run): metrics tables, learning curve, pictures and the WSVD
@@ -23,6 +30,8 @@ report: "workflow/report/workflow.rst"
 
 
 include: "workflow/rules/common.smk"
+include: "workflow/rules/data_common.smk"
+include: "workflow/rules/models_common.smk"
 include: "workflow/rules/synth.smk"
 include: "workflow/rules/download.smk"
 include: "workflow/rules/validate.smk"

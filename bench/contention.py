@@ -23,9 +23,6 @@ import statistics
 import subprocess
 import sys
 import time
-from pathlib import Path
-
-ROOT = Path(__file__).resolve().parent.parent
 
 
 def worker(args: argparse.Namespace) -> None:
@@ -56,7 +53,6 @@ def launch(policy: str | None, threads: int | None, args: argparse.Namespace) ->
     env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
     if policy:
         env["OMP_WAIT_POLICY"] = policy
-    env["PYTHONPATH"] = str(ROOT) + os.pathsep + env.get("PYTHONPATH", "")
     cmd = [sys.executable, __file__, "--worker", "--seconds", str(args.seconds), "--size", args.size]
     if threads is not None:
         cmd += ["--threads", str(threads)]

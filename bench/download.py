@@ -2,7 +2,7 @@
 
     .venv/bin/python bench/download.py [--mb 128] [--repeats 3] [--rates 100,200,400,800]
 
-Serves a generated zip (stored random members, ~``--mb`` MiB) from tests/loopback_server.py on
+Serves a generated zip (stored random members, ~``--mb`` MiB) from mmsf.synth.loopback on
 127.0.0.1 and times, alternately on the same server (so machine load hits both alike):
 
 * plain: ``shutil.copyfileobj(urlopen(url), f)``;
@@ -20,7 +20,6 @@ from __future__ import annotations
 
 import argparse
 import hashlib
-import importlib.util
 import io
 import os
 import shutil
@@ -33,15 +32,7 @@ from pathlib import Path
 
 from mmsf.data.acquire.download import DownloadOptions, download_archives
 from mmsf.data.acquire.manifest import ArchiveEntry
-
-
-def load_loopback_server():
-    # The server lives with the tests; load it by file path (no sys.path edits).
-    path = Path(__file__).resolve().parents[1] / "tests" / "loopback_server.py"
-    spec = importlib.util.spec_from_file_location("loopback_server", path)
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
+from mmsf.synth import loopback
 
 
 def make_archive(megabytes: int) -> bytes:
@@ -105,13 +96,12 @@ def main() -> None:
 
     data = make_archive(args.mb)
     size_mb = len(data) / 1e6
-    server_module = load_loopback_server()
     print(f"archive: {size_mb:.1f} MB zip, {args.repeats} runs each (median, alternating); mmsf includes "
           f"inline sha256, the inline zip CRC test and the rename")
     settings = [(f"paced {float(r):g} MB/s", float(r) * 1e6) for r in args.rates.split(",") if r.strip()]
     settings.append(("unpaced loopback", None))
     for label, rate in settings:
-        plain_s, ours_s = measure(server_module, data, rate=rate, repeats=args.repeats)
+        plain_s, ours_s = measure(loopback, data, rate=rate, repeats=args.repeats)
         plain_mbs, ours_mbs = size_mb / plain_s, size_mb / ours_s
         print(f"{label:>18}: plain {plain_mbs:7.1f} MB/s | mmsf {ours_mbs:7.1f} MB/s | "
               f"ratio {ours_mbs / plain_mbs:.2f} (target >= 0.8)")

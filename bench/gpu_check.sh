@@ -1,5 +1,5 @@
 #!/usr/bin/env bash
-# Run bench/gpu_check.py (arguments passed on, e.g. --out DIR) with a Python whose torch sees a GPU.
+# Run gpu_check/gpu_check.py (arguments passed on, e.g. --out DIR) with a Python whose torch sees a GPU.
 #
 # Which Python: $PYTHON if set, else the first of `python3`, `python` on PATH whose torch reports
 # torch.cuda.is_available(). That one is used as it is (mmsf from this checkout via PYTHONPATH, nothing
@@ -49,4 +49,4 @@ else
 fi
 export PYTHONPATH="$root${extra:+:$extra}${PYTHONPATH:+:$PYTHONPATH}"
 export PYTHONUNBUFFERED=1
-exec "$py" bench/gpu_check.py "$@"
+exec "$py" gpu_check/gpu_check.py "$@"

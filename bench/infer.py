@@ -30,7 +30,8 @@ import numpy as np
 import torch
 from common import parse_size, sync  # bench/common.py
 
-from mmsf.evaluation import infer_engine, inference
+from mmsf.inference import engine as infer_engine
+from mmsf.inference import sources as inference
 from mmsf.models import build_model
 from mmsf.synth.render import render_image
 from mmsf.synth.scene import make_drive_scene

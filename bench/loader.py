@@ -21,7 +21,6 @@ import argparse
 import dataclasses
 import multiprocessing as mp
 import os
-import sys
 import tempfile
 import time
 from pathlib import Path
@@ -29,16 +28,12 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
-sys.path.insert(0, str(Path(__file__).resolve().parent))
-
-from shard import make_tree  # noqa: E402
-
-from mmsf.data.formats.splits import Split, write_split  # noqa: E402
-from mmsf.data.loading.config import LoaderConfig  # noqa: E402
-from mmsf.data.loading.loader import make_loader  # noqa: E402
-from mmsf.data.shards.index import shard_urls  # noqa: E402
-from mmsf.data.shards.raw_clips import write_raw_shards  # noqa: E402
+from mmsf.data.formats.splits import Split, write_split
+from mmsf.data.loading.config import LoaderConfig
+from mmsf.data.loading.loader import make_loader
+from mmsf.data.shards.index import shard_urls
+from mmsf.data.shards.raw_clips import write_raw_shards
+from mmsf.synth.kitti_like import make_tree
 
 
 def _decode_worker(args) -> tuple[float, float, float]:

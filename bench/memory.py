@@ -30,7 +30,6 @@ def child(workload: str, size: tuple[int, int], threads: int, iters: int) -> dic
     kept = keep_freed_memory()
     import torch
 
-    sys.path.insert(0, str(ROOT / "bench"))
     torch.set_num_threads(threads)
     torch.manual_seed(0)
     from mmsf.models import build_model
@@ -80,8 +79,7 @@ def run_child(workload: str, keep: bool, args) -> dict:
 
 
 def main() -> None:
-    sys.path.insert(0, str(ROOT / "bench"))
-    from common import parse_size  # bench/common.py
+    from common import parse_size  # bench/common.py, beside this script
 
     parser = argparse.ArgumentParser(description=__doc__,
                                      formatter_class=argparse.RawDescriptionHelpFormatter)

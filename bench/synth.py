@@ -15,7 +15,7 @@ import time
 
 from mmsf.synth.render import render_image, scene_flow_ground_truth
 from mmsf.synth.scene import make_drive_scene
-from mmsf.synth.world import _encode_image
+from mmsf.synth.world import encode_png
 
 TARGET_S = 1.0
 
@@ -31,7 +31,7 @@ def bench(height: int, width: int, frames: int) -> None:
     render_cpu = (time.process_time() - cpu) / frames
     start = time.perf_counter()
     for image in images:
-        _encode_image(image, 3)
+        encode_png(image, 3)
     encode_s = (time.perf_counter() - start) / frames
     start = time.perf_counter()
     scene_flow_ground_truth(scene, frames // 2)

@@ -131,9 +131,8 @@ wild:
   experiment: configs/experiments/wild_synthetic.yaml
   # The assumed-camera reference run (null = none).
   reference_experiment: configs/experiments/wild_synthetic_assumed.yaml
-  # Training runs of each model (run k: the experiment's seeds + k - 1). Runs this short move by a few
-  # hundredths of abs rel and a few points of Fl with the seed, so metrics.json's "summary" holds each
-  # model's mean and range over its runs; compare those.
+  # Training runs of each model (run k: the experiment's seeds + k - 1). Runs this short vary with the
+  # seed, so metrics.json's "summary" holds each model's mean and range over its runs; compare those.
   seeds: 3
   test:
     # synthetic: held-out videos rendered with their own seed, a random camera each, and ground truth;

@@ -95,10 +95,6 @@ def normalized_to_pixels(disp_norm: torch.Tensor, width: int) -> torch.Tensor:
     return disp_norm * width
 
 
-def pixels_to_normalized(disp_px: torch.Tensor, width: int) -> torch.Tensor:
-    return disp_px / width
-
-
 _GRID_CACHE: dict[tuple, torch.Tensor] = {}
 
 

@@ -1,7 +1,7 @@
 """The CUDA paths, checked against the CPU: fp32 forward/backward, bf16 autocast, channels_last, the
 uint8 -> device normalisation, a short training run, CUDA checkpoints read on the CPU, torchrun and nccl.
 
-Marked ``cuda`` and skipped where ``torch.cuda.is_available()`` is False (CI); ``bench/gpu_check.py``
+Marked ``cuda`` and skipped where ``torch.cuda.is_available()`` is False (CI); ``gpu_check/gpu_check.py``
 runs them on a GPU machine (``pytest -m cuda``).
 
 Tolerances. Outputs are compared by the relative error of the whole tensor, ||a - b|| / ||b||. The CPU

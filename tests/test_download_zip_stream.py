@@ -8,11 +8,11 @@ import os
 import zipfile
 
 import pytest
-from loopback_server import LoopbackServer
 
 from mmsf.data.acquire.download import DownloadError, DownloadOptions, download_archives
 from mmsf.data.acquire.manifest import ArchiveEntry
 from mmsf.data.acquire.zip_stream import ZipCorrupt, ZipStreamCheck
+from mmsf.synth.loopback import LoopbackServer
 
 # Stalled requests never answer before the client gives up, so this only needs to exceed what a
 # healthy loopback request can take on a loaded machine (each stall fault costs this much).

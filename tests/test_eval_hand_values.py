@@ -30,8 +30,7 @@ from mmsf.data.formats import kitti2015
 from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam
 from mmsf.data.shards.index import write_shard_set
 from mmsf.data.shards.kitti2015 import make_kitti2015_sample
-from mmsf.evaluation import evaluator, metrics
-from mmsf.evaluation import model_and_data as session
+from mmsf.evaluation import evaluator, loading, metrics
 from mmsf.models import build_model, load_checkpoint
 from mmsf.models.checkpoint import read_record, save_checkpoint
 from mmsf.models.outputs import SceneFlowOutput
@@ -207,7 +206,7 @@ def world(tmp_path_factory):
 
 
 def stub_loader(stub):
-    """A stand-in for ``model_and_data.load_model``: ``stub`` as the model, the checkpoint's record with
+    """A stand-in for ``loading.load_model``: ``stub`` as the model, the checkpoint's record with
     a stored config that gives the network resolution ``NET_HW``."""
     def load_model(checkpoint, device):
         config = {"val_data": {"height": NET_HW[0], "width": NET_HW[1]}}
@@ -243,7 +242,7 @@ def test_constant_checkpoint_scores_the_hand_counted_values(world, tmp_path):
 
 def test_metrics_read_the_last_step_and_consistency_the_two_last(world, tmp_path, monkeypatch):
     stub = StepCodedModel()
-    monkeypatch.setattr(session, "load_model", stub_loader(stub))
+    monkeypatch.setattr(loading, "load_model", stub_loader(stub))
     m = _evaluate(world, tmp_path / "m.json", "--no-flip-pp")
     t = expected_metrics(world["root"], IDS, disp_fraction=DISP[2], sf_z=SF_Z[2], sf_z_previous=SF_Z[1])
     assert_matches(m, t, tc=SF_Z[2] - SF_Z[1])
@@ -254,7 +253,7 @@ def test_metrics_read_the_last_step_and_consistency_the_two_last(world, tmp_path
 
 def test_flip_postprocessing_runs_the_mirrored_clip(world, tmp_path, monkeypatch):
     stub = StepCodedModel()
-    monkeypatch.setattr(session, "load_model", stub_loader(stub))
+    monkeypatch.setattr(loading, "load_model", stub_loader(stub))
     m = _evaluate(world, tmp_path / "m.json", "--max-samples", "1")
     assert m["flip_postprocess"] is True and m["num_images"] == 1
     assert len(stub.inputs) == 2 and torch.equal(stub.inputs[1], torch.flip(stub.inputs[0], dims=[-1]))
@@ -316,7 +315,7 @@ def test_kitti_eval_scores_the_exported_constant_like_the_hand_count(world, tmp_
 @pytest.mark.parametrize("flip", [True, False])
 def test_export_flip_postprocessing_flag_reaches_the_model(world, tmp_path, monkeypatch, flip):
     stub = StepCodedModel()
-    monkeypatch.setattr(session, "load_model", stub_loader(stub))
+    monkeypatch.setattr(loading, "load_model", stub_loader(stub))
     out = tmp_path / "sub"
     argv = ["--checkpoint", str(world["ckpt"]), "--data", str(world["shards"]), "--device", "cpu", "--quiet",
             "--out", str(out), "--max-samples", "1", *([] if flip else ["--no-flip-pp"])]
@@ -441,8 +440,8 @@ def test_constant_baseline_is_the_median_gt_disparity(world, tmp_path):
     assert run_command(make_baseline, argv) == 0
     model = load_checkpoint(out)
     assert float(model.disparity) == pytest.approx(_median_fraction(world["root"], IDS), rel=1e-6)
-    extra = session.load_model(out, torch.device("cpu"))[1].extra
-    assert session.network_hw(extra, height=None, width=None, checkpoint=out) == (32, 96)
+    extra = loading.load_model(out, torch.device("cpu"))[1].extra
+    assert loading.network_hw(extra, height=None, width=None, checkpoint=out) == (32, 96)
     assert extra["config"]["baseline"]["kind"] == "constant"
 
 
@@ -487,7 +486,7 @@ def test_untrained_baseline_is_the_seeded_initial_network(tmp_path):
     assert loaded.keys() == reference.keys() and all(torch.equal(loaded[k], reference[k]) for k in reference)
     other = load_checkpoint(paths[4]).state_dict()
     assert not all(torch.equal(other[k], reference[k]) for k in reference)
-    extra = session.load_model(paths[3], torch.device("cpu"))[1].extra
+    extra = loading.load_model(paths[3], torch.device("cpu"))[1].extra
     assert extra["config"]["val_data"] == {"height": 64, "width": 208}
     assert extra["config"]["baseline"] == {"kind": "untrained", "preset": "mmsf", "seed": 3}
 

@@ -14,8 +14,7 @@ from mmsf.commands import evaluate
 from mmsf.data.loading.config import LoaderConfig
 from mmsf.data.loading.loader import make_loader
 from mmsf.data.shards.index import shard_urls
-from mmsf.evaluation import evaluator, metrics
-from mmsf.evaluation import model_and_data as session
+from mmsf.evaluation import evaluator, loading, metrics
 from mmsf.models.checkpoint import load_checkpoint
 
 
@@ -27,8 +26,8 @@ def world(tmp_path_factory):
 
 
 def test_diagnostic_shards_keep_the_benchmark_window_for_training(world):
-    assert session.shard_frames(world["shards7"]) == list(range(7, 14))
-    assert session.shard_frames(world["shards5"]) == list(range(7, 12))
+    assert loading.shard_frames(world["shards7"]) == list(range(7, 14))
+    assert loading.shard_frames(world["shards5"]) == list(range(7, 12))
     # fine-tuning reads 5-frame windows, augmented (random window) or not: always 07..11
     for augment in (False, True):
         cfg = LoaderConfig(height=32, width=96, augment=augment, seed=1, shardshuffle=False)
@@ -53,7 +52,7 @@ def _direct_counts(model, world, first):
     """The devkit counts of the step centred on frame 10 of clip first..first+4, by hand."""
     hw = (32, 96)
     acc = metrics.DevkitAccumulator()
-    batches, _ = session.kitti_batches(world["shards7"], hw=hw, frames=7)
+    batches, _ = loading.kitti_batches(world["shards7"], hw=hw, frames=7)
     for batch in batches:
         offset = first - 7
         with torch.inference_mode():

@@ -11,9 +11,9 @@ import pytest
 from evalpred_fixtures import IDS, run_command
 
 from mmsf.commands import evaluate, export_kitti, kitti_eval
-from mmsf.evaluation import evaluator, export
-from mmsf.evaluation import model_and_data as session
+from mmsf.evaluation import evaluator, export, loading
 from mmsf.models.checkpoint import load_checkpoint
+from mmsf.utils.io import file_sha256
 
 SPLITS = ("occ", "noc", "occ_result", "noc_result")
 
@@ -39,7 +39,7 @@ def saved(world):
 
 def test_layout_attributes_and_values_are_the_models(world, saved):
     model = load_checkpoint(world["ckpt"]).eval()
-    batches, _ = session.kitti_batches(world["shards5"], hw=(32, 96))
+    batches, _ = loading.kitti_batches(world["shards5"], hw=(32, 96))
     expected = {p.key: p for batch in batches for p in evaluator.predict_batch(model, batch, flip_pp=True)}
     with h5py.File(saved["h5"], "r") as f:
         n = len(IDS)
@@ -48,7 +48,7 @@ def test_layout_attributes_and_values_are_the_models(world, saved):
         assert f["disparity"].chunks == (1, 40, 100) and f["disparity"].compression == "gzip"
         assert sorted(f["kitti_id"][:].tolist()) == sorted(IDS)
         assert json.loads(f.attrs["units"])["optical_flow"] == "px"
-        assert f.attrs["checkpoint_sha256"] == session.file_sha256(world["ckpt"])
+        assert f.attrs["checkpoint_sha256"] == file_sha256(world["ckpt"])
         assert f.attrs["preset"] == "mmsf" and f.attrs["baseline"] == 0.54
         assert f.attrs["intrinsics"].shape == (n, 3, 3) and f.attrs["intrinsics"][0, 0, 0] == 70.0
         for row, key in enumerate(f["frame_names"].asstr()[:]):

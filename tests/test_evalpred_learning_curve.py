@@ -12,8 +12,7 @@ from evalpred_fixtures import run_command as run_module
 from train_fixtures import run_command, tiny_selfsup_config, write_raw_shards
 
 from mmsf.commands import evaluate
-from mmsf.evaluation import evaluator, metrics
-from mmsf.evaluation import model_and_data as session
+from mmsf.evaluation import evaluator, loading, metrics
 from mmsf.training import learning_curve
 
 
@@ -67,7 +66,7 @@ def test_train_logs_a_learning_curve_that_matches_evaluate(world, tmp_path):
 
 
 def test_zero_motion_reference_is_the_devkit_rule(world):
-    batches, _ = session.kitti_batches(world["shards5"], hw=(32, 96))
+    batches, _ = loading.kitti_batches(world["shards5"], hw=(32, 96))
     for batch in batches:
         gt = evaluator.frame_gt(batch.gt, 0)
         zero = np.zeros(gt.flow_occ.shape, np.float32)

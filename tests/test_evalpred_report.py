@@ -1,12 +1,13 @@
-"""`snakemake --report report.html` on the tiny synthetic world (configs/pipeline_test.yaml): the metrics
-tables, the learning curve, the evaluation pictures and the WSVD contact sheet, with their captions."""
+"""`snakemake --report report.html` on the tiny synthetic world (tests/configs/pipeline_test.yaml): the
+metrics tables, the learning curve, the evaluation pictures and the WSVD contact sheet, with their
+captions."""
 
 from __future__ import annotations
 
 import json
 
 import pytest
-from workflow_helpers import snakemake, write_config
+from workflow_helpers import PIPELINE_TEST, snakemake, write_config
 
 pytestmark = pytest.mark.slow
 
@@ -14,7 +15,7 @@ RUN = "results/test"
 
 
 def test_report_collects_tables_curve_pictures_and_contact_sheet(tmp_path):
-    config = write_config(tmp_path / "config.yaml", "pipeline_test.yaml", wsvd={"enabled": True})
+    config = write_config(tmp_path / "config.yaml", PIPELINE_TEST, wsvd={"enabled": True})
     targets = [f"{RUN}/eval/selfsup/val/metrics.json", f"{RUN}/reports/curate_wsvd.json"]
     result = snakemake("--cores", "2", *targets, workdir=tmp_path, configfile=config)
     assert result.returncode == 0, result.stdout + result.stderr

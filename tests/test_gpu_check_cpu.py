@@ -1,4 +1,4 @@
-"""bench/gpu_check.py's CPU path: the same sections as on a GPU, at 32x96 with a tiny network and 2 timed
+"""gpu_check/gpu_check.py's CPU path: the same sections as on a GPU, at 32x96 with a tiny network and 2 timed
 steps, run as a subprocess; checks the JSON it writes (values present and plausible, no targets judged)."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parents[1]
-SCRIPT = ROOT / "bench" / "gpu_check.py"
+SCRIPT = ROOT / "gpu_check" / "gpu_check.py"
 
 
 def run_check(out: Path, sections: list[str]) -> tuple[subprocess.CompletedProcess, dict]:

@@ -15,7 +15,7 @@ from test_eval_hand_values import NET_HW, StepCodedModel, stub_loader
 
 from mmsf.commands import infer
 from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam
-from mmsf.evaluation import model_and_data as session
+from mmsf.evaluation import loading
 from mmsf.models import build_model
 from mmsf.models.checkpoint import save_checkpoint
 
@@ -39,7 +39,7 @@ def setup(tmp_path, monkeypatch):
     save_checkpoint(ckpt, model=build_model("constant", disparity=0.1),
                     extra={"config": {"val_data": {"height": NET_HW[0], "width": NET_HW[1]}}})
     stub = StepCodedModel()
-    monkeypatch.setattr(session, "load_model", stub_loader(stub))
+    monkeypatch.setattr(loading, "load_model", stub_loader(stub))
     common = ["--checkpoint", ckpt, "--images", frames, "--device", "cpu", "--quiet", "--no-flip-pp"]
     return tmp_path, common, stub.intrinsics
 

@@ -186,7 +186,7 @@ def test_auto_mode_and_preset_resolution_without_stored_config(world, tmp_path, 
 
 
 def test_an_in_the_wild_model_gets_its_convention_camera_and_says_up_to_scale(world, tmp_path, caplog):
-    from mmsf.models.wild import UP_TO_SCALE_NOTE, convention_intrinsics
+    from mmsf.wild.camera import UP_TO_SCALE_NOTE, convention_intrinsics
 
     torch.manual_seed(0)
     ckpt = tmp_path / "wild.ckpt"

@@ -1,4 +1,4 @@
-"""The predictions HDF5 writer/reader (mmsf.evaluation.h5io): layout, crash safety, odd frames."""
+"""The predictions HDF5 writer/reader (mmsf.inference.predictions_h5): layout, crash safety, odd frames."""
 
 from __future__ import annotations
 
@@ -10,7 +10,7 @@ import h5py
 import numpy as np
 import pytest
 
-from mmsf.evaluation import h5io
+from mmsf.inference import predictions_h5
 
 
 def _frame(rng, h=12, w=20, name="f"):
@@ -29,8 +29,8 @@ def test_writer_layout_read_back_with_plain_h5py(tmp_path):
     frames = [_frame(rng, name=f"{i:06d}.png") for i in range(3)]
     k = np.array([[100.0, 0, 10], [0, 100, 6], [0, 0, 1]])
     path = tmp_path / "predictions.h5"
-    with h5io.PredictionWriter(path, attrs={"intrinsics": k, "preset": "mmsf", "network_hw": (64, 208),
-                                            "extra": {"a": 1}}) as writer:
+    with predictions_h5.PredictionWriter(path, attrs={"intrinsics": k, "preset": "mmsf",
+                                                      "network_hw": (64, 208), "extra": {"a": 1}}) as writer:
         for f in frames:
             writer.append(f)
         assert not path.exists()  # only the temporary file while writing
@@ -46,7 +46,7 @@ def test_writer_layout_read_back_with_plain_h5py(tmp_path):
         assert list(f["frame_names"].asstr()[:]) == ["000000.png", "000001.png", "000002.png"]
         np.testing.assert_array_equal(f.attrs["intrinsics"], k)
         assert f.attrs["preset"] == "mmsf" and list(f.attrs["network_hw"]) == [64, 208]
-    with h5io.open_predictions(path) as reader:
+    with predictions_h5.open_predictions(path) as reader:
         assert len(reader) == 3 and reader.attrs["extra"] == {"a": 1}
         np.testing.assert_array_equal(reader[1]["sceneflow"], frames[1]["sceneflow"])
         assert reader[2]["frame_names"] == "000002.png"
@@ -56,7 +56,7 @@ def test_writer_layout_read_back_with_plain_h5py(tmp_path):
 def test_other_compressions_read_back_exactly(tmp_path, compression):
     rng = np.random.default_rng(3)
     frames = [_frame(rng) for _ in range(2)]
-    with h5io.PredictionWriter(tmp_path / "p.h5", compression=compression) as writer:
+    with predictions_h5.PredictionWriter(tmp_path / "p.h5", compression=compression) as writer:
         for f in frames:
             writer.append(f)
     with h5py.File(tmp_path / "p.h5", "r") as f:
@@ -69,10 +69,10 @@ def test_frames_of_different_sizes_are_padded_and_cropped_back(tmp_path):
     rng = np.random.default_rng(1)
     small, large = _frame(rng, 10, 18), _frame(rng, 12, 22)
     path = tmp_path / "p.h5"
-    with h5io.PredictionWriter(path) as writer:
+    with predictions_h5.PredictionWriter(path) as writer:
         writer.append(small)
         writer.append(large)
-    with h5io.open_predictions(path) as reader:
+    with predictions_h5.open_predictions(path) as reader:
         for i, fr in enumerate((small, large)):
             for key in ("disparity", "sceneflow", "valid"):
                 np.testing.assert_array_equal(reader[i][key], fr[key])
@@ -85,7 +85,7 @@ def test_frames_of_different_sizes_are_padded_and_cropped_back(tmp_path):
 def test_writer_errors_name_the_file(tmp_path):
     rng = np.random.default_rng(2)
     path = tmp_path / "p.h5"
-    writer = h5io.PredictionWriter(path)
+    writer = predictions_h5.PredictionWriter(path)
     writer.append(_frame(rng))
     bad = _frame(rng)
     del bad["valid"]
@@ -98,18 +98,18 @@ def test_writer_errors_name_the_file(tmp_path):
     writer.abort()
     assert list(tmp_path.iterdir()) == []
     with pytest.raises(FileNotFoundError, match="p.h5"):
-        h5io.open_predictions(path)
+        predictions_h5.open_predictions(path)
     (tmp_path / "x.h5").write_bytes(b"not hdf5")
     with pytest.raises(ValueError, match=r"x\.h5"):
-        h5io.open_predictions(tmp_path / "x.h5")
+        predictions_h5.open_predictions(tmp_path / "x.h5")
 
 
 def test_killed_writer_leaves_no_final_file_and_a_readable_temporary(tmp_path):
     """kill -9 mid-run: nothing under the final name; the flushed temporary file holds the frames."""
     script = textwrap.dedent(f"""
         import os, sys, numpy as np
-        from mmsf.evaluation import h5io
-        w = h5io.PredictionWriter({str(tmp_path / 'predictions.h5')!r}, attrs={{"preset": "mmsf"}})
+        from mmsf.inference import predictions_h5
+        w = predictions_h5.PredictionWriter({str(tmp_path / 'predictions.h5')!r}, attrs={{"preset": "mmsf"}})
         for i in range(3):
             w.append({{"depth": np.full((8, 16), i, np.float32), "frame_names": str(i)}})
         print("ready", flush=True)

@@ -16,7 +16,7 @@ import pytest
 import torch
 
 from mmsf.commands import infer
-from mmsf.evaluation import inference
+from mmsf.inference import sources
 from mmsf.models import build_model
 from mmsf.models.checkpoint import save_checkpoint
 
@@ -107,7 +107,7 @@ def test_height_without_width_and_bad_reset(ckpt, tmp_path):
         _infer(ckpt, seq, tmp_path / "o", "--height", "64")
     with pytest.raises(ValueError, match="--reset-every must be >= 0"):
         _infer(ckpt, seq, tmp_path / "o", "--reset-every", "-1")
-    assert inference.MIN_FRAMES == {"stream": 3, "window": 5}
+    assert sources.MIN_FRAMES == {"stream": 3, "window": 5}
 
 
 def test_kill_9_mid_run_leaves_no_predictions_file(ckpt, tmp_path):

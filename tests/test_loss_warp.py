@@ -3,7 +3,8 @@
 import torch
 
 from mmsf.geometry import pixel_grid
-from mmsf.losses.warp import reconstruct, sample, warp_right_to_left
+from mmsf.losses.warp import reconstruct, warp_right_to_left
+from mmsf.ops.sampling import sample
 
 
 def test_warp_right_to_left_recovers_the_left_view():

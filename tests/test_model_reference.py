@@ -13,8 +13,8 @@ import torch.nn.functional as F
 from mmsf import geometry
 from mmsf.models import build_model
 from mmsf.models.correlation import cost_volume
-from mmsf.models.splatting import softsplat
 from mmsf.models.warping import sceneflow_to_optical_flow, warp_by_sceneflow
+from mmsf.ops.splatting import softsplat
 
 
 @pytest.fixture(autouse=True)

@@ -1,11 +1,11 @@
-"""Softmax splatting (mmsf.models.splatting) against a brute-force loop, identities and borders."""
+"""Softmax splatting (mmsf.ops.splatting) against a brute-force loop, identities and borders."""
 
 import math
 
 import pytest
 import torch
 
-from mmsf.models.splatting import softsplat
+from mmsf.ops.splatting import softsplat
 
 
 def brute_force_splat(x, flow, mode, metric=None, eps=1e-7):

@@ -19,7 +19,7 @@ from train_fixtures import (
     write_raw_shards,
 )
 
-from mmsf.config import ConfigError, load_config
+from mmsf.config import ConfigError, load_config, read_config
 from mmsf.evaluation import metrics
 from mmsf.training.config import ExperimentConfig, FinetuneConfig
 
@@ -27,7 +27,7 @@ torch.set_num_threads(1)
 
 
 def _edited(tmp_path, name: str, section: str, key: str, value, cls=ExperimentConfig):
-    cfg = yaml.safe_load((EXPERIMENTS / name).read_text())
+    cfg = read_config(EXPERIMENTS / name)
     cfg[section][key] = value
     path = tmp_path / "exp.yaml"
     path.write_text(yaml.safe_dump(cfg, sort_keys=False))

@@ -13,9 +13,9 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from loopback_server import LoopbackServer
 
 from mmsf.data.shards.index import INDEX_NAME, json_bytes, write_shard_set
+from mmsf.synth.loopback import LoopbackServer
 
 REPO = Path(__file__).resolve().parents[1]
 

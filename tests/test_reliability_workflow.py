@@ -4,7 +4,7 @@ in from the synthetic defaults), and a KITTI source with a synthetic recipe is r
 from __future__ import annotations
 
 import yaml
-from workflow_helpers import CONFIGS, snakemake, write_config
+from workflow_helpers import CONFIGS, PIPELINE_TEST, snakemake, write_config
 
 
 def test_a_section_missing_from_the_user_config_is_an_error(tmp_path):
@@ -21,7 +21,7 @@ def test_a_section_missing_from_the_user_config_is_an_error(tmp_path):
 
 
 def test_a_complete_user_config_runs_alone_and_config_overrides_apply(tmp_path):
-    config = write_config(tmp_path / "test.yaml", "pipeline_test.yaml", run_name="mine")
+    config = write_config(tmp_path / "test.yaml", PIPELINE_TEST, run_name="mine")
     result = snakemake("-n", "--cores", "1", "--config", "results_dir=elsewhere", workdir=tmp_path,
                        configfile=config)
     assert result.returncode == 0, result.stdout + result.stderr
@@ -40,7 +40,7 @@ def test_kitti_source_with_a_synthetic_recipe_is_refused(tmp_path):
 
 
 def test_duplicate_key_in_the_pipeline_config_is_an_error(tmp_path):
-    text = (CONFIGS / "pipeline_test.yaml").read_text()
+    text = (PIPELINE_TEST).read_text()
     text = text.replace("run_name: test\n", "run_name: test\nrun_name: x\n")
     path = tmp_path / "dup.yaml"
     path.write_text(text)

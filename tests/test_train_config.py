@@ -8,7 +8,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from mmsf.config import ConfigError, load_config
+from mmsf.config import ConfigError, load_config, read_config
 from mmsf.training.config import ExperimentConfig, FinetuneConfig
 from mmsf.training.schedule import (
     KITTI_DETACH_STEPS,
@@ -106,7 +106,7 @@ def test_wild_recipes_differ_from_their_references_only_in_the_in_the_wild_switc
     ({"convention_focal_per_width": -1}, "convention_focal_per_width must be None or > 0"),
 ])
 def test_bad_model_overrides_are_refused_at_load_naming_the_file(tmp_path, overrides, message):
-    data = yaml.safe_load((EXPERIMENTS / "wild_synthetic.yaml").read_text())
+    data = read_config(EXPERIMENTS / "wild_synthetic.yaml")
     data["model"]["overrides"] = overrides
     path = tmp_path / "bad_model.yaml"
     path.write_text(yaml.safe_dump(data))
@@ -115,7 +115,7 @@ def test_bad_model_overrides_are_refused_at_load_naming_the_file(tmp_path, overr
 
 
 def test_unknown_key_names_the_key_and_file(tmp_path):
-    data = yaml.safe_load((EXPERIMENTS / "synthetic_selfsup.yaml").read_text())
+    data = read_config(EXPERIMENTS / "synthetic_selfsup.yaml")
     data["run"]["ckpt_every"] = 5
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(data))
@@ -131,7 +131,7 @@ def test_unknown_key_names_the_key_and_file(tmp_path):
     ],
 )
 def test_bad_values_are_rejected(tmp_path, section, key, value, message):
-    data = yaml.safe_load((EXPERIMENTS / "synthetic_selfsup.yaml").read_text())
+    data = read_config(EXPERIMENTS / "synthetic_selfsup.yaml")
     data[section][key] = value
     path = tmp_path / "bad.yaml"
     path.write_text(yaml.safe_dump(data))

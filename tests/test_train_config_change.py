@@ -16,8 +16,7 @@ import yaml
 from train_fixtures import read_log, run_command, tiny_selfsup_config, write_raw_shards
 
 from mmsf.models import load_checkpoint, read_checkpoint
-from mmsf.training import fit
-from mmsf.training import run_checkpoints as ckpt
+from mmsf.training import fit, run_checkpoints
 from mmsf.training.distributed import DistInfo
 
 torch.set_num_threads(1)
@@ -50,7 +49,7 @@ def data(tmp_path_factory) -> dict:
     assert run_command("train", _args(data["a"], data["run"], data, "--max-steps", "2")) == 0
     present = {"final.ckpt", "config.yaml", "train_log.jsonl", "tensorboard", "ranks", "checkpoints"}
     assert {p.name for p in data["run"].iterdir()} == present
-    assert (data["run"] / "checkpoints" / ckpt.BEST).exists()
+    assert (data["run"] / "checkpoints" / run_checkpoints.BEST).exists()
     return data
 
 
@@ -77,9 +76,9 @@ def test_restart_moves_the_old_run_and_starts_at_step_0(data, tmp_path, caplog):
     (stale,) = (out / "stale").iterdir()
     assert STAMP.fullmatch(stale.name), stale.name
     assert _files(stale) == before  # the whole old run, byte for byte
-    latest = read_checkpoint(stale / "checkpoints" / ckpt.LATEST)
+    latest = read_checkpoint(stale / "checkpoints" / run_checkpoints.LATEST)
     assert latest["step"] == 2 and latest["config"]["schedule"]["total_steps"] == 4
-    load_checkpoint(stale / "checkpoints" / ckpt.LATEST)  # the model rebuilds from it
+    load_checkpoint(stale / "checkpoints" / run_checkpoints.LATEST)  # the model rebuilds from it
     warning = " ".join(r.getMessage() for r in caplog.records if r.levelno == logging.WARNING)
     assert "schedule.total_steps: 4 -> 5" in warning and str(stale) in warning
 
@@ -88,7 +87,7 @@ def test_restart_moves_the_old_run_and_starts_at_step_0(data, tmp_path, caplog):
     assert log[0]["event"] == "start" and log[0]["step"] == 0
     assert not [r for r in log if r["event"] == "resume"]
     assert [r["step"] for r in log if r["event"] == "train"] == [1]
-    assert read_checkpoint(out / "checkpoints" / ckpt.LATEST)["step"] == 1
+    assert read_checkpoint(out / "checkpoints" / run_checkpoints.LATEST)["step"] == 1
     assert read_checkpoint(out / "final.ckpt")["config"]["schedule"]["total_steps"] == 5
 
 
@@ -153,9 +152,9 @@ def test_two_ranks_take_rank_0s_decision(tmp_path):
     optimizer = torch.optim.Adam(model.parameters())
     scheduler = torch.optim.lr_scheduler.MultiStepLR(optimizer, milestones=[2])
     out = tmp_path / "run"
-    ckpt.save_latest(
+    run_checkpoints.save_latest(
         out / "checkpoints", model=model, optimizer=optimizer, scheduler=scheduler,
-        state=ckpt.TrainingState(step=2), config={"lr": 1.0}, device=torch.device("cpu"),
+        state=run_checkpoints.TrainingState(step=2), config={"lr": 1.0}, device=torch.device("cpu"),
     )  # fmt: skip
     (out / "config.yaml").write_text("lr: 1.0\n")
 
@@ -167,7 +166,7 @@ def test_two_ranks_take_rank_0s_decision(tmp_path):
     # every checkpoint unreadable: rank 0 fails, and rank 1 fails with its message instead of waiting
     broken = tmp_path / "broken"
     (broken / "checkpoints").mkdir(parents=True)
-    (broken / "checkpoints" / ckpt.LATEST).write_bytes(b"not a checkpoint")
+    (broken / "checkpoints" / run_checkpoints.LATEST).write_bytes(b"not a checkpoint")
     outcomes = _two_ranks(broken, {"lr": 2.0}, tmp_path / "failed")
     assert all(o.startswith("error ") and "refusing to restart from scratch" in o for o in outcomes), outcomes
     assert not (broken / "stale").exists()

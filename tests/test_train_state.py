@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from mmsf.training import run_checkpoints as ckpt
+from mmsf.training import run_checkpoints
 
 TINY_MODEL = dict(encoder_channels=(8, 16, 24, 32, 48), trunk_channels=(32, 32, 24), head_channels=(16, 8))
 
@@ -27,10 +27,10 @@ def _parts():
 
 
 def _save(ckpt_dir, model, optimizer, scheduler, step, config=None):
-    state = ckpt.TrainingState(
+    state = run_checkpoints.TrainingState(
         step=step, best_value=1.5, best_step=step, data=[{"train": {"epoch": 0, "consumed": step}}]
     )
-    return ckpt.save_latest(
+    return run_checkpoints.save_latest(
         ckpt_dir,
         model=model,
         optimizer=optimizer,
@@ -42,10 +42,10 @@ def _save(ckpt_dir, model, optimizer, scheduler, step, config=None):
 
 
 def test_rng_round_trip():
-    states = ckpt.capture_rng(torch.device("cpu"))
+    states = run_checkpoints.capture_rng(torch.device("cpu"))
     expected = (random.random(), np.random.rand(), torch.rand(1).item())
     random.random(), np.random.rand(), torch.rand(1)
-    ckpt.restore_rng(states, torch.device("cpu"))
+    run_checkpoints.restore_rng(states, torch.device("cpu"))
     assert (random.random(), np.random.rand(), torch.rand(1).item()) == expected
 
 
@@ -73,13 +73,13 @@ def test_latest_rotation_and_restore(tmp_path):
     _take_steps(model, optimizer, scheduler, 2)
     _save(tmp_path, model, optimizer, scheduler, step=3)
     _take_steps(model, optimizer, scheduler, 1)  # past the milestone: lr halved
-    assert not (tmp_path / ckpt.LATEST_PREV).exists()
+    assert not (tmp_path / run_checkpoints.LATEST_PREV).exists()
     _save(tmp_path, model, optimizer, scheduler, step=6)
-    assert (tmp_path / ckpt.LATEST_PREV).exists()
-    path, payload = ckpt.find_resume_checkpoint(tmp_path)
-    assert path.name == ckpt.LATEST
+    assert (tmp_path / run_checkpoints.LATEST_PREV).exists()
+    path, payload = run_checkpoints.find_resume_checkpoint(tmp_path)
+    assert path.name == run_checkpoints.LATEST
     fresh, fresh_opt, fresh_sched = _parts()
-    restored = ckpt.restore_training(
+    restored = run_checkpoints.restore_training(
         payload,
         path,
         model=fresh,
@@ -100,7 +100,7 @@ def test_latest_rotation_and_restore(tmp_path):
     _take_steps(fresh, fresh_opt, fresh_sched, 1)
     for a, b in zip(model.state_dict().values(), fresh.state_dict().values()):
         assert torch.equal(a, b)
-    assert "code_version" in ckpt.checkpoint_extra(payload, path)
+    assert "code_version" in run_checkpoints.checkpoint_extra(payload, path)
 
 
 @pytest.mark.parametrize("damage", ["truncate", "garbage", "empty"])
@@ -108,30 +108,31 @@ def test_corrupt_latest_falls_back_to_prev(tmp_path, damage, caplog):
     model, optimizer, scheduler = _parts()
     _save(tmp_path, model, optimizer, scheduler, step=3)
     _save(tmp_path, model, optimizer, scheduler, step=6)
-    latest = tmp_path / ckpt.LATEST
+    latest = tmp_path / run_checkpoints.LATEST
     data = latest.read_bytes()
     latest.write_bytes({"truncate": data[: len(data) // 2], "garbage": b"x" * 1000, "empty": b""}[damage])
-    path, payload = ckpt.find_resume_checkpoint(tmp_path)
-    assert path.name == ckpt.LATEST_PREV
-    assert ckpt.checkpoint_extra(payload, path)["step"] == 3
+    path, payload = run_checkpoints.find_resume_checkpoint(tmp_path)
+    assert path.name == run_checkpoints.LATEST_PREV
+    assert run_checkpoints.checkpoint_extra(payload, path)["step"] == 3
     assert "cannot resume" in caplog.text
 
 
 def test_all_corrupt_fails_clearly(tmp_path):
-    (tmp_path / ckpt.LATEST).write_bytes(b"not a checkpoint")
+    (tmp_path / run_checkpoints.LATEST).write_bytes(b"not a checkpoint")
     with pytest.raises(RuntimeError, match="refusing to restart from scratch"):
-        ckpt.find_resume_checkpoint(tmp_path)
+        run_checkpoints.find_resume_checkpoint(tmp_path)
 
 
 def test_no_checkpoint_means_fresh_start(tmp_path):
-    assert ckpt.find_resume_checkpoint(tmp_path) is None
+    assert run_checkpoints.find_resume_checkpoint(tmp_path) is None
 
 
 def test_weights_only_checkpoint_is_not_resumable(tmp_path):
     model = _tiny_model()
-    ckpt.save_weights(tmp_path / ckpt.LATEST, model=model, kind="final", step=5, config={})
+    run_checkpoints.save_weights(tmp_path / run_checkpoints.LATEST, model=model, kind="final", step=5,
+                                 config={})
     with pytest.raises(RuntimeError, match="not a resumable"):
-        ckpt.find_resume_checkpoint(tmp_path)
+        run_checkpoints.find_resume_checkpoint(tmp_path)
 
 
 def test_resume_refuses_a_changed_config(tmp_path):
@@ -139,9 +140,9 @@ def test_resume_refuses_a_changed_config(tmp_path):
     _save(
         tmp_path, model, optimizer, scheduler, step=3, config={"schedule": {"total_steps": 10, "m": [1, 2]}}
     )
-    path, payload = ckpt.find_resume_checkpoint(tmp_path)
+    path, payload = run_checkpoints.find_resume_checkpoint(tmp_path)
     with pytest.raises(ValueError, match="schedule.total_steps: 10 -> 20"):
-        ckpt.restore_training(
+        run_checkpoints.restore_training(
             payload,
             path,
             model=model,
@@ -155,4 +156,4 @@ def test_resume_refuses_a_changed_config(tmp_path):
 def test_code_version_names_the_package():
     import mmsf
 
-    assert ckpt.code_version().startswith(mmsf.__version__)
+    assert run_checkpoints.code_version().startswith(mmsf.__version__)

@@ -1,9 +1,9 @@
-"""The per-pair least-squares disparity scale fit of training in the wild (mmsf.losses.disparity_fit)."""
+"""The per-pair least-squares disparity scale fit of training in the wild (mmsf.wild.scale_fit)."""
 
 import pytest
 import torch
 
-from mmsf.losses.disparity_fit import fit_disparity_ratio, fit_disparity_scale
+from mmsf.wild.scale_fit import fit_disparity_ratio, fit_disparity_scale
 
 
 def _pairs(a, b, n=500, noise=0.0, seed=0):

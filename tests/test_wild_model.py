@@ -1,5 +1,5 @@
 """Training in the wild: the wild preset, its up-to-scale flag, the stereo pseudo disparity and the loss
-switch (mmsf.models.wild, mmsf.losses.selfsup disparity_fit)."""
+switch (mmsf.wild, mmsf.losses.selfsup disparity_fit)."""
 
 import dataclasses
 
@@ -9,18 +9,15 @@ import torch
 from mmsf.losses import SelfSupLossConfig, selfsup_loss
 from mmsf.models import build_model
 from mmsf.models.checkpoint import load_checkpoint, read_checkpoint, save_checkpoint
-from mmsf.models.wild import (
+from mmsf.wild.camera import (
     convention_focal_per_width,
     convention_intrinsics,
-    fit_batch_scale,
     inference_camera,
     is_up_to_scale,
-    logit_statistics,
-    set_normalization,
-    sgbm_pseudo_disparity,
-    stereo_pseudo_disparity,
     with_convention_camera,
 )
+from mmsf.wild.logit_calibration import logit_statistics, set_normalization
+from mmsf.wild.pseudo_disparity import fit_batch_scale, sgbm_pseudo_disparity, stereo_pseudo_disparity
 
 H, W = 32, 64
 
@@ -295,7 +292,7 @@ def test_scale_search_recovers_the_scale_of_a_known_shift():
 
 
 def test_scale_search_edges_and_bad_losses_fall_back():
-    from mmsf.losses.disparity_fit import search_disparity_scale
+    from mmsf.wild.scale_fit import search_disparity_scale
 
     target = torch.tensor([0.3, 1.0, 2.7, 20.0, 1.0])
 

@@ -8,7 +8,7 @@ import json
 
 import pytest
 import torch
-from workflow_helpers import job_counts, snakemake, write_config
+from workflow_helpers import PIPELINE_TEST, job_counts, snakemake, write_config
 
 from mmsf.models.checkpoint import read_checkpoint
 
@@ -27,7 +27,7 @@ def _commands(result) -> list[str]:
 
 
 def test_wild_stage_dry_run_commands(tmp_path):
-    config = write_config(tmp_path / "wild.yaml", "pipeline_test.yaml", wsvd=WSVD, wild=WILD)
+    config = write_config(tmp_path / "wild.yaml", PIPELINE_TEST, wsvd=WSVD, wild=WILD)
     result = snakemake("-n", "-p", "--cores", "1", workdir=tmp_path, configfile=config)
     assert result.returncode == 0, result.stdout + result.stderr
     counts = job_counts(result)
@@ -48,7 +48,7 @@ def test_wild_stage_dry_run_commands(tmp_path):
 
 
 def test_wild_seeds_train_replicas_and_evaluate_them_as_runs_of_one_model(tmp_path):
-    config = write_config(tmp_path / "wild.yaml", "pipeline_test.yaml", wsvd=WSVD, wild={**WILD, "seeds": 2})
+    config = write_config(tmp_path / "wild.yaml", PIPELINE_TEST, wsvd=WSVD, wild={**WILD, "seeds": 2})
     result = snakemake("-n", "-p", "--cores", "1", workdir=tmp_path, configfile=config)
     assert result.returncode == 0, result.stdout + result.stderr
     assert job_counts(result)["train_wild"] == 4
@@ -65,7 +65,7 @@ def test_wild_seeds_train_replicas_and_evaluate_them_as_runs_of_one_model(tmp_pa
 
 
 def test_wild_needs_the_curated_videos(tmp_path):
-    config = write_config(tmp_path / "bad.yaml", "pipeline_test.yaml", wsvd={**WSVD, "enabled": False},
+    config = write_config(tmp_path / "bad.yaml", PIPELINE_TEST, wsvd={**WSVD, "enabled": False},
                           wild=WILD)
     result = snakemake("-n", "--cores", "1", workdir=tmp_path, configfile=config)
     assert result.returncode != 0
@@ -74,7 +74,7 @@ def test_wild_needs_the_curated_videos(tmp_path):
 
 @pytest.mark.slow
 def test_wild_rules_run_for_real(tmp_path):
-    config = write_config(tmp_path / "wild.yaml", "pipeline_test.yaml", wsvd=WSVD, wild=WILD)
+    config = write_config(tmp_path / "wild.yaml", PIPELINE_TEST, wsvd=WSVD, wild=WILD)
     target = "results/test/eval/wild/metrics.json"
     result = snakemake("--cores", "2", target, workdir=tmp_path, configfile=config, timeout=1200)
     assert result.returncode == 0, result.stdout + result.stderr

@@ -1,4 +1,4 @@
-"""The whole pipeline for real on the tiny synthetic world (configs/pipeline_test.yaml): data stages,
+"""The whole pipeline for real on the tiny synthetic world (tests/configs/pipeline_test.yaml): data stages,
 self-supervised training and fine-tuning cut to max_steps, evaluation, pictures and export."""
 
 from __future__ import annotations
@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from workflow_helpers import CONFIGS, job_counts, snakemake
+from workflow_helpers import PIPELINE_TEST, job_counts, snakemake
 
 pytestmark = pytest.mark.slow
 
@@ -14,7 +14,7 @@ RUN = "results/test"
 
 
 def test_default_target_runs_every_stage(tmp_path):
-    result = snakemake("--cores", "2", workdir=tmp_path, configfile=CONFIGS / "pipeline_test.yaml")
+    result = snakemake("--cores", "2", workdir=tmp_path, configfile=PIPELINE_TEST)
     assert result.returncode == 0, result.stdout + result.stderr
     counts = job_counts(result)
     # evaluate: selfsup (all), finetuned (val), both baselines on all and on val

@@ -7,7 +7,7 @@ import json
 import time
 
 import pytest
-from workflow_helpers import CONFIGS, job_counts, snakemake
+from workflow_helpers import PIPELINE_TEST, job_counts, snakemake
 
 pytestmark = pytest.mark.slow
 
@@ -28,7 +28,7 @@ def run(workdir, *targets, extra=()):
     started = time.monotonic()
     # Targets first: --forcerun takes any number of values and would swallow them.
     result = snakemake("--cores", "2", *targets, *extra, workdir=workdir,
-                       configfile=CONFIGS / "pipeline_test.yaml")
+                       configfile=PIPELINE_TEST)
     assert result.returncode == 0, result.stdout + result.stderr
     return result, time.monotonic() - started
 

@@ -5,18 +5,19 @@ from __future__ import annotations
 import re
 
 import pytest
-from workflow_helpers import CONFIGS, REPO, job_counts, snakemake, write_config
+from workflow_helpers import CONFIGS, PIPELINE_TEST, REPO, job_counts, snakemake, write_config
 
-PIPELINE_CONFIGS = ["pipeline.yaml", "pipeline_long.yaml", "pipeline_kitti.yaml", "pipeline_test.yaml"]
+PIPELINE_CONFIGS = [*(CONFIGS / f"{name}.yaml" for name in ("pipeline", "pipeline_long", "pipeline_kitti")),
+                    PIPELINE_TEST]
 
 
 def shell_commands(stdout: str) -> list[str]:
     return [line.split("Shell command: ", 1)[1] for line in stdout.splitlines() if "Shell command: " in line]
 
 
-@pytest.mark.parametrize("name", PIPELINE_CONFIGS)
-def test_lint_is_clean(tmp_path, name):
-    result = snakemake("--lint", workdir=tmp_path, configfile=CONFIGS / name)
+@pytest.mark.parametrize("config", PIPELINE_CONFIGS, ids=lambda path: path.name)
+def test_lint_is_clean(tmp_path, config):
+    result = snakemake("--lint", workdir=tmp_path, configfile=config)
     assert result.returncode == 0, result.stdout + result.stderr
     assert "Lints for" not in result.stdout + result.stderr
 
@@ -88,7 +89,7 @@ def _kitti_data() -> dict:
 
 @pytest.mark.parametrize("section, key", [("shard", "num_shards"), ("evaluate", "metric")])
 def test_unknown_key_is_an_error_naming_it(tmp_path, section, key):
-    config = write_config(tmp_path / "bad.yaml", "pipeline_test.yaml", **{section: {key: 3}})
+    config = write_config(tmp_path / "bad.yaml", PIPELINE_TEST, **{section: {key: 3}})
     result = snakemake("-n", "--cores", "1", workdir=tmp_path, configfile=config)
     output = result.stdout + result.stderr
     assert result.returncode != 0
@@ -97,7 +98,7 @@ def test_unknown_key_is_an_error_naming_it(tmp_path, section, key):
 
 def test_unknown_key_in_a_finetune_stage_is_an_error(tmp_path):
     stage = {"name": "a", "experiment": "x.yaml", "train_ids": "all", "val_ids": None, "epochs": 3}
-    config = write_config(tmp_path / "bad.yaml", "pipeline_test.yaml", finetune={"stages": [stage]})
+    config = write_config(tmp_path / "bad.yaml", PIPELINE_TEST, finetune={"stages": [stage]})
     result = snakemake("-n", "--cores", "1", workdir=tmp_path, configfile=config)
     output = result.stdout + result.stderr
     assert result.returncode != 0 and "'epochs' was unexpected" in output, output
@@ -105,7 +106,7 @@ def test_unknown_key_in_a_finetune_stage_is_an_error(tmp_path):
 
 def test_duplicate_stage_names_are_an_error(tmp_path):
     stage = {"name": "a", "experiment": "x.yaml", "train_ids": "all", "val_ids": None}
-    config = write_config(tmp_path / "bad.yaml", "pipeline_test.yaml", finetune={"stages": [stage, stage]})
+    config = write_config(tmp_path / "bad.yaml", PIPELINE_TEST, finetune={"stages": [stage, stage]})
     result = snakemake("-n", "--cores", "1", workdir=tmp_path, configfile=config)
     output = result.stdout + result.stderr
     assert result.returncode != 0 and "stage names must be unique" in output, output
@@ -116,7 +117,7 @@ def test_duplicate_stage_names_are_an_error(tmp_path):
     (4, "torchrun --standalone --nproc-per-node 4 -m mmsf train "),
 ])
 def test_several_gpus_launch_torchrun(tmp_path, gpus, expected):
-    config = write_config(tmp_path / "gpu.yaml", "pipeline_test.yaml", train={"gpus": gpus})
+    config = write_config(tmp_path / "gpu.yaml", PIPELINE_TEST, train={"gpus": gpus})
     result = snakemake("-n", "-p", "--cores", "1", "--resources", "gpu=8", workdir=tmp_path,
                        configfile=config)
     assert result.returncode == 0, result.stdout + result.stderr
@@ -136,7 +137,7 @@ def test_slurm_profile_gives_training_a_gpu(tmp_path, monkeypatch):
     monkeypatch.setenv("MMSF_SLURM_GPU_PARTITION", "gpu2")
     monkeypatch.setenv("MMSF_SLURM_ACCOUNT", "proj3")
     result = snakemake("-n", "--profile", str(REPO / "workflow" / "profiles" / "slurm"),
-                       workdir=tmp_path, configfile=CONFIGS / "pipeline_test.yaml")
+                       workdir=tmp_path, configfile=PIPELINE_TEST)
     assert result.returncode == 0, result.stdout + result.stderr
     train = _resources(result.stdout, "train").split(", ")
     assert {"gpu=1", "slurm_partition=gpu2", "slurm_account=proj3", "runtime=4320"} <= set(train), train
@@ -146,6 +147,6 @@ def test_slurm_profile_gives_training_a_gpu(tmp_path, monkeypatch):
 
 def test_local_profile_dry_run(tmp_path):
     result = snakemake("-n", "--profile", str(REPO / "workflow" / "profiles" / "local"),
-                       workdir=tmp_path, configfile=CONFIGS / "pipeline_test.yaml")
+                       workdir=tmp_path, configfile=PIPELINE_TEST)
     assert result.returncode == 0, result.stdout + result.stderr
     assert job_counts(result)["train"] == 1

@@ -6,7 +6,7 @@ from __future__ import annotations
 import json
 
 import pytest
-from workflow_helpers import job_counts, snakemake, write_config
+from workflow_helpers import PIPELINE_TEST, job_counts, snakemake, write_config
 
 WSVD_TEST = {"enabled": True, "source": "synthetic", "path": None, "clips": None,
              "config": "configs/curation/wsvd_synthetic.yaml", "shards": 1, "seed": 0,
@@ -20,7 +20,7 @@ def _commands(result) -> list[str]:
 
 @pytest.mark.slow
 def test_wsvd_rules_run_for_real(tmp_path):
-    config = write_config(tmp_path / "wsvd.yaml", "pipeline_test.yaml", wsvd=WSVD_TEST)
+    config = write_config(tmp_path / "wsvd.yaml", PIPELINE_TEST, wsvd=WSVD_TEST)
     result = snakemake("--cores", "1", "curate_wsvd", workdir=tmp_path, configfile=config)
     assert result.returncode == 0, result.stdout + result.stderr
     assert job_counts(result) == {"synth_wsvd": 1, "curate_wsvd": 1}

@@ -13,6 +13,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mmsf.config import read_config
 from mmsf.data.formats.kitti2015 import encode_disp_png, encode_flow_png, encode_obj_map
 from mmsf.data.shards.index import json_bytes, write_shard_set
 
@@ -115,7 +116,7 @@ def tiny_selfsup_config(
     """The shipped synthetic recipe, shrunk to the tiny frames, a tiny network and a few steps."""
     import yaml
 
-    cfg = yaml.safe_load((EXPERIMENTS / "synthetic_selfsup.yaml").read_text())
+    cfg = read_config(EXPERIMENTS / "synthetic_selfsup.yaml")
     cfg["model"]["overrides"] = TINY_MODEL
     cfg["train_data"] = _tiny_loader(cfg["train_data"], epoch_samples=4, shuffle_buffer=4)
     cfg["val_data"] = _tiny_loader(cfg["val_data"])
@@ -138,7 +139,7 @@ def tiny_selfsup_config(
 def tiny_finetune_config(path: Path, *, total_steps: int = 4, **run) -> Path:
     import yaml
 
-    cfg = yaml.safe_load((EXPERIMENTS / "synthetic_finetune.yaml").read_text())
+    cfg = read_config(EXPERIMENTS / "synthetic_finetune.yaml")
     # a dataset-level crop plus the random scale crop: the GT is cropped to the same whole-pixel window
     cfg["kitti_data"] = _tiny_loader(cfg["kitti_data"], epoch_samples=3, shuffle_buffer=2,
                                      crop_hw=[HEIGHT - 2, WIDTH - 6], scale_range=[0.94, 1.0],

@@ -12,6 +12,8 @@ import yaml
 REPO = Path(__file__).resolve().parents[1]
 SNAKEFILE = REPO / "Snakefile"
 CONFIGS = REPO / "configs"
+# The tiny synthetic run of the workflow tests (a test fixture, not a config users run).
+PIPELINE_TEST = Path(__file__).resolve().parent / "configs" / "pipeline_test.yaml"
 # The snakemake of the interpreter running the tests (the project venv).
 SNAKEMAKE = Path(sys.executable).with_name("snakemake")
 
@@ -30,8 +32,9 @@ def snakemake(*args: str, workdir: Path, configfile: Path | None = None, timeout
                           check=False)
 
 
-def write_config(path: Path, base: str, **changes) -> Path:
-    """A copy of configs/<base> with top-level sections updated (dicts merged one level deep)."""
+def write_config(path: Path, base: str | Path, **changes) -> Path:
+    """A copy of configs/<base> (or of the file ``base``) with top-level sections updated (dicts merged
+    one level deep)."""
     config = yaml.safe_load((CONFIGS / base).read_text())
     for key, value in changes.items():
         if isinstance(value, dict) and isinstance(config.get(key), dict):

@@ -72,7 +72,7 @@ detach_steps: 12660       # "first 2 epochs" = 2 x 6,330 clips (paper Sec. 3.4; 
 run:
   seed: 1
   log_interval: 100
-  ckpt_interval: 1000     # a crash loses at most 1000 steps (~5 min on one GPU)
+  ckpt_interval: 1000     # a crash loses at most 1000 steps
   val_interval: 6330      # once per data epoch, as the released code
   val_clips: null         # all 1,165 validation clips
   image_every: 2000

@@ -1,6 +1,6 @@
 # Semi-supervised fine-tuning on the synthetic world's KITTI 2015-layout set, sized for a 2-core CPU
-# (64x208 network input, 200 iterations; the paper's 45k-step schedule shape and learning rate). A
-# higher rate (2e-4) collapsed the finest disparity to zero within 100 steps in our runs.
+# (64x208 network input, 200 iterations; the paper's 45k-step schedule shape and learning rate; a
+# higher rate can collapse the finest disparity, docs/results.md).
 # Loaded strictly by `mmsf finetune --config` (mmsf.training.config.FinetuneConfig).
 
 kitti_data:               # KITTI 2015-style clips with GT; no flip (released augmentations.py, Augmentation_SceneFlow_Finetuning_MultiFrame)

@@ -1,15 +1,13 @@
 # Self-supervised training on the embedded synthetic world (configs/pipeline.yaml), sized for a 2-core
 # CPU: the paper's recipe (model, loss, optimizer, schedule shape) at half the synthetic resolution
-# (128x416 rendered -> 64x208 network input) and 600 of the paper's 400k iterations (~1.2 s/step on
-# 2 quiet cores with --threads 2, about 13 min with the learning curve). Loaded strictly by
+# (128x416 rendered -> 64x208 network input) and 600 of the paper's 400k iterations. Loaded strictly by
 # `mmsf train --config` (mmsf.training.config.ExperimentConfig).
 
 model:
   preset: mmsf
-  # The scene-flow output layers start at 0.1 x their MSRA weights (README "Deviations"): with the
-  # released initialisation the untrained flow is 4.7x the true length and a run can overshoot (911x by
-  # step 150) and never recover: on machine A, seed 2 ends at Fl 99.93 with the released initialisation
-  # and at 70.09 with this one.
+  # The scene-flow output layers start at 0.1 x their MSRA weights (docs/deviations.md): with the
+  # released initialisation the untrained flow is several times the true length and a short run can
+  # overshoot and never recover.
   overrides: {sceneflow_init_scale: 0.1}
 
 train_data:               # mmsf.data.loading.loader.LoaderConfig
@@ -58,7 +56,7 @@ loss:                     # mmsf.losses.SelfSupLossConfig: the paper's loss + th
   smooth_beta: 150.0
   census_border: 3
   official_border_propagation: false
-  # Not in the paper (README "Deviations"): also train the two outer flows of each clip. The released
+  # Not in the paper (docs/deviations.md): also train the two outer flows of each clip. The released
   # loss never trains the last step's forward flow, which evaluation reports; in a run this short the
   # decoder cannot yet tell the directions apart, so that output would mirror the backward flow.
   outer_flow_weight: 1.0
@@ -74,9 +72,8 @@ schedule:                 # the paper's milestones at 150/400, 250/400, 300/400,
   milestones: [225, 375, 450, 525]
   gamma: 0.5
 
-# The whole run (paper: "the first 2 epochs", which would be 150 steps here). Measured (README "Results",
-# bench/selfsup_study.py): once the scene-flow loss's gradient reaches the disparity, runs this short
-# fall into zero scene flow (flow length 4-7 % of the GT's within 75-150 steps) in 2 of 3 seeds.
+# The whole run (paper: "the first 2 epochs", which would be 150 steps here; docs/results.md): once the
+# scene-flow loss's gradient reaches the disparity, runs this short can fall into zero scene flow.
 detach_steps: 600
 
 run:
@@ -90,7 +87,7 @@ run:
   channels_last: null
   # learning curve on the 7 held-out KITTI 2015-style ids (the train rule passes --eval-shards): D1/Fl/SF
   # (and the middle-step Fl) at step 0 and every 150 steps -> train_log.jsonl, TensorBoard,
-  # learning_curve.png; about 16 CPU-seconds per evaluation at 64x208
+  # learning_curve.png
   eval_every: 150
   eval_images: 7
   eval_diagnostics: true

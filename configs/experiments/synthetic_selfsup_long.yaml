@@ -1,94 +1,17 @@
 # The long self-supervised recipe on the embedded synthetic world (configs/pipeline_long.yaml), for a
-# CPU that can be left running: the main recipe (configs/experiments/synthetic_selfsup.yaml) for 3000
-# instead of 600 steps (~1.2 s/step at 64x208 on 2 quiet cores, about an hour), the paper's milestones
+# CPU that can be left running: the main recipe for 3000 instead of 600 steps, the paper's milestones
 # scaled to the run, the disparity detached in the scene-flow loss for the whole run as in the main
 # recipe. Loaded strictly by `mmsf train --config` (mmsf.training.config.ExperimentConfig).
-
-model:
-  preset: mmsf
-  # The scene-flow output layers start at 0.1 x their MSRA weights (README "Deviations"): with the
-  # released initialisation the untrained flow is 4.7x the true length and a run can overshoot (911x by
-  # step 150) and never recover: on machine A, seed 2 ends at Fl 99.93 with the released initialisation
-  # and at 70.09 with this one.
-  overrides: {sceneflow_init_scale: 0.1}
-
-train_data:               # mmsf.data.loading.loader.LoaderConfig
-  frames: 5
-  height: 64
-  width: 208
-  crop_hw: null           # the synthetic frames are already KITTI-cropped; scale/translation still apply
-  augment: true
-  photometric_p: 0.5
-  scale_range: [0.93, 1.0]
-  max_translation: 0.07
-  flip_p: 0.5
-  shuffle_buffer: 100
-  batch_size: 1
-  num_workers: 1
-  resampled: true
-  epoch_samples: 75       # a data epoch, in clips
-  strict: true            # synthetic shards are never corrupt: fail loudly
-  seed: 2
-
-val_data:
-  frames: 5
-  height: 64
-  width: 208
-  crop_hw: null
-  augment: false
-  photometric_p: 0.0
-  scale_range: [1.0, 1.0]
-  max_translation: 0.0
-  flip_p: 0.0
-  shuffle_buffer: 0
-  batch_size: 1
-  num_workers: 0
-  resampled: false
-  epoch_samples: null
-  strict: true
-  seed: 0
-
-loss:                     # mmsf.losses.SelfSupLossConfig: the paper's loss + the outer-flow term
-  photometric: occ_census
-  occlusion: disocclusion
-  scale_weights: [4.0, 2.0, 1.0, 1.0]
-  disp_smooth_weight: 0.1
-  point_weight: 0.2
-  sf_smooth_weight: 1000.0
-  smooth_beta: 150.0
-  census_border: 3
-  official_border_propagation: false
-  # Not in the paper (README "Deviations"): also train the two outer flows of each clip. The released
-  # loss never trains the last step's forward flow, which evaluation reports; in a run this short the
-  # decoder cannot yet tell the directions apart, so that output would mirror the backward flow.
-  outer_flow_weight: 1.0
-
-optimizer:
-  lr: 2.0e-4
-  betas: [0.9, 0.999]
-  eps: 1.0e-8
-  weight_decay: 0.0
+base: synthetic_selfsup.yaml
 
 schedule:                 # the paper's milestones at 150/400, 250/400, 300/400, 350/400 of the run
   total_steps: 3000
   milestones: [1125, 1875, 2250, 2625]
-  gamma: 0.5
 
-# The whole run, as in the main recipe (its comment gives the measurement behind it).
-detach_steps: 3000
+detach_steps: 3000        # the whole run, as in the main recipe (its comment says why)
 
 run:
-  seed: 1
-  log_interval: 10
   ckpt_interval: 250
   val_interval: 750
-  val_clips: 16
   image_every: 250
-  amp: null
-  channels_last: null
-  # learning curve on the 7 held-out KITTI 2015-style ids (the train rule passes --eval-shards): D1/Fl/SF
-  # (and the middle-step Fl) at step 0 and every 300 steps -> train_log.jsonl, TensorBoard,
-  # learning_curve.png; about 16 CPU-seconds per evaluation at 64x208
-  eval_every: 300
-  eval_images: 7
-  eval_diagnostics: true
+  eval_every: 300         # the learning curve every 300 steps

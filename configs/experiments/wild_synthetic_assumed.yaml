@@ -1,6 +1,6 @@
-# Reference for training in the wild (wild_synthetic.yaml): the same run on the same curated shards,
-# from the same self-supervised model, for the same steps, but as today's pipeline would train it: the
-# plain network and loss with the shards' assumed camera (0.54 m, f = 700 px) for every video.
+# Reference for training in the wild (wild_synthetic.yaml, which starts from this file): the same run on
+# the same curated shards, from the same self-supervised model, for the same steps, but with the plain
+# network and loss and the shards' assumed camera (0.54 m, f = 700 px) for every video.
 
 model:
   preset: mmsf            # the plain network: disparity in pixels of the assumed camera
@@ -52,14 +52,16 @@ loss:                     # mmsf.losses.SelfSupLossConfig
   smooth_beta: 150.0
   census_border: 3
   official_border_propagation: false
-  outer_flow_weight: 1.0  # as the synthetic self-supervised recipe (README "Deviations")
-  # Off: today's behaviour, the disparity term and the geometry use the shards' assumed
+  outer_flow_weight: 1.0  # as the synthetic self-supervised recipe (docs/deviations.md)
+  # Off: the disparity term and the geometry use the shards' assumed
   # 0.54 m baseline and f = 700 px (meta.json assumed_intrinsics), whatever the real camera.
   disparity_fit: false
   fit_min_pixels: 64
 
 optimizer:
-  lr: 5.0e-5              # as wild_synthetic.yaml: the reference differs from it only in the camera
+  # Lower than the self-supervised recipe's (docs/results.md): from a trained model, a smaller rate
+  # keeps the depth where the initialising model has it while still teaching flow.
+  lr: 5.0e-5
   betas: [0.9, 0.999]
   eps: 1.0e-8
   weight_decay: 0.0
@@ -69,7 +71,7 @@ schedule:
   milestones: [18]
   gamma: 0.5
 
-detach_steps: 24          # the whole run, as the synthetic self-supervised recipe (README "Results")
+detach_steps: 24          # the whole run, as the synthetic self-supervised recipe (docs/results.md)
 
 run:
   seed: 1

@@ -47,108 +47,17 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from pathlib import Path
-
-    from tqdm import tqdm
-
-    from mmsf.evaluation import evaluator, model_and_data
-    from mmsf.evaluation.metrics import format_table
+    from mmsf.evaluation.run import EvaluateOptions, evaluate_checkpoint, report_text
     from mmsf.utils.device import resolve_device
-    from mmsf.utils.io import atomic_write_json
 
-    if args.num_pictures is not None and args.num_pictures < 0:
-        raise ValueError(f"--num-pictures must be >= 0, got {args.num_pictures}")
+    options = EvaluateOptions(
+        max_samples=args.max_samples, flip_pp=not args.no_flip_pp, height=args.height, width=args.width,
+        workers=args.workers, progress=not args.quiet, pictures=args.pictures, num_pictures=args.num_pictures,
+        table=args.table, runtime_repeats=args.runtime_repeats, save_predictions=args.save_predictions,
+        diagnostics=not args.no_diagnostics,
+    )
     device = resolve_device(args.device)
-    model, record = model_and_data.load_model(args.checkpoint, device)
-    hw = model_and_data.network_hw(record.extra, height=args.height, width=args.width, checkpoint=record.path)
-    held = model_and_data.shard_frames(args.data)
-    diagnostics = not args.no_diagnostics and len(held) > evaluator.CLIP_LENGTH
-    batches, index_sha = model_and_data.kitti_batches(
-        args.data, hw=hw, extra=record.extra, workers=args.workers, frames=len(held) if diagnostics else 5
-    )
-    state = {"runtime": None, "pictures": 0, "intrinsics": []}
-    writer = None
-    if args.save_predictions:
-        import mmsf
-        from mmsf.evaluation.h5io import PredictionWriter
-
-        writer = PredictionWriter(args.save_predictions, attrs={
-            "source": "mmsf evaluate",
-            "checkpoint": str(record.path.resolve()),
-            "checkpoint_sha256": record.sha256,
-            "preset": (getattr(model, "spec", None) or {}).get("preset", "unknown"),
-            "mmsf_version": mmsf.__version__,
-            "network_hw": list(hw),
-            "baseline": 0.54,  # KITTI's, as the evaluation's depth (fx * 0.54 / d)
-            "flip_postprocess": not args.no_flip_pp,
-            "data": str(Path(args.data).resolve()),
-            "data_index_sha256": index_sha,
-            "rows": "one per KITTI 2015 image, frame 10 (estimates 10 -> 11) at the GT resolution",
-        })
-
-    def on_batch(batch) -> None:
-        if state["runtime"] is None and args.runtime_repeats > 0:
-            state["runtime"] = evaluator.measure_step_runtime(
-                model, batch, device=device, repeats=args.runtime_repeats
-            )
-
-    def on_prediction(batch, b, gt, pred) -> None:
-        if writer is not None:
-            writer.append(evaluator.prediction_row(pred))
-            state["intrinsics"].append(batch.gt.k[b].double().cpu().numpy())
-        if args.pictures and (args.num_pictures is None or state["pictures"] < args.num_pictures):
-            path = Path(args.pictures) / f"{pred.key}.png"
-            evaluator.save_pictures(path, batch=batch, b=b, gt=gt, pred=pred)
-            state["pictures"] += 1
-
-    progress = tqdm(desc="evaluate", unit="img", total=args.max_samples, disable=args.quiet)
-    try:
-        acc = evaluator.evaluate_model(
-            model, batches, device=device, flip_pp=not args.no_flip_pp, max_samples=args.max_samples,
-            diagnostics=diagnostics, on_batch=on_batch, on_prediction=on_prediction, progress=progress,
-        )
-        if acc.devkit.num_images == 0:
-            raise ValueError(f"{args.data}: no samples evaluated (empty shard set?)")
-        if writer is not None:
-            import numpy as np
-
-            # (N, 3, 3), row order: each image's K at its GT resolution (KITTI scenes differ)
-            writer.update_attrs({"intrinsics": np.stack(state["intrinsics"])})
-            writer.close()
-    except BaseException:
-        if writer is not None:
-            writer.abort()
-        raise
-    finally:
-        progress.close()
-    summary = acc.summary()
-    summary.update(
-        {
-            "checkpoint": str(record.path.resolve()),
-            "checkpoint_sha256": record.sha256,
-            "data": str(Path(args.data).resolve()),
-            "data_index_sha256": index_sha,
-            "config": record.config,
-            "model_spec": getattr(model, "spec", None),
-            "input_hw": list(hw),
-            "flip_postprocess": not args.no_flip_pp,
-            "runtime": state["runtime"],
-            "predictions": str(Path(args.save_predictions).resolve()) if args.save_predictions else None,
-        }
-    )
-    atomic_write_json(args.out, summary)
-    if args.table:
-        from mmsf.utils.io import atomic_write_text
-        from mmsf.viz.report_tables import metrics_html
-
-        title = f"{Path(args.checkpoint).parent.name} on {Path(args.data).name}"
-        atomic_write_text(args.table, metrics_html(summary, title=title))
+    summary = evaluate_checkpoint(args.checkpoint, args.data, args.out, device=device, options=options)
     if not args.quiet:
-        print(format_table(summary))
-        d, tc = summary["depth"], summary["temporal_consistency"]["aepe_m"]
-        print(
-            f"EPE occ {summary['EPE']['occ']:.3f} px | abs rel {d['abs_rel']:.4f} sq rel {d['sq_rel']:.4f} "
-            f"rmse {d['rmse']:.3f} m | temporal AEPE {tc if tc is None else round(tc, 4)} m"
-        )
-        print(evaluator.format_diagnostics(summary["diagnostics"]))
+        print(report_text(summary))
     return 0

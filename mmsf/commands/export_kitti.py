@@ -25,16 +25,16 @@ def run(args: argparse.Namespace) -> int:
 
     from tqdm import tqdm
 
-    from mmsf.evaluation import evaluator, model_and_data
+    from mmsf.evaluation import evaluator, loading
     from mmsf.evaluation.export import write_frame_estimate
     from mmsf.utils.device import resolve_device
     from mmsf.utils.io import atomic_write_json
 
     device = resolve_device(args.device)
-    model, record = model_and_data.load_model(args.checkpoint, device)
-    hw = model_and_data.network_hw(record.extra, height=args.height, width=args.width, checkpoint=record.path)
-    batches, index_sha = model_and_data.kitti_batches(args.data, hw=hw, extra=record.extra,
-                                                      workers=args.workers)
+    model, record = loading.load_model(args.checkpoint, device)
+    hw = loading.network_hw(record.extra, height=args.height, width=args.width, checkpoint=record.path)
+    batches, index_sha = loading.kitti_batches(args.data, hw=hw, extra=record.extra,
+                                               workers=args.workers)
     out = Path(args.out)
     written: list[int] = []
     progress = tqdm(desc="export-kitti", unit="img", total=args.max_samples, disable=args.quiet)

@@ -1,14 +1,14 @@
 """``mmsf infer``: depth and scene flow for a monocular image sequence or video.
 
 Writes ``OUT/predictions.h5``, one row per frame that gets a result (layout in
-``mmsf.evaluation.h5io``): disparity px, depth m, scene flow m (frame t -> t+1), optical flow px and a
-validity mask, at the input images' resolution, with the intrinsics, baseline, network resolution,
+``mmsf.inference.predictions_h5``): disparity px, depth m, scene flow m (frame t -> t+1), optical flow
+px and a validity mask, at the input images' resolution, with the intrinsics, baseline, network resolution,
 checkpoint (path, sha256, preset), mmsf version and the source frame names. Optional extras:
 ``--pictures`` (``OUT/pictures/NNNNNN.png``: input | disparity / optical flow | scene flow),
 ``--video`` (``OUT/overlay.mp4``), ``--ply`` (``OUT/pointclouds/NNNNNN.ply``; points at the 80 m depth
 cap are left out). ``NNNNNN`` is the frame's index in the input.
 
-Modes (``mmsf.evaluation.inference``): ``stream`` runs the network online, one encoder pass and one time
+Modes (``mmsf.inference.predictors``): ``stream`` runs the network online, one encoder pass and one time
 step per frame with the recurrent states carried over the whole sequence; ``window`` runs the 5-frame
 clips of the evaluation protocol (what ``evaluate`` sees), 5 encoder passes and 3 time steps per frame.
 The default picks ``stream`` for sequences longer than a clip.
@@ -18,9 +18,10 @@ from __future__ import annotations
 
 import argparse
 
-# Measured best on fresh synthetic drives (README, "Inference"): a model trained on 5-frame clips has seen
-# recurrent states at most 2 time steps old; resetting every 3 steps keeps them in that range (D1 on par
-# with window mode), while states carried on for good drift (D1 27 -> 75 % after 10-20 frames).
+# Measured best on fresh synthetic drives (docs/results.md, "Inference: stream or window mode"): a model
+# trained on 5-frame clips has seen recurrent states at most 2 time steps old; resetting every 3 steps
+# keeps them in that range (D1 on par with window mode), while states carried on for good drift (D1 27
+# -> 75 % after 10-20 frames).
 DEFAULT_RESET_EVERY = 3
 
 
@@ -62,32 +63,33 @@ def run(args: argparse.Namespace) -> int:
     from pathlib import Path
 
     import mmsf
-    from mmsf.evaluation import infer_engine, inference, model_and_data
-    from mmsf.models.wild import UP_TO_SCALE_NOTE, is_up_to_scale
+    from mmsf.evaluation import loading
+    from mmsf.inference import engine, sources
     from mmsf.utils.device import resolve_device
+    from mmsf.wild.camera import UP_TO_SCALE_NOTE, is_up_to_scale
 
     log = logging.getLogger("mmsf.infer")
     if args.reset_every < 0:
         raise ValueError(f"--reset-every must be >= 0, got {args.reset_every}")
     if args.intrinsics:  # a bad value is an error before anything is loaded
-        inference.resolve_intrinsics(intrinsics=args.intrinsics, calib=None, image_hw=(1, 1))
+        sources.resolve_intrinsics(intrinsics=args.intrinsics, calib=None, image_hw=(1, 1))
     device = resolve_device(args.device)
     # errors about the input (missing, too few frames) come before loading the model
-    source = inference.open_source(args.images, min_frames=inference.MIN_FRAMES["stream"])
-    model, record = model_and_data.load_model(args.checkpoint, device)
+    source = sources.open_source(args.images, min_frames=sources.MIN_FRAMES["stream"])
+    model, record = loading.load_model(args.checkpoint, device)
     preset = getattr(model, "spec", {}).get("preset", "")
     if is_up_to_scale(model):
         log.warning("%s", UP_TO_SCALE_NOTE)
     mode = args.mode
     if mode == "auto":
         # exactly one clip: what evaluate runs; fewer frames: only stream mode gives a result
-        mode = "window" if source.total == inference.WINDOW or not hasattr(model, "stream_step") else "stream"
+        mode = "window" if source.total == sources.WINDOW or not hasattr(model, "stream_step") else "stream"
         log.info("mode %s (%s frames, %s)", mode, source.total or "unknown number of",
                  type(model).__name__)
-    source.require(inference.MIN_FRAMES[mode], why=f" for --mode {mode}")
-    hw = inference.network_resolution(record, height=args.height, width=args.width)
+    source.require(sources.MIN_FRAMES[mode], why=f" for --mode {mode}")
+    hw = sources.network_resolution(record, height=args.height, width=args.width)
     out = Path(args.out)
-    options = infer_engine.InferOptions(
+    options = engine.InferOptions(
         mode=mode, reset_every=args.reset_every, flip_pp=not args.no_flip_pp, pictures=args.pictures,
         video=out / f"overlay.{args.video_format}" if args.video else None, ply=args.ply,
         ascii_ply=args.ascii_ply, progress=not args.quiet,
@@ -95,8 +97,8 @@ def run(args: argparse.Namespace) -> int:
         attrs={"checkpoint": str(record.path.resolve()), "checkpoint_sha256": record.sha256, "preset": preset,
                "mmsf_version": mmsf.__version__},
     )
-    result = infer_engine.run_inference(model, source, out, hw=hw, device=device, intrinsics=args.intrinsics,
-                                        calib=args.calib, options=options)
+    result = engine.run_inference(model, source, out, hw=hw, device=device, intrinsics=args.intrinsics,
+                                  calib=args.calib, options=options)
     if not args.quiet:
         print(f"infer ({mode}): {result.frames_out} of {result.frames_in} frame(s) -> {result.path} "
               f"({result.frames_in / max(result.seconds, 1e-9):.1f} frames/s)")

@@ -37,6 +37,9 @@ from mmsf.viz import colors, devkit_colors, figures
 
 log = logging.getLogger(__name__)
 KITTI_KEY_PREFIX = "kitti2015-"
+# The stereo baseline of the depth and of the disparity at t+1 that are scored: KITTI's, whatever the
+# shards' calibration says, as the released evaluation hard-wires it (and as the GT depth uses it).
+DEPTH_BASELINE_M = geometry.KITTI_BASELINE
 
 
 @dataclass
@@ -66,7 +69,7 @@ class ClipPrediction:
 
 
 def prediction_row(pred: ClipPrediction) -> dict:
-    """One row of ``evaluate --save-predictions`` (``mmsf.evaluation.h5io`` layout): the float32 maps
+    """One row of ``evaluate --save-predictions`` (``mmsf.inference.predictions_h5`` layout): the float32 maps
     exactly as scored, at GT resolution, plus the sample key and its KITTI id."""
     return {
         "disparity": pred.disp_0,
@@ -106,10 +109,10 @@ def to_gt_resolution(
     disp = F.interpolate(disparity, size=gt_hw, mode="bilinear", align_corners=True) * gt_hw[1]
     sf = F.interpolate(sceneflow, size=gt_hw, mode="bilinear", align_corners=True)
     fx = k[:, 0, 0]
-    depth = geometry.disp_to_depth(disp, fx)
+    depth = geometry.disp_to_depth(disp, fx, DEPTH_BASELINE_M)
     return {
         "disp_0": disp,
-        "disp_1": geometry.disparity_next(disp, sf[:, 2:3], fx),
+        "disp_1": geometry.disparity_next(disp, sf[:, 2:3], fx, DEPTH_BASELINE_M),
         "depth": depth,
         "flow": geometry.sceneflow_to_flow(sf, depth, k),
         "sceneflow": sf,
@@ -322,7 +325,7 @@ class EvaluationAccumulator:
 def evaluate_model(model: torch.nn.Module, batches, *, device: torch.device, flip_pp: bool = True,
                    max_samples: int | None = None, diagnostics: bool = True, on_batch=None,
                    on_prediction=None, progress=None) -> EvaluationAccumulator:
-    """Score ``model`` on KITTI 2015 ClipBatches (``model_and_data.kitti_batches``): the benchmark clip
+    """Score ``model`` on KITTI 2015 ClipBatches (``loading.kitti_batches``): the benchmark clip
     07..11 of every sample and, when the batches hold frames 07..13 and ``diagnostics`` is on, the diagnostic
     windows. ``on_batch(batch)`` sees each batch on the device first, ``on_prediction(batch, b, gt,
     pred)`` each benchmark prediction; ``progress`` (a tqdm) is advanced per image."""

@@ -13,10 +13,10 @@ Ground truth (``--gt``, a KITTI 2015 ``training`` folder)::
 Values are clipped before the uint16 cast (the released exporter cast first and wrapped negative or
 overflowing values around; see ``mmsf.data.formats.kitti2015``'s encoders).
 
-``--pred`` may also be the HDF5 file of ``mmsf evaluate --save-predictions`` (``mmsf.evaluation.h5io``
-layout: ``disparity``, ``disparity_next``, ``optical_flow`` ... per row, ``kitti_id`` per row): the
-full-precision float32 estimates are scored, without the PNGs' 1/256 px and 1/64 px quantisation;
-NaN (non-finite) values count as missing, like an invalid PNG pixel.
+``--pred`` may also be the HDF5 file of ``mmsf evaluate --save-predictions``
+(``mmsf.inference.predictions_h5`` layout: ``disparity``, ``disparity_next``, ``optical_flow`` ... per row,
+``kitti_id`` per row): the full-precision float32 estimates are scored, without the PNGs' 1/256 px and
+1/64 px quantisation; NaN (non-finite) values count as missing, like an invalid PNG pixel.
 """
 
 from __future__ import annotations
@@ -29,8 +29,8 @@ import numpy as np
 from tqdm import tqdm
 
 from mmsf.data.formats import kitti2015
-from mmsf.evaluation.h5io import open_predictions
 from mmsf.evaluation.metrics import DevkitAccumulator, FrameEstimate, FrameGT, frame_counts
+from mmsf.inference.predictions_h5 import open_predictions
 
 SUBMISSION_DIRS = ("disp_0", "disp_1", "flow")
 _NAME = re.compile(r"^(\d{6})_10\.png$")

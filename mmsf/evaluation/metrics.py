@@ -172,11 +172,6 @@ def frame_counts(*, gt: FrameGT, estimate: FrameEstimate) -> dict[str, dict[str,
     return result
 
 
-def non_finite_pixels(estimate: FrameEstimate) -> dict[str, int]:
-    """Pixels of each estimate map that hold NaN or inf (a flow pixel counts once)."""
-    return {name: int(np.count_nonzero(mask)) for name, mask in _non_finite_masks(estimate).items()}
-
-
 def _non_finite_masks(estimate: FrameEstimate) -> dict[str, np.ndarray]:
     return {
         "disp_0": ~np.isfinite(estimate.disp_0),

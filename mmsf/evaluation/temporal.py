@@ -3,7 +3,7 @@
 The paper: "the average Euclidean distance of two corresponding scene flow vectors between the two
 temporally consecutive estimates. The corresponding scene flow is found using the provided ground
 truth labels ... assuming constant velocity." KITTI 2015 only gives ground truth for the pair
-10 -> 11, and the paper gives no formula, so mmsf fixes this definition (documented in the README):
+10 -> 11, and the paper gives no formula, so mmsf fixes this definition (docs/deviations.md, "Evaluation"):
 
 * estimate A = forward scene flow of the triplet centred at frame 10 (frames 09, 10, 11):
   ``sf_10(p)``, the motion 10 -> 11 of the point seen at pixel p of frame 10;

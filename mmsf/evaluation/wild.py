@@ -4,7 +4,7 @@ video, with the ground truth of ``mmsf synth-wsvd --ground-truth`` (``gt/<id>.np
 
 Protocol. Every model sees each video as an uncalibrated one: the frames the curation samples (every
 ``step``-th, the GT's frames), in 5-frame windows, resized to the network resolution, with the
-convention camera of the model (``mmsf.models.wild.convention_intrinsics``, principal point at the
+convention camera of the model (``mmsf.wild.camera.convention_intrinsics``, principal point at the
 centre: the camera it was trained with; f = 700 px at the video's resolution, what the curated shards
 assume, unless the model was trained with its own ``convention_focal_per_width``) or, for the models
 named in ``infer_camera``, the camera ``mmsf infer`` gives a model without intrinsics (KITTI's
@@ -32,10 +32,10 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from mmsf import geometry
-from mmsf.evaluation import model_and_data
+from mmsf.evaluation import loading
 from mmsf.evaluation.evaluator import run_model
-from mmsf.evaluation.inference import DEFAULT_FX_PER_WIDTH
-from mmsf.models.wild import convention_focal_per_width, convention_intrinsics, is_up_to_scale
+from mmsf.inference.sources import DEFAULT_FX_PER_WIDTH
+from mmsf.wild.camera import convention_focal_per_width, convention_intrinsics, is_up_to_scale
 
 CLIP_FRAMES = 5
 A1_THRESHOLD = 1.25
@@ -260,8 +260,8 @@ def evaluate_wild(
         )
     for name, ckpt in tqdm(checkpoints.items(), desc="evaluate-wild", unit="model", disable=not progress):
         kind = "infer" if name in infer_camera or groups[name] in infer_camera else "convention"
-        model, checkpoint = model_and_data.load_model(ckpt, device)
-        net_hw = hw or model_and_data.network_hw(checkpoint.extra, height=None, width=None, checkpoint=ckpt)
+        model, checkpoint = loading.load_model(ckpt, device)
+        net_hw = hw or loading.network_hw(checkpoint.extra, height=None, width=None, checkpoint=ckpt)
         per_video = {}
         for vid, gt, frames in data:
             per_video[vid] = score_video(

@@ -22,8 +22,8 @@ from collections.abc import Callable
 import torch
 
 from mmsf.geometry import pixel_grid
-from mmsf.losses.warp import sample
-from mmsf.models.splatting import softsplat
+from mmsf.ops.sampling import sample
+from mmsf.ops.splatting import softsplat
 
 DISOCC_THRESHOLD = 0.499
 MIN_VISIBLE_FRACTION = 0.5

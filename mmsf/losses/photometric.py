@@ -54,7 +54,7 @@ def brightness_ssim_loss(
     image, reconstructed: ``(B, 3, H, W)``; mask: visibility of ``image`` ``(B, 1, H, W)``.
     ``border``: pixels of the frame ignored. Self-Mono-SF ignores none; we ignore the same
     ``census_border`` frame as the census variants so that the ablation changes only the per-pixel
-    photometric measure (a deliberate deviation, see README "Deviations").
+    photometric measure (a deliberate deviation, see docs/deviations.md).
     """
     check_image_pair(image, reconstructed, mask)
     l1 = (image - reconstructed).abs().sum(dim=1, keepdim=True)

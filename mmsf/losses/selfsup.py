@@ -33,11 +33,11 @@ import torch.nn.functional as F
 
 from mmsf.geometry import backproject, disp_to_depth, pixel_grid, project, scale_intrinsics
 from mmsf.losses.census import census_loss, masked_mean, occlusion_aware_census_loss, zero_border
-from mmsf.losses.disparity_fit import DisparityFit, search_disparity_scale
 from mmsf.losses.occlusion import OCCLUSION_MASKS, stereo_disocclusion_mask
 from mmsf.losses.photometric import brightness_ssim_loss
 from mmsf.losses.smoothness import edge_aware_smoothness
 from mmsf.losses.warp import VALID_SAMPLE_TOL, reconstruct, warp_right_to_left
+from mmsf.wild.scale_fit import DisparityFit, search_disparity_scale
 
 PHOTOMETRIC_LOSSES: dict[str, Callable[..., torch.Tensor]] = {
     "occ_census": occlusion_aware_census_loss,
@@ -84,31 +84,32 @@ class SelfSupLossConfig:
     # ``reconstructImg`` / ``reconstructPts``). Ours: the right image is sampled at u - d * W (the pixel
     # disparity the depth conversion uses) and a reconstruction is kept where the sampled ones-map is
     # >= 1 - 1e-4. Released: u - d * (W - 1), and >= 1.0 exactly, which drops interior pixels whose four
-    # bilinear weights round to 1 - 1ulp (README "Deviations"). ``RELEASED_SELFSUP_LOSS`` sets both.
+    # bilinear weights round to 1 - 1ulp (docs/deviations.md). ``RELEASED_SELFSUP_LOSS`` sets both.
     released_disparity_warp: bool = False
     inside_tolerance: float = 1e-4
     # Training in the wild (supplementary "Self-Supervised Learning in the Wild", eq. 15; released
     # --calculate_disparity_scale): the disparity term sees a * d + b, a and b fitted per stereo pair
-    # against the network's own stereo flow (mmsf.models.wild.fit_batch_scale, done by the training step
-    # and passed as ``selfsup_loss(disparity_scale=...)``); the scene-flow terms keep the normalised d.
+    # against the network's own stereo flow (mmsf.wild.pseudo_disparity.fit_batch_scale, done by the
+    # training step and passed as ``selfsup_loss(disparity_scale=...)``); the scene-flow terms keep the
+    # normalised d.
     # Use with a model built with disparity_normalization (preset ``wild``). fit_min_pixels: fewer valid
-    # pseudo-disparity pixels than this give the scale-only fallback (mmsf.losses.disparity_fit).
+    # pseudo-disparity pixels than this give the scale-only fallback (mmsf.wild.scale_fit).
     disparity_fit: bool = False
     fit_min_pixels: int = 64
     # Where the fit's pseudo disparity comes from. "network" (supplementary, released
     # find_disparity_scale): the network's own left -> right optical flow. "sgbm" (not in the paper,
-    # README "Deviations"): OpenCV's semi-global block matching on the same stereo pair
-    # (mmsf.models.wild.sgbm_pseudo_disparity), for a network whose optical flow is still too short to
-    # measure the disparity (a model initialised from a short self-supervised run).
+    # docs/deviations.md): OpenCV's semi-global block matching on the same stereo pair
+    # (mmsf.wild.pseudo_disparity.sgbm_pseudo_disparity), for a network whose optical flow is still too
+    # short to measure the disparity (a model initialised from a short self-supervised run).
     pseudo_disparity: Literal["network", "sgbm"] = "network"
     # How (a, b) are fitted. "affine" (supplementary eq. 15, released compute_disparity_scale): least
-    # squares of d_pseudo ~ a d + b. "ratio" (not in the paper, README "Deviations"): b = 0 and a the
-    # median of d_pseudo / d (mmsf.losses.disparity_fit.fit_disparity_ratio). "search" (not in the paper,
-    # README "Deviations"): b = 0 and a the minimiser of the disparity term's own photometric loss at the
+    # squares of d_pseudo ~ a d + b. "ratio" (not in the paper, docs/deviations.md): b = 0 and a the
+    # median of d_pseudo / d (mmsf.wild.scale_fit.fit_disparity_ratio). "search" (not in the paper,
+    # docs/deviations.md): b = 0 and a the minimiser of the disparity term's own photometric loss at the
     # finest scale over a log grid (``disparity_scale_search``); no pseudo disparity (pseudo_disparity
     # is not used).
     disparity_fit_mode: Literal["affine", "ratio", "search"] = "affine"
-    # Not in the paper (README "Deviations"): where the image terms (photometric, 3D point, occlusion
+    # Not in the paper (docs/deviations.md): where the image terms (photometric, 3D point, occlusion
     # masks) of each scale are computed. "level" (paper, released): at the scale's own resolution, the
     # images downsampled to it. "input": at the network-input resolution, the scale's disparity and scene
     # flow bilinearly upsampled to it (Monodepth2, Godard et al. ICCV 2019, §3.3 "multi-scale
@@ -451,8 +452,8 @@ def selfsup_loss(
     disparity_right_next: the right view's ``disparity_next`` (two-frame baseline only).
     detach_disparity: detach the disparity inside the scene-flow loss only (released: first 2 epochs).
     disparity_scale: with ``config.disparity_fit`` (and only then), (a, b) each ``(B, N)`` or ``(B*N,)``,
-    one per stereo pair of ``disparity_frames`` (``mmsf.models.wild.fit_batch_scale``); parts then also
-    hold "fit_a", "fit_b" (means).
+    one per stereo pair of ``disparity_frames`` (``mmsf.wild.pseudo_disparity.fit_batch_scale``); parts
+    then also hold "fit_a", "fit_b" (means).
     Returns (total scalar, parts) with parts "dp", "sf", "dp_photo", "dp_smooth", "sf_photo", "sf_point",
     "sf_smooth", "total" (detached; each part is the scale-weighted sum of its raw term, so that
     dp = dp_photo + 0.1 dp_smooth and sf = sf_photo + 0.2 sf_point + 1000 sf_smooth).
@@ -554,7 +555,7 @@ def disparity_scale_search(
     """``loss.disparity_fit_mode: search``: per stereo pair of ``disparity_frames`` (flattened
     sample-major, as ``selfsup_loss(disparity_scale=...)`` expects), the a (b = 0) that minimises the
     photometric part of the disparity term at the finest scale, with a * d for both views
-    (``mmsf.losses.disparity_fit.search_disparity_scale``). Arguments as ``selfsup_loss``; one
+    (``mmsf.wild.scale_fit.search_disparity_scale``). Arguments as ``selfsup_loss``; one
     photometric evaluation per pair and grid point (the term pools over its batch)."""
     disps, disps_r = _stack_views(output, disparity_right, disparity_right_next)
     layout = _layout(left.shape[1], output.sceneflow_forward[0].shape[1], output.disparity_next is not None)
@@ -589,7 +590,7 @@ def _check_scale(disparity_scale, config: SelfSupLossConfig, pairs: int):
         return None
     if disparity_scale is None:
         raise ValueError("selfsup_loss: loss.disparity_fit is on but no disparity_scale (a, b) was given "
-                         "(mmsf.models.wild.fit_batch_scale)")
+                         "(mmsf.wild.pseudo_disparity.fit_batch_scale)")
     a, b_ = (torch.as_tensor(x).reshape(-1) for x in disparity_scale)
     if a.numel() != pairs or b_.numel() != pairs:
         raise ValueError(f"selfsup_loss: disparity_scale needs one (a, b) per stereo pair ({pairs}), got "

@@ -13,7 +13,7 @@ models/model_monosceneflow.py).
 * ``official`` — every quirk of the released code, weight-compatible with its checkpoints
   (``mmsf import-official``); 7,536,920 parameters.
 * ``wild`` — ``mmsf`` with ``disparity_normalization``: training on stereo videos of unknown focal length
-  and baseline (supplementary "Self-Supervised Learning in the Wild"; ``mmsf.models.wild``). Its
+  and baseline (supplementary "Self-Supervised Learning in the Wild"; ``mmsf.wild``). Its
   disparity, depth and scene flow are up to scale; same weights as ``mmsf`` (``--init`` from it works).
 * ``constant`` — not a network: the reference predictor (``disparity=<fraction of width>``, zero
   scene flow) that evaluation compares every trained model against.
@@ -60,20 +60,20 @@ _PAPER = {
     "keep_unused_lstm": False,  # create the never-used level-0 LSTM (released: True)
     "released_flip_intrinsics": False,  # flipped runs mirror cx to W - cx (released) instead of W - 1 - cx
     # Training in the wild (supplementary; released --calculate_disparity_scale): layer-normalised
-    # disparity logits, so disparity, depth and scene flow are up to an unknown scale (mmsf.models.wild).
+    # disparity logits, so disparity, depth and scene flow are up to an unknown scale (mmsf.wild).
     "disparity_normalization": False,
     # What the normalisation removes per image: "layer" (released nn.LayerNorm) the logit's mean and
-    # spread; "mean" (not in the paper, README "Deviations") its mean only, the per-image shift of the
+    # spread; "mean" (not in the paper, docs/deviations.md) its mean only, the per-image shift of the
     # log-disparity that an unknown focal length x baseline causes, keeping the spread (the scene's depth
     # contrast) that a model initialised without the normalisation learnt.
     "disparity_normalization_mode": "layer",
     # The camera an up-to-scale model is trained and run with, as f / W at whatever resolution it sees
     # (principal point as given, square pixels); None: the data's camera, for curated shards their
-    # assumed f = 700 px at the video's resolution (released datasets/wsvd.py). Not in the paper (README
-    # "Deviations"): 700 px is 0.36-0.55 W on the released code's 1280-1920 px web videos, but 7.3 W on
-    # 96 px ones, a field of view of 8 degrees, under which the synthetic recipe learnt no optical flow.
+    # assumed f = 700 px at the video's resolution (released datasets/wsvd.py). Not in the paper
+    # (docs/deviations.md): 700 px is 0.36-0.55 W on the released code's 1280-1920 px web videos, but 7.3 W
+    # on 96 px ones, a field of view of 8 degrees, under which the synthetic recipe learnt no optical flow.
     "convention_focal_per_width": None,
-    # Not in the paper (README "Deviations"): the scene-flow output layer of every decoder starts with
+    # Not in the paper (docs/deviations.md): the scene-flow output layer of every decoder starts with
     # its MSRA weights times this factor (1.0: the released initialisation). The untrained network's
     # flow is 4.7x the ground truth's length at 64x208 input, and a self-supervised run can overshoot
     # from there (911x by step 150) and never recover; 0.1 starts it below the true motion.
@@ -172,7 +172,7 @@ def build_model(preset: str = "mmsf", **overrides: Any) -> nn.Module:
         model = TwoFrameSceneFlow(**common)
     else:
         model = MultiFrameSceneFlow(shared_cell_state=v["shared_cell_state"], **common)
-    model.convention_focal_per_width = v["convention_focal_per_width"]  # mmsf.models.wild
+    model.convention_focal_per_width = v["convention_focal_per_width"]  # mmsf.wild.camera
     initialize_msra(model)
     if v["sceneflow_init_scale"] != 1.0:
         with torch.no_grad():

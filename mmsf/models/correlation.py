@@ -9,7 +9,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from mmsf.models.layers import at_least_float32
+from mmsf.ops.precision import at_least_float32
 
 NORM_EPS = 1e-16
 

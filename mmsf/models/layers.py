@@ -61,11 +61,6 @@ def initialize_msra(module: nn.Module) -> None:
                 nn.init.zeros_(layer.bias)
 
 
-def at_least_float32(x: torch.Tensor) -> torch.Tensor:
-    """``x`` in float32, or unchanged if already float32/float64 (keeps float64 for gradcheck)."""
-    return x if x.dtype in (torch.float32, torch.float64) else x.float()
-
-
 def resize_as(x: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
     """Bilinear resize ``(B, C, h, w) -> (B, C, *size)`` with align_corners=True and no value scaling.
 

@@ -22,9 +22,10 @@ from mmsf import geometry
 from mmsf.models.correlation import cost_volume, normalize_features
 from mmsf.models.decoder import SceneFlowDecoder
 from mmsf.models.encoder import FeaturePyramidEncoder
-from mmsf.models.layers import LEAKY_SLOPE, at_least_float32, resize_as
+from mmsf.models.layers import LEAKY_SLOPE, resize_as
 from mmsf.models.outputs import SceneFlowOutput
 from mmsf.models.warping import sceneflow_to_optical_flow, warp_by_sceneflow
+from mmsf.ops.precision import at_least_float32
 
 MIN_SIZE = 32  # the 1/32 level must keep at least one pixel
 
@@ -130,14 +131,14 @@ class _SceneFlowBase(nn.Module):
         self.released_flip_intrinsics = released_flip_intrinsics
         # Training in the wild (supplementary "Self-Supervised Learning in the Wild"; released
         # ``--calculate_disparity_scale``): the disparity logit is layer-normalised over (C, H, W) per sample
-        # before the sigmoid, so the output is on a fixed, normalised scale (``mmsf.models.wild``).
+        # before the sigmoid, so the output is on a fixed, normalised scale (``mmsf.wild``).
         self.disparity_normalization = disparity_normalization
         self.disparity_normalization_mode = disparity_normalization_mode
         if disparity_normalization:
             # Per decoding level (coarsest first) the fixed (std, mean) the normalised logit is given:
-            # (1, 0) is the released layer norm; ``mmsf.models.wild.set_normalization`` sets it to the
-            # initialising model's logit statistics, so that a model initialised from one trained without
-            # the normalisation starts from what that model predicts (README "Deviations").
+            # (1, 0) is the released layer norm; ``mmsf.wild.logit_calibration.set_normalization`` sets it
+            # to the initialising model's logit statistics, so that a model initialised from one trained
+            # without the normalisation starts from what that model predicts (docs/deviations.md).
             affine = torch.tensor([[1.0, 0.0]]).repeat(len(decoders), 1)
             self.register_buffer("disparity_logit_affine", affine)
             self._register_load_state_dict_pre_hook(_identity_affine_if_missing, with_module=True)

@@ -24,7 +24,7 @@ from mmsf.models.outputs import SceneFlowOutput
 def flipped_forward(model: nn.Module, frames: torch.Tensor, intrinsics: torch.Tensor) -> SceneFlowOutput:
     """Run ``model`` on horizontally flipped ``frames (B, T, 3, H, W)``; results mirrored back."""
     # Mirroring column u to W-1-u maps cx to W-1-cx (the loader's exact convention); the released code
-    # uses W-cx, a 1 px principal-point error (README "Deviations"), which the ``official`` preset keeps.
+    # uses W-cx, a 1 px principal-point error (docs/deviations.md), which the ``official`` preset keeps.
     width = frames.shape[-1] if getattr(model, "released_flip_intrinsics", False) else frames.shape[-1] - 1
     out = model(geometry.flip_image(frames), geometry.flip_intrinsics(intrinsics, width))
     return out.map(geometry.flip_image, geometry.flip_sceneflow)

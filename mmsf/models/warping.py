@@ -21,8 +21,9 @@ import torch.nn.functional as F
 from torch import nn
 
 from mmsf import geometry
-from mmsf.models.layers import ConvAct, at_least_float32, resize_as
-from mmsf.models.splatting import SplatTargets, softmax_weights, splat_targets
+from mmsf.models.layers import ConvAct, resize_as
+from mmsf.ops.precision import at_least_float32
+from mmsf.ops.splatting import SplatTargets, softmax_weights, splat_targets
 
 # The released projection clamps pixel coordinates to +-1.5 W (both axes use the width).
 PROJECTION_CLAMP = 1.5

@@ -5,7 +5,7 @@ of the clip, the disparity of the left and the right view (as a fraction of the 
 network's unit) and the 3D scene flow of each left-view pixel's surface point to frames t+1 and t-1 (in
 metres, in the camera frame of t, as ``SceneFlowOutput``). The sky, which has no depth, is clamped to
 ``DEPTH_MAX`` as the network's depth is. Used to score the self-supervised loss on the truth
-(``bench/loss_oracle.py``, ``tests/test_loss_oracle_sceneflow.py``).
+(``studies/loss_oracle.py``, ``tests/test_loss_oracle_sceneflow.py``).
 """
 
 from __future__ import annotations

@@ -26,7 +26,6 @@ from __future__ import annotations
 
 import datetime
 import functools
-import hashlib
 import math
 import os
 import shutil
@@ -45,7 +44,7 @@ from mmsf.data.formats.kitti2015 import encode_disp_png, encode_flow_png, encode
 from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam
 from mmsf.synth.render import render_image, scene_flow_ground_truth
 from mmsf.synth.scene import MIN_KITTI_FRAMES, SYNTH_DATE, DriveScene, SynthConfig, make_drive_scene
-from mmsf.utils.io import atomic_path, atomic_write_bytes, atomic_write_text
+from mmsf.utils.io import atomic_path, atomic_write_bytes, atomic_write_text, file_sha256
 
 __all__ = ["SynthConfig", "WorldPlan", "plan_world", "render_world", "synthetic_drive_name"]
 
@@ -107,7 +106,8 @@ def _zip_add(zf: zipfile.ZipFile, name: str, data: bytes) -> None:
     zf.writestr(info, data, compresslevel=6)
 
 
-def _encode_image(image: np.ndarray, level: int) -> bytes:
+def encode_png(image: np.ndarray, level: int) -> bytes:
+    """PNG bytes of an (H, W, 3) RGB uint8 render at zlib ``level``, as ``mmsf synth`` stores frames."""
     ok, buf = cv2.imencode(
         ".png", np.ascontiguousarray(image[..., ::-1]), [cv2.IMWRITE_PNG_COMPRESSION, level]
     )
@@ -127,7 +127,7 @@ def _timestamps(drive_number: int, num_frames: int) -> str:
 
 
 def _render_png(frame: int, *, scene: DriveScene, right: bool, level: int) -> bytes:
-    return _encode_image(render_image(scene, frame, right=right), level)
+    return encode_png(render_image(scene, frame, right=right), level)
 
 
 def _write_drive_zip(
@@ -201,17 +201,9 @@ def _write_kitti_scene(
     put("data_scene_flow_calib", f"training/calib_cam_to_cam/{idx:06d}.txt", calib)
 
 
-def _sha256(path: Path) -> str:
-    digest = hashlib.sha256()
-    with open(path, "rb") as fh:
-        for block in iter(lambda: fh.read(1 << 20), b""):
-            digest.update(block)
-    return digest.hexdigest()
-
-
 def _write_manifest(path: Path, out_dir: Path, archives: list[Path]) -> None:
     rows = [
-        f"{a.name}\t{a.relative_to(out_dir).as_posix()}\t{a.stat().st_size}\t{_sha256(a)}\n"
+        f"{a.name}\t{a.relative_to(out_dir).as_posix()}\t{a.stat().st_size}\t{file_sha256(a)}\n"
         for a in sorted(archives, key=lambda p: p.name)
     ]
     atomic_write_text(path, MANIFEST_HEADER + "".join(rows))

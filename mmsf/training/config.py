@@ -26,7 +26,8 @@ class ModelConfig:
     overrides: dict[str, Any] = field(default_factory=dict)
     # A model with the disparity normalisation (preset ``wild``) initialised (--init) from one without it:
     # the normalised logit gets the initialising model's per-level logit std and mean, measured on this
-    # many training clips (mmsf.models.wild.logit_statistics / set_normalization); 0 = the released (1, 0).
+    # many training clips (mmsf.wild.logit_calibration.logit_statistics / set_normalization); 0 = the
+    # released (1, 0).
     normalization_calibration_clips: int = 16
 
     def __post_init__(self) -> None:
@@ -62,7 +63,7 @@ class ScheduleConfig:
     total_steps: int
     milestones: tuple[int, ...]
     gamma: float = 0.5
-    # Not in the paper (README "Deviations"): linear warm-up of the rate over the first N updates.
+    # Not in the paper (docs/deviations.md): linear warm-up of the rate over the first N updates.
     warmup_steps: int = 0
 
     def __post_init__(self) -> None:

@@ -23,8 +23,7 @@ from torch import nn
 
 from mmsf.config import save_config, to_dict
 from mmsf.models.checkpoint import read_checkpoint
-from mmsf.models.wild import with_convention_camera
-from mmsf.training import run_checkpoints as ckpt
+from mmsf.training import run_checkpoints
 from mmsf.training.config import ExperimentConfig, FinetuneConfig, RunConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects, all_reduce_mean, barrier
 from mmsf.training.learning_curve import CURVE_PNG
@@ -32,6 +31,7 @@ from mmsf.training.run_log import TRAIN_LOG, Meter, RunLogger, prediction_pictur
 from mmsf.training.schedule import build_scheduler, detach_disparity_at
 from mmsf.training.streams import DataStream
 from mmsf.utils.io import atomic_write_json
+from mmsf.wild.camera import with_convention_camera
 
 log = logging.getLogger(__name__)
 
@@ -39,10 +39,10 @@ MAX_CONSECUTIVE_SKIPS = 10  # non-finite gradients this many steps in a row: the
 CONFIG_CHANGE_POLICIES = ("error", "restart")
 CHECKPOINTS = "checkpoints"
 STALE = "stale"
-# What a run writes into its directory (here, state.py, logging.py). checkpoints/ comes last: it is what
-# makes the run resumable, so a crash part-way through moving leaves it in place and the next start
-# detects the change again and moves the rest.
-RUN_FILES = (ckpt.FINAL, "config.yaml", TRAIN_LOG, CURVE_PNG, "tensorboard", "ranks", CHECKPOINTS)
+# What a run writes into its directory (this module, run_checkpoints.py, run_log.py, learning_curve.py).
+# checkpoints/ comes last: it is what makes the run resumable, so a crash part-way through moving leaves
+# it in place and the next start detects the change again and moves the rest.
+RUN_FILES = (run_checkpoints.FINAL, "config.yaml", TRAIN_LOG, CURVE_PNG, "tensorboard", "ranks", CHECKPOINTS)
 
 
 def autocast(device: torch.device, enabled: bool):
@@ -77,7 +77,8 @@ def state_hash(model: nn.Module) -> str:
 
 def prepare_out_dir(out_dir: Path, *, resume: bool, info: DistInfo) -> None:
     """Refuse to overwrite an existing run unless resuming."""
-    existing = [p for p in (out_dir / CHECKPOINTS / ckpt.LATEST, out_dir / ckpt.FINAL) if p.exists()]
+    existing = [p for p in (out_dir / CHECKPOINTS / run_checkpoints.LATEST, out_dir / run_checkpoints.FINAL)
+                if p.exists()]
     if existing and not resume:
         raise ValueError(
             f"{out_dir}: already holds a run ({existing[0].name}); pass --resume to continue it "
@@ -112,14 +113,14 @@ def move_stale_run(out_dir: Path, *, step: int) -> Path:
 
 def _retire_changed_run(out_dir: Path, *, config_dict: dict) -> str | None:
     """Move the run aside if its resume checkpoint was written under another config; -> where, or None."""
-    found = ckpt.find_resume_checkpoint(out_dir / CHECKPOINTS)
+    found = run_checkpoints.find_resume_checkpoint(out_dir / CHECKPOINTS)
     if found is None:
         return None
     path, payload = found
-    diffs = ckpt.checkpoint_config_differences(payload, path, config=config_dict)
+    diffs = run_checkpoints.checkpoint_config_differences(payload, path, config=config_dict)
     if not diffs:
         return None
-    step = int(ckpt.checkpoint_extra(payload, path)["step"])
+    step = int(run_checkpoints.checkpoint_extra(payload, path)["step"])
     dest = move_stale_run(out_dir, step=step)
     log.warning(
         "%s: the experiment config differs from the checkpoint's (%s): the old run (step %d) was moved to "
@@ -188,7 +189,7 @@ class Run:
     total_steps: int  # the schedule's length
     stop_step: int  # min(total_steps, --max-steps)
     config: dict  # the resolved experiment config
-    state: ckpt.TrainingState
+    state: run_checkpoints.TrainingState
     # mmsf.training.learning_curve.LearningCurve (or None): devkit metrics every run.eval_every steps
     learning_curve: object | None = None
 
@@ -225,11 +226,11 @@ def start(
     scheduler = build_scheduler(optimizer, milestones=schedule.milestones, gamma=schedule.gamma,
                                 warmup_steps=schedule.warmup_steps)
     config_dict = to_dict(config)
-    state = ckpt.TrainingState()
-    found = ckpt.find_resume_checkpoint(out_dir / CHECKPOINTS) if resume else None
+    state = run_checkpoints.TrainingState()
+    found = run_checkpoints.find_resume_checkpoint(out_dir / CHECKPOINTS) if resume else None
     if found is not None:
         path, payload = found
-        state = ckpt.restore_training(
+        state = run_checkpoints.restore_training(
             payload,
             path,
             model=model,
@@ -322,7 +323,7 @@ def _check_skips(skips: int, *, step: int, keys: list[str]) -> int:
 
 def _pictures(model, batch, output) -> dict:
     """Pictures of sample 0's last centre frame (frame T-2 of the clip, output time step -1), drawn with the
-    camera the model saw (a model trained in the wild has its own, mmsf.models.wild)."""
+    camera the model saw (a model trained in the wild has its own, mmsf.wild.camera)."""
     return prediction_pictures(
         image=batch.left[0, -2],
         disparity=output.disparity[0][0, -1],
@@ -343,8 +344,8 @@ def _validate(run: Run, logger: RunLogger) -> None:
     if math.isfinite(value) and (run.state.best_value is None or value < run.state.best_value):
         run.state.best_value, run.state.best_step = value, run.state.step
         if run.info.is_main:
-            ckpt.save_weights(
-                run.out_dir / CHECKPOINTS / ckpt.BEST,
+            run_checkpoints.save_weights(
+                run.out_dir / CHECKPOINTS / run_checkpoints.BEST,
                 model=run.model,
                 kind="best",
                 step=run.state.step,
@@ -373,7 +374,7 @@ def _save_latest(run: Run, logger: RunLogger) -> None:
     run.state.data = all_gather_objects({s.name: s.state_dict() for s in run.streams}, info=run.info)
     logger.flush()
     if run.info.is_main:
-        ckpt.save_latest(
+        run_checkpoints.save_latest(
             run.out_dir / CHECKPOINTS,
             model=run.model,
             optimizer=run.optimizer,
@@ -397,7 +398,7 @@ def fit(run: Run) -> Path:
         run.state.step,
         world_size=info.world_size,
         device=str(info.device),
-        code_version=ckpt.code_version(),
+        code_version=run_checkpoints.code_version(),
         stop_step=run.stop_step,
     )
     skips = 0
@@ -443,9 +444,9 @@ def _finish(run: Run, logger: RunLogger) -> Path:
     digests = all_gather_objects(digest, info=run.info)
     if len(set(digests)) != 1:
         raise RuntimeError(f"replicas hold different weights at step {run.state.step}: {digests}")
-    final = run.out_dir / ckpt.FINAL
+    final = run.out_dir / run_checkpoints.FINAL
     if run.info.is_main:
-        ckpt.save_weights(
+        run_checkpoints.save_weights(
             final,
             model=run.model,
             kind="final",

@@ -25,7 +25,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mmsf.evaluation import evaluator, model_and_data
+from mmsf.evaluation import evaluator, loading
 from mmsf.viz.figures import write_png
 
 log = logging.getLogger(__name__)
@@ -58,7 +58,7 @@ class LearningCurve:
             raise ValueError(f"run.eval_every must be positive for a learning curve, got {every}")
         self.data_dir, self.hw, self.every, self.max_images = Path(data_dir), tuple(hw), every, max_images
         self.out_dir, self.device, self.config = Path(out_dir), device, config
-        self.frames = len(model_and_data.shard_frames(self.data_dir))
+        self.frames = len(loading.shard_frames(self.data_dir))
         self.diagnostics = diagnostics and self.frames > 5
         self._zero: tuple[int, int] | None = None
 
@@ -67,7 +67,7 @@ class LearningCurve:
 
     def metrics(self, model) -> dict[str, float]:
         """Score ``model`` (eval mode is the caller's business) on the evaluation images."""
-        batches, _ = model_and_data.kitti_batches(self.data_dir, hw=self.hw, extra={"config": self.config},
+        batches, _ = loading.kitti_batches(self.data_dir, hw=self.hw, extra={"config": self.config},
                                            frames=self.frames if self.diagnostics else 5)
         zero = [0, 0]
 

@@ -25,13 +25,6 @@ from mmsf.losses import SelfSupLossConfig, selfsup_loss
 from mmsf.losses.selfsup import disparity_frames, disparity_scale_search
 from mmsf.models import build_model
 from mmsf.models.postprocess import flipped_forward
-from mmsf.models.wild import (
-    fit_batch_scale,
-    is_up_to_scale,
-    logit_statistics,
-    set_normalization,
-    with_convention_camera,
-)
 from mmsf.training.config import ExperimentConfig
 from mmsf.training.distributed import DistInfo, all_gather_objects
 from mmsf.training.fit import (
@@ -48,6 +41,9 @@ from mmsf.training.fit import (
 from mmsf.training.learning_curve import LearningCurve
 from mmsf.training.run_checkpoints import resume_candidates
 from mmsf.training.streams import DataStream
+from mmsf.wild.camera import is_up_to_scale, with_convention_camera
+from mmsf.wild.logit_calibration import logit_statistics, set_normalization
+from mmsf.wild.pseudo_disparity import fit_batch_scale
 
 log = logging.getLogger(__name__)
 
@@ -80,14 +76,15 @@ class SelfSupStep(nn.Module):
             config=self.loss_config,
             disparity_scale=None if fit is None else (fit.a, fit.b),
         )
-        if fit is not None:  # share of stereo pairs whose fit fell back (mmsf.losses.disparity_fit)
+        if fit is not None:  # share of stereo pairs whose fit fell back (mmsf.wild.scale_fit)
             parts["fit_fallback"] = fit.fallback.float().mean()
         return total, parts, output
 
     def disparity_scale(self, batch: ClipBatch, output, disparity_right):
         """Training in the wild (``loss.disparity_fit``): the ``DisparityFit`` (a, b per stereo pair of the
-        disparity term) against the pseudo disparity (mmsf.models.wild), or, with ``disparity_fit_mode:
-        search``, the disparity term's own optimum along the scale (``disparity_scale_search``)."""
+        disparity term) against the pseudo disparity (mmsf.wild.pseudo_disparity), or, with
+        ``disparity_fit_mode: search``, the disparity term's own optimum along the scale
+        (``disparity_scale_search``)."""
         if self.loss_config.disparity_fit_mode == "search":
             return disparity_scale_search(left=batch.left, right=batch.right, output=output,
                                           disparity_right=disparity_right, config=self.loss_config)
@@ -172,7 +169,7 @@ def train(
     # a resumed run gets its calibrated normalisation back from its own checkpoint
     resuming = resume and bool(resume_candidates(out_dir / CHECKPOINTS))
     if init is not None and clips > 0 and not resuming and is_up_to_scale(model) and not is_up_to_scale(init):
-        # mmsf.models.wild: start the normalised model from what the initialising model predicts
+        # mmsf.wild.logit_calibration: start the normalised model from what the initialising model predicts
         means = mean_over_clips(shard_urls(train_shards), config.val_data,
                                 lambda batch: logit_statistics(model, batch.left,
                                                                with_convention_camera(model, batch).k_left),

@@ -12,6 +12,7 @@ rule train:
     input:
         unpack(learning_curve_input),
         experiment=repo_path(config["train"]["experiment"]),
+        experiment_bases=experiment_bases(config["train"]["experiment"]),
         train=shard_index("train"),
         val=shard_index("val"),
     output:

@@ -32,6 +32,7 @@ rule synth_wsvd_test:
 rule train_wild:
     input:
         experiment=lambda wildcards: repo_path(WILD_RUNS[wildcards.wild_model][1]),
+        experiment_bases=lambda wildcards: experiment_bases(WILD_RUNS[wildcards.wild_model][1]),
         init=model_checkpoint("selfsup"),
         shards=shard_index("wsvd"),
     output:

@@ -48,6 +48,7 @@ def get_wild_eval_input(wildcards):
     inputs = {name: model_checkpoint(name) for name in WILD_RUNS}
     inputs["before"] = model_checkpoint("selfsup")
     inputs["experiment"] = repo_path(WILD["experiment"])
+    inputs["experiment_bases"] = experiment_bases(WILD["experiment"])
     if WILD["test"]["source"] == "synthetic":
         inputs["test"] = os.path.join(WILD_TEST, "expected.json")
     return inputs

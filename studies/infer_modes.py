@@ -2,7 +2,7 @@
 and temporal consistency, per position in the sequence, on synthetic drives rendered afresh (a seed the
 training world never used) with their exact ground truth.
 
-    .venv/bin/python bench/infer_modes.py --checkpoint results/synthetic/models/selfsup/final.ckpt
+    .venv/bin/python studies/infer_modes.py --checkpoint results/synthetic/models/selfsup/final.ckpt
 
 Each drive is written as PNGs and run through ``infer_engine.run_inference`` (the code ``mmsf infer``
 runs) in window mode and in stream mode with each ``--resets`` value; ``predictions.h5`` is read back and
@@ -24,10 +24,13 @@ import cv2
 import h5py
 import numpy as np
 import torch
-from common import parse_size  # bench/common.py
+from common import parse_size  # studies/common.py, beside this script
 
-from mmsf.evaluation import infer_engine, inference, metrics, model_and_data
+from mmsf.evaluation import loading as model_and_data
+from mmsf.evaluation import metrics
 from mmsf.evaluation.temporal import temporal_consistency_sums
+from mmsf.inference import engine as infer_engine
+from mmsf.inference import sources as inference
 from mmsf.synth.render import render_image, scene_flow_ground_truth
 from mmsf.synth.scene import make_drive_scene
 

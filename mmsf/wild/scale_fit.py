@@ -4,10 +4,10 @@ released losses.py ``compute_disparity_scale``).
 
 ``fit_disparity_scale`` fits, for every row (one stereo pair), the line y = a x + b through the valid
 pixels by ordinary least squares, x = the network's normalised disparity, y = a pseudo disparity (the
-horizontal part of the network's own left -> right optical flow, ``mmsf.models.wild``). Pure function of
-tensors, computed in float64 and without gradient (the released code detaches a and b too).
+horizontal part of the network's own left -> right optical flow, ``mmsf.wild.pseudo_disparity``). Pure
+function of tensors, computed in float64 and without gradient (the released code detaches a and b too).
 
-Differences from the released code (README "Deviations"): one (a, b) per stereo pair instead of one for
+Differences from the released code (docs/deviations.md): one (a, b) per stereo pair instead of one for
 the whole batch (released: "batch-wise implementation is not ready yet"); and degenerate inputs get a
 defined answer instead of a division by zero: fewer than ``min_pixels`` valid pixels, a constant x
 (zero variance) or a non-positive slope (a mirrored, unusable disparity) fall back to the scale-only
@@ -78,7 +78,7 @@ def fit_disparity_ratio(x: torch.Tensor, y: torch.Tensor, valid: torch.Tensor, *
     """Scale-only fit ``y ~ a x`` per row (b = 0): a = exp(median(log y - log x)) over the valid pixels
     where both are positive (the median scaling of monocular depth evaluation, applied to disparity).
 
-    Not in the paper (``loss.disparity_fit_mode: ratio``, README "Deviations"): when x is a noisy
+    Not in the paper (``loss.disparity_fit_mode: ratio``, docs/deviations.md): when x is a noisy
     estimate of y, the least-squares slope is attenuated towards 0 and the intercept takes up the rest
     (regression dilution), and the disparity term then stretches x by 1 / a about that intercept; a
     median ratio has no intercept to absorb and does not shrink with the noise. Rows with fewer than
@@ -113,7 +113,7 @@ def search_disparity_scale(loss_at: Callable[[torch.Tensor], torch.Tensor], num_
     ``(N,)`` loss per row) over the log grid 2^[-log2_range, log2_range] of ``steps`` points, refined by
     the parabola through the best point and its two neighbours in log a.
 
-    Not in the paper (``loss.disparity_fit_mode: search``, README "Deviations"): the supplementary fits a
+    Not in the paper (``loss.disparity_fit_mode: search``, docs/deviations.md): the supplementary fits a
     and b against a pseudo disparity; this takes a from the disparity term itself, so the term is at its
     own optimum along the scale and trains only the shape of the normalised disparity. Rows whose best
     point is an end of the grid (the optimum may lie outside it) or whose losses are all non-finite keep

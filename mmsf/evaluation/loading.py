@@ -1,4 +1,5 @@
-"""Shared plumbing of ``evaluate``, ``export-kitti`` and ``infer``: device, checkpoint, resolution, data.
+"""What ``evaluate``, ``export-kitti``, ``infer`` and the learning curve load: the checkpoint's network and
+its input resolution, the KITTI 2015-style shards.
 
 Kept apart from the pure metric code so that the metric never imports the model or the loader.
 """

@@ -1,10 +1,10 @@
-# The synthetic recipe's study (README "Results"): each setting with the seed pairs (run.seed, loader
+# The synthetic recipe's study (docs/results.md): each setting with the seed pairs (run.seed, loader
 # seed) (1, 2) and (2, 3); 600 steps; learning curve every 150 steps on the 7 held-out ids, final
 # evaluation on all 40 KITTI 2015-style scenes:
-#   .venv/bin/python bench/selfsup_study.py --study configs/study/synthetic_selfsup.yaml \
+#   .venv/bin/python studies/selfsup_study.py --study studies/configs/synthetic_selfsup.yaml \
 #       --shards results/synthetic/shards --out results/study/synthetic_selfsup \
 #       --zero-motion results/synthetic/eval/baseline_constant/all/metrics.json --parallel 2
-base: configs/experiments/synthetic_selfsup.yaml
+base: ../../configs/experiments/synthetic_selfsup.yaml
 seeds: [[1, 2], [2, 3]]
 settings:
   recipe: {}                                      # detach for the whole run

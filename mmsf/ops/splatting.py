@@ -17,7 +17,7 @@ from typing import Literal
 import torch
 
 from mmsf.geometry import pixel_grid
-from mmsf.models.layers import at_least_float32
+from mmsf.ops.precision import at_least_float32
 
 SplatMode = Literal["summation", "average", "softmax"]
 

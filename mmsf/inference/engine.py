@@ -3,9 +3,9 @@ network, and writer threads store the results (HDF5) and draw the pictures, so d
 drawing run while the network works on the next frame. Memory stays flat: queues are bounded and every
 result is written as soon as it exists.
 
-Outputs in ``out``: ``predictions.h5`` (``mmsf.evaluation.h5io``), with ``pictures`` the per-frame panel
-``pictures/NNNNNN.png``, with ``ply`` the point cloud ``pointclouds/NNNNNN.ply``, with ``video`` the overlay
-video (``mmsf.viz.sequence``); ``NNNNNN`` is the frame's index in the input.
+Outputs in ``out``: ``predictions.h5`` (``mmsf.inference.predictions_h5``), with ``pictures`` the per-frame
+panel ``pictures/NNNNNN.png``, with ``ply`` the point cloud ``pointclouds/NNNNNN.ply``, with ``video`` the
+overlay video (``mmsf.viz.sequence``); ``NNNNNN`` is the frame's index in the input.
 """
 
 from __future__ import annotations
@@ -25,10 +25,11 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from mmsf import geometry
-from mmsf.evaluation import h5io, inference
-from mmsf.models import wild
+from mmsf.inference import predictions_h5, sources
+from mmsf.inference.predictors import make_predictor
 from mmsf.viz import figures, ply, sequence
 from mmsf.viz.sequence import VideoWriter
+from mmsf.wild.camera import UP_TO_SCALE_NOTE, inference_camera, is_up_to_scale
 
 log = logging.getLogger(__name__)
 QUEUE_DEPTH = 4
@@ -200,14 +201,14 @@ class _Pictures:
             self.video.abort()
 
 
-def run_inference(model: torch.nn.Module, source: inference.FrameSource, out: Path, *, hw: tuple[int, int],
+def run_inference(model: torch.nn.Module, source: sources.FrameSource, out: Path, *, hw: tuple[int, int],
                   device: torch.device, intrinsics: str | None, calib: str | None,
                   options: InferOptions) -> InferResult:
-    """Predict every frame of ``source`` that the mode gives a result (see ``mmsf.evaluation.inference``)
+    """Predict every frame of ``source`` that the mode gives a result (see ``mmsf.inference.predictors``)
     and write ``out/predictions.h5`` plus the optional pictures. Returns what was done."""
     out.mkdir(parents=True, exist_ok=True)
     baseline = float(getattr(model, "baseline", geometry.KITTI_BASELINE))
-    up_to_scale = wild.is_up_to_scale(model)
+    up_to_scale = is_up_to_scale(model)
     pin = device.type == "cuda"
     reader = _Prefetch(source.frames, transform=lambda item: (*item, _to_tensor(item[1], pin)))
     writer = h5_sink = pic_sink = post = None
@@ -223,32 +224,32 @@ def run_inference(model: torch.nn.Module, source: inference.FrameSource, out: Pa
             if writer is None:
                 image_hw = tuple(image.shape[:2])
                 if up_to_scale and not (intrinsics or calib):
-                    # A model trained in the wild knows only its convention camera (mmsf.models.wild).
-                    k_orig = wild.inference_camera(model, image_hw=image_hw)
+                    # A model trained in the wild knows only its convention camera (mmsf.wild.camera).
+                    k_orig = inference_camera(model, image_hw=image_hw)
                 else:
-                    k_orig = inference.resolve_intrinsics(intrinsics=intrinsics, calib=calib,
-                                                          image_hw=image_hw)
-                k_net = inference.network_intrinsics(k_orig, image_hw, hw)
+                    k_orig = sources.resolve_intrinsics(intrinsics=intrinsics, calib=calib,
+                                                        image_hw=image_hw)
+                k_net = sources.network_intrinsics(k_orig, image_hw, hw)
                 k_dev = torch.as_tensor(k_orig, dtype=torch.float32, device=device)[None]
                 k_net_dev = torch.as_tensor(k_net, dtype=torch.float32, device=device)[None]
-                predictor = inference.make_predictor(options.mode, model, k_net_dev, width=hw[1],
-                                                     flip_pp=options.flip_pp, reset_every=options.reset_every)
+                predictor = make_predictor(options.mode, model, k_net_dev, width=hw[1],
+                                           flip_pp=options.flip_pp, reset_every=options.reset_every)
                 attrs = {**options.attrs, "intrinsics": k_orig, "intrinsics_network": np.asarray(k_net),
                          "baseline": baseline, "network_hw": list(hw), "image_hw": list(image_hw),
                          "mode": options.mode, "reset_every": options.reset_every,
                          "flip_postprocessing": options.flip_pp, "source": str(source.source),
                          "up_to_scale": up_to_scale}
                 if up_to_scale:
-                    attrs["scale_note"] = wild.UP_TO_SCALE_NOTE
-                writer = h5io.PredictionWriter(out / "predictions.h5", attrs=attrs,
-                                               compression=options.compression)
+                    attrs["scale_note"] = UP_TO_SCALE_NOTE
+                writer = predictions_h5.PredictionWriter(out / "predictions.h5", attrs=attrs,
+                                                         compression=options.compression)
                 h5_sink = _Sink(writer.append, name="infer-h5")
                 pic_sink = _Sink(pictures, name="infer-pictures")
                 draw = options.pictures or options.video or options.ply
                 post = _Sink(_Post(h5_sink, pic_sink if draw else None, k=k_dev, k_orig=k_orig,
                                    image_hw=image_hw, baseline=baseline), name="infer-post")
             frame = tensor.to(device, non_blocking=True).permute(2, 0, 1)[None].float().div_(255.0)
-            frame = inference.resize_frame(frame, hw)
+            frame = sources.resize_frame(frame, hw)
             with torch.inference_mode():
                 result = predictor.push(frame)
                 if result is not None and device.type == "cuda":

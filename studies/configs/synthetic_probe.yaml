@@ -1,9 +1,9 @@
 # Probe of the zero-flow collapse of the synthetic recipe with the seed pair that collapses
-# (run.seed 2, loader seed 3), 300 of the 600 steps, 1 thread per run (README "Results", the study):
-#   .venv/bin/python bench/selfsup_study.py --study configs/study/synthetic_probe.yaml \
+# (run.seed 2, loader seed 3), 300 of the 600 steps, 1 thread per run (docs/results.md, the study):
+#   .venv/bin/python studies/selfsup_study.py --study studies/configs/synthetic_probe.yaml \
 #       --shards results/synthetic/shards --out results/study/probe --final-set "" --parallel 2
 # Runs that share the first 150 steps (detach 150 vs the whole run) are identical up to step 150.
-base: configs/experiments/synthetic_selfsup.yaml
+base: ../../configs/experiments/synthetic_selfsup.yaml
 seeds: [[2, 3]]
 max_steps: 300
 common: {run: {eval_every: 75}}

@@ -8,7 +8,7 @@ the truth has its minimum at s = 1; a minimum below 1 means that training on it 
 however long it runs. With ``--checkpoint``, the model's own outputs on the same clips (at the
 checkpoint's resolution) are scored too, next to the truth's.
 
-    python bench/loss_oracle.py --config configs/experiments/synthetic_selfsup_long.yaml \\
+    python studies/loss_oracle.py --config configs/experiments/synthetic_selfsup_long.yaml \\
         --sizes 64x208 128x416 256x832 --clips 6 --out results/bench/loss_oracle
 
 prints one table per size (the loss at each s as a ratio to the loss of the truth) and writes OUT.json
@@ -19,25 +19,21 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 
 import numpy as np
 import torch
+from common import parse_size  # studies/common.py, beside this script
 from tqdm import tqdm
 
+from mmsf.config import load_config
+from mmsf.losses import selfsup_loss
+from mmsf.models.outputs import SceneFlowOutput
+from mmsf.synth.oracle import OracleClip, oracle_clip, output_pyramid
+from mmsf.synth.scene import make_drive_scene
+from mmsf.training.config import ExperimentConfig
+
 REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run from a clone without installing
-    sys.path.insert(0, str(REPO))
-
-from common import parse_size  # noqa: E402
-
-from mmsf.config import load_config  # noqa: E402
-from mmsf.losses import selfsup_loss  # noqa: E402
-from mmsf.models.outputs import SceneFlowOutput  # noqa: E402
-from mmsf.synth.oracle import OracleClip, oracle_clip, output_pyramid  # noqa: E402
-from mmsf.synth.scene import make_drive_scene  # noqa: E402
-from mmsf.training.config import ExperimentConfig  # noqa: E402
 from mmsf.training.learning_curve import chart  # noqa: E402
 from mmsf.viz.figures import write_png  # noqa: E402
 

@@ -1,12 +1,12 @@
 """Self-supervised training study: settings x seeds, learning curves, one table and one picture.
 
-Each setting is a set of overrides of a base experiment YAML (``configs/experiments/``); every
+Each setting is a set of changes of a base experiment YAML (``configs/experiments/``); every
 setting runs once per seed pair (run.seed, train_data.seed) through ``python -m mmsf train`` with the
 learning curve on (``--eval-shards``), then ``python -m mmsf evaluate`` scores the final checkpoint on
 a larger KITTI 2015-style set. Runs are resumable (a finished run is kept; a killed one resumes), and
 ``--parallel`` runs that many trainings at once (``--threads`` each).
 
-    python bench/selfsup_study.py --study configs/study/synthetic_selfsup.yaml \\
+    python studies/selfsup_study.py --study studies/configs/synthetic_selfsup.yaml \\
         --shards results/synthetic/shards --out results/study/synthetic
 
 writes OUT/<setting>/seed<k>/ (config.yaml, the run folder, metrics.json), OUT/study.json (every
@@ -18,7 +18,6 @@ from __future__ import annotations
 
 import argparse
 import concurrent.futures as cf
-import copy
 import json
 import os
 import subprocess
@@ -28,12 +27,10 @@ from pathlib import Path
 import numpy as np
 import yaml
 
-REPO = Path(__file__).resolve().parents[1]
-if str(REPO) not in sys.path:  # run from a clone without installing
-    sys.path.insert(0, str(REPO))
-
-from mmsf.training.learning_curve import chart, read_log  # noqa: E402
-from mmsf.viz.figures import write_png  # noqa: E402
+from mmsf.config import ConfigError, from_dict, merge_config, read_config, read_yaml
+from mmsf.training.config import ExperimentConfig
+from mmsf.training.learning_curve import chart, read_log
+from mmsf.viz.figures import write_png
 
 COLOURS = [(31, 119, 180), (214, 39, 40), (44, 160, 44), (148, 103, 189), (255, 127, 14), (23, 190, 207),
            (140, 86, 75), (227, 119, 194), (127, 127, 127), (188, 189, 34)]
@@ -41,25 +38,30 @@ CURVE_KEYS = ("D1", "Fl", "Fl_middle", "SF", "flow_len_ratio", "flow_cosine", "F
 FINAL_KEYS = ("D1", "D2", "Fl", "SF", "Fl_middle", "Fl_zero_motion")
 
 
-def merge(base: dict, overrides: dict, where: str = "") -> dict:
-    """``base`` with ``overrides`` merged in (nested dicts). A key the base lacks is added: the strict
-    experiment loader of ``mmsf train`` rejects it if the config has no such field."""
-    out = copy.deepcopy(base)
-    for key, value in overrides.items():
-        nested = isinstance(value, dict) and isinstance(out.get(key), dict)
-        out[key] = merge(out[key], value, f"{where}{key}.") if nested else value
-    return out
-
-
 def load_study(path: Path) -> dict:
-    study = yaml.safe_load(path.read_text(encoding="utf-8"))
+    """The study YAML: ``base`` (an experiment YAML, relative to the study's folder, resolved as
+    ``mmsf train`` resolves its own ``base:``), ``seeds``, optional ``max_steps`` and ``common``, and
+    ``settings`` (name -> changes of the base)."""
+    study = read_yaml(path)
+    if not isinstance(study, dict):
+        raise ConfigError(f"{path}: expected a mapping at the top level")
     unknown = set(study) - {"base", "seeds", "max_steps", "common", "settings"}
     if unknown:
-        raise KeyError(f"{path}: unknown keys {sorted(unknown)}")
+        raise ConfigError(f"{path}: unknown keys {sorted(unknown)}")
     for key in ("base", "seeds", "settings"):
         if key not in study:
-            raise KeyError(f"{path}: missing key {key!r}")
+            raise ConfigError(f"{path}: missing key {key!r}")
     return study
+
+
+def setting_config(base: dict, changes: list[dict], where: str) -> dict:
+    """``base`` with each of ``changes`` on top (the ``base:`` merge), checked as ``mmsf train`` will
+    check it, so that a mistyped key fails here, naming the study file and the setting."""
+    config = base
+    for change in changes:
+        config = merge_config(config, change)
+    from_dict(ExperimentConfig, config, where)
+    return config
 
 
 def run_one(*, setting: str, seed: list[int], config: dict, args, max_steps: int | None) -> Path:
@@ -68,7 +70,7 @@ def run_one(*, setting: str, seed: list[int], config: dict, args, max_steps: int
     cfg_path = run_dir / "config.yaml"
     cfg_path.write_text(yaml.safe_dump(config, sort_keys=False), encoding="utf-8")
     model_dir = run_dir / "run"
-    env = {**os.environ, "PYTHONPATH": f"{REPO}{os.pathsep}{os.environ.get('PYTHONPATH', '')}"}
+    env = dict(os.environ)
     shards = args.shards
     if not (model_dir / "final.ckpt").is_file():
         cmd = [sys.executable, "-m", "mmsf", "train", "--config", str(cfg_path), "--out", str(model_dir),
@@ -205,14 +207,15 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--collect-only", action="store_true", help="only (re)write study.json/.md/.png")
     args = p.parse_args(argv)
     study = load_study(args.study)
-    base = yaml.safe_load((REPO / study["base"]).read_text(encoding="utf-8"))
+    base = read_config(args.study.parent / study["base"])
     jobs = []
     for setting, overrides in study["settings"].items():
         if args.only is not None and setting not in args.only:
             continue
         for seed in study["seeds"]:
-            config = merge(merge(base, study.get("common") or {}), overrides or {})
-            config = merge(config, {"run": {"seed": seed[0]}, "train_data": {"seed": seed[1]}})
+            config = setting_config(base, [study.get("common") or {}, overrides or {},
+                                           {"run": {"seed": seed[0]}, "train_data": {"seed": seed[1]}}],
+                                    f"{args.study}: settings.{setting}")
             jobs.append((setting, seed, config))
     if not args.collect_only:
         with cf.ThreadPoolExecutor(max_workers=args.parallel) as pool:

@@ -1,0 +1,146 @@
+"""What ``mmsf evaluate`` does: a checkpoint on a KITTI 2015-style shard set -> the metrics summary, with
+the optional per-image pictures, the HTML tables and the ``predictions.h5`` of the scored estimates.
+
+The metrics are ``mmsf.evaluation.evaluator``'s (devkit counts, EPE, depth errors, temporal consistency,
+runtime, diagnostics); this module wires the checkpoint, the data and the outputs around them.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+from tqdm import tqdm
+
+import mmsf
+from mmsf.evaluation import evaluator, loading
+from mmsf.evaluation.metrics import format_table
+from mmsf.evaluation.report_tables import metrics_html
+from mmsf.inference.predictions_h5 import PredictionWriter
+from mmsf.utils.io import atomic_write_json, atomic_write_text
+
+
+@dataclass(frozen=True)
+class EvaluateOptions:
+    """The settings of one evaluation (``mmsf evaluate``'s flags): ``height``/``width`` None = the
+    checkpoint's; ``pictures`` a folder for the first ``num_pictures`` (None: all) images; ``table`` an
+    HTML file; ``runtime_repeats`` 0 skips the timing; ``save_predictions`` an HDF5 file;
+    ``diagnostics`` False skips the middle / first time step scores."""
+
+    max_samples: int | None = None
+    flip_pp: bool = True
+    height: int | None = None
+    width: int | None = None
+    workers: int = 0
+    progress: bool = True
+    pictures: str | None = None
+    num_pictures: int | None = None
+    table: str | None = None
+    runtime_repeats: int = 5
+    save_predictions: str | None = None
+    diagnostics: bool = True
+
+    def __post_init__(self) -> None:
+        if self.num_pictures is not None and self.num_pictures < 0:
+            raise ValueError(f"--num-pictures must be >= 0, got {self.num_pictures}")
+
+
+def _prediction_writer(path: str, *, model, record, hw, options: EvaluateOptions, data: str,
+                       index_sha: str) -> PredictionWriter:
+    return PredictionWriter(path, attrs={
+        "source": "mmsf evaluate",
+        "checkpoint": str(record.path.resolve()),
+        "checkpoint_sha256": record.sha256,
+        "preset": (getattr(model, "spec", None) or {}).get("preset", "unknown"),
+        "mmsf_version": mmsf.__version__,
+        "network_hw": list(hw),
+        "baseline": evaluator.DEPTH_BASELINE_M,  # the depth the rows hold: fx * baseline / d
+        "flip_postprocess": options.flip_pp,
+        "data": str(Path(data).resolve()),
+        "data_index_sha256": index_sha,
+        "rows": "one per KITTI 2015 image, frame 10 (estimates 10 -> 11) at the GT resolution",
+    })
+
+
+def evaluate_checkpoint(checkpoint: str, data: str, out: str, *, device: torch.device,
+                        options: EvaluateOptions) -> dict:
+    """Score ``checkpoint`` on the shard set ``data``, write the metrics JSON ``out`` (atomically) and the
+    extras ``options`` asks for; returns the summary written."""
+    model, record = loading.load_model(checkpoint, device)
+    hw = loading.network_hw(record.extra, height=options.height, width=options.width, checkpoint=record.path)
+    held = loading.shard_frames(data)
+    diagnostics = options.diagnostics and len(held) > evaluator.CLIP_LENGTH
+    batches, index_sha = loading.kitti_batches(
+        data, hw=hw, extra=record.extra, workers=options.workers, frames=len(held) if diagnostics else 5
+    )
+    state = {"runtime": None, "pictures": 0, "intrinsics": []}
+    writer = None
+    if options.save_predictions:
+        writer = _prediction_writer(options.save_predictions, model=model, record=record, hw=hw,
+                                    options=options, data=data, index_sha=index_sha)
+
+    def on_batch(batch) -> None:
+        if state["runtime"] is None and options.runtime_repeats > 0:
+            state["runtime"] = evaluator.measure_step_runtime(
+                model, batch, device=device, repeats=options.runtime_repeats
+            )
+
+    def on_prediction(batch, b, gt, pred) -> None:
+        if writer is not None:
+            writer.append(evaluator.prediction_row(pred))
+            state["intrinsics"].append(batch.gt.k[b].double().cpu().numpy())
+        if options.pictures and (options.num_pictures is None or state["pictures"] < options.num_pictures):
+            path = Path(options.pictures) / f"{pred.key}.png"
+            evaluator.save_pictures(path, batch=batch, b=b, gt=gt, pred=pred)
+            state["pictures"] += 1
+
+    progress = tqdm(desc="evaluate", unit="img", total=options.max_samples, disable=not options.progress)
+    try:
+        acc = evaluator.evaluate_model(
+            model, batches, device=device, flip_pp=options.flip_pp, max_samples=options.max_samples,
+            diagnostics=diagnostics, on_batch=on_batch, on_prediction=on_prediction, progress=progress,
+        )
+        if acc.devkit.num_images == 0:
+            raise ValueError(f"{data}: no samples evaluated (empty shard set?)")
+        if writer is not None:
+            # (N, 3, 3), row order: each image's K at its GT resolution (KITTI scenes differ)
+            writer.update_attrs({"intrinsics": np.stack(state["intrinsics"])})
+            writer.close()
+    except BaseException:
+        if writer is not None:
+            writer.abort()
+        raise
+    finally:
+        progress.close()
+    summary = acc.summary()
+    summary.update(
+        {
+            "checkpoint": str(record.path.resolve()),
+            "checkpoint_sha256": record.sha256,
+            "data": str(Path(data).resolve()),
+            "data_index_sha256": index_sha,
+            "config": record.config,
+            "model_spec": getattr(model, "spec", None),
+            "input_hw": list(hw),
+            "flip_postprocess": options.flip_pp,
+            "runtime": state["runtime"],
+            "predictions": (str(Path(options.save_predictions).resolve()) if options.save_predictions
+                            else None),
+        }
+    )
+    atomic_write_json(out, summary)
+    if options.table:
+        title = f"{Path(checkpoint).parent.name} on {Path(data).name}"
+        atomic_write_text(options.table, metrics_html(summary, title=title))
+    return summary
+
+
+def report_text(summary: dict) -> str:
+    """The console report of an evaluation summary: the devkit table, one line of EPE / depth / temporal
+    errors, the diagnostics."""
+    d, tc = summary["depth"], summary["temporal_consistency"]["aepe_m"]
+    line = (f"EPE occ {summary['EPE']['occ']:.3f} px | abs rel {d['abs_rel']:.4f} sq rel {d['sq_rel']:.4f} "
+            f"rmse {d['rmse']:.3f} m | temporal AEPE {tc if tc is None else round(tc, 4)} m")
+    return "\n".join([format_table(summary), line, evaluator.format_diagnostics(summary["diagnostics"])])

@@ -1,0 +1,1 @@
+"""Inference on monocular image sequences and videos (``mmsf infer``)."""
