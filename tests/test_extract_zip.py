@@ -125,7 +125,8 @@ def test_crc_failure_extracts_nothing(tmp_path):
     root = tmp_path / "raw"
     with pytest.raises(ValueError, match=rf"{archive}: corrupt zip archive .*CRC"):
         extract_archives(archives_dir=dl, out_root=root, progress=False)
-    assert sorted(p.name for p in root.iterdir()) == []
+    assert sorted(p.name for p in root.iterdir()) == [".extracted"]  # only the tree's lock file
+    assert sorted(p.name for p in (root / ".extracted").iterdir()) == [".lock"]
 
 
 def run_cli(argv: list[str]) -> int:

@@ -16,6 +16,7 @@ import pytest
 
 from mmsf.data.shards.index import INDEX_NAME, json_bytes, write_shard_set
 from mmsf.synth.loopback import LoopbackServer
+from mmsf.utils.liveness import holder_token
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -83,16 +84,14 @@ def test_cli_shard_refuses_a_user_folder(tmp_path):
 def test_stale_scratch_of_a_dead_process_is_removed(tmp_path):
     dead = subprocess.run([sys.executable, "-c", "import os; print(os.getpid())"], capture_output=True,
                           text=True, check=True)
-    dead_pid = int(dead.stdout)
-    alive_pid = os.getppid()  # the process that started pytest: alive while this test runs
-    stale = [tmp_path / f".S.tmp-{dead_pid}", tmp_path / f".S.jpeg-{dead_pid}-abc123",
-             tmp_path / f".S.old-{dead_pid}"]
+    dead, alive = holder_token(int(dead.stdout)), holder_token(os.getppid())  # pytest's parent: alive
+    stale = [tmp_path / f".S.tmp-{dead}", tmp_path / f".S.jpeg-{dead}-abc123", tmp_path / f".S.old-{dead}"]
     for folder in stale:
         folder.mkdir()
         (folder / "shard-000000.tar").write_bytes(b"half")
-    busy = tmp_path / f".S.tmp-{alive_pid}"
+    busy = tmp_path / f".S.tmp-{alive}"
     busy.mkdir()
-    unrelated = tmp_path / f".T.tmp-{dead_pid}"
+    unrelated = tmp_path / f".T.tmp-{dead}"
     unrelated.mkdir()
     _write(tmp_path / "S")
     assert not any(p.exists() for p in stale)
@@ -144,7 +143,7 @@ def test_lock_is_released_when_the_holder_dies(tmp_path):
     holder.kill()
     holder.wait()
     with folder_lock(tmp_path):  # would block forever if the lock outlived its holder
-        assert (tmp_path / ".lock").read_text() == f"{os.getpid()}\n"
+        assert (tmp_path / ".lock").read_text().startswith(f"pid {os.getpid()} on ")
 
 
 

@@ -27,7 +27,8 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="shard set directory (replaced atomically; an existing folder only if it "
                              "holds nothing but an mmsf shard set)")
     parser.add_argument("--report", required=True, type=Path,
-                        help="JSON report of every clip; the contact sheet goes beside it as .png")
+                        help="JSON report of every clip (a .json path outside --out); the contact sheet "
+                             "goes beside it as .png")
     parser.add_argument("--config", type=Path, default=None,
                         help="YAML of filter thresholds / sampling / assumed camera (default: built-in)")
     parser.add_argument("--shards", type=int, default=4, help="number of tars (default 4)")
@@ -43,16 +44,21 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
-    from mmsf.config import load_config, save_config
+    from mmsf.config import from_dict, save_config
     from mmsf.data.wsvd.curate import curate_wsvd
     from mmsf.data.wsvd.filters import CurationConfig
-    from mmsf.data.wsvd.report import sheet_path, summary_text
+    from mmsf.data.wsvd.report import check_report_path, sheet_path, summary_text
+    from mmsf.utils.safe_yaml import read_yaml_file
 
+    check_report_path(args.report, args.out)
     if args.shards < 1:
         raise ValueError(f"--shards must be >= 1, got {args.shards}")
     if args.jobs < 0:
         raise ValueError(f"--jobs must be >= 0 (0 = all cores), got {args.jobs}")
-    cfg = load_config(args.config, CurationConfig) if args.config is not None else CurationConfig()
+    cfg = CurationConfig()
+    if args.config is not None:  # bounded read: a config is never allowed to exhaust memory
+        data = read_yaml_file(args.config)
+        cfg = from_dict(CurationConfig, data if data is not None else {}, str(args.config))
     if args.save_config is not None:
         save_config(cfg, args.save_config)
     try:

@@ -32,6 +32,8 @@ def run(args: argparse.Namespace) -> int:
                               expected_sha256=expected, progress=not args.no_progress)
     rows = report["archives"].values()
     done = sum(1 for r in rows if not r["skipped"])
-    print(f"extract: {len(rows)} archives in {args.out} ({done} extracted, {len(rows) - done} "
-          f"already there); report {args.out / MARKER_DIR / REPORT_NAME}")
+    repaired = sum(1 for r in rows if r["skipped"] and r["repaired"])
+    fixed = f", {repaired} repaired ({sum(r['repaired'] for r in rows)} files restored)" if repaired else ""
+    print(f"extract: {len(rows)} archives in {args.out} ({done} extracted{fixed}, "
+          f"{len(rows) - done - repaired} already there); report {args.out / MARKER_DIR / REPORT_NAME}")
     return 0

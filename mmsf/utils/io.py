@@ -10,6 +10,7 @@ import contextlib
 import hashlib
 import json
 import os
+import stat
 import tempfile
 from collections.abc import Iterator
 from pathlib import Path
@@ -93,3 +94,27 @@ def file_sha256(path: str | os.PathLike, chunk_bytes: int = 1 << 20) -> str:
         while chunk := fh.read(chunk_bytes):
             h.update(chunk)
     return h.hexdigest()
+
+
+def read_bounded(path: str | os.PathLike, *, max_bytes: int, what: str) -> bytes:
+    """The bytes of a regular file of at most ``max_bytes``; anything else is refused before it is read.
+
+    ``/dev/zero``, a FIFO or a socket would never end (or never start), and a huge file would be read
+    into memory whole: ValueError naming the file and ``what`` it was meant to be. The FIFO is
+    opened non-blocking so the check itself cannot hang waiting for a writer.
+    """
+    path = Path(path)
+    try:
+        fd = os.open(path, os.O_RDONLY | os.O_NONBLOCK)
+    except FileNotFoundError:
+        raise FileNotFoundError(f"{path}: {what} not found") from None
+    with os.fdopen(fd, "rb") as fh:
+        st = os.fstat(fd)
+        if not stat.S_ISREG(st.st_mode):
+            kind = ("a folder" if stat.S_ISDIR(st.st_mode) else "a FIFO" if stat.S_ISFIFO(st.st_mode)
+                    else "a device" if stat.S_ISCHR(st.st_mode) or stat.S_ISBLK(st.st_mode) else "not a file")
+            raise ValueError(f"{path}: {what} must be a regular file, this is {kind}")
+        data = fh.read(max_bytes + 1)
+    if len(data) > max_bytes:
+        raise ValueError(f"{path}: {what} is larger than {max_bytes} bytes; refusing to read it")
+    return data

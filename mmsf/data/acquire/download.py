@@ -21,8 +21,6 @@ on helper threads) lives in ``download_stream``.
 
 from __future__ import annotations
 
-import contextlib
-import fcntl
 import hashlib
 import http.client
 import logging
@@ -43,6 +41,7 @@ from mmsf.data.acquire.download_stream import Pipeline, scan_file
 from mmsf.data.acquire.manifest import ArchiveEntry, Sha256Record, file_url_path, resolve_url
 from mmsf.data.acquire.zip_stream import ZipCorrupt, ZipStreamCheck
 from mmsf.utils.io import atomic_write_json, read_json
+from mmsf.utils.liveness import exclusive_lock
 
 log = logging.getLogger(__name__)
 
@@ -385,7 +384,6 @@ class _Downloader:
                 "seconds": round(time.perf_counter() - start, 3), "skipped": False, "url": url}
 
 
-@contextlib.contextmanager
 def folder_lock(out_dir: Path):
     """Hold an exclusive lock on ``out_dir`` (``fcntl.flock`` of ``out_dir/.lock``) for the block.
 
@@ -394,23 +392,7 @@ def folder_lock(out_dir: Path):
     waits here, then finds the first run's archives verified. The kernel drops the lock when the
     holder dies, so a killed run never leaves the folder locked.
     """
-    with open(out_dir / LOCK_NAME, "a+") as fh:
-        try:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            fh.seek(0)
-            holder = fh.read().strip() or "?"
-            log.warning("%s: another mmsf download (pid %s) is writing here; waiting for it to finish",
-                        out_dir, holder)
-            fcntl.flock(fh.fileno(), fcntl.LOCK_EX)
-        fh.seek(0)
-        fh.truncate()
-        fh.write(f"{os.getpid()}\n")
-        fh.flush()
-        try:
-            yield
-        finally:
-            fcntl.flock(fh.fileno(), fcntl.LOCK_UN)
+    return exclusive_lock(out_dir / LOCK_NAME, what="mmsf download")
 
 
 def download_archives(*, entries: list[ArchiveEntry], out_dir: str | Path, base_url: str | None = None,
@@ -421,6 +403,9 @@ def download_archives(*, entries: list[ArchiveEntry], out_dir: str | Path, base_
     no report is written (the report is the stage's "done" file).
     """
     out_dir = Path(out_dir)
+    if base_url:  # a url that leaves --base-url fails before anything is fetched
+        for entry in entries:
+            resolve_url(entry, base_url)
     out_dir.mkdir(parents=True, exist_ok=True)
     with folder_lock(out_dir):
         return _download_locked(entries=entries, out_dir=out_dir, base_url=base_url, options=options)

@@ -6,14 +6,18 @@ Tree written (``out_root``)::
     out_root/<date>/<date>_drive_<NNNN>_sync/...      from <date>_drive_<NNNN>_sync.zip (same <date>/: merged)
     out_root/.extracted/<archive>.json                per-archive marker: sha256, size, mtime, files
     out_root/.extracted/extract_report.json           the stage's "done" file
+    out_root/.extracted/.lock                         flock held by the one extract writing the tree
 
 Every member is checked before anything is written: a name that would land outside ``out_root``
 (``../``, an absolute path, a drive letter) or a symlink / special file (zip ``external_attr``) makes
 the archive refused, naming archive and member. Members are first written into a temporary folder
 inside ``out_root`` (same file system) and renamed into place once the whole archive extracted
 cleanly (``ZipExtFile`` checks every member's CRC), so a crash never leaves a half-extracted
-archive looking done. A re-run skips archives whose marker matches; a changed archive is
-re-extracted and the files only the old version had are removed.
+archive looking done. The temporary folder is named ``.extract-<archive>-<pid>.<origin>-*`` and only
+removed by a later run when its process is provably gone (``mmsf.utils.liveness``). A re-run skips
+archives whose marker matches after checking the tree against the member list (a deleted or
+truncated file is extracted again); a changed archive is re-extracted and the files only the old
+version had are removed.
 """
 
 from __future__ import annotations
@@ -32,11 +36,14 @@ from pathlib import Path, PurePosixPath
 from tqdm import tqdm
 
 from mmsf.utils.io import atomic_write_json, file_sha256, read_json
+from mmsf.utils.liveness import TOKEN_RE, exclusive_lock, holder_is_gone, holder_token
 
 log = logging.getLogger(__name__)
 
 MARKER_DIR = ".extracted"
 REPORT_NAME = "extract_report.json"
+LOCK_NAME = ".lock"  # in MARKER_DIR, held while an extract writes the tree
+STAGING_PREFIX = ".extract-"
 CHUNK_BYTES = 1 << 20
 _DRIVE_LETTER = re.compile(r"^[A-Za-z]:")
 
@@ -89,11 +96,15 @@ def safe_members(zf: zipfile.ZipFile, archive: str) -> list[zipfile.ZipInfo]:
     return members
 
 
+def _member_path(info: zipfile.ZipInfo) -> PurePosixPath:
+    return PurePosixPath(*[p for p in info.filename.split("/") if p not in ("", ".")])
+
+
 def _unpack(zf: zipfile.ZipFile, members: list[zipfile.ZipInfo], tmp: Path, bar) -> list[str]:
     """Write ``members`` under ``tmp``; return the relative paths of the regular files."""
     files = []
     for info in members:
-        rel = PurePosixPath(*[p for p in info.filename.split("/") if p not in ("", ".")])
+        rel = _member_path(info)
         target = tmp / rel
         if info.is_dir() or not rel.parts:
             target.mkdir(parents=True, exist_ok=True)
@@ -116,43 +127,124 @@ def _move_into_place(tmp: Path, out_root: Path, files: list[str], archive: str) 
         os.replace(tmp / rel, dest)
 
 
+def _missing_or_wrong(members: list[zipfile.ZipInfo], out_root: Path) -> list[zipfile.ZipInfo]:
+    """Members not in the tree as they are in the archive: a file missing, not a regular file, or of
+    another size than the central directory records; a folder missing. One ``lstat`` per member."""
+    bad = []
+    for info in members:
+        rel = _member_path(info)
+        try:
+            st = os.lstat(out_root / rel)
+        except FileNotFoundError:
+            bad.append(info)
+            continue
+        if info.is_dir() or not rel.parts:
+            if not stat.S_ISDIR(st.st_mode):
+                bad.append(info)
+        elif not stat.S_ISREG(st.st_mode) or st.st_size != info.file_size:
+            bad.append(info)
+    return bad
+
+
+def _read_marker(marker_path: Path) -> dict | None:
+    """The archive's marker, or None when absent or unusable (then the archive is extracted again)."""
+    if not marker_path.exists():
+        return None
+    try:
+        marker = read_json(marker_path)
+    except (OSError, ValueError) as exc:
+        log.warning("%s: unreadable extraction marker (%s); extracting the archive again", marker_path, exc)
+        return None
+    fields = {"sha256": str, "size": int, "mtime_ns": int, "files": list}
+    if not isinstance(marker, dict) or not all(isinstance(marker.get(k), t) for k, t in fields.items()):
+        log.warning("%s: extraction marker lacks or mistypes one of %s; extracting the archive again",
+                    marker_path, sorted(fields))
+        return None
+    return marker
+
+
+def remove_stale_staging(out_root: Path) -> list[Path]:
+    """Remove staging folders (``.extract-<archive>-<pid>.<origin>-*``) whose extractor died here.
+
+    Only a folder whose process ran on this host, boot and PID namespace and is gone is removed
+    (``mmsf.utils.liveness.holder_is_gone``); a live run's folder, or one from another container or
+    node sharing the tree, is left alone.
+    """
+    removed = []
+    pattern = re.compile(rf"^{re.escape(STAGING_PREFIX)}.+-{TOKEN_RE.pattern}-[^-]*$")
+    for entry in sorted(out_root.glob(STAGING_PREFIX + "*")):
+        m = pattern.match(entry.name)
+        if m is None:
+            log.warning("%s: staging folder of an older mmsf extract whose owner cannot be told; left "
+                        "alone (remove it by hand when no extract is running)", entry)
+        elif holder_is_gone(int(m.group(1)), m.group(2)):
+            shutil.rmtree(entry, ignore_errors=True)
+            log.warning("%s: removed the staging folder of a killed extract (process %s)", entry, m.group(1))
+            removed.append(entry)
+    return removed
+
+
+def _extract_members(zf: zipfile.ZipFile, members: list[zipfile.ZipInfo], *, archive: Path,
+                     out_root: Path, bar) -> None:
+    """Unpack ``members`` into a staging folder of this process, then rename them into ``out_root``."""
+    tmp = Path(tempfile.mkdtemp(prefix=f"{STAGING_PREFIX}{archive.name}-{holder_token()}-", dir=out_root))
+    try:
+        files = _unpack(zf, members, tmp, bar)
+        _move_into_place(tmp, out_root, files, str(archive))
+    finally:
+        shutil.rmtree(tmp, ignore_errors=True)
+    for info in members:  # folder members (empty ones are not created by moving the files)
+        if info.is_dir():
+            (out_root / _member_path(info)).mkdir(parents=True, exist_ok=True)
+
+
+def _row(sha: str, files: int, start: float, *, skipped: bool, repaired: int = 0) -> dict:
+    return {"sha256": sha, "files": files, "skipped": skipped, "repaired": repaired,
+            "seconds": round(time.perf_counter() - start, 3)}
+
+
 def extract_archive(*, archive: Path, out_root: Path, expected_sha256: str | None = None, bar=None) -> dict:
-    """Extract one zip into ``out_root`` unless its marker says it is already there; return its row."""
+    """Extract one zip into ``out_root``; return its row.
+
+    An archive whose marker matches (same bytes) is not extracted again, but the tree is checked
+    against the archive's member list (names, kinds, sizes from the central directory): members
+    missing or changed on disk are extracted again (``repaired`` in the row).
+    """
     start = time.perf_counter()
     marker_path = out_root / MARKER_DIR / (archive.name + ".json")
     st = archive.stat()
-    marker = read_json(marker_path) if marker_path.exists() else None
-    if marker and marker.get("size") == st.st_size and marker.get("mtime_ns") == st.st_mtime_ns and (
-            expected_sha256 in (None, marker.get("sha256"))):
-        return {"sha256": marker["sha256"], "files": len(marker["files"]), "skipped": True, "seconds": 0.0}
-    sha = file_sha256(archive)
+    marker = _read_marker(marker_path)
+    same = marker is not None and marker["size"] == st.st_size and marker["mtime_ns"] == st.st_mtime_ns \
+        and expected_sha256 in (None, marker["sha256"])
+    sha = marker["sha256"] if same else file_sha256(archive)
     if expected_sha256 is not None and sha != expected_sha256:
         raise ValueError(f"{archive}: sha256 {sha} differs from the manifest's {expected_sha256}")
-    if marker and marker.get("sha256") == sha:  # same bytes, only touched: refresh the marker
+    if not same and marker is not None and marker["sha256"] == sha:  # same bytes, only touched
         atomic_write_json(marker_path, {**marker, "size": st.st_size, "mtime_ns": st.st_mtime_ns})
-        return {"sha256": sha, "files": len(marker["files"]), "skipped": True, "seconds": 0.0}
-    for stale in out_root.glob(f".extract-{archive.name}-*"):  # left by a crashed run
-        shutil.rmtree(stale, ignore_errors=True)
+        same = True
     bar = bar if bar is not None else tqdm(disable=True)
     try:
         with zipfile.ZipFile(archive) as zf:
             members = safe_members(zf, str(archive))
-            tmp = Path(tempfile.mkdtemp(prefix=f".extract-{archive.name}-", dir=out_root))
-            try:
-                files = _unpack(zf, members, tmp, bar)
-                _move_into_place(tmp, out_root, files, str(archive))
-            finally:
-                shutil.rmtree(tmp, ignore_errors=True)
+            files = [str(_member_path(i)) for i in members if not (i.is_dir() or not _member_path(i).parts)]
+            todo = _missing_or_wrong(members, out_root) if same else members
+            if same and not todo:
+                return _row(sha, len(files), start, skipped=True)
+            if same:
+                log.warning("%s: %d of its %d members are missing or differ in %s (e.g. %s); extracting "
+                            "them again", archive.name, len(todo), len(members), out_root, todo[0].filename)
+            _extract_members(zf, todo, archive=archive, out_root=out_root, bar=bar)
     except (zipfile.BadZipFile, EOFError) as exc:
         raise ValueError(f"{archive}: corrupt zip archive ({exc})") from None
+    if same:
+        return _row(sha, len(files), start, skipped=True, repaired=len(todo))
     if marker:  # files only the previous version of this archive had
-        for rel in set(marker.get("files", [])) - set(files):
+        for rel in set(marker["files"]) - set(files):
             with contextlib.suppress(FileNotFoundError):
                 (out_root / rel).unlink()
     atomic_write_json(marker_path, {"archive": archive.name, "sha256": sha, "size": st.st_size,
                                     "mtime_ns": st.st_mtime_ns, "files": sorted(files)})
-    seconds = round(time.perf_counter() - start, 3)
-    return {"sha256": sha, "files": len(files), "skipped": False, "seconds": seconds}
+    return _row(sha, len(files), start, skipped=False)
 
 
 def list_archives(archives_dir: Path, names: list[str] | None) -> list[Path]:
@@ -177,7 +269,16 @@ def extract_archives(*, archives_dir: str | Path, out_root: str | Path, names: l
     archives_dir, out_root = Path(archives_dir), Path(out_root)
     out_root.mkdir(parents=True, exist_ok=True)
     archives = list_archives(archives_dir, names)
-    expected_sha256 = expected_sha256 or {}
+    # One extract per tree at a time: a second one waits, then finds the archives there (and checks
+    # the tree). Staging folders carry pid.origin, so even without a working lock (a file system
+    # without flock) no run removes another's live staging folder.
+    with exclusive_lock(out_root / MARKER_DIR / LOCK_NAME, what="mmsf extract"):
+        remove_stale_staging(out_root)
+        return _extract_locked(archives, out_root, expected_sha256 or {}, progress)
+
+
+def _extract_locked(archives: list[Path], out_root: Path, expected_sha256: dict[str, str],
+                    progress: bool) -> dict:
     results = {}
     with tqdm(unit="B", unit_scale=True, unit_divisor=1024, desc="extract", disable=not progress) as bar:
         for archive in archives:

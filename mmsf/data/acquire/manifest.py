@@ -92,6 +92,8 @@ def read_manifest(path: str | Path) -> list[ArchiveEntry]:
                              f"(first at {seen[entry.name]})")
         seen[entry.name] = entry.source
         entries.append(entry)
+    if not entries:  # a truncated manifest would otherwise "download" nothing and report success
+        raise ValueError(f"{path}: manifest lists no archives (only the header line)")
     return entries
 
 
@@ -126,7 +128,22 @@ def resolve_url(entry: ArchiveEntry, base_url: str | None) -> str:
     if not base_url.endswith("/"):
         base_url += "/"
     # Each path component is quoted so names with spaces or '+' survive; '/' separates folders.
-    return urllib.parse.urljoin(base_url, urllib.parse.quote(entry.name if absolute else entry.url))
+    url = urllib.parse.urljoin(base_url, urllib.parse.quote(entry.name if absolute else entry.url))
+    if not _inside(url, base_url):
+        raise ValueError(f"{entry.source}: url {entry.url!r} of {entry.name!r} resolves to {url}, outside "
+                         f"--base-url {base_url}; refusing it (a relative url must stay under the base)")
+    return url
+
+
+def _inside(url: str, base_url: str) -> bool:
+    """Whether ``url`` (dot segments already resolved by ``urljoin``) lies under ``base_url`` (ends
+    with '/'): same scheme and host, and its path starts with the base's path. Catches ``../``,
+    ``/abs/path`` and ``//other-host/`` relative urls."""
+    u, b = urllib.parse.urlsplit(url), urllib.parse.urlsplit(base_url)
+    if (u.scheme.lower(), u.netloc.lower()) != (b.scheme.lower(), b.netloc.lower()):
+        return False
+    segments = urllib.parse.unquote(u.path).split("/")
+    return u.path.startswith(b.path) and ".." not in segments
 
 
 def file_url_path(url: str) -> Path | None:

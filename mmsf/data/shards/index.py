@@ -32,6 +32,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mmsf.data.shards.index_schema import FORMAT, check_index
+
 # TAR_MTIME, TAR_USER, map_frame, write_tar: re-exported (other modules and tests import them from here)
 from mmsf.data.shards.tar_writer import (  # noqa: F401
     TAR_MTIME,
@@ -48,17 +50,17 @@ from mmsf.utils.io import atomic_write_json, file_sha256, read_json
 
 log = logging.getLogger(__name__)
 
-FORMAT = "mmsf-shards-v1"
 SHARD_PATTERN = "shard-%06d.tar"
 INDEX_NAME = "index.json"
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 
 
-def prepare_out_dir(out_dir: Path) -> None:
-    """Before a shard set is written to ``out_dir``: remove scratch folders of killed earlier runs and
-    refuse an ``out_dir`` that holds anything but a shard set (``tar_writer.check_replaceable``)."""
+def prepare_out_dir(out_dir: Path, *, kind: str | None) -> None:
+    """Before a shard set of ``kind`` is written to ``out_dir``: remove scratch folders of killed earlier
+    runs and refuse an ``out_dir`` that holds anything but a shard set of that kind
+    (``tar_writer.check_replaceable``)."""
     remove_stale_scratch(Path(out_dir))
-    check_replaceable(Path(out_dir), index_name=INDEX_NAME, index_format=FORMAT)
+    check_replaceable(Path(out_dir), index_name=INDEX_NAME, index_format=FORMAT, index_kind=kind)
 
 
 def json_bytes(obj) -> bytes:
@@ -153,7 +155,8 @@ def write_shard_set(
             raise RuntimeError(f"sample {i}: key {sample['__key__']} != {keys[i]}")
         return sample
 
-    with staging_dir(out_dir, index_name=INDEX_NAME, index_format=FORMAT) as tmp:
+    kind = extra.get("kind")
+    with staging_dir(out_dir, index_name=INDEX_NAME, index_format=FORMAT, index_kind=kind) as tmp:
         crcs: list[dict[str, int]] = []
         written = write_tars(directory=tmp, groups=groups, make_sample=checked_sample,
                              name_pattern=SHARD_PATTERN, desc=f"shard {out_dir.name}", progress=progress,
@@ -168,19 +171,10 @@ def write_shard_set(
 
 
 def read_index(shard_dir: str | Path) -> dict:
-    """index.json of a shard set, checked for the keys every reader relies on."""
+    """index.json of a shard set, every field's type checked (``index_schema.check_index``): a bad
+    index is a ValueError naming the file and the field."""
     path = Path(shard_dir) / INDEX_NAME
-    index = read_json(path)
-    if not isinstance(index, dict) or index.get("format") != FORMAT:
-        raise ValueError(f"{path}: not an mmsf shard index (format {FORMAT!r} expected)")
-    for key in ("shards", "num_samples"):
-        if key not in index:
-            raise ValueError(f"{path}: missing key {key!r}")
-    for entry in index["shards"]:
-        for key in ("name", "samples", "bytes", "sha256"):
-            if key not in entry:
-                raise ValueError(f"{path}: shard entry {entry.get('name', '?')} lacks {key!r}")
-    return index
+    return check_index(read_json(path), str(path))
 
 
 def _listed_tars(shard_dir: Path) -> list[tuple[dict, Path]]:

@@ -34,6 +34,8 @@ from mmsf.data.formats.kitti_raw import parse_calib_cam_to_cam
 from mmsf.data.shards.index import calib_record, json_bytes, png_size, prepare_out_dir, write_shard_set
 
 FRAMES = (7, 8, 9, 10, 11)
+
+KIND = "kitti2015"  # index.json "kind": a set of one kind never replaces another
 # The benchmark window plus the two frames after it (see the module docstring).
 DIAGNOSTIC_FRAMES = (7, 8, 9, 10, 11, 12, 13)
 # KITTI 2015 ships no date; the image width identifies it (as the released datasets/common.py does).
@@ -113,10 +115,10 @@ def write_kitti2015_shards(*, root: Path, ids: str, out_dir: Path, num_shards: i
         if not (root / sub / "training").is_dir():
             raise FileNotFoundError(
                 f"{root / sub / 'training'}: folder missing (extract {sub}.zip into {root})")
-    prepare_out_dir(out_dir)
+    prepare_out_dir(out_dir, kind=KIND)
     keys = [f"kitti2015-{i:06d}" for i in selected]
     frames = DIAGNOSTIC_FRAMES if diagnostic_frames else FRAMES
-    extra = {"kind": "kitti2015", "ids": ids, "kitti_ids": selected, "clip_length": len(FRAMES),
+    extra = {"kind": KIND, "ids": ids, "kitti_ids": selected, "clip_length": len(FRAMES),
              "image_format": "png", "config": {"shards": num_shards, "seed": seed}}
     if diagnostic_frames:
         extra["frames"] = list(frames)

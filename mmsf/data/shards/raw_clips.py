@@ -31,6 +31,8 @@ from mmsf.data.shards.index import (
 from mmsf.data.shards.tar_writer import map_frame, scratch_name
 from mmsf.utils.io import file_sha256
 
+KIND = "kitti_raw"  # index.json "kind": a set of one kind never replaces another
+
 
 def clip_runs(num_frames: int, clip_length: int) -> list[tuple[int, int, tuple[int, ...]]]:
     """(first frame, end frame (exclusive), window starts as offsets) of each stored run of a drive."""
@@ -150,7 +152,7 @@ def write_raw_shards(
     root, out_dir = Path(root), Path(out_dir)
     if not 1 <= jpeg_quality <= 100:
         raise ValueError(f"JPEG quality must be in 1..100, got {jpeg_quality}")
-    prepare_out_dir(out_dir)
+    prepare_out_dir(out_dir, kind=KIND)
     plans = plan_raw_samples(split=split, subset=subset, root=root, clip_length=clip_length)
     dates = sorted({p["date"] for p in plans})
     calibs = {d: parse_calib_cam_to_cam(root / d / "calib_cam_to_cam.txt") for d in dates}
@@ -182,7 +184,7 @@ def write_raw_shards(
             return sample
 
         split_sha = file_sha256(split_path)
-        extra = {"kind": "kitti_raw", "subset": subset, "clip_length": clip_length,
+        extra = {"kind": KIND, "subset": subset, "clip_length": clip_length,
                  "run_length": 2 * (clip_length - 1), "image_format": image_format,
                  "split": {"path": str(split_path), "sha256": split_sha},
                  "config": {"jpeg_quality": jpeg_quality, "verify": verify, "shards": num_shards,

@@ -31,6 +31,8 @@ from urllib.parse import urlparse
 
 from webdataset.tariterators import base_plus_ext, group_by_keys, tar_file_expander, url_opener
 
+from mmsf.data.shards.index_schema import check_index
+
 
 class MemberError(ValueError):
     """A member of a tar cannot be used (base of the two below)."""
@@ -66,9 +68,9 @@ def recorded_entry(tar_path: str) -> dict | None:
         try:
             with open(index_path, encoding="utf-8") as fh:
                 index = json.load(fh)
-            entries = {e["name"]: e for e in index["shards"]}
-        except (OSError, ValueError, KeyError, TypeError) as exc:
+        except (OSError, ValueError) as exc:
             raise ValueError(f"{index_path}: unreadable shard index ({exc!r})") from None
+        entries = {e["name"]: e for e in check_index(index, index_path)["shards"]}
         cached = _index_cache[index_path] = (stamp, entries)
     if name not in cached[1]:
         raise ValueError(f"{tar_path}: not listed in {index_path}")

@@ -42,6 +42,8 @@ from pathlib import Path
 
 from tqdm import tqdm
 
+from mmsf.utils.liveness import TOKEN_RE, holder_is_gone, holder_token
+
 log = logging.getLogger(__name__)
 
 # 2000-01-01T00:00:00Z: any fixed value makes the tars reproducible; 0 upsets some tar tools.
@@ -304,41 +306,41 @@ def prefetch(items: Iterable, depth: int = 2) -> Iterator:
 
 # Names a shard set's folder may hold: what ``write_shard_set`` writes (the tars and index.json).
 _OWN_NAME = re.compile(r"^shard-\d{6}\.tar$")
-# Siblings a writer of ``out_dir`` creates while it runs: ``.<out>.<kind>-<pid>[-<random>]``.
+# Siblings a writer of ``out_dir`` creates while it runs: ``.<out>.<kind>-<pid>.<origin>[-<random>]``
+# (``mmsf.utils.liveness.holder_token``: the pid is only trusted where it was taken).
 _SCRATCH_KINDS = ("tmp", "old", "jpeg", "frames")
-
-
-def _pid_alive(pid: int) -> bool:
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
-        return False
-    except PermissionError:  # someone else's process: alive
-        return True
-    return True
 
 
 def scratch_name(out_dir: Path, kind: str) -> str:
     """The name (prefix) of this process's scratch sibling of ``out_dir`` (see ``remove_stale_scratch``)."""
     if kind not in _SCRATCH_KINDS:
         raise ValueError(f"unknown scratch kind {kind!r}")
-    return f".{Path(out_dir).name}.{kind}-{os.getpid()}"
+    return f".{Path(out_dir).name}.{kind}-{holder_token()}"
 
 
 def remove_stale_scratch(out_dir: Path) -> list[Path]:
-    """Remove the scratch siblings of ``out_dir`` (``.<name>.tmp-<pid>`` ...) whose process is gone.
+    """Remove the scratch siblings of ``out_dir`` (``.<name>.tmp-<pid>.<origin>`` ...) whose process is gone.
 
-    A killed writer (SIGKILL, power loss) cannot clean up after itself; the next run does. Folders of
-    a process that is still running (or whose pid was reused) are left alone. Returns what was removed.
+    A killed writer (SIGKILL, power loss) cannot clean up after itself; the next run does. Only folders
+    made on this host, boot and PID namespace whose process no longer exists are removed
+    (``liveness.holder_is_gone``): another container's or node's folders on a shared file system, and
+    those of a running (or pid-reusing) process, are left alone. Returns what was removed.
     """
     out_dir = Path(out_dir)
-    pattern = re.compile(rf"^\.{re.escape(out_dir.name)}\.(?:{'|'.join(_SCRATCH_KINDS)})-(\d+)(?:-.*)?$")
+    stem = rf"^\.{re.escape(out_dir.name)}\.(?:{'|'.join(_SCRATCH_KINDS)})-"
+    pattern = re.compile(stem + rf"{TOKEN_RE.pattern}(?:-.*)?$")
+    legacy = re.compile(stem + r"\d+(?:-.*)?$")  # older versions: a bare pid, no origin
     removed = []
     if not out_dir.parent.is_dir():
         return removed
-    for entry in out_dir.parent.iterdir():
+    for entry in sorted(out_dir.parent.iterdir()):
         m = pattern.match(entry.name)
-        if m is None or int(m.group(1)) == os.getpid() or _pid_alive(int(m.group(1))):
+        if m is None:
+            if legacy.match(entry.name):
+                log.warning("%s: scratch folder of an older mmsf run whose host cannot be told; left alone "
+                            "(remove it by hand when no run is writing %s)", entry, out_dir)
+            continue
+        if not holder_is_gone(int(m.group(1)), m.group(2)):
             continue
         if entry.is_dir() and not entry.is_symlink():
             shutil.rmtree(entry, ignore_errors=True)
@@ -350,9 +352,11 @@ def remove_stale_scratch(out_dir: Path) -> list[Path]:
     return removed
 
 
-def check_replaceable(out_dir: Path, *, index_name: str, index_format: str) -> None:
+def check_replaceable(out_dir: Path, *, index_name: str, index_format: str, index_kind: str | None) -> None:
     """Raise unless ``out_dir`` is absent, empty, or a shard set this writer made (so replacing it loses
-    nothing the user put there): only ``shard-NNNNNN.tar`` files and an ``index_name`` of ``index_format``.
+    nothing the user put there): only ``shard-NNNNNN.tar`` files and an ``index_name`` of ``index_format``
+    whose ``kind`` is ``index_kind`` (a raw-clip set is never replaced by a KITTI 2015 set, nor the
+    other way round: a mistyped ``--out`` would lose hours of sharding).
 
     A folder holding tars but no index is accepted: Snakemake deletes a rule's declared output (the
     index) before it reruns the rule.
@@ -373,6 +377,9 @@ def check_replaceable(out_dir: Path, *, index_name: str, index_format: str) -> N
             if not isinstance(index, dict) or index.get("format") != index_format:
                 raise FileExistsError(f"{entry}: not an index written by mmsf ({index_format!r} expected); "
                                       f"refusing to replace {out_dir} ({hint})")
+            if index.get("kind") != index_kind:
+                raise FileExistsError(f"{entry}: {out_dir} holds a shard set of kind {index.get('kind')!r}; "
+                                      f"refusing to replace it with one of kind {index_kind!r} ({hint})")
         elif not (_OWN_NAME.match(entry.name) and entry.is_file() and not entry.is_symlink()):
             foreign.append(entry.name)
     if foreign:
@@ -381,7 +388,7 @@ def check_replaceable(out_dir: Path, *, index_name: str, index_format: str) -> N
 
 
 @contextlib.contextmanager
-def staging_dir(out_dir: Path, *, index_name: str, index_format: str):
+def staging_dir(out_dir: Path, *, index_name: str, index_format: str, index_kind: str | None):
     """A temporary sibling of ``out_dir``; on success it replaces ``out_dir`` (old set removed).
 
     Only a folder this writer made may be replaced (``check_replaceable``, checked on entry and again
@@ -390,14 +397,14 @@ def staging_dir(out_dir: Path, *, index_name: str, index_format: str):
     out_dir = Path(out_dir)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
     remove_stale_scratch(out_dir)
-    check_replaceable(out_dir, index_name=index_name, index_format=index_format)
+    check_replaceable(out_dir, index_name=index_name, index_format=index_format, index_kind=index_kind)
     tmp = out_dir.parent / scratch_name(out_dir, "tmp")
     if tmp.exists():
         shutil.rmtree(tmp)
     tmp.mkdir()
     try:
         yield tmp
-        check_replaceable(out_dir, index_name=index_name, index_format=index_format)
+        check_replaceable(out_dir, index_name=index_name, index_format=index_format, index_kind=index_kind)
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

@@ -48,10 +48,12 @@ from mmsf.data.shards.index import json_bytes, prepare_out_dir, write_shard_set
 from mmsf.data.shards.tar_writer import scratch_name
 from mmsf.data.wsvd import filters
 from mmsf.data.wsvd.filters import COMPARISON, FILTER_ORDER, CurationConfig
-from mmsf.data.wsvd.report import build_report, write_report
+from mmsf.data.wsvd.report import build_report, check_report_path, write_report
 from mmsf.data.wsvd.sources import VideoClip, find_sources, read_clip_list
 
 log = logging.getLogger(__name__)
+
+KIND = "wsvd"  # index.json "kind": a set of one kind never replaces another
 
 def sample_positions(num_frames: int, *, frame_sampling: int) -> list[int]:
     """Positions (into a clip's frame list) of the frames kept by frame sampling."""
@@ -357,6 +359,7 @@ def curate_wsvd(*, out_dir: Path, report_path: Path, cfg: CurationConfig, videos
     all cores); write the report (JSON + contact sheet PNG beside it). Returns the report. Raises
     RuntimeError when no clip survives. An unreadable video is a dropped clip (reason in the report),
     or with ``strict`` an error."""
+    check_report_path(report_path, out_dir)  # before any work: a bad path would lose the report
     sources = find_sources(videos=videos, frames=frames)
     listed = read_clip_list(clip_list) if clip_list is not None else None
     if listed is not None:
@@ -368,7 +371,7 @@ def curate_wsvd(*, out_dir: Path, report_path: Path, cfg: CurationConfig, videos
     resolve_jobs(jobs)  # a bad value fails before any work
     out_dir, report_path = Path(out_dir), Path(report_path)
     out_dir.parent.mkdir(parents=True, exist_ok=True)
-    prepare_out_dir(out_dir)  # before the analysis, which takes a while
+    prepare_out_dir(out_dir, kind=KIND)  # before the analysis, which takes a while
     with tempfile.TemporaryDirectory(prefix=scratch_name(out_dir, "frames") + "-", dir=out_dir.parent) as tmp:
         stage = Path(tmp)
         tasks = [(s, listed[s.video_id] if listed is not None else None) for s in sources]
@@ -394,7 +397,7 @@ def curate_wsvd(*, out_dir: Path, report_path: Path, cfg: CurationConfig, videos
             return sample
 
 
-        extra = {"kind": "wsvd", "clip_length": cfg.clip_length, "image_format": ext, "config": to_dict(cfg),
+        extra = {"kind": KIND, "clip_length": cfg.clip_length, "image_format": ext, "config": to_dict(cfg),
                  "videos": sorted({p["meta"]["video_id"] for p in plans}),
                  "num_windows": sum(len(p["meta"]["window_starts"]) for p in plans)}
         write_shard_set(out_dir=out_dir, keys=[p["key"] for p in plans], make_sample=make_sample,

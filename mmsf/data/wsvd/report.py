@@ -126,6 +126,24 @@ def sheet_path(report_path: Path) -> Path:
     return Path(report_path).with_suffix(".png")
 
 
+def check_report_path(report_path: Path, out_dir: Path) -> None:
+    """Refuse a report path that would lose output, before any work: it must end in ``.json`` (the
+    contact sheet goes to the same name with ``.png``, so a ``.png`` report would be overwritten by
+    it), must not be a folder, and must lie outside ``out_dir`` (the shard set replaces that folder
+    whole). ValueError naming the path."""
+    report_path, out_dir = Path(report_path), Path(out_dir)
+    if report_path.suffix.lower() != ".json":
+        raise ValueError(f"{report_path}: --report must be a .json file (the contact sheet is written "
+                         f"beside it as {sheet_path(report_path).name}; give e.g. "
+                         f"{report_path.with_suffix('.json')})")
+    if report_path.is_dir():
+        raise ValueError(f"{report_path}: --report is a folder; give a .json file")
+    report, out = report_path.resolve(), out_dir.resolve()
+    if report.is_relative_to(out):
+        raise ValueError(f"{report_path}: --report lies inside --out {out_dir}, which the shard set "
+                         f"replaces; put the report beside the shard folder instead")
+
+
 def write_report(report: dict, results: list, report_path: Path) -> None:
     """The JSON report and the contact sheet beside it (``<report>.png``), both atomically."""
     atomic_write_json(report_path, report)

@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import io
 import json
+import math
 import pickle
 from collections.abc import Iterator
 from dataclasses import dataclass
@@ -18,6 +19,8 @@ from pathlib import Path
 import cv2
 import jsonschema
 import numpy as np
+
+from mmsf.utils.io import read_bounded
 
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mkv", ".webm", ".mov")
 
@@ -55,6 +58,13 @@ ALLOWED_GLOBALS = frozenset({
 })
 
 
+# Bounds on a clip list (ours or a WSVD pickle), far above the released lists (WSVD: ~11k clips,
+# ~10^6 frame indices, a few MB) and far below what would exhaust memory.
+MAX_CLIP_BYTES = 64 << 20
+MAX_CLIP_ITEMS = 10_000_000
+MAX_CLIP_DEPTH = 16
+
+
 @dataclass(frozen=True)
 class VideoClip:
     video_id: str
@@ -63,26 +73,69 @@ class VideoClip:
     label: int = 1  # WSVD's label (1 | -1); kept in the report, not used (as the released loader)
 
 
+def _bounded_reconstruct(reconstruct):
+    """numpy's ``_reconstruct(cls, shape, dtype)`` allocates ``shape`` before any data arrives: a pickle
+    of a few bytes could ask for terabytes. Refuse shapes beyond the item budget."""
+    def checked(cls, shape, dtype):
+        dims = shape if isinstance(shape, tuple) else (shape,)
+        if not all(isinstance(d, int) and d >= 0 for d in dims) or math.prod(dims) > MAX_CLIP_ITEMS:
+            raise pickle.UnpicklingError(f"array of shape {shape!r} refused (more than {MAX_CLIP_ITEMS} "
+                                         "items)")
+        return reconstruct(cls, shape, dtype)
+
+    return checked
+
+
 class _RestrictedUnpickler(pickle.Unpickler):
     def find_class(self, module: str, name: str):
         if (module, name) not in ALLOWED_GLOBALS:
             raise pickle.UnpicklingError(f"global {module}.{name} is not allowed in a WSVD clip pickle")
-        return super().find_class(module, name)
+        found = super().find_class(module, name)
+        return _bounded_reconstruct(found) if name == "_reconstruct" else found
+
+
+def check_bounded(obj, where: str) -> None:
+    """Refuse (ValueError naming ``where``) a loaded clip list nesting deeper than ``MAX_CLIP_DEPTH``
+    or holding more than ``MAX_CLIP_ITEMS`` values. A pickle may reference one list many times
+    (its memo): a few hundred bytes can describe 9^9 values, which every later step (the frame
+    arrays, the schema check) would expand; so shared references are counted at every use, and
+    the walk stops at the budget (its own cost is bounded by it too)."""
+    budget = MAX_CLIP_ITEMS
+    stack = [(obj, 0)]
+    while stack:
+        item, depth = stack.pop()
+        if depth > MAX_CLIP_DEPTH:
+            raise ValueError(f"{where}: clip list nests deeper than {MAX_CLIP_DEPTH} levels (a WSVD clip "
+                             "list is a list of videos, each with clips of frame indices); refusing it")
+        if isinstance(item, dict):
+            children = [v for kv in item.items() for v in kv]
+        elif isinstance(item, list | tuple):
+            children = list(item)
+        elif isinstance(item, np.ndarray) and item.dtype.hasobject:  # its elements may be lists again
+            children = list(item.ravel()) if item.size <= budget else []  # else: over budget below
+        else:
+            children = []
+        budget -= 1 + (item.size if isinstance(item, np.ndarray) else len(children))
+        if budget < 0:
+            raise ValueError(f"{where}: clip list holds more than {MAX_CLIP_ITEMS} values (shared "
+                             "references counted at every use); refusing it")
+        stack.extend((c, depth + 1) for c in children)
 
 
 def load_restricted_pickle(path: Path):
-    """Unpickle ``path`` allowing only numpy array reconstruction (latin1: Python 2 pickles too)."""
+    """Unpickle ``path`` allowing only numpy array reconstruction (latin1: Python 2 pickles too), within
+    the size, nesting and item bounds (``MAX_CLIP_BYTES``, ``check_bounded``)."""
     path = Path(path)
+    data = read_bounded(path, max_bytes=MAX_CLIP_BYTES, what="clip list")
     try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: clip list not found") from None
-    try:
-        return _RestrictedUnpickler(io.BytesIO(data), encoding="latin1").load()
+        loaded = _RestrictedUnpickler(io.BytesIO(data), encoding="latin1").load()
     except pickle.UnpicklingError as exc:
         raise ValueError(f"{path}: refused or unreadable pickle ({exc})") from None
-    except (EOFError, AttributeError, ImportError, IndexError, TypeError, ValueError) as exc:
+    except (EOFError, AttributeError, ImportError, IndexError, TypeError, ValueError, MemoryError,
+            RecursionError) as exc:
         raise ValueError(f"{path}: unreadable pickle ({exc!r})") from None
+    check_bounded(loaded, str(path))
+    return loaded
 
 
 def video_id_of(name: str) -> str:
@@ -127,12 +180,14 @@ def read_clip_list(path: Path) -> dict[str, list[VideoClip]]:
                      for j, c in enumerate(video["clips"])]
             records.append({"video_id": video_id_of(video["name"]), "clips": clips})
     else:
+        data = read_bounded(path, max_bytes=MAX_CLIP_BYTES, what="clip manifest")
         try:
-            records = json.loads(path.read_text(encoding="utf-8"))
-        except FileNotFoundError:
-            raise FileNotFoundError(f"{path}: clip manifest not found") from None
+            records = json.loads(data.decode("utf-8"))
         except (json.JSONDecodeError, UnicodeDecodeError) as exc:
             raise ValueError(f"{path}: invalid JSON ({exc})") from None
+        except RecursionError:
+            raise ValueError(f"{path}: clip manifest nests too deeply to parse; refusing it") from None
+        check_bounded(records, str(path))
     try:
         jsonschema.validate(records, CLIP_MANIFEST_SCHEMA)
     except jsonschema.ValidationError as exc:
