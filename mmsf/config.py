@@ -30,6 +30,7 @@ from typing import Any, Literal, TypeVar, Union, get_args, get_origin, get_type_
 import yaml
 
 from mmsf.utils.io import atomic_write_text
+from mmsf.utils.safe_yaml import read_yaml_file
 
 T = TypeVar("T")
 
@@ -135,37 +136,17 @@ def from_dict(cls: type[T], data: dict, source: str = "<dict>") -> T:
         raise ConfigError(f"{source}: {exc}", exc.key) from None
 
 
-class _UniqueKeyLoader(yaml.SafeLoader):
-    """yaml.SafeLoader that refuses a key given twice in one mapping (PyYAML keeps the last silently)."""
-
-    def construct_mapping(self, node, deep=False):
-        seen: dict = {}
-        for key_node, _ in node.value:
-            key = self.construct_object(key_node, deep=deep)
-            try:
-                first = seen.setdefault(key, key_node.start_mark.line + 1)
-            except TypeError:  # an unhashable key: construct_mapping reports it
-                continue
-            if first != key_node.start_mark.line + 1:
-                raise yaml.constructor.ConstructorError(
-                    None, None, f"duplicate key {key!r} (first on line {first})", key_node.start_mark)
-        return super().construct_mapping(node, deep=deep)
-
-
 def read_yaml(path: str | os.PathLike):
-    """Parse a YAML file strictly: UTF-8 only, no duplicate keys; errors name the file (ConfigError)."""
+    """Parse a YAML file strictly and within bounds (``mmsf.utils.safe_yaml.read_yaml_file``: a regular
+    file of at most 1 MiB, aliases expanded to at most 10^5 values, UTF-8 only, no duplicate keys);
+    errors name the file (ConfigError)."""
     path = Path(path)
     try:
-        text = path.read_bytes().decode("utf-8")
+        return read_yaml_file(path)
     except FileNotFoundError:
         raise ConfigError(f"{path}: config file not found") from None
-    except UnicodeDecodeError as exc:
-        raise ConfigError(f"{path}: not UTF-8 text (byte {exc.object[exc.start]:#04x} at offset "
-                          f"{exc.start}); save the file as UTF-8") from None
-    try:
-        return yaml.load(text, Loader=_UniqueKeyLoader)  # a SafeLoader subclass
-    except yaml.YAMLError as exc:
-        raise ConfigError(f"{path}: invalid YAML ({exc})") from None
+    except ValueError as exc:  # YamlFileError, or read_bounded's refusal of a FIFO / device / huge file
+        raise ConfigError(str(exc)) from None
 
 
 BASE_KEY = "base"

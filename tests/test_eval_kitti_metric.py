@@ -118,12 +118,13 @@ def image_b(gt_root, pred_root, idx=1):
     write_pred(pred_root, idx, d0=d0, d1=full(20), fl=flow_field(0, 0))
 
 
-def evaluate(tmp_path, *builders):
+def evaluate(tmp_path, *builders, extra=()):
     gt_root, pred_root = tmp_path / "gt" / "training", tmp_path / "pred"
     for idx, build in enumerate(builders):
         build(gt_root, pred_root, idx)
     out = tmp_path / "metrics.json"
-    assert run_kitti_eval(["--gt", str(gt_root), "--pred", str(pred_root), "--out", str(out), "--quiet"]) == 0
+    assert run_kitti_eval(["--gt", str(gt_root), "--pred", str(pred_root), "--out", str(out), "--quiet",
+                           *extra]) == 0
     return json.loads(out.read_text())
 
 
@@ -229,7 +230,8 @@ def test_empty_prediction(tmp_path):
         none = np.zeros((H, W), bool)
         write_pred(pred_root, idx, d0=full(0), d1=full(0), fl=flow_field(0, 0), d0v=none, d1v=none, flv=none)
 
-    m = evaluate(tmp_path, build)
+    m = evaluate(tmp_path, build, extra=["--allow-empty"])  # refused without it (tests/test_reliability_*)
+    assert m["empty_submission"] is True
     assert m["occ"]["D1"]["all"] == pytest.approx(pct(3, 24))
     assert m["occ"]["D2"]["all"] == 0.0  # GT 1 px vs -1: err 2
     assert m["occ"]["Fl"]["all"] == pytest.approx(pct(1, 24))

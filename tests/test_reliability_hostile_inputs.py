@@ -1,7 +1,7 @@
-"""Hostile inputs of `mmsf curate-wsvd` fail fast, in bounded memory, naming the file: a few hundred
-bytes of pickle or YAML whose shared references expand to 9^9 values, a clip manifest nested 10^5
-deep, /dev/zero or a FIFO as the config; and a --report path that would lose output is refused
-before any work."""
+"""Hostile inputs of `mmsf curate-wsvd` and `mmsf train --config` fail fast, in bounded memory, naming
+the file: a few hundred bytes of pickle or YAML whose shared references expand to 9^9 values, a clip
+manifest nested 10^5 deep, /dev/zero or a FIFO as the config; and a --report path that would lose output
+is refused before any work."""
 
 from __future__ import annotations
 
@@ -128,3 +128,26 @@ def test_a_report_path_that_would_lose_output_is_refused_before_any_work(tmp_pat
                     videos=videos, progress=False)
     assert (tmp_path / "report.png").read_bytes() == b"a picture the user keeps"
     assert sorted(p.name for p in tmp_path.iterdir()) == ["report.png", "videos"]
+
+
+EXPERIMENT_BOMB = YAML_BOMB.replace("min_width:", "optim:\n  betas:")
+
+
+@pytest.mark.parametrize("name,content,message", [
+    ("bomb.yaml", EXPERIMENT_BOMB.encode(), "more than 100000 values once its aliases are expanded"),
+    ("/dev/zero", None, "YAML file must be a regular file, this is a device"),
+])
+def test_train_refuses_a_hostile_config_naming_it(tmp_path, name, content, message):
+    # every YAML the package reads goes through the bounded reader, the experiment config included
+    path = Path(name) if content is None else tmp_path / name
+    if content is not None:
+        path.write_bytes(content)
+    start = time.monotonic()
+    result = subprocess.run([sys.executable, "-m", "mmsf", "train", "--config", str(path), "--train-shards",
+                             str(tmp_path / "none"), "--out", str(tmp_path / "run"), "--threads", "1"],
+                            capture_output=True, text=True, timeout=120,
+                            env={**os.environ, "PYTHONPATH": str(REPO)}, preexec_fn=_limit_memory)
+    assert time.monotonic() - start < 60
+    assert result.returncode == 2, result.stderr[-2000:]
+    assert f"mmsf train: error: {path}: {message}" in result.stderr, result.stderr[-2000:]
+    assert "Traceback" not in result.stderr

@@ -203,5 +203,6 @@ def empty_shard_set(shard_dir: Path) -> None:
         with tarfile.open(path, "w"):
             pass
         shard.update(bytes=path.stat().st_size, sha256=hashlib.sha256(path.read_bytes()).hexdigest(),
-                     member_crc32={}, samples=0)
+                     member_crc32={}, samples=[], num_samples=0)
+    index["num_samples"] = 0
     (shard_dir / "index.json").write_text(json.dumps(index))

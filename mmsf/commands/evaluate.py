@@ -49,6 +49,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     from mmsf.evaluation.run import EvaluateOptions, evaluate_checkpoint, report_text
     from mmsf.utils.device import resolve_device
+    from mmsf.utils.signals import sigterm_raises
 
     options = EvaluateOptions(
         max_samples=args.max_samples, flip_pp=not args.no_flip_pp, height=args.height, width=args.width,
@@ -57,7 +58,8 @@ def run(args: argparse.Namespace) -> int:
         diagnostics=not args.no_diagnostics,
     )
     device = resolve_device(args.device)
-    summary = evaluate_checkpoint(args.checkpoint, args.data, args.out, device=device, options=options)
+    with sigterm_raises():  # a terminated run removes its temporary files like an interrupted one
+        summary = evaluate_checkpoint(args.checkpoint, args.data, args.out, device=device, options=options)
     if not args.quiet:
         print(report_text(summary))
     return 0

@@ -6,7 +6,9 @@ px and a validity mask, at the input images' resolution, with the intrinsics, ba
 checkpoint (path, sha256, preset), mmsf version and the source frame names. Optional extras:
 ``--pictures`` (``OUT/pictures/NNNNNN.png``: input | disparity / optical flow | scene flow),
 ``--video`` (``OUT/overlay.mp4``), ``--ply`` (``OUT/pointclouds/NNNNNN.ply``; points at the 80 m depth
-cap are left out). ``NNNNNN`` is the frame's index in the input.
+cap are left out). ``NNNNNN`` is the frame's index in the input. Outputs of an earlier run in ``OUT``
+are refused unless ``--overwrite``; a checkpoint with NaN/inf weights, intrinsics out of any sane range
+and images too large to decode (``--max-pixels``) are refused before anything is written.
 
 Modes (``mmsf.inference.predictors``): ``stream`` runs the network online, one encoder pass and one time
 step per frame with the recurrent states carried over the whole sequence; ``window`` runs the 5-frame
@@ -55,7 +57,28 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--ascii-ply", action="store_true", help="ASCII instead of binary .ply")
     parser.add_argument("--no-flip-pp", action="store_true",
                         help="skip the flip post-processing (halves the time)")
+    parser.add_argument("--max-megapixels", type=float, default=64.0,
+                        help="refuse frames larger than this, checked on the image header / video stream "
+                             "before decoding (default 64 MP; inference holds ~40 bytes per pixel per "
+                             "frame in flight)")
+    parser.add_argument("--overwrite", action="store_true",
+                        help="replace the outputs of an earlier run in --out (predictions.h5, the overlay "
+                             "video, pictures/, pointclouds/); without it they are refused")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
+
+
+def existing_outputs(out, *, video: str | None, pictures: bool, ply: bool) -> list:
+    """Outputs of an earlier run in ``out`` that this run would replace (or mix its own files into)."""
+    from pathlib import Path
+
+    out = Path(out)
+    found = [out / "predictions.h5"] if (out / "predictions.h5").exists() else []
+    if video and (out / video).exists():
+        found.append(out / video)
+    for folder, wanted in (("pictures", pictures), ("pointclouds", ply)):
+        if wanted and (out / folder).is_dir() and any((out / folder).iterdir()):
+            found.append(out / folder)
+    return found
 
 
 def run(args: argparse.Namespace) -> int:
@@ -66,17 +89,28 @@ def run(args: argparse.Namespace) -> int:
     from mmsf.evaluation import loading
     from mmsf.inference import engine, sources
     from mmsf.utils.device import resolve_device
+    from mmsf.utils.signals import sigterm_raises
     from mmsf.wild.camera import UP_TO_SCALE_NOTE, is_up_to_scale
 
     log = logging.getLogger("mmsf.infer")
     if args.reset_every < 0:
         raise ValueError(f"--reset-every must be >= 0, got {args.reset_every}")
-    if args.intrinsics:  # a bad value is an error before anything is loaded
-        sources.resolve_intrinsics(intrinsics=args.intrinsics, calib=None, image_hw=(1, 1))
+    video_name = f"overlay.{args.video_format}" if args.video else None
+    replaced = existing_outputs(args.out, video=video_name, pictures=args.pictures, ply=args.ply)
+    if replaced and not args.overwrite:
+        more = f", and {len(replaced) - 1} more" if len(replaced) > 1 else ""
+        raise ValueError(f"{replaced[0]}: already there (from an earlier run{more}); pass --overwrite to "
+                         f"replace it or choose another --out")
+    if args.intrinsics:  # a bad value is an error before anything is loaded (the ranges: at the first frame)
+        sources.resolve_intrinsics(intrinsics=args.intrinsics, calib=None, image_hw=None)
     device = resolve_device(args.device)
     # errors about the input (missing, too few frames) come before loading the model
-    source = sources.open_source(args.images, min_frames=sources.MIN_FRAMES["stream"])
+    if not args.max_megapixels > 0:
+        raise ValueError(f"--max-megapixels must be > 0, got {args.max_megapixels}")
+    source = sources.open_source(args.images, min_frames=sources.MIN_FRAMES["stream"],
+                                 max_pixels=int(args.max_megapixels * 1e6))
     model, record = loading.load_model(args.checkpoint, device)
+    loading.require_finite_weights(model, record.path, command="infer")
     preset = getattr(model, "spec", {}).get("preset", "")
     if is_up_to_scale(model):
         log.warning("%s", UP_TO_SCALE_NOTE)
@@ -91,15 +125,18 @@ def run(args: argparse.Namespace) -> int:
     out = Path(args.out)
     options = engine.InferOptions(
         mode=mode, reset_every=args.reset_every, flip_pp=not args.no_flip_pp, pictures=args.pictures,
-        video=out / f"overlay.{args.video_format}" if args.video else None, ply=args.ply,
+        video=out / video_name if video_name else None, ply=args.ply,
         ascii_ply=args.ascii_ply, progress=not args.quiet,
         compression=None if args.h5_compression == "none" else args.h5_compression,
         attrs={"checkpoint": str(record.path.resolve()), "checkpoint_sha256": record.sha256, "preset": preset,
                "mmsf_version": mmsf.__version__},
     )
-    result = engine.run_inference(model, source, out, hw=hw, device=device, intrinsics=args.intrinsics,
-                                  calib=args.calib, options=options)
+    with sigterm_raises():  # a terminated run removes its temporary files like an interrupted one
+        result = engine.run_inference(model, source, out, hw=hw, device=device, intrinsics=args.intrinsics,
+                                      calib=args.calib, options=options)
     if not args.quiet:
-        print(f"infer ({mode}): {result.frames_out} of {result.frames_in} frame(s) -> {result.path} "
+        short = (f", the input announced {source.total}" if source.total is not None
+                 and result.frames_in < source.total else "")
+        print(f"infer ({mode}): {result.frames_out} of {result.frames_in} frame(s){short} -> {result.path} "
               f"({result.frames_in / max(result.seconds, 1e-9):.1f} frames/s)")
     return 0

@@ -338,6 +338,8 @@ def evaluate_model(model: torch.nn.Module, batches, *, device: torch.device, fli
         if on_batch is not None:
             on_batch(batch)
         count = len(batch.keys) if max_samples is None else min(len(batch.keys), max_samples - seen)
+        if batch.gt is None:
+            raise ValueError(f"sample {batch.keys[0]}: no ground truth (not a KITTI 2015 shard set?)")
         gts = [frame_gt(batch.gt, b) for b in range(count)]
         for b, pred in enumerate(predict_batch(model, batch, flip_pp=flip_pp)[:count]):
             acc.add(gt=gts[b], pred=pred, fx=float(batch.gt.k[b, 0, 0]))

@@ -6,7 +6,6 @@ Kept apart from the pure metric code so that the metric never imports the model 
 
 from __future__ import annotations
 
-import json
 import logging
 from pathlib import Path
 
@@ -14,7 +13,7 @@ import torch
 
 from mmsf.data.loading.config import LoaderConfig
 from mmsf.data.loading.loader import make_loader
-from mmsf.data.shards.index import INDEX_NAME, shard_urls
+from mmsf.data.shards.index import INDEX_NAME, read_index, shard_urls
 from mmsf.models.checkpoint import CheckpointRecord, read_record, stored_config
 from mmsf.utils.io import file_sha256
 
@@ -22,12 +21,39 @@ log = logging.getLogger(__name__)
 # sections of a stored experiment config whose loader settings give the evaluation resolution,
 # in order of preference (validation data is never augmented or cropped)
 _LOADER_SECTIONS = ("val_data", "kitti_data", "train_data", "raw_data")
+# the member every sample with KITTI 2015 ground truth holds (``mmsf.data.loading.decode``), and the shard
+# kinds written without any (index.json "kind")
+GT_MEMBER = "disp_occ_0.png"
+NO_GT_KINDS = {"kitti_raw": "KITTI raw clips, mmsf shard", "wsvd": "stereo video clips, mmsf curate-wsvd"}
 
 
 def load_model(checkpoint: str | Path, device: torch.device) -> tuple[torch.nn.Module, CheckpointRecord]:
     """Read ``checkpoint`` once; return its network (eval mode, on ``device``) and its record."""
     record = read_record(checkpoint)
     return record.build_model().to(device).eval(), record
+
+
+def non_finite_tensors(model: torch.nn.Module) -> list[str]:
+    """Names of the floating-point parameters and buffers of ``model`` holding a NaN or inf."""
+    tensors = [*model.named_parameters(), *model.named_buffers()]
+    return [name for name, t in tensors if t.is_floating_point() and not bool(torch.isfinite(t).all())]
+
+
+def describe_non_finite(model: torch.nn.Module, checkpoint: str | Path) -> str | None:
+    """``"<checkpoint>: non-finite weights in N tensor(s) (names)"``, or None when every weight is finite."""
+    bad = non_finite_tensors(model)
+    if not bad:
+        return None
+    names = ", ".join(bad[:5]) + (f", ... ({len(bad) - 5} more)" if len(bad) > 5 else "")
+    return f"{checkpoint}: non-finite weights (NaN/inf) in {len(bad)} tensor(s): {names}"
+
+
+def require_finite_weights(model: torch.nn.Module, checkpoint: str | Path, *, command: str) -> None:
+    """Refuse a network whose weights hold NaN/inf: it can only give non-finite maps, which a submission
+    stores as missing pixels and a picture as noise (ValueError naming the checkpoint and the tensors)."""
+    problem = describe_non_finite(model, checkpoint)
+    if problem is not None:
+        raise ValueError(f"{problem}; {command} refuses such a checkpoint (its outputs are NaN)")
 
 
 def _stored_loaders(extra: dict) -> list[tuple[str, dict]]:
@@ -65,6 +91,7 @@ def kitti_batches(data_dir: str | Path, *, hw: tuple[int, int], extra: dict | No
     Returns (iterable of ClipBatch, sha256 of the set's index.json).
     """
     data_dir = Path(data_dir)
+    ground_truth_index(data_dir)
     urls = shard_urls(data_dir)
     exact = next((bool(loader["exact_intrinsics"]) for _, loader in _stored_loaders(extra or {})
                   if "exact_intrinsics" in loader), True)
@@ -90,12 +117,28 @@ def kitti_batches(data_dir: str | Path, *, hw: tuple[int, int], extra: dict | No
     return make_loader(urls, cfg), file_sha256(data_dir / INDEX_NAME)
 
 
-def shard_frames(data_dir: str | Path) -> list[int]:
-    """The multiview frames a KITTI 2015 shard set holds, from its index.json (07..11 unless it was
-    written with ``--diagnostic-frames``)."""
-    path = Path(data_dir) / INDEX_NAME
+def ground_truth_index(data_dir: str | Path) -> dict:
+    """The validated index.json (``read_index``) of a shard set with KITTI 2015 ground truth; a set of
+    clips without GT (a raw or video clip set, e.g. ``shards/val`` given for ``shards/kitti2015_val``)
+    is a ValueError naming the folder and the kind its index.json gives."""
+    data_dir = Path(data_dir)
     try:
-        index = json.loads(path.read_text())
+        index = read_index(data_dir)
     except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: shard index not found") from None
-    return [int(f) for f in index.get("frames", (7, 8, 9, 10, 11))]
+        raise FileNotFoundError(f"{data_dir / INDEX_NAME}: shard index not found") from None
+    kind = index.get("kind")
+    members = [name for entry in index["shards"] for name in entry.get("member_crc32", {})]
+    has_gt = any(name.endswith(f".{GT_MEMBER}") for name in members) if members else kind not in NO_GT_KINDS
+    if kind in NO_GT_KINDS or not has_gt:
+        what = f"{kind!r} ({NO_GT_KINDS[kind]})" if kind in NO_GT_KINDS else repr(kind or "not given")
+        raise ValueError(f"{data_dir}: this shard set has no ground truth (index.json kind {what}, no "
+                         f"{GT_MEMBER} members); evaluation needs a KITTI 2015 set written by "
+                         f"mmsf shard-kitti2015")
+    return index
+
+
+def shard_frames(data_dir: str | Path) -> list[int]:
+    """The multiview frames a KITTI 2015 shard set holds, from its validated index.json (07..11 unless it
+    was written with ``--diagnostic-frames``); a set without ground truth is an error
+    (``ground_truth_index``)."""
+    return [int(f) for f in ground_truth_index(data_dir).get("frames", (7, 8, 9, 10, 11))]

@@ -7,6 +7,7 @@ runtime, diagnostics); this module wires the checkpoint, the data and the output
 
 from __future__ import annotations
 
+import logging
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -20,6 +21,8 @@ from mmsf.evaluation.metrics import format_table
 from mmsf.evaluation.report_tables import metrics_html
 from mmsf.inference.predictions_h5 import PredictionWriter
 from mmsf.utils.io import atomic_write_json, atomic_write_text
+
+log = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -69,6 +72,9 @@ def evaluate_checkpoint(checkpoint: str, data: str, out: str, *, device: torch.d
     """Score ``checkpoint`` on the shard set ``data``, write the metrics JSON ``out`` (atomically) and the
     extras ``options`` asks for; returns the summary written."""
     model, record = loading.load_model(checkpoint, device)
+    if (problem := loading.describe_non_finite(model, record.path)) is not None:
+        # scored all the same: every NaN estimate counts as an outlier (``non_finite_estimates``)
+        log.warning("%s; every estimate will be NaN and score as an outlier", problem)
     hw = loading.network_hw(record.extra, height=options.height, width=options.width, checkpoint=record.path)
     held = loading.shard_frames(data)
     diagnostics = options.diagnostics and len(held) > evaluator.CLIP_LENGTH
@@ -77,9 +83,6 @@ def evaluate_checkpoint(checkpoint: str, data: str, out: str, *, device: torch.d
     )
     state = {"runtime": None, "pictures": 0, "intrinsics": []}
     writer = None
-    if options.save_predictions:
-        writer = _prediction_writer(options.save_predictions, model=model, record=record, hw=hw,
-                                    options=options, data=data, index_sha=index_sha)
 
     def on_batch(batch) -> None:
         if state["runtime"] is None and options.runtime_repeats > 0:
@@ -98,6 +101,9 @@ def evaluate_checkpoint(checkpoint: str, data: str, out: str, *, device: torch.d
 
     progress = tqdm(desc="evaluate", unit="img", total=options.max_samples, disable=not options.progress)
     try:
+        if options.save_predictions:  # inside the try: a signal right after it was created removes it
+            writer = _prediction_writer(options.save_predictions, model=model, record=record, hw=hw,
+                                        options=options, data=data, index_sha=index_sha)
         acc = evaluator.evaluate_model(
             model, batches, device=device, flip_pp=options.flip_pp, max_samples=options.max_samples,
             diagnostics=diagnostics, on_batch=on_batch, on_prediction=on_prediction, progress=progress,

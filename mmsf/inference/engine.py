@@ -154,6 +154,7 @@ class _Post:
                  image_hw, baseline: float) -> None:
         self.h5_sink, self.pic_sink, self.k, self.k_orig = h5_sink, pic_sink, k, k_orig
         self.image_hw, self.baseline = image_hw, baseline
+        self.non_finite = 0  # pixels whose disparity is NaN/inf (recorded in the file, warned about)
 
     def __call__(self, item) -> None:
         index, name, image, result = item
@@ -165,6 +166,7 @@ class _Post:
             with torch.inference_mode():
                 stack = _result_maps(*result, self.k, self.image_hw, self.baseline).numpy()
         arrays = _split_maps(stack)
+        self.non_finite += int(arrays["disparity"].size - np.count_nonzero(np.isfinite(arrays["disparity"])))
         self.h5_sink.put({**arrays, "frame_names": name, "frame_index": index})
         if self.pic_sink is not None:
             self.pic_sink.put((index, name, image, arrays, self.k_orig))
@@ -246,8 +248,9 @@ def run_inference(model: torch.nn.Module, source: sources.FrameSource, out: Path
                 h5_sink = _Sink(writer.append, name="infer-h5")
                 pic_sink = _Sink(pictures, name="infer-pictures")
                 draw = options.pictures or options.video or options.ply
-                post = _Sink(_Post(h5_sink, pic_sink if draw else None, k=k_dev, k_orig=k_orig,
-                                   image_hw=image_hw, baseline=baseline), name="infer-post")
+                post_fn = _Post(h5_sink, pic_sink if draw else None, k=k_dev, k_orig=k_orig,
+                                image_hw=image_hw, baseline=baseline)
+                post = _Sink(post_fn, name="infer-post")
             frame = tensor.to(device, non_blocking=True).permute(2, 0, 1)[None].float().div_(255.0)
             frame = sources.resize_frame(frame, hw)
             with torch.inference_mode():
@@ -269,6 +272,7 @@ def run_inference(model: torch.nn.Module, source: sources.FrameSource, out: Path
             progress.update(1)
         for sink in (post, h5_sink, pic_sink):
             sink.close()
+        _record_counts(writer, source, frames_in=frames_in, non_finite=post_fn.non_finite)
         ok = True
     finally:
         progress.close()
@@ -284,6 +288,17 @@ def run_inference(model: torch.nn.Module, source: sources.FrameSource, out: Path
     path = writer.close()
     return InferResult(path=path, frames_in=frames_in, frames_out=frames_out,
                        seconds=time.perf_counter() - start)
+
+
+def _record_counts(writer, source: sources.FrameSource, *, frames_in: int, non_finite: int) -> None:
+    """Store in the file's attributes what a user would otherwise not see: the frames read against the
+    count the input announced (a video that ends early is warned about by ``sources``), and NaN/inf
+    estimates (warned about here)."""
+    if non_finite:
+        log.warning("%s: %d pixel(s) with a non-finite (NaN/inf) disparity, stored as NaN and not valid",
+                    writer.path, non_finite)
+    writer.update_attrs({"frames_read": frames_in, "frames_expected": -1 if source.total is None
+                         else source.total, "non_finite_pixels": non_finite})
 
 
 def _to_tensor(image: np.ndarray, pin: bool) -> torch.Tensor:

@@ -21,9 +21,11 @@ a str becomes a string dataset, an int an int64 dataset. Reading needs nothing b
         names = f["frame_names"].asstr()[:]     # source frames
         k = f.attrs["intrinsics"]               # (3, 3) at the image resolution
 
-Crash safety: the writer works on a temporary file next to the target (``.NAME.<random>.tmp``), flushes
-after every frame and renames it to the final name in ``close()``. A run killed midway therefore leaves
-no file under the final name (and a temporary file with the frames completed so far).
+Crash safety: the writer works on a temporary file next to the target (``.NAME.<pid>.<origin>.<random>.tmp``,
+``mmsf.utils.liveness``), flushes after every frame and renames it to the final name in ``close()``. A run
+killed midway therefore leaves no file under the final name (and a temporary file with the frames
+completed so far); the next writer of that name removes the temporary files whose process is provably
+gone (same host, boot and PID namespace), never one of a live or foreign writer.
 
 Speed: each frame's chunks are compressed with ``zlib`` in a thread pool (zlib releases the GIL) and
 written with ``write_direct_chunk``; the bytes are exactly what HDF5's own shuffle + deflate filters
@@ -34,7 +36,9 @@ from __future__ import annotations
 
 import contextlib
 import json
+import logging
 import os
+import re
 import tempfile
 import zlib
 from concurrent.futures import ThreadPoolExecutor
@@ -44,7 +48,10 @@ from typing import Any
 import h5py
 import numpy as np
 
+from mmsf.utils.liveness import holder_is_gone, holder_token
 from mmsf.utils.threads import usable_cores
+
+log = logging.getLogger(__name__)
 
 FORMAT = "mmsf-predictions"
 FORMAT_VERSION = 1
@@ -77,6 +84,23 @@ def _attr_value(name: str, value: Any):
     raise TypeError(f"attribute {name!r}: cannot store a {type(value).__name__} in HDF5")
 
 
+def remove_stale_temporaries(path: str | os.PathLike) -> list[Path]:
+    """Remove the temporary files of killed writers of ``path`` (``.NAME.<pid>.<origin>.*.tmp`` whose
+    holder is gone, ``holder_is_gone``); returns what was removed."""
+    path = Path(path)
+    pattern = re.compile(rf"\.{re.escape(path.name)}\.(\d+)\.([0-9a-f]{{12}})\.[^/]*\.tmp")
+    removed = []
+    with contextlib.suppress(FileNotFoundError):
+        for entry in path.parent.iterdir():
+            match = pattern.fullmatch(entry.name)
+            if match and holder_is_gone(int(match.group(1)), match.group(2)):
+                with contextlib.suppress(FileNotFoundError):
+                    entry.unlink()
+                    removed.append(entry)
+                    log.info("%s: removed the temporary file of a killed run", entry)
+    return removed
+
+
 def _shuffle_deflate(array: np.ndarray, level: int) -> bytes:
     """Bytes of HDF5's shuffle filter followed by deflate (zlib format) on ``array``'s raw chunk."""
     data = np.ascontiguousarray(array)
@@ -106,22 +130,29 @@ class PredictionWriter:
         self._compression = compression
         self.path = Path(path)
         self.path.parent.mkdir(parents=True, exist_ok=True)
-        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.", suffix=".tmp", dir=self.path.parent)
-        os.close(fd)
-        self.tmp_path = Path(tmp)
+        remove_stale_temporaries(self.path)
         self._level = compression_level
         if threads is None:
             threads = min(4, max(1, usable_cores() - 1))
         self._pool = ThreadPoolExecutor(max_workers=max(1, threads), thread_name_prefix="h5io")
-        self._file = h5py.File(self.tmp_path, "w")
-        self._file.attrs["format"] = FORMAT
-        self._file.attrs["format_version"] = FORMAT_VERSION
+        self._file = None
         self._keys: dict[str, str] | None = None  # dataset name -> "array" | "str" | "int"
         self._datasets: dict[str, h5py.Dataset] = {}  # open handles (a lookup by name costs ~30 us)
         self._hw: tuple[int, int] | None = None  # frame size of the chunks
         self._dtypes: dict[str, np.dtype] = {}  # stored dtype of each map
         self.frames = 0
-        self.update_attrs(attrs or {})
+        fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.{holder_token()}.", suffix=".tmp",
+                                   dir=self.path.parent)
+        self.tmp_path = Path(tmp)
+        try:  # an error or signal before the caller holds the writer must not leave the file behind
+            os.close(fd)
+            self._file = h5py.File(self.tmp_path, "w")
+            self._file.attrs["format"] = FORMAT
+            self._file.attrs["format_version"] = FORMAT_VERSION
+            self.update_attrs(attrs or {})
+        except BaseException:
+            self.abort()
+            raise
 
     # -- public API -------------------------------------------------------------------------------------
     def update_attrs(self, attrs: dict) -> None:
@@ -180,7 +211,7 @@ class PredictionWriter:
             with contextlib.suppress(Exception):
                 self._file.close()
             self._file = None
-            self._pool.shutdown()
+        self._pool.shutdown()
         with contextlib.suppress(FileNotFoundError):
             self.tmp_path.unlink()
 

@@ -16,7 +16,7 @@ import torch
 import torch.nn.functional as F
 
 from mmsf import geometry
-from mmsf.data.formats.kitti_raw import parse_calib_cam_to_cam, read_image
+from mmsf.data.formats.kitti_raw import MAX_PIXELS, parse_calib_cam_to_cam, read_image
 from mmsf.evaluation import loading
 from mmsf.models.checkpoint import CheckpointRecord
 
@@ -76,14 +76,16 @@ def list_frames(source: str) -> tuple[list[Path] | None, Path | None]:
     raise FileNotFoundError(f"{source}: no such folder, pattern or video file")
 
 
-def open_source(source: str, *, min_frames: int = WINDOW) -> FrameSource:
+def open_source(source: str, *, min_frames: int = WINDOW, max_pixels: int = MAX_PIXELS) -> FrameSource:
     """Open an image folder, glob or video (any container cv2 reads). Errors name the input: a missing
-    source, an unreadable frame, a frame whose size differs from the first, fewer than ``min_frames``."""
+    source, an unreadable frame, a frame whose size differs from the first, fewer than ``min_frames``, a
+    frame of more than ``max_pixels`` (checked on the image header or the video's stream info, before
+    decoding). A video that ends before the frame count its container gives is a warning."""
     files, video = list_frames(source)
     if files is not None:
         if len(files) < min_frames:
             raise ValueError(f"{source}: found {len(files)} frame(s), need at least {min_frames}")
-        named = ((p.name, read_image(p)) for p in files)
+        named = ((p.name, read_image(p, max_pixels=max_pixels)) for p in files)
         out = FrameSource(source, iter(()), len(files), None, False, min_frames)
         out.frames = _same_size(named, out)
         return out
@@ -92,6 +94,11 @@ def open_source(source: str, *, min_frames: int = WINDOW) -> FrameSource:
         raise ValueError(f"{video}: cannot open as a video (and it is not an image folder or pattern)")
     total = int(capture.get(cv2.CAP_PROP_FRAME_COUNT)) or None
     fps = float(capture.get(cv2.CAP_PROP_FPS)) or None
+    width, height = int(capture.get(cv2.CAP_PROP_FRAME_WIDTH)), int(capture.get(cv2.CAP_PROP_FRAME_HEIGHT))
+    if width * height > max_pixels:
+        capture.release()
+        raise ValueError(f"{video}: {width}x{height} px frames ({width * height / 1e6:.1f} MP) are more than "
+                         f"the {max_pixels / 1e6:g} MP a frame may have; refusing to decode them")
     if total is not None and total < min_frames:
         capture.release()
         raise ValueError(f"{video}: found {total} frame(s), need at least {min_frames}")
@@ -107,6 +114,9 @@ def open_source(source: str, *, min_frames: int = WINDOW) -> FrameSource:
                 index += 1
         finally:
             capture.release()
+        if total is not None and index < total:
+            log.warning("%s: the video ended after %d of the %d frames its container announces "
+                        "(truncated or damaged?)", video, index, total)
 
     out = FrameSource(str(video), iter(()), total, fps, True, min_frames)
     out.frames = _same_size(frames(), out)
@@ -144,17 +154,42 @@ def windows(frames: Iterator[tuple[str, np.ndarray]], *, source: str) -> Iterato
         raise ValueError(f"{source}: found {count} frame(s), need at least {WINDOW}")
 
 
-def check_intrinsics(k: np.ndarray, *, what: str) -> np.ndarray:
-    """``k`` (3, 3) with finite, positive fx, fy, cx, cy, or a ValueError naming ``what``."""
+# Sane pinhole intrinsics relative to the image (W, H): a focal length between 0.05 and 100 image widths
+# (fields of view of ~170 deg down to ~0.6 deg; KITTI's is 0.58 W) and a principal point no farther than
+# half the image outside it. Anything else is a typo (a missing comma, a value in metres or in
+# normalised units) that would give depth and scene flow off by orders of magnitude.
+FOCAL_RANGE = (0.05, 100.0)
+PRINCIPAL_MARGIN = 0.5
+
+
+def check_intrinsics(k: np.ndarray, *, what: str, image_hw: tuple[int, int] | None = None) -> np.ndarray:
+    """``k`` (3, 3) with finite, positive fx, fy, cx, cy and, given ``image_hw`` = (H, W), focal lengths
+    and a principal point in the ranges above; else a ValueError naming ``what``."""
     fx, fy, cx, cy = float(k[0, 0]), float(k[1, 1]), float(k[0, 2]), float(k[1, 2])
     values = {"fx": fx, "fy": fy, "cx": cx, "cy": cy}
     bad = [f"{n}={v}" for n, v in values.items() if not math.isfinite(v) or v <= 0]
     if bad:
         raise ValueError(f"{what}: intrinsics must be finite and positive, got {', '.join(bad)}")
+    if image_hw is None:
+        return k
+    height, width = image_hw
+    size = max(height, width)
+    lo, hi = FOCAL_RANGE[0] * size, FOCAL_RANGE[1] * size
+    bad = [f"{n}={v:g}" for n, v in (("fx", fx), ("fy", fy)) if not lo <= v <= hi]
+    if bad:
+        raise ValueError(f"{what}: {', '.join(bad)} px is not a focal length for {width}x{height} px images "
+                         f"(expected {lo:g}..{hi:g} px, {FOCAL_RANGE[0]:g}..{FOCAL_RANGE[1]:g} x the larger "
+                         f"side)")
+    bad = [f"{n}={v:g}" for n, v, extent in (("cx", cx, width), ("cy", cy, height))
+           if not -PRINCIPAL_MARGIN * extent <= v <= (1 + PRINCIPAL_MARGIN) * extent]
+    if bad:
+        raise ValueError(f"{what}: principal point {', '.join(bad)} px lies far outside the "
+                         f"{width}x{height} px images (expected within half an image of them)")
     return k
 
 
-def resolve_intrinsics(*, intrinsics: str | None, calib: str | None, image_hw: tuple[int, int]) -> np.ndarray:
+def resolve_intrinsics(*, intrinsics: str | None, calib: str | None,
+                       image_hw: tuple[int, int] | None) -> np.ndarray:
     """K (3, 3) float64 valid at ``image_hw`` = (H, W) from ``fx,fy,cx,cy``, a KITTI calib file (rescaled
     when its image size differs) or, failing both, KITTI-like defaults (with a warning)."""
     if intrinsics and calib:
@@ -165,7 +200,7 @@ def resolve_intrinsics(*, intrinsics: str | None, calib: str | None, image_hw: t
         except ValueError:
             raise ValueError(f"--intrinsics {intrinsics!r}: expected four numbers fx,fy,cx,cy") from None
         k = np.array([[fx, 0, cx], [0, fy, cy], [0, 0, 1]], dtype=np.float64)
-        return check_intrinsics(k, what=f"--intrinsics {intrinsics!r}")
+        return check_intrinsics(k, what=f"--intrinsics {intrinsics!r}", image_hw=image_hw)
     if calib:
         cal = parse_calib_cam_to_cam(calib)
         calib_hw = (int(cal.image_size[1]), int(cal.image_size[0]))
@@ -173,7 +208,7 @@ def resolve_intrinsics(*, intrinsics: str | None, calib: str | None, image_hw: t
         if calib_hw != tuple(image_hw):
             log.warning("%s: calibration is for %s, images are %s; rescaling K", calib, calib_hw, image_hw)
             k = np.asarray(geometry.resize_intrinsics(k, calib_hw, tuple(image_hw)), dtype=np.float64)
-        return check_intrinsics(k, what=f"--calib {calib}")
+        return check_intrinsics(k, what=f"--calib {calib}", image_hw=image_hw)
     height, width = image_hw
     fx = DEFAULT_FX_PER_WIDTH * width
     log.warning(

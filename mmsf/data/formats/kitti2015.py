@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from mmsf.data.formats.image_header import check_image_size
 from mmsf.utils.io import atomic_write_bytes
 
 GT_NAMES = ("disp_occ_0", "disp_occ_1", "disp_noc_0", "disp_noc_1", "flow_occ", "flow_noc", "obj_map")
@@ -46,6 +47,7 @@ def _encode_png(arr: np.ndarray, name: str) -> bytes:
 def _decode_u16(data: bytes, name: str, channels: int) -> np.ndarray:
     if not data:
         raise ValueError(f"{name}: empty file")
+    check_image_size(data, name)  # a hostile submission must not make the decoder allocate GBs
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ValueError(f"{name}: cannot decode PNG (truncated or not a PNG)")
@@ -116,6 +118,7 @@ def decode_obj_map(data: bytes, name: str) -> np.ndarray:
     """obj_map PNG bytes to a uint8 ``(H, W)`` map (8- or 16-bit files accepted)."""
     if not data:
         raise ValueError(f"{name}: empty file")
+    check_image_size(data, name)  # a hostile submission must not make the decoder allocate GBs
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ValueError(f"{name}: cannot decode PNG (truncated or not a PNG)")

@@ -22,7 +22,8 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from mmsf.utils.io import atomic_write_text, read_lines
+from mmsf.data.formats.image_header import MAX_PIXELS, check_image_size
+from mmsf.utils.io import atomic_write_text, read_bounded, read_lines
 
 DRIVE_RE = re.compile(r"^(\d{4}_\d{2}_\d{2})_drive_(\d{4})_sync$")
 FRAME_RE = re.compile(r"^(\d{10})\.(png|jpg)$")
@@ -126,11 +127,12 @@ def read_timestamps(path: str | Path) -> list[str]:
     return read_lines(path, what="timestamps file")
 
 
-def decode_image_bgr(data: bytes, name: str) -> np.ndarray:
-    """Decode PNG/JPEG bytes to uint8 BGR ``(H, W, 3)`` (gray / BGRA converted); a bad image raises
-    ValueError naming ``name``."""
+def decode_image_bgr(data: bytes, name: str, *, max_pixels: int | None = MAX_PIXELS) -> np.ndarray:
+    """Decode PNG/JPEG bytes to uint8 BGR ``(H, W, 3)`` (gray / BGRA converted); a bad image, or one of
+    more than ``max_pixels`` (None: no limit) by its header, raises ValueError naming ``name``."""
     if not data:
         raise ValueError(f"{name}: empty image file")
+    check_image_size(data, name, max_pixels=max_pixels)
     img = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_UNCHANGED)
     if img is None:
         raise ValueError(f"{name}: cannot decode image (truncated or not a PNG/JPEG)")
@@ -143,18 +145,23 @@ def decode_image_bgr(data: bytes, name: str) -> np.ndarray:
     return img
 
 
-def decode_image(data: bytes, name: str) -> np.ndarray:
-    """Decode PNG/JPEG bytes to uint8 RGB ``(H, W, 3)``; a bad image raises naming ``name``."""
-    return cv2.cvtColor(decode_image_bgr(data, name), cv2.COLOR_BGR2RGB)
+def decode_image(data: bytes, name: str, *, max_pixels: int | None = MAX_PIXELS) -> np.ndarray:
+    """Decode PNG/JPEG bytes to uint8 RGB ``(H, W, 3)``; a bad or oversized image raises naming ``name``."""
+    return cv2.cvtColor(decode_image_bgr(data, name, max_pixels=max_pixels), cv2.COLOR_BGR2RGB)
 
 
-def read_image(path: str | Path) -> np.ndarray:
+def read_image(path: str | Path, *, max_pixels: int | None = MAX_PIXELS) -> np.ndarray:
+    """The RGB uint8 image at ``path``, its size checked on the header first (``decode_image``); only a
+    regular file is read, of at most 8 bytes per allowed pixel (an uncompressed 16-bit RGBA image)."""
     path = Path(path)
-    try:
-        data = path.read_bytes()
-    except FileNotFoundError:
-        raise FileNotFoundError(f"{path}: image not found") from None
-    return decode_image(data, str(path))
+    if max_pixels is None:
+        try:
+            data = path.read_bytes()
+        except FileNotFoundError:
+            raise FileNotFoundError(f"{path}: image not found") from None
+    else:
+        data = read_bounded(path, max_bytes=8 * max_pixels + (1 << 20), what="image")
+    return decode_image(data, str(path), max_pixels=max_pixels)
 
 
 @dataclass(frozen=True)
