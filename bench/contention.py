@@ -5,8 +5,8 @@ in worker processes and reports the median time per forward. Side by side in one
 
 * ``torch default``: OMP_WAIT_POLICY unset, 2 threads per process (torch's choice on 2 cores);
 * ``mmsf``: OMP_WAIT_POLICY=PASSIVE (set by the ``mmsf`` command line) and 2 threads per process;
-* ``mmsf auto``: PASSIVE and the thread count ``mmsf train`` picks (the cores not busy at start),
-  the second process starting while the first runs.
+* ``mmsf auto``: PASSIVE and the thread count ``mmsf train --threads auto`` picks (the cores not busy
+  at start), the second process starting while the first runs.
 
 For each, one process alone and then two at once; the printed slowdown is (time with two at once) /
 (time alone). Two processes on 2 cores should at best halve throughput (slowdown 2.0).
@@ -70,14 +70,14 @@ def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=12.0, help="timed seconds per worker")
     parser.add_argument("--size", default="64x208")
-    parser.add_argument("--threads", type=int, default=None, help=argparse.SUPPRESS)
+    parser.add_argument("--threads", default=None, help=argparse.SUPPRESS)  # a number or "auto"
     parser.add_argument("--worker", action="store_true", help=argparse.SUPPRESS)
     args = parser.parse_args()
     if args.worker:
         worker(args)
         return
     settings = [("torch default", None, 2), ("mmsf (PASSIVE, 2 threads)", "PASSIVE", 2),
-                ("mmsf auto (PASSIVE, free cores)", "PASSIVE", None)]
+                ("mmsf auto (PASSIVE, free cores)", "PASSIVE", "auto")]
     print(f"forward of a 5-frame clip at {args.size}, {os.cpu_count()} CPUs; median seconds per forward")
     rows = []
     for name, policy, threads in settings:

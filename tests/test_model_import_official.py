@@ -87,3 +87,16 @@ def test_refuses_files_weights_only_rejects(tmp_path):
         run_command([str(junk), "--out", str(tmp_path / "o.pt")])
     with pytest.raises(FileNotFoundError):
         run_command([str(tmp_path / "absent.ckpt"), "--out", str(tmp_path / "o.pt")])
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf")])
+def test_refuses_non_finite_weights_naming_the_tensor(tmp_path, official, bad):
+    state = released_state(official)
+    name = next(k for k in state if k.endswith("weight"))
+    state[name] = torch.full_like(state[name], bad)
+    save_released(tmp_path / "bad.ckpt", state)
+    n = state[name].numel()
+    with pytest.raises(ValueError, match=rf"bad\.ckpt: weight tensor {name.removeprefix('_model.')} \(mmsf: "
+                                         rf".*\) holds {n} of {n} non-finite"):
+        run_command([str(tmp_path / "bad.ckpt"), "--out", str(tmp_path / "out.ckpt")])
+    assert not (tmp_path / "out.ckpt").exists()

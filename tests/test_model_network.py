@@ -219,5 +219,5 @@ def test_sceneflow_init_scale_scales_only_the_scene_flow_output_layers():
         sf_scaled = scaled(frames, k).sceneflow_forward[0].abs().mean()
     assert sf_scaled < 0.5 * sf_plain  # the untrained scene flow starts smaller
     assert scaled.spec["overrides"] == {"sceneflow_init_scale": 0.1}
-    with pytest.raises(ValueError, match="sceneflow_init_scale must be > 0"):
+    with pytest.raises(ValueError, match="sceneflow_init_scale must be a finite number > 0"):
         build_model("mmsf", sceneflow_init_scale=0.0)

@@ -146,7 +146,6 @@ def test_lock_is_released_when_the_holder_dies(tmp_path):
         assert (tmp_path / ".lock").read_text().startswith(f"pid {os.getpid()} on ")
 
 
-
 def test_shard_kitti2015_and_curate_wsvd_refuse_a_user_folder_too(tmp_path, tmp_path_factory):
     from test_shard_fixtures import make_kitti2015_tree
     from wsvd_fixtures import TEST_CONFIG, synthetic_set

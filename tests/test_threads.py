@@ -72,3 +72,24 @@ def test_ddp_ranks_split_the_cores_evenly_whatever_the_load(monkeypatch):
         assert threads.configure_cpu_threads(3) == 3  # an explicit --threads still wins
     finally:
         torch.set_num_threads(before)
+
+
+def test_default_thread_count_ignores_the_machines_load():
+    """Two busy processes beside this one: the default is still every usable core (a count taken from the
+    load would make the same command train a different model on a busier day); ``auto`` opts in."""
+    import torch
+
+    busy = [subprocess.Popen([sys.executable, "-c", "while 1: pass"]) for _ in range(2)]
+    before = torch.get_num_threads()
+    try:
+        assert threads.configure_cpu_threads(None) == threads.usable_cores() == torch.get_num_threads()
+        assert 1 <= threads.choose_cpu_threads("auto") <= threads.usable_cores()
+        assert threads.choose_cpu_threads("3") == 3
+        for bad in ("0", "-2", "many", "1.5"):
+            with pytest.raises(ValueError, match="--threads must be"):
+                threads.choose_cpu_threads(bad)
+    finally:
+        torch.set_num_threads(before)
+        for proc in busy:
+            proc.kill()
+            proc.wait()

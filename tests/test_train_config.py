@@ -101,9 +101,19 @@ def test_wild_recipes_differ_from_their_references_only_in_the_in_the_wild_switc
 
 
 @pytest.mark.parametrize(("overrides", "message"), [
-    ({"disparity_normalization_mode": "median"}, "disparity_normalization_mode must be 'layer' or 'mean'"),
+    ({"disparity_normalization_mode": "median"},
+     r"disparity_normalization_mode must be one of \['layer', 'mean'\]"),
     ({"no_such_option": 1}, r"unknown model option\(s\) \['no_such_option'\]"),
     ({"convention_focal_per_width": -1}, "convention_focal_per_width must be None or > 0"),
+    ({"convention_focal_per_width": float("inf")}, "convention_focal_per_width must be None or > 0"),
+    # what a typo or a YAML special value would otherwise train (loss=nan) or crash (TypeError) with
+    ({"baseline": float("nan")}, "overrides: baseline must be a finite number > 0, got nan"),
+    ({"disparity_scale": float("inf")}, "overrides: disparity_scale must be a finite number > 0, got inf"),
+    ({"disparity_scale": -0.3}, "overrides: disparity_scale must be a finite number > 0, got -0.3"),
+    ({"sceneflow_init_scale": float("inf")}, "sceneflow_init_scale must be a finite number > 0, got inf"),
+    ({"max_displacement": 4.5}, "overrides: max_displacement must be an integer >= 0, got 4.5"),
+    ({"trunk_channels": ["32", 32, 24]}, r"trunk_channels must be a non-empty list of positive integers"),
+    ({"lstm": "yes"}, "overrides: lstm must be true or false, got 'yes'"),
 ])
 def test_bad_model_overrides_are_refused_at_load_naming_the_file(tmp_path, overrides, message):
     data = read_config(EXPERIMENTS / "wild_synthetic.yaml")

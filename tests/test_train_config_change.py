@@ -47,7 +47,8 @@ def data(tmp_path_factory) -> dict:
         "run": root / "run",
     }
     assert run_command("train", _args(data["a"], data["run"], data, "--max-steps", "2")) == 0
-    present = {"final.ckpt", "config.yaml", "train_log.jsonl", "tensorboard", "ranks", "checkpoints"}
+    present = {"final.ckpt", "config.yaml", "run.json", "train_log.jsonl", "tensorboard", "ranks",
+               "checkpoints"}
     assert {p.name for p in data["run"].iterdir()} == present
     assert (data["run"] / "checkpoints" / run_checkpoints.BEST).exists()
     return data

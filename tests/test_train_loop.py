@@ -17,6 +17,8 @@ from train_fixtures import (
 from mmsf.config import load_config
 from mmsf.models import load_checkpoint, read_checkpoint
 from mmsf.training.config import ExperimentConfig
+from mmsf.utils.io import read_json
+from mmsf.utils.threads import usable_cores
 
 torch.set_num_threads(1)  # the test machines are shared; threads only contend
 
@@ -118,6 +120,31 @@ def test_resumed_run_is_bit_identical_to_an_uninterrupted_one(tmp_path, shards):
     assert [r["step"] for r in log if r["event"] == "resume"] == [3]
     keys = [r["keys"] for r in read_log(tmp_path / "pieces" / "ranks" / "rank-000.jsonl")]
     assert keys == [r["keys"] for r in read_log(tmp_path / "straight" / "ranks" / "rank-000.jsonl")]
+    # the default thread count is the usable cores, whatever else runs on the machine; both runs record it
+    # and the resume reused it
+    for name in ("straight", "pieces"):
+        assert read_json(tmp_path / name / "run.json")["threads"] == usable_cores(), name
+    assert {r["threads"] for r in log if r["event"] in ("start", "resume")} == {usable_cores()}
+
+
+def test_resume_reuses_the_runs_thread_count_and_refuses_another(tmp_path, shards):
+    config = tiny_selfsup_config(tmp_path / "exp.yaml", total_steps=2, milestones=(1,), ckpt_interval=1,
+                                 val_interval=0)
+    out = tmp_path / "run"
+    assert _train(config, out, shards[:1] + (None,), "--threads", "1", "--max-steps", "1") == 0
+    assert read_json(out / "run.json")["threads"] == 1
+    with pytest.raises(ValueError, match=rf"{out / 'run.json'}: this run trains with 1 CPU threads, "
+                                         "--threads 2 would make the resumed run differ"):
+        _train(config, out, shards[:1] + (None,), "--threads", "2", "--resume")
+    with pytest.raises(ValueError, match="pass --resume to continue it"):  # and run.json is left alone
+        _train(config, out, shards[:1] + (None,), "--threads", "2")
+    assert read_json(out / "run.json")["threads"] == 1
+    torch.set_num_threads(2)
+    assert _train(config, out, shards[:1] + (None,), "--resume") == 0  # no --threads: the run's own count
+    assert torch.get_num_threads() == 1
+    log = read_log(out / "train_log.jsonl")
+    assert [(r["event"], r["threads"]) for r in log if r["event"] in ("start", "resume")] == [
+        ("start", 1), ("resume", 1)]
 
 
 def test_resume_without_checkpoint_starts_fresh_and_init_is_not_resume(tmp_path, shards):
@@ -238,6 +265,19 @@ def test_non_finite_steps_in_a_row_abort_the_run(tmp_path, shards, monkeypatch):
     assert not (tmp_path / "run" / "final.ckpt").exists()
     latest = read_checkpoint(tmp_path / "run" / "checkpoints" / "latest.ckpt")
     assert latest["step"] == 2 and latest["optimizer"]["state"] == {}  # no update was ever applied
+
+
+@pytest.mark.filterwarnings("ignore:Detected call of `lr_scheduler.step\\(\\)` before")
+def test_a_short_run_without_a_single_finite_update_fails(tmp_path, shards, monkeypatch):
+    import mmsf.training.self_supervised as loop
+
+    real = loop.selfsup_loss
+    monkeypatch.setattr(loop, "selfsup_loss", lambda **kwargs: (real(**kwargs)[0] * float("nan"), {}))
+    config = tiny_selfsup_config(tmp_path / "exp.yaml", total_steps=2, milestones=(1,), val_interval=0)
+    with pytest.raises(RuntimeError, match=r"every update of steps 1\.\.2 had a non-finite loss or "
+                                           "gradients, so none was applied"):
+        _train(config, tmp_path / "run", shards[:1] + (None,), "--threads", "1")
+    assert not (tmp_path / "run" / "final.ckpt").exists()
 
 
 def test_validation_without_clips_is_an_error(tmp_path, shards):

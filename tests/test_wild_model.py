@@ -55,7 +55,7 @@ def test_mean_mode_replaces_only_the_per_image_mean_of_the_logit():
     expected = logit.double() - logit.double().mean(dim=(1, 2, 3), keepdim=True) - 2.0
     assert torch.allclose(out, expected, atol=1e-3)
     assert is_up_to_scale(wild) and wild.spec["overrides"] == {"disparity_normalization_mode": "mean"}
-    with pytest.raises(ValueError, match="disparity_normalization_mode must be 'layer' or 'mean'"):
+    with pytest.raises(ValueError, match=r"disparity_normalization_mode must be one of \['layer', 'mean'\]"):
         build_model("wild", disparity_normalization_mode="median")
 
 

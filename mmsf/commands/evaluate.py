@@ -12,12 +12,14 @@ from __future__ import annotations
 
 import argparse
 
+from mmsf.commands.arg_types import positive_int
+
 
 def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     """Flags shared with ``export-kitti``."""
     parser.add_argument("--checkpoint", required=True, help="mmsf checkpoint (.ckpt)")
     parser.add_argument("--data", required=True, help="KITTI 2015-style shard set (index.json + tars)")
-    parser.add_argument("--max-samples", type=int, default=None, help="stop after N images")
+    parser.add_argument("--max-samples", type=positive_int, default=None, help="stop after N images")
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--no-flip-pp", action="store_true", help="skip the flip post-processing")
     parser.add_argument("--height", type=int, default=None, help="input height (default: from checkpoint)")

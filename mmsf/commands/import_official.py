@@ -40,6 +40,20 @@ def _load_released(path: Path) -> dict:
     raise ValueError(f"{path}: expected a dict with a 'state_dict' entry, got {type(content).__name__}")
 
 
+def _check_finite(state: dict, path: Path) -> None:
+    """Refuse weights with NaN or infinite entries (a damaged or diverged checkpoint): every prediction of
+    the imported model would be NaN."""
+    from mmsf.models.official import released_to_ours
+
+    released = {ours: name for name, ours in released_to_ours().items()}
+    for key, tensor in state.items():
+        if tensor.is_floating_point():
+            bad = int((~tensor.isfinite()).sum())
+            if bad:
+                raise ValueError(f"{path}: weight tensor {released.get(key, key)} (mmsf: {key}) holds {bad} "
+                                 f"of {tensor.numel()} non-finite values (NaN or inf); not imported")
+
+
 def run(args: argparse.Namespace) -> int:
     from mmsf.models.builder import build_model
     from mmsf.models.checkpoint import save_checkpoint
@@ -51,6 +65,7 @@ def run(args: argparse.Namespace) -> int:
         state = convert_state_dict(content["state_dict"], model.state_dict())
     except ValueError as exc:
         raise ValueError(f"{args.checkpoint}: {exc}") from None
+    _check_finite(state, args.checkpoint)
     model.load_state_dict(state, strict=True)
     extra = {"imported_from": str(args.checkpoint)}
     if type(content.get("epoch")) is int:

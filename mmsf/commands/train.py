@@ -30,8 +30,8 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
         default="error",
         help="with --resume, when OUT's latest checkpoint was written under a different experiment config: "
         "error = refuse, naming the keys that differ; restart = move the old run (checkpoints/, "
-        "config.yaml, train_log.jsonl, tensorboard/, ranks/, final.ckpt) to OUT/stale/<UTC time>-step<N>/ "
-        "and start at step 0",
+        "config.yaml, run.json, train_log.jsonl, tensorboard/, ranks/, final.ckpt) to "
+        "OUT/stale/<UTC time>-step<N>/ and start at step 0",
     )
     parser.add_argument(
         "--device",
@@ -41,9 +41,11 @@ def add_run_arguments(parser: argparse.ArgumentParser) -> None:
     )
     parser.add_argument(
         "--threads",
-        type=int,
         default=None,
-        help="torch CPU threads of this process (default: the cores not busy with other work at start)",
+        help="torch CPU threads of this process: a number, or 'auto' = the cores not busy with other work at "
+        "start (the model then depends on the machine's load). Default: every core this process may use "
+        "(split evenly between DDP ranks). Recorded in OUT/run.json; --resume reuses it (a different "
+        "number is refused)",
     )
     parser.add_argument(
         "--max-steps",
@@ -84,21 +86,25 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     )
 
 
-def apply_run_arguments(args: argparse.Namespace) -> None:
-    """Check the shared run-level flags and apply --threads."""
+def check_run_arguments(args: argparse.Namespace) -> None:
+    """Check the shared run-level flags (--threads is applied by ``settle_threads`` once OUT is held)."""
     if args.max_steps is not None and args.max_steps <= 0:
         raise ValueError(f"--max-steps must be positive, got {args.max_steps}")
-    from mmsf.utils.threads import configure_cpu_threads
+    from mmsf.utils.threads import parse_threads
 
-    configure_cpu_threads(args.threads)
+    parse_threads(args.threads)
 
 
 def settle_run_directory(args: argparse.Namespace, *, config, info) -> None:
-    """Apply --on-config-change to OUT before a resume (call on every rank, before training starts)."""
+    """Apply --on-config-change to OUT before a resume, then --threads (call on every rank, with OUT held,
+    before training starts)."""
+    from mmsf.training.run_folder import settle_threads
+
     if args.resume:
         from mmsf.training.fit import settle_config_change
 
         settle_config_change(args.out, config=config, info=info, on_config_change=args.on_config_change)
+    settle_threads(args.out, requested=args.threads, resume=args.resume, info=info)
 
 
 def offset_seeds(config, offset: int):
@@ -117,12 +123,14 @@ def run_experiment(args: argparse.Namespace, *, name: str, config_type: type, la
                    adjust: Callable[[Any], Any] | None = None) -> int:
     """What ``train`` and ``finetune`` share around their training function: the run-level flags, the
     experiment config (``config_type`` from --config), ``check`` (before any process group exists), the
-    process group, --on-config-change, then ``launch`` with the config, the process group and the
-    run-level flags (out_dir, resume, max_steps) -> the final checkpoint."""
+    process group, the lock of OUT (one writer per run folder), --on-config-change and --threads, then
+    ``launch`` with the config, the process group and the run-level flags (out_dir, resume, max_steps) ->
+    the final checkpoint."""
     from mmsf.config import load_config
     from mmsf.training.distributed import init_distributed, shutdown_distributed
+    from mmsf.training.run_folder import hold_run_folder
 
-    apply_run_arguments(args)
+    check_run_arguments(args)
     config = load_config(args.config, config_type)
     if adjust is not None:
         config = adjust(config)
@@ -130,9 +138,10 @@ def run_experiment(args: argparse.Namespace, *, name: str, config_type: type, la
         check()
     info = init_distributed(device_choice=args.device)
     try:
-        settle_run_directory(args, config=config, info=info)
-        final = launch(config=config, info=info, out_dir=args.out, resume=args.resume,
-                       max_steps=args.max_steps)
+        with hold_run_folder(args.out, info=info, what=f"mmsf {name}"):
+            settle_run_directory(args, config=config, info=info)
+            final = launch(config=config, info=info, out_dir=args.out, resume=args.resume,
+                           max_steps=args.max_steps)
     finally:
         shutdown_distributed()
     if info.is_main:

@@ -25,6 +25,7 @@ models/model_monosceneflow.py).
 from __future__ import annotations
 
 import copy
+import math
 from typing import Any
 
 import torch
@@ -92,6 +93,52 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+# The type of every preset value, checked for the presets and every override (a YAML `.nan`, a string
+# channel count or a fractional displacement would otherwise train a NaN model or fail deep in a module).
+_INTS = {"frames_per_step", "num_levels", "max_displacement"}
+_CHANNELS = {"encoder_channels", "trunk_channels", "head_channels"}
+_POSITIVE = {"disparity_scale", "baseline", "sceneflow_init_scale", "splat_metric_scale"}
+_FINITE = {"validity_threshold", "splat_metric_offset"}
+_BOOLS = {"lstm", "scale_splat_flow", "shared_cell_state", "keep_unused_lstm", "released_flip_intrinsics",
+          "disparity_normalization"}
+_CHOICES = {"propagation": ("forward", "backward", "none"), "validity": ("cosine", "learned", "none"),
+            "reset_scope": ("sample", "batch"), "disparity_normalization_mode": ("layer", "mean")}
+
+
+def _is_int(value: Any) -> bool:
+    return isinstance(value, int) and not isinstance(value, bool)
+
+
+def _is_finite(value: Any) -> bool:
+    return (_is_int(value) or isinstance(value, float)) and math.isfinite(value)
+
+
+def _value_problem(key: str, value: Any) -> str | None:
+    """What is wrong with ``value`` for the model option ``key`` (None: nothing)."""
+    if key in _INTS and not (_is_int(value) and value >= 0):
+        return "an integer >= 0"
+    if key in _CHANNELS and not (isinstance(value, list | tuple) and value
+                                 and all(_is_int(c) and c > 0 for c in value)):
+        return "a non-empty list of positive integers (channel counts)"
+    if key in _POSITIVE and not (_is_finite(value) and value > 0):
+        return "a finite number > 0"
+    if key in _FINITE and not _is_finite(value):
+        return "a finite number"
+    if key in _BOOLS and not isinstance(value, bool):
+        return "true or false"
+    if key in _CHOICES and value not in _CHOICES[key]:
+        return f"one of {list(_CHOICES[key])}"
+    return None  # convention_focal_per_width: checked with disparity_normalization in resolve_preset
+
+
+def check_model_values(values: dict[str, Any], *, where: str = "model option") -> None:
+    """Raise ValueError naming the first key of ``values`` whose value has the wrong type or range."""
+    for key, value in values.items():
+        problem = _value_problem(key, value)
+        if problem is not None:
+            raise ValueError(f"{where} {key} must be {problem}, got {value!r}")
+
+
 def resolve_preset(preset: str, overrides: dict[str, Any]) -> dict[str, Any]:
     """The preset's values with ``overrides`` applied; unknown presets or keys raise ValueError."""
     if preset not in PRESETS:
@@ -100,22 +147,17 @@ def resolve_preset(preset: str, overrides: dict[str, Any]) -> dict[str, Any]:
     unknown = sorted(set(overrides) - set(values))
     if unknown:
         raise ValueError(f"unknown model option(s) {unknown} for preset {preset!r}; valid: {sorted(values)}")
+    check_model_values(overrides, where="overrides:")
     for key, value in overrides.items():
         values[key] = tuple(value) if isinstance(values[key], tuple) else value
     if values["frames_per_step"] not in (2, 3):
         raise ValueError(f"frames_per_step must be 2 or 3, got {values['frames_per_step']}")
     if values["frames_per_step"] == 2 and values["lstm"]:
         raise ValueError("the two-frame model has no LSTM (set lstm=False)")
-    if not values["sceneflow_init_scale"] > 0:
-        raise ValueError(f"sceneflow_init_scale must be > 0, got {values['sceneflow_init_scale']!r}")
     focal = values["convention_focal_per_width"]
-    is_number = isinstance(focal, (int, float)) and not isinstance(focal, bool)
-    if focal is not None and not (values["disparity_normalization"] and is_number and focal > 0):
-        raise ValueError(f"convention_focal_per_width must be None or > 0, and only with "
+    if focal is not None and not (values["disparity_normalization"] and _is_finite(focal) and focal > 0):
+        raise ValueError(f"convention_focal_per_width must be None or > 0 (finite), and only with "
                          f"disparity_normalization (an up-to-scale model), got {focal!r}")
-    if values["disparity_normalization_mode"] not in ("layer", "mean"):
-        raise ValueError(f"disparity_normalization_mode must be 'layer' or 'mean', got "
-                         f"{values['disparity_normalization_mode']!r}")
     depth = len(values["encoder_channels"])
     if not 2 <= values["num_levels"] < depth:
         raise ValueError(f"num_levels must be in [2, {depth}), got {values['num_levels']}")

@@ -15,6 +15,7 @@ does not check CRCs; a truncated file fails in ``torch.load``. Reading uses ``we
 from __future__ import annotations
 
 import collections
+import errno
 import hashlib
 import io
 import os
@@ -27,7 +28,7 @@ import torch
 from torch import nn
 
 from mmsf.models.builder import build_model
-from mmsf.utils.io import atomic_path
+from mmsf.utils.io import atomic_write_bytes
 
 FORMAT = "mmsf-checkpoint"
 VERSION = 1
@@ -101,8 +102,16 @@ def save_checkpoint(
     content = {"format": FORMAT, "version": VERSION, "spec": spec,
                "state_dict": {k: v.detach().cpu() for k, v in model.state_dict().items()}, **extra}
     content["sha256"] = content_digest(content)
-    with atomic_path(path) as tmp:
-        torch.save(content, tmp)
+    # Serialised in memory, then written by plain file I/O: torch's zip writer reports a full disk as
+    # "enforce fail ... unexpected pos", without the path or the cause.
+    buffer = io.BytesIO()
+    torch.save(content, buffer)
+    try:
+        atomic_write_bytes(path, buffer.getbuffer())
+    except OSError as exc:
+        reason = "no space left on device" if exc.errno == errno.ENOSPC else (exc.strerror or str(exc))
+        raise OSError(exc.errno, f"{path}: cannot write the checkpoint ({buffer.tell()} bytes): {reason}; "
+                      "nothing was written under this name") from exc
 
 
 def _to_device(obj: Any, device) -> Any:

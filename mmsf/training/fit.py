@@ -39,10 +39,12 @@ MAX_CONSECUTIVE_SKIPS = 10  # non-finite gradients this many steps in a row: the
 CONFIG_CHANGE_POLICIES = ("error", "restart")
 CHECKPOINTS = "checkpoints"
 STALE = "stale"
-# What a run writes into its directory (this module, run_checkpoints.py, run_log.py, learning_curve.py).
-# checkpoints/ comes last: it is what makes the run resumable, so a crash part-way through moving leaves
-# it in place and the next start detects the change again and moves the rest.
-RUN_FILES = (run_checkpoints.FINAL, "config.yaml", TRAIN_LOG, CURVE_PNG, "tensorboard", "ranks", CHECKPOINTS)
+RUN_INFO = "run.json"  # the run's CPU thread count (mmsf.training.run_folder)
+# What a run writes into its directory (this module, run_checkpoints.py, run_log.py, learning_curve.py,
+# run_folder.py). checkpoints/ comes last: it is what makes the run resumable, so a crash part-way
+# through moving leaves it in place and the next start detects the change again and moves the rest.
+RUN_FILES = (run_checkpoints.FINAL, "config.yaml", RUN_INFO, TRAIN_LOG, CURVE_PNG, "tensorboard", "ranks",
+             CHECKPOINTS)
 
 
 def autocast(device: torch.device, enabled: bool):
@@ -75,7 +77,7 @@ def state_hash(model: nn.Module) -> str:
     return digest.hexdigest()
 
 
-def prepare_out_dir(out_dir: Path, *, resume: bool, info: DistInfo) -> None:
+def refuse_existing_run(out_dir: Path, *, resume: bool) -> None:
     """Refuse to overwrite an existing run unless resuming."""
     existing = [p for p in (out_dir / CHECKPOINTS / run_checkpoints.LATEST, out_dir / run_checkpoints.FINAL)
                 if p.exists()]
@@ -84,6 +86,11 @@ def prepare_out_dir(out_dir: Path, *, resume: bool, info: DistInfo) -> None:
             f"{out_dir}: already holds a run ({existing[0].name}); pass --resume to continue it "
             "or choose another --out"
         )
+
+
+def prepare_out_dir(out_dir: Path, *, resume: bool, info: DistInfo) -> None:
+    """Refuse to overwrite an existing run unless resuming; create ``out_dir``."""
+    refuse_existing_run(out_dir, resume=resume)
     if info.is_main:
         out_dir.mkdir(parents=True, exist_ok=True)
     barrier(info)
@@ -400,8 +407,10 @@ def fit(run: Run) -> Path:
         device=str(info.device),
         code_version=run_checkpoints.code_version(),
         stop_step=run.stop_step,
+        threads=torch.get_num_threads(),
     )
-    skips = 0
+    skips = applied_updates = 0
+    first_step = run.state.step
     meter = Meter()  # loss parts averaged over the log interval
     try:
         if run.state.step == 0:
@@ -411,6 +420,7 @@ def fit(run: Run) -> Path:
             lr = run.optimizer.param_groups[0]["lr"]  # the rate of this update (logged)
             values, output, applied = train_step(run, batch)
             skips = _check_skips(0 if applied else skips + 1, step=run.state.step, keys=batch.keys)
+            applied_updates += applied
             run.state.step += 1
             step, last = run.state.step, run.state.step == run.stop_step
             logger.sample_keys(step, batch.keys)
@@ -429,6 +439,10 @@ def fit(run: Run) -> Path:
             _learning_curve(run, logger, last=last)
             if _due(step, cfg.ckpt_interval) or last:
                 _save_latest(run, logger)
+        if run.state.step > first_step and not applied_updates:
+            # fewer steps than MAX_CONSECUTIVE_SKIPS, all skipped: this run learnt nothing
+            raise RuntimeError(f"every update of steps {first_step + 1}..{run.state.step} had a non-finite "
+                               "loss or gradients, so none was applied: training stopped, no final.ckpt")
         return _finish(run, logger)
     finally:
         logger.close()

@@ -17,7 +17,7 @@ from tqdm import tqdm
 
 from mmsf.data.loading.batch import ClipBatch
 from mmsf.data.loading.config import LoaderConfig
-from mmsf.data.loading.loader import make_loader
+from mmsf.data.loading.loader import make_loader, no_samples_message
 
 log = logging.getLogger(__name__)
 
@@ -27,6 +27,7 @@ class DataStream:
 
     def __init__(self, *, name: str, urls: list[str], config: LoaderConfig, show_progress: bool = True):
         self.name = name
+        self.urls = list(urls)
         self.loader = make_loader(urls, config)
         self.show_progress = show_progress
         self.epoch = 0
@@ -60,6 +61,9 @@ class DataStream:
                     )
         return iterator
 
+    def _empty_epoch(self) -> str:
+        return f"{self.name}: data epoch {self.epoch} yielded no clips: {no_samples_message(self.urls)}"
+
     def __iter__(self) -> DataStream:
         return self
 
@@ -69,11 +73,11 @@ class DataStream:
         batch = next(self._iterator, None)
         if batch is None:
             if self.consumed == 0:
-                raise RuntimeError(f"{self.name}: data epoch {self.epoch} yielded no clips")
+                raise RuntimeError(self._empty_epoch())
             self.epoch, self.consumed = self.epoch + 1, 0
             self._iterator = self._open()
             batch = next(self._iterator, None)
             if batch is None:
-                raise RuntimeError(f"{self.name}: data epoch {self.epoch} yielded no clips")
+                raise RuntimeError(self._empty_epoch())
         self.consumed += 1
         return batch

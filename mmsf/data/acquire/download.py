@@ -6,7 +6,7 @@ Folder written (``out_dir``)::
     out_dir/.partial/<name>.part    bytes received so far (resumed with an HTTP Range request)
     out_dir/sha256.tsv              name<TAB>sha256 recorded on the first good download, enforced after
     out_dir/download_report.json    per archive: bytes, sha256, attempts, resumed, seconds (the "done" file)
-    out_dir/.lock                   held (fcntl.flock) by the one run that writes here; a second waits
+    out_dir/.lock                   an flock held by the one run that writes here; a second waits
 
 Checks per archive: body length against Content-Length / Content-Range and the manifest size, a
 CRC-32 test of every zip member (inline while the bytes stream in, see ``zip_stream``, then
@@ -45,9 +45,10 @@ from mmsf.utils.liveness import exclusive_lock
 
 log = logging.getLogger(__name__)
 
+LOCK_NAME = ".lock"
+
 REPORT_NAME = "download_report.json"
 PARTIAL_DIR = ".partial"
-LOCK_NAME = ".lock"
 HTML_HINT = (
     "the server returned an HTML page (probably a login/registration page) instead of the archive; "
     "download the archive in a browser after logging in and put it in {out_dir}, "
@@ -385,11 +386,11 @@ class _Downloader:
 
 
 def folder_lock(out_dir: Path):
-    """Hold an exclusive lock on ``out_dir`` (``fcntl.flock`` of ``out_dir/.lock``) for the block.
+    """Hold an flock on ``out_dir/.lock`` for the block; a second download into the folder waits.
 
     Without it two downloads into one folder would write the same ``.partial/<name>.part`` and one would
     rename it while the other was still appending (a corrupt archive under its final name). A second run
-    waits here, then finds the first run's archives verified. The kernel drops the lock when the
+    waits here, then finds the first run's archives verified. The kernel drops the flock when the
     holder dies, so a killed run never leaves the folder locked.
     """
     return exclusive_lock(out_dir / LOCK_NAME, what="mmsf download")

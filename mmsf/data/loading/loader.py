@@ -176,6 +176,13 @@ def split_by_worker(urls: list[str], *, worker: int, num_workers: int) -> list[s
     return urls[worker::num_workers]
 
 
+def no_samples_message(urls: list[str]) -> str:
+    """The error of a shard set that yields no sample at all, naming (some of) its shards."""
+    shown = ", ".join(urls[:5]) + (f" and {len(urls) - 5} more" if len(urls) > 5 else "")
+    return (f"no sample in {len(urls)} shard(s): {shown} (each tar is empty, unreadable or holds no "
+            "member named key.ext, e.g. 000001.l0.png)")
+
+
 class ClipDataset(torch.utils.data.IterableDataset):
     """The per-worker pipeline; yields ``WorkerMessage``s.
 
@@ -221,8 +228,19 @@ class ClipDataset(torch.utils.data.IterableDataset):
                 raise LoaderError(f"{url}: unreadable shard ({exn})") from exn
             skipped.append({"url": url, "key": None, "reason": f"unreadable shard: {exn!r}"})
 
-        samples = reader.iter_samples(self._shards(worker, num_workers, rng), on_error=on_tar_error,
-                                      mark_errors=True)
+        # Shards opened since the last sample: once it holds every shard of a resampled (endless) draw,
+        # no shard can yield a sample (empty tars, or members without ``key.ext`` names) and the draw would
+        # spin forever without handing anything out.
+        drawn: set[str] = set()
+
+        def shards():
+            for url in self._shards(worker, num_workers, rng):
+                if cfg.resampled and len(drawn) == len(set(self.urls)):
+                    raise LoaderError(no_samples_message(sorted(drawn)))
+                drawn.add(url)
+                yield url
+
+        samples = reader.iter_samples(shards(), on_error=on_tar_error, mark_errors=True)
         if cfg.shuffle_buffer > 1:
             samples = shuffle_buffer(samples, bufsize=cfg.shuffle_buffer,
                                      initial=max(1, cfg.shuffle_buffer // 2), rng=rng)
@@ -235,6 +253,7 @@ class ClipDataset(torch.utils.data.IterableDataset):
         for sample in samples:
             decoded = []
             if sample is not None:  # None: iter_samples' mark after an unreadable tar
+                drawn.clear()
                 key, url = sample.get("__key__", "?"), sample.get("__url__", "?")
                 try:
                     decoded = decode_sample(sample, cfg, rng)
