@@ -13,6 +13,9 @@ shared machine's load drifts affect all alike); the ratios are per round, then t
   PNGs with ``--pictures``), no flip post-processing;
 * window: the same in window mode (5 encoder passes and 3 time steps per frame).
 
+Each is run in every precision of ``--precisions`` (default fp32 and, where the device has native bf16,
+bf16: the network under bf16 autocast as ``mmsf infer --precision bf16`` runs it), all in the same rounds.
+
 Targets: stream / bare >= 0.8, stream / window >= 2.5. Frames/s count input frames; on a short sequence
 window mode's 4 warm-up frames (no result before the 5th) flatter it, so the ratio per result frame is
 printed as well, and ``--frames 100`` gives the rate of a video.
@@ -21,6 +24,7 @@ printed as well, and ``--frames 100`` gives the rate of a video.
 from __future__ import annotations
 
 import argparse
+import copy
 import tempfile
 import time
 from pathlib import Path
@@ -36,6 +40,7 @@ from mmsf.models import build_model
 from mmsf.synth.render import render_image
 from mmsf.synth.scene import make_drive_scene
 from mmsf.utils.memory import keep_freed_memory
+from mmsf.utils.precision import device_supports_bf16, with_precision
 
 
 def write_sequence(folder: Path, *, frames: int, hw: tuple[int, int]) -> np.ndarray:
@@ -94,13 +99,18 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads on CPU")
     parser.add_argument("--pictures", action="store_true", help="also draw the panel PNG of every frame")
     parser.add_argument("--h5-compression", choices=("gzip", "lzf", "none"), default="gzip")
+    parser.add_argument("--precisions", default=None,
+                        help="comma-separated fp32,bf16 (default: both where the device has native bf16)")
     args = parser.parse_args()
     keep_freed_memory()  # as every mmsf command does (mmsf.utils.memory; bench/memory.py)
     device = torch.device(args.device)
     if device.type == "cpu":
         torch.set_num_threads(args.threads)
+    precisions = (args.precisions.split(",") if args.precisions
+                  else ["fp32", "bf16"] if device_supports_bf16(device) else ["fp32"])
     torch.manual_seed(0)
-    model = build_model(args.preset).to(device).eval()
+    base = build_model(args.preset).to(device).eval()
+    models = {p: with_precision(copy.deepcopy(base), device, p) for p in precisions}
     with tempfile.TemporaryDirectory(prefix="bench_infer_") as tmp:
         folder = Path(tmp) / "seq"
         folder.mkdir()
@@ -109,13 +119,14 @@ def main() -> None:
         compression = None if args.h5_compression == "none" else args.h5_compression
 
         def runs():
-            return {
-                "bare": lambda: bare_steps(model, folder, k, **common),
-                "stream": lambda: engine_run(model, folder, Path(tmp) / "s", k, mode="stream",
-                                             pictures=args.pictures, compression=compression, **common),
-                "window": lambda: engine_run(model, folder, Path(tmp) / "w", k, mode="window",
-                                             pictures=args.pictures, compression=compression, **common),
-            }
+            fns = {}
+            for p, model in models.items():
+                fns[f"{p} bare"] = lambda m=model: bare_steps(m, folder, k, **common)
+                for mode in ("stream", "window"):
+                    fns[f"{p} {mode}"] = lambda m=model, mode=mode, p=p: engine_run(
+                        m, folder, Path(tmp) / f"{p}-{mode}", k, mode=mode, pictures=args.pictures,
+                        compression=compression, **common)
+            return fns
 
         for fn in runs().values():  # warm-up
             fn()
@@ -125,22 +136,34 @@ def main() -> None:
             order = items if r % 2 == 0 else items[::-1]
             rounds.append({name: fn() for name, fn in order})
     n = args.frames
-    names = ("bare", "stream", "window")
-    fps = {name: sorted(n / rd[name] for rd in rounds)[len(rounds) // 2] for name in names}
-    vs_bare = sorted(rd["bare"] / rd["stream"] for rd in rounds)[len(rounds) // 2]
-    vs_window = sorted(rd["window"] / rd["stream"] for rd in rounds)[len(rounds) // 2]
+
+    def median(values):
+        values = sorted(values)
+        return values[len(values) // 2]
+
     where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu, {args.threads} thread(s)"
     setting = (f"{args.preset} at {args.size[0]}x{args.size[1]}, frames {args.image_size[0]}x"
                f"{args.image_size[1]}, {n} frames, {args.rounds} rounds, {where}, "
                f"pictures {'on' if args.pictures else 'off'}, predictions.h5 {args.h5_compression}")
     print(setting)
+    print(f"{'frames/s':24s}" + "".join(f"{p:>10s}" for p in precisions))
     for name in ("bare", "stream", "window"):
-        print(f"  {name:7s} {fps[name]:8.2f} frames/s")
-    print(f"  stream / bare time step: {vs_bare:.2f}x (target >= 0.8)")
-    print(f"  stream / window:         {vs_window:.2f}x (target >= 2.5)")
-    # per result: stream mode's first result comes with frame 3, window mode's with frame 5
-    per_result = vs_window * (n - 2) / (n - 4)
-    print(f"  stream / window, per result frame: {per_result:.2f}x ({n - 2} vs {n - 4} results)")
+        print(f"  {name:22s}" + "".join(f"{median(n / rd[f'{p} {name}'] for rd in rounds):10.2f}"
+                                        for p in precisions))
+    for p in precisions:
+        vs_bare = median(rd[f"{p} bare"] / rd[f"{p} stream"] for rd in rounds)
+        vs_window = median(rd[f"{p} window"] / rd[f"{p} stream"] for rd in rounds)
+        print(f"{p}: stream / bare time step: {vs_bare:.2f}x (target >= 0.8)")
+        print(f"{p}: stream / window:         {vs_window:.2f}x (target >= 2.5)")
+        # per result: stream mode's first result comes with frame 3, window mode's with frame 5
+        per_result = vs_window * (n - 2) / (n - 4)
+        print(f"{p}: stream / window, per result frame: {per_result:.2f}x ({n - 2} vs {n - 4} results)")
+    if "fp32" in precisions:
+        for p in precisions:
+            if p != "fp32":
+                for name in ("bare", "stream"):
+                    ratio = median(rd[f"fp32 {name}"] / rd[f"{p} {name}"] for rd in rounds)
+                    print(f"speed-up {p} / fp32, {name}: {ratio:.2f}x (median of per-round ratios)")
 
 
 if __name__ == "__main__":

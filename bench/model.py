@@ -1,18 +1,23 @@
-"""Benchmark the Multi-Mono-SF network: forward time per time step, parameters, peak memory, and the
-overhead ratio = model forward time / time of its convolutions alone on the same shapes.
+"""Benchmark the Multi-Mono-SF network in fp32 and bf16, side by side: forward time per clip and per time
+step, parameters, peak memory, and the overhead ratio = model forward time / time of its convolutions
+alone on the same shapes (in the same precision).
 
     .venv/bin/python bench/model.py                      # CPU default: 128x416, < 1 min
     .venv/bin/python bench/model.py --size 256x832       # the paper's resolution
     .venv/bin/python bench/model.py --preset official --profile
+    .venv/bin/python bench/model.py --precisions fp32    # one precision only
 
-On CUDA the model runs in channels_last under bf16 autocast (``--fp32`` to disable); ``--compile`` wraps
-it in torch.compile. Both timings come from the same run, side by side.
+bf16 is ``torch.autocast(dtype=torch.bfloat16)`` as ``--precision bf16`` runs it (``mmsf.utils.precision``);
+it is left out by default on a CPU without native bf16 (``avx512_bf16`` / ``amx_bf16``). On CUDA the bf16
+model also runs in channels_last (the trainer's CUDA setting); ``--compile`` wraps it in torch.compile.
+All timings come from the same rounds: per round every (precision, forward / convolutions) is run once in
+turn, so that a shared machine's load drifts affect all alike; ratios are taken per round, then the median.
 """
 
 from __future__ import annotations
 
 import argparse
-import contextlib
+import copy
 import resource
 import time
 
@@ -22,14 +27,12 @@ from torch import nn
 
 from mmsf.models import build_model
 from mmsf.utils.memory import keep_freed_memory
+from mmsf.utils.precision import autocast, device_supports_bf16
 
 
-def timed_pair(fn_a, fn_b, device: torch.device, repeats: int) -> tuple[float, float, float]:
-    """Median times of ``fn_a`` and ``fn_b`` and the median of their per-round ratio.
-
-    The two are run alternately (after one warm-up each) so that a shared machine's load drifts affect
-    both alike; the ratio of each round is taken before the median.
-    """
+def interleaved(fns: dict[str, object], device: torch.device, repeats: int) -> list[dict[str, float]]:
+    """Seconds of every ``fns`` entry per round: one warm-up each, then ``repeats`` rounds that run them
+    all in turn."""
     def once(fn):
         sync(device)
         start = time.perf_counter()
@@ -37,12 +40,14 @@ def timed_pair(fn_a, fn_b, device: torch.device, repeats: int) -> tuple[float, f
         sync(device)
         return time.perf_counter() - start
 
-    once(fn_a)
-    once(fn_b)
-    rounds = [(once(fn_a), once(fn_b)) for _ in range(repeats)]
-    a, b = zip(*rounds)
-    ratios = sorted(x / y for x, y in rounds)
-    return sorted(a)[len(a) // 2], sorted(b)[len(b) // 2], ratios[len(ratios) // 2]
+    for fn in fns.values():
+        once(fn)
+    return [{name: once(fn) for name, fn in fns.items()} for _ in range(repeats)]
+
+
+def median(values) -> float:
+    values = sorted(values)
+    return values[len(values) // 2]
 
 
 def record_convs(model: nn.Module, run) -> list[tuple[nn.Conv2d, torch.Size, torch.dtype, bool]]:
@@ -62,6 +67,22 @@ def record_convs(model: nn.Module, run) -> list[tuple[nn.Conv2d, torch.Size, tor
     return calls
 
 
+def conv_replay(model: nn.Module, forward, device: torch.device, cast):
+    """A function running the convolutions that ``forward()`` calls, on random inputs of the same shapes,
+    dtypes and memory formats, under ``cast`` (a fresh autocast context per call)."""
+    calls = record_convs(model, forward)
+    formats = {True: torch.channels_last, False: torch.contiguous_format}
+    inputs = [torch.randn(shape, device=device, dtype=dtype).contiguous(memory_format=formats[cl])
+              for _, shape, dtype, cl in calls]
+
+    def convs_only():
+        with torch.no_grad(), cast():
+            for (conv, *_), x in zip(calls, inputs):
+                conv(x)
+
+    return convs_only, len(calls)
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--preset", default="mmsf")
@@ -71,7 +92,8 @@ def main() -> None:
     parser.add_argument("--repeats", type=int, default=5)
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
-    parser.add_argument("--fp32", action="store_true", help="CUDA: no bf16 autocast / channels_last")
+    parser.add_argument("--precisions", default=None,
+                        help="comma-separated fp32,bf16 (default: both where the device has native bf16)")
     parser.add_argument("--compile", action="store_true", help="wrap the model in torch.compile")
     parser.add_argument("--profile", action="store_true", help="print the top operators by self time")
     args = parser.parse_args()
@@ -81,52 +103,69 @@ def main() -> None:
     if args.threads:
         torch.set_num_threads(args.threads)
     h, w = args.size or ((256, 832) if device.type == "cuda" else (128, 416))
+    native = device_supports_bf16(device)
+    precisions = args.precisions.split(",") if args.precisions else ["fp32", "bf16"] if native else ["fp32"]
     frames_per_clip = 2 if args.preset == "baseline_2frame" else args.frames
-    fast = device.type == "cuda" and not args.fp32
-    model = build_model(args.preset).eval().to(device)
-    if fast:
-        model = model.to(memory_format=torch.channels_last)
-    net = torch.compile(model) if args.compile else model
+    torch.manual_seed(0)
+    base = build_model(args.preset).eval().to(device)
     frames = torch.rand(1, frames_per_clip, 3, h, w, device=device)
     k = torch.tensor([[0.87 * w, 0.0, w / 2], [0.0, 2.8 * h, h / 2], [0.0, 0.0, 1.0]], device=device)[None]
-    autocast = torch.autocast("cuda", dtype=torch.bfloat16) if fast else contextlib.nullcontext()
     steps = frames_per_clip - (1 if args.preset == "baseline_2frame" else 2)
 
-    def forward():
-        with torch.no_grad(), autocast:
-            net(frames, k)
+    fns, conv_calls, forwards = {}, {}, {}
+    for precision in precisions:
+        model = base
+        if precision == "bf16" and device.type == "cuda":
+            model = copy.deepcopy(base).to(memory_format=torch.channels_last)
+        net = torch.compile(model) if args.compile else model
 
-    calls = record_convs(model, forward)
-    fmt = torch.channels_last
-    inputs = [torch.randn(shape, device=device, dtype=dtype).contiguous(memory_format=fmt if cl else
-                                                                         torch.contiguous_format)
-              for _, shape, dtype, cl in calls]
+        def cast(precision=precision):
+            return autocast(device, precision)
 
-    def convs_only():
-        with torch.no_grad(), autocast:
-            for (conv, *_), x in zip(calls, inputs):
-                conv(x)
+        def forward(net=net, cast=cast):
+            with torch.no_grad(), cast():
+                net(frames, k)
+
+        fns[f"{precision} forward"] = forwards[precision] = forward
+        fns[f"{precision} convs"], conv_calls[precision] = conv_replay(model, forward, device, cast)
 
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()
-    t_model, t_conv, ratio = timed_pair(forward, convs_only, device, args.repeats)
+    rounds = interleaved(fns, device, args.repeats)
     peak = (f"{torch.cuda.max_memory_allocated() / 2**20:.0f} MiB (CUDA allocated, incl. conv inputs)"
             if device.type == "cuda"
             else f"{resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024:.0f} MiB (process max RSS)")
-    params = sum(p.numel() for p in model.parameters())
+    params = sum(p.numel() for p in base.parameters())
     where = f"{device} ({torch.get_num_threads()} threads)" if device.type == "cpu" else str(device)
     print(f"device {where} | preset {args.preset} | input 1x{frames_per_clip}x3x{h}x{w} | "
-          f"{'bf16 autocast + channels_last' if fast else 'fp32'}{' + compile' if args.compile else ''}")
+          f"{args.repeats} interleaved rounds{' | compile' if args.compile else ''}"
+          f"{'' if native else ' | no native bf16 on this device'}")
     print(f"parameters          {params:,}")
-    print(f"forward per clip    {t_model * 1e3:8.1f} ms   ({steps} time steps)")
-    print(f"forward per step    {t_model / steps * 1e3:8.1f} ms")
-    print(f"convolutions only   {t_conv * 1e3:8.1f} ms   ({len(calls)} conv calls)")
-    print(f"overhead ratio      {ratio:8.2f}    (model / its convs, median of paired rounds; target <= 1.5)")
+    print(f"{'':20s}" + "".join(f"{p:>12s}" for p in precisions))
+
+    def row(label, values, fmt):
+        print(f"{label:20s}" + "".join(format(v, fmt).rjust(12) for v in values))
+
+    row("forward per clip ms", [median(r[f"{p} forward"] for r in rounds) * 1e3 for p in precisions], ".1f")
+    row("forward per step ms", [median(r[f"{p} forward"] for r in rounds) / steps * 1e3 for p in precisions],
+        ".1f")
+    row("convolutions ms", [median(r[f"{p} convs"] for r in rounds) * 1e3 for p in precisions], ".1f")
+    row("conv calls", [conv_calls[p] for p in precisions], "d")
+    row("overhead ratio", [median(r[f"{p} forward"] / r[f"{p} convs"] for r in rounds) for p in precisions],
+        ".2f")
+    if "fp32" in precisions and len(precisions) > 1:
+        for p in precisions:
+            if p != "fp32":
+                ratio = median(r["fp32 forward"] / r[f"{p} forward"] for r in rounds)
+                print(f"speed-up {p} / fp32  {ratio:.2f}x   (forward, median of per-round ratios)")
     print(f"peak memory         {peak}")
+    print("overhead ratio: model forward / its convolutions alone, per round, median")
     if args.profile:
-        with torch.profiler.profile() as prof:
-            forward()
-        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
+        for precision in precisions:
+            with torch.profiler.profile() as prof:
+                forwards[precision]()
+            print(f"--- {precision}")
+            print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=15))
 
 
 if __name__ == "__main__":

@@ -1,11 +1,16 @@
-"""Seconds per optimizer step of the training recipes at the synthetic recipe's resolution.
+"""Seconds per optimizer step of the training recipes at the synthetic recipe's resolution, in fp32 and
+bf16 (``run.amp: true``: autocast around the forward passes, as ``SelfSupStep`` runs it).
 
 Measures, side by side in one run on the same random clip: a self-supervised step (left pass with
 gradients + right-view pass under no_grad + loss + backward + Adam) and a fine-tuning step on a clip with
-ground truth (the same plus the flipped pass with gradients and the supervised terms); then the split of
-the self-supervised step into its parts (the same calls as ``SelfSupStep``, timed one by one).
+ground truth (the same plus the flipped pass with gradients and the supervised terms), each precision in
+turn within every round (ratios per round, then the median); then the split of the self-supervised step
+into its parts (the same calls as ``SelfSupStep``, timed one by one) per precision.
 
     .venv/bin/python bench/train_step.py [--steps 3] [--threads N] [--config EXPERIMENT.yaml]
+    .venv/bin/python bench/train_step.py --size 256x832 --precisions fp32,bf16
+
+bf16 is left out by default on a CPU without native bf16 (``mmsf.utils.precision``).
 """
 
 from __future__ import annotations
@@ -15,6 +20,7 @@ import time
 from pathlib import Path
 
 import torch
+from common import parse_size  # bench/common.py
 
 from mmsf.config import load_config
 from mmsf.data.loading.batch import ClipBatch, KittiGT
@@ -26,6 +32,7 @@ from mmsf.training.fit import as_float32
 from mmsf.training.self_supervised import SelfSupStep
 from mmsf.training.semi_supervised import FinetuneStep
 from mmsf.utils.memory import keep_freed_memory
+from mmsf.utils.precision import autocast, cpu_supports_bf16
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -77,18 +84,31 @@ def optimizer_step(step_module, batch):
     return one
 
 
-def seconds_per_step(step_module, batch, steps: int) -> float:
-    one = optimizer_step(step_module, batch)
-    one()  # warm-up
-    start = time.perf_counter()
+def median(values) -> float:
+    values = sorted(values)
+    return values[len(values) // 2]
+
+
+def interleaved_steps(fns: dict, steps: int) -> list[dict[str, float]]:
+    """Seconds of one step of every ``fns`` entry (a function doing one step) per round: one warm-up
+    step each, then ``steps`` rounds that run them all in turn."""
+    for fn in fns.values():
+        fn()
+    rounds = []
     for _ in range(steps):
-        one()
-    return (time.perf_counter() - start) / steps
+        row = {}
+        for name, fn in fns.items():
+            start = time.perf_counter()
+            fn()
+            row[name] = time.perf_counter() - start
+        rounds.append(row)
+    return rounds
 
 
-def selfsup_split(model, loss_config, batch: ClipBatch, steps: int) -> dict[str, float]:
+def selfsup_split(model, loss_config, batch: ClipBatch, steps: int, precision: str) -> dict[str, float]:
     """Mean seconds of each part of a self-supervised step: left forward (with gradients), right-view
-    forward (no_grad), loss, backward, Adam update."""
+    forward (no_grad), both under ``precision``'s autocast, loss, backward, Adam update."""
+    device = batch.left.device
     optimizer = torch.optim.Adam(model.parameters(), lr=1e-5)
     parts: dict[str, float] = {}
 
@@ -102,8 +122,10 @@ def selfsup_split(model, loss_config, batch: ClipBatch, steps: int) -> dict[str,
         if i == 1:  # the first round is the warm-up
             parts.clear()
         optimizer.zero_grad(set_to_none=True)
-        output = timed("forward (left, with gradients)", lambda: as_float32(model(batch.left, batch.k_left)))
-        with torch.no_grad():
+        with autocast(device, precision):
+            output = timed("forward (left, with gradients)",
+                           lambda: as_float32(model(batch.left, batch.k_left)))
+        with torch.no_grad(), autocast(device, precision):
             right = timed("forward (right view, no_grad)",
                           lambda: flipped_forward(model, batch.right, batch.k_right))
         total, _ = timed("loss", lambda out=output, r=right: selfsup_loss(
@@ -118,33 +140,55 @@ def selfsup_split(model, loss_config, batch: ClipBatch, steps: int) -> dict[str,
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=ROOT / "configs/experiments/synthetic_selfsup.yaml")
-    parser.add_argument("--steps", type=int, default=3)
+    parser.add_argument("--size", type=parse_size, default=None, help="HxW (default: the recipe's)")
+    parser.add_argument("--steps", type=int, default=3, help="timed rounds (one step of each kind each)")
     parser.add_argument("--threads", type=int, default=None)
+    parser.add_argument("--precisions", default=None,
+                        help="comma-separated fp32,bf16 (default: both where the CPU has native bf16)")
+    parser.add_argument("--no-split", action="store_true", help="skip the split of the step into its parts")
     args = parser.parse_args()
     keep_freed_memory()  # as every mmsf command does (mmsf.utils.memory; bench/memory.py)
     if args.threads:
         torch.set_num_threads(args.threads)
+    precisions = (args.precisions.split(",") if args.precisions
+                  else ["fp32", "bf16"] if cpu_supports_bf16() else ["fp32"])
     cfg = load_config(args.config, ExperimentConfig)
-    h, w = cfg.train_data.height, cfg.train_data.width
+    h, w = args.size or (cfg.train_data.height, cfg.train_data.width)
     torch.manual_seed(0)
     model = build_model(cfg.model.preset, **cfg.model.overrides)
-    selfsup = seconds_per_step(
-        SelfSupStep(model, loss_config=cfg.loss, amp=False), clip(h, w, with_gt=False), args.steps
-    )
-    finetune = seconds_per_step(
-        FinetuneStep(model, loss_config=cfg.loss, finetune_config=FinetuneLossConfig(), amp=False),
-        clip(h, w, with_gt=True),
-        args.steps,
-    )
-    print(f"{h}x{w}, preset {cfg.model.preset}, {torch.get_num_threads()} threads, {args.steps} timed steps")
-    print(f"self-supervised step: {selfsup:.3f} s ({1 / selfsup:.2f} steps/s)")
-    print(f"fine-tuning step (KITTI clip): {finetune:.3f} s ({1 / finetune:.2f} steps/s)")
-    print(f"ratio fine-tuning / self-supervised: {finetune / selfsup:.2f}")
-    split = selfsup_split(model, cfg.loss, clip(h, w, with_gt=False), args.steps)
-    whole = sum(split.values())
-    print(f"self-supervised step, split ({whole:.3f} s in all):")
-    for name, t in split.items():
-        print(f"  {name:32s} {t:.3f} s  {100 * t / whole:5.1f} %")
+    selfsup_clip, finetune_clip = clip(h, w, with_gt=False), clip(h, w, with_gt=True)
+    fns = {}
+    for p in precisions:
+        amp = p == "bf16"
+        fns[f"{p} self-supervised"] = optimizer_step(SelfSupStep(model, loss_config=cfg.loss, amp=amp),
+                                                     selfsup_clip)
+        fns[f"{p} fine-tuning"] = optimizer_step(
+            FinetuneStep(model, loss_config=cfg.loss, finetune_config=FinetuneLossConfig(), amp=amp),
+            finetune_clip)
+    rounds = interleaved_steps(fns, args.steps)
+    print(f"{h}x{w}, preset {cfg.model.preset}, {torch.get_num_threads()} threads, {args.steps} interleaved "
+          f"rounds (median)")
+    print(f"{'seconds per step':28s}" + "".join(f"{p:>10s}" for p in precisions))
+    for kind in ("self-supervised", "fine-tuning"):
+        print(f"{kind + ' step':28s}" + "".join(f"{median(r[f'{p} {kind}'] for r in rounds):10.3f}"
+                                                for p in precisions))
+    for p in precisions:
+        ratio = median(r[f"{p} fine-tuning"] / r[f"{p} self-supervised"] for r in rounds)
+        print(f"{p}: ratio fine-tuning / self-supervised: {ratio:.2f}")
+    if "fp32" in precisions:
+        for p in precisions:
+            if p != "fp32":
+                for kind in ("self-supervised", "fine-tuning"):
+                    ratio = median(r[f"fp32 {kind}"] / r[f"{p} {kind}"] for r in rounds)
+                    print(f"speed-up {p} / fp32, {kind} step: {ratio:.2f}x (median of per-round ratios)")
+    if args.no_split:
+        return
+    for p in precisions:
+        split = selfsup_split(model, cfg.loss, selfsup_clip, args.steps, p)
+        whole = sum(split.values())
+        print(f"{p}: self-supervised step, split ({whole:.3f} s in all):")
+        for name, t in split.items():
+            print(f"  {name:32s} {t:.3f} s  {100 * t / whole:5.1f} %")
 
 
 if __name__ == "__main__":

@@ -28,8 +28,9 @@ def world(tmp_path_factory):
 @pytest.fixture(scope="module")
 def saved(world):
     out = world["root"] / "eval"
+    # fp32: the values are compared with the model's own fp32 outputs bit for bit
     common = ["--checkpoint", str(world["ckpt"]), "--data", str(world["shards5"]), "--device", "cpu",
-              "--quiet"]
+              "--quiet", "--precision", "fp32"]
     h5 = out / "predictions.h5"
     assert run_command(evaluate, [*common, "--out", str(out / "metrics.json"), "--runtime-repeats", "0",
                                   "--save-predictions", str(h5)]) == 0
@@ -49,7 +50,7 @@ def test_layout_attributes_and_values_are_the_models(world, saved):
         assert sorted(f["kitti_id"][:].tolist()) == sorted(IDS)
         assert json.loads(f.attrs["units"])["optical_flow"] == "px"
         assert f.attrs["checkpoint_sha256"] == file_sha256(world["ckpt"])
-        assert f.attrs["preset"] == "mmsf" and f.attrs["baseline"] == 0.54
+        assert f.attrs["preset"] == "mmsf" and f.attrs["baseline"] == 0.54 and f.attrs["precision"] == "fp32"
         assert f.attrs["intrinsics"].shape == (n, 3, 3) and f.attrs["intrinsics"][0, 0, 0] == 70.0
         for row, key in enumerate(f["frame_names"].asstr()[:]):
             pred = expected[key]
@@ -59,6 +60,7 @@ def test_layout_attributes_and_values_are_the_models(world, saved):
             for name, ref in pairs:
                 assert np.array_equal(f[name][row], ref), name  # full precision, bit for bit
     assert saved["metrics"]["predictions"] == str(saved["h5"].resolve())
+    assert saved["metrics"]["precision"] == "fp32"
 
 
 def test_kitti_eval_of_the_h5_equals_evaluate_and_the_pngs_within_quantisation(world, saved, tmp_path):

@@ -59,7 +59,7 @@ def world(tmp_path_factory):
 
 def _argv(world, images, out, *extra):
     return ["--checkpoint", str(world["ckpt"]), "--images", str(images), "--out", str(out), "--device", "cpu",
-            "--intrinsics", world["intrinsics"], "--quiet", *extra]
+            "--intrinsics", world["intrinsics"], "--quiet", "--precision", "fp32", *extra]
 
 
 def _reference(model, images, k_image, *, mode, flip_pp, reset_every=0):

@@ -5,7 +5,7 @@ import math
 import pytest
 import torch
 
-from mmsf.ops.splatting import softsplat
+from mmsf.ops.splatting import softsplat, splat_targets
 
 
 def brute_force_splat(x, flow, mode, metric=None, eps=1e-7):
@@ -100,3 +100,23 @@ def test_bfloat16_input_keeps_dtype():
     x = torch.randn(1, 3, 4, 4).bfloat16()
     out = softsplat(x, torch.zeros(1, 2, 4, 4), mode="average")
     assert out.dtype == torch.bfloat16
+
+
+def test_splat_without_autograd_is_the_scatter_as_a_matrix_product():
+    # Inference on the CPU splats with a sparse matrix product; training (autograd) with scatter_add_.
+    torch.manual_seed(0)
+    flow = torch.randn(2, 2, 7, 9) * 4  # many targets outside the image
+    values = torch.randn(2, 5, 7, 9)
+    targets = splat_targets(flow)
+    scattered = targets.splat(values.clone().requires_grad_()).detach()
+    with torch.no_grad():
+        product = targets.splat(values)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            under_autocast = targets.splat(values)
+    torch.testing.assert_close(product, scattered, atol=1e-6, rtol=1e-6)
+    assert under_autocast.dtype == torch.float32
+    torch.testing.assert_close(under_autocast, scattered, atol=1e-6, rtol=1e-6)
+    # the batch is block-diagonal: sample 1 alone gives its own rows
+    with torch.no_grad():
+        alone = splat_targets(flow[1:]).splat(values[1:])
+    torch.testing.assert_close(alone, product[1:], atol=1e-6, rtol=1e-6)

@@ -203,6 +203,7 @@ def test_bf16_autocast_and_channels_last_paths(tmp_path, shards, monkeypatch):
         assert training == ({torch.bfloat16} if amp else {torch.float32}), (amp, calls)
         assert {dtype for is_training, dtype in calls if not is_training} == training  # validation
         runs[amp] = read_log(tmp_path / f"run-{amp}" / "train_log.jsonl")
+        assert runs[amp][0]["event"] == "start" and runs[amp][0]["precision"] == ("bf16" if amp else "fp32")
     train = {amp: [r["total"] for r in log if r["event"] == "train"] for amp, log in runs.items()}
     assert all(torch.isfinite(torch.tensor(v)).all() for v in train.values())
     # the same first step (same weights, same clip): bf16 rounding moves the loss, but only a little

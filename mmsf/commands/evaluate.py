@@ -22,6 +22,9 @@ def add_model_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--max-samples", type=positive_int, default=None, help="stop after N images")
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
     parser.add_argument("--no-flip-pp", action="store_true", help="skip the flip post-processing")
+    parser.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"),
+                        help="network arithmetic: bf16 autocast or fp32; auto (default): bf16 on CUDA and on "
+                             "CPUs with native bf16 (avx512_bf16 / amx_bf16), else fp32")
     parser.add_argument("--height", type=int, default=None, help="input height (default: from checkpoint)")
     parser.add_argument("--width", type=int, default=None, help="input width (default: from checkpoint)")
     parser.add_argument("--workers", type=int, default=0, help="loader worker processes")
@@ -57,7 +60,7 @@ def run(args: argparse.Namespace) -> int:
         max_samples=args.max_samples, flip_pp=not args.no_flip_pp, height=args.height, width=args.width,
         workers=args.workers, progress=not args.quiet, pictures=args.pictures, num_pictures=args.num_pictures,
         table=args.table, runtime_repeats=args.runtime_repeats, save_predictions=args.save_predictions,
-        diagnostics=not args.no_diagnostics,
+        diagnostics=not args.no_diagnostics, precision=args.precision,
     )
     device = resolve_device(args.device)
     with sigterm_raises():  # a terminated run removes its temporary files like an interrupted one

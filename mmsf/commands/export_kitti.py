@@ -48,6 +48,7 @@ def _export(args: argparse.Namespace) -> int:
     device = resolve_device(args.device)
     model, record = loading.load_model(args.checkpoint, device)
     loading.require_finite_weights(model, record.path, command="export-kitti")
+    model = loading.set_precision(model, device, args.precision)
     hw = loading.network_hw(record.extra, height=args.height, width=args.width, checkpoint=record.path)
     batches, index_sha = loading.kitti_batches(args.data, hw=hw, extra=record.extra,
                                                workers=args.workers)
@@ -97,6 +98,7 @@ def _export(args: argparse.Namespace) -> int:
             "input_hw": list(hw),
             "flip_postprocess": not args.no_flip_pp,
             "non_finite_pixels": missing,
+            "precision": model.precision,
             "model_spec": json.loads(json.dumps(getattr(model, "spec", None))),
         },
     )

@@ -46,6 +46,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--width", type=int, default=None,
                         help="network input width (default: the checkpoint's, else the preset's 832)")
     parser.add_argument("--device", default="auto", choices=("auto", "cpu", "cuda"))
+    parser.add_argument("--precision", default="auto", choices=("auto", "fp32", "bf16"),
+                        help="network arithmetic: bf16 autocast or fp32; auto (default): bf16 on CUDA and on "
+                             "CPUs with native bf16 (avx512_bf16 / amx_bf16), else fp32")
     parser.add_argument("--pictures", action="store_true", help="also write a PNG panel per frame")
     parser.add_argument("--video", action="store_true", help="also write the overlay video OUT/overlay.mp4")
     parser.add_argument("--video-format", choices=("mp4", "avi"), default="mp4",
@@ -111,6 +114,7 @@ def run(args: argparse.Namespace) -> int:
                                  max_pixels=int(args.max_megapixels * 1e6))
     model, record = loading.load_model(args.checkpoint, device)
     loading.require_finite_weights(model, record.path, command="infer")
+    model = loading.set_precision(model, device, args.precision)
     preset = getattr(model, "spec", {}).get("preset", "")
     if is_up_to_scale(model):
         log.warning("%s", UP_TO_SCALE_NOTE)
@@ -129,7 +133,7 @@ def run(args: argparse.Namespace) -> int:
         ascii_ply=args.ascii_ply, progress=not args.quiet,
         compression=None if args.h5_compression == "none" else args.h5_compression,
         attrs={"checkpoint": str(record.path.resolve()), "checkpoint_sha256": record.sha256, "preset": preset,
-               "mmsf_version": mmsf.__version__},
+               "precision": model.precision, "mmsf_version": mmsf.__version__},
     )
     with sigterm_raises():  # a terminated run removes its temporary files like an interrupted one
         result = engine.run_inference(model, source, out, hw=hw, device=device, intrinsics=args.intrinsics,

@@ -16,6 +16,7 @@ from mmsf.data.loading.loader import make_loader
 from mmsf.data.shards.index import INDEX_NAME, read_index, shard_urls
 from mmsf.models.checkpoint import CheckpointRecord, read_record, stored_config
 from mmsf.utils.io import file_sha256
+from mmsf.utils.precision import resolve_precision, with_precision
 
 log = logging.getLogger(__name__)
 # sections of a stored experiment config whose loader settings give the evaluation resolution,
@@ -54,6 +55,14 @@ def require_finite_weights(model: torch.nn.Module, checkpoint: str | Path, *, co
     problem = describe_non_finite(model, checkpoint)
     if problem is not None:
         raise ValueError(f"{problem}; {command} refuses such a checkpoint (its outputs are NaN)")
+
+
+def set_precision(model: torch.nn.Module, device: torch.device, choice: str) -> torch.nn.Module:
+    """``model`` run in the arithmetic ``--precision choice`` (auto | fp32 | bf16) resolves to on ``device``
+    (``mmsf.utils.precision``); the resolved one is ``model.precision``."""
+    chosen = resolve_precision(choice, device, task="inference")
+    log.info("precision %s (--precision %s on %s)", chosen, choice, device)
+    return with_precision(model, device, chosen)
 
 
 def _stored_loaders(extra: dict) -> list[tuple[str, dict]]:

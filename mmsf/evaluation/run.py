@@ -44,6 +44,7 @@ class EvaluateOptions:
     runtime_repeats: int = 5
     save_predictions: str | None = None
     diagnostics: bool = True
+    precision: str = "auto"  # the network's arithmetic: auto | fp32 | bf16 (mmsf.utils.precision)
 
     def __post_init__(self) -> None:
         if self.num_pictures is not None and self.num_pictures < 0:
@@ -61,6 +62,7 @@ def _prediction_writer(path: str, *, model, record, hw, options: EvaluateOptions
         "network_hw": list(hw),
         "baseline": evaluator.DEPTH_BASELINE_M,  # the depth the rows hold: fx * baseline / d
         "flip_postprocess": options.flip_pp,
+        "precision": model.precision,
         "data": str(Path(data).resolve()),
         "data_index_sha256": index_sha,
         "rows": "one per KITTI 2015 image, frame 10 (estimates 10 -> 11) at the GT resolution",
@@ -75,6 +77,7 @@ def evaluate_checkpoint(checkpoint: str, data: str, out: str, *, device: torch.d
     if (problem := loading.describe_non_finite(model, record.path)) is not None:
         # scored all the same: every NaN estimate counts as an outlier (``non_finite_estimates``)
         log.warning("%s; every estimate will be NaN and score as an outlier", problem)
+    model = loading.set_precision(model, device, options.precision)
     hw = loading.network_hw(record.extra, height=options.height, width=options.width, checkpoint=record.path)
     held = loading.shard_frames(data)
     diagnostics = options.diagnostics and len(held) > evaluator.CLIP_LENGTH
@@ -131,6 +134,7 @@ def evaluate_checkpoint(checkpoint: str, data: str, out: str, *, device: torch.d
             "model_spec": getattr(model, "spec", None),
             "input_hw": list(hw),
             "flip_postprocess": options.flip_pp,
+            "precision": model.precision,
             "runtime": state["runtime"],
             "predictions": (str(Path(options.save_predictions).resolve()) if options.save_predictions
                             else None),

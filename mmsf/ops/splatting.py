@@ -11,6 +11,8 @@ Autograd gives gradients for the input, the metric and the flow (through the bil
 
 from __future__ import annotations
 
+import functools
+import warnings
 from dataclasses import dataclass
 from typing import Literal
 
@@ -45,11 +47,34 @@ class SplatTargets:
         """Summation splatting of ``values (B, C, H, W)`` (in the weights' dtype) -> ``(B, C, H, W)``."""
         b, c = values.shape[:2]
         hw = self.height * self.width
+        if values.device.type == "cpu" and not (torch.is_grad_enabled()
+                                                and (values.requires_grad or self.weight.requires_grad)):
+            # Without autograd on the CPU: the splat as one sparse (target x source) matrix product, 2-3x
+            # faster than the scatter for many channels; the same sums in another order (float noise).
+            with torch.autocast("cpu", enabled=False):  # autocast would cast the product to bf16
+                out = self._matrix @ values.reshape(b, c, hw).transpose(1, 2).reshape(b * hw, c)
+            return out.reshape(b, hw, c).transpose(1, 2).reshape(b, c, self.height, self.width)
         src = values.reshape(b, c, 1, hw) * self.weight.reshape(b, 1, 4, hw)
         # One scatter for the 4 corners, in place on fresh zeros (the out-of-place variant copies ``out``).
         out = values.new_zeros(b, c, hw)
         out.scatter_add_(2, self.index.expand(b, c, 4 * hw), src.reshape(b, c, 4 * hw))
         return out.reshape(b, c, self.height, self.width)
+
+    @functools.cached_property
+    def _matrix(self) -> torch.Tensor:
+        """The splat as a CSR matrix ``(B H W, B H W)``: row = target pixel, column = source pixel (block
+        diagonal over the batch); built once per targets, reused by every map splatted along them."""
+        b, hw = self.weight.shape[0], self.height * self.width
+        offsets = torch.arange(b, device=self.index.device).reshape(b, 1) * hw
+        rows = (self.index.reshape(b, 4 * hw) + offsets).reshape(-1)
+        cols = (torch.arange(hw, device=rows.device).repeat(4).reshape(1, 4 * hw) + offsets).reshape(-1)
+        order = torch.argsort(rows * (b * hw) + cols)  # rows, then columns within a row, ascending
+        crow = torch.zeros(b * hw + 1, dtype=torch.int64, device=rows.device)
+        crow[1:] = torch.bincount(rows, minlength=b * hw).cumsum(0)
+        with warnings.catch_warnings():  # torch labels its CSR tensors beta; the product used here is plain
+            warnings.filterwarnings("ignore", message="Sparse CSR tensor support is in beta")
+            return torch.sparse_csr_tensor(crow, cols[order], self.weight.detach().reshape(-1)[order],
+                                           (b * hw, b * hw), check_invariants=False)
 
     def total(self) -> torch.Tensor:
         """The splatted weights ``(B, 1, H, W)``: ``splat`` of a ones-map, without building one."""

@@ -85,7 +85,8 @@ class RunConfig:
     val_interval: int = 5000  # validation, best.ckpt (0 = validate only at the end)
     val_clips: int | None = None  # validate on at most this many clips per rank (None = all)
     image_every: int = 1000  # disparity / flow pictures to TensorBoard (0 = never)
-    amp: bool | None = None  # bf16 autocast; None = on with CUDA, off on CPU
+    # bf16 autocast (true) or fp32 (false); None = auto (mmsf.utils.precision): bf16 on CUDA, fp32 on CPUs
+    amp: bool | None = None
     channels_last: bool | None = None  # None = on with CUDA, off on CPU
     # learning curve (mmsf.training.learning_curve; needs `mmsf train --eval-shards`): the devkit
     # metrics on the first eval_images KITTI 2015-style images at step 0 and every eval_every steps

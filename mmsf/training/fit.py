@@ -31,6 +31,7 @@ from mmsf.training.run_log import TRAIN_LOG, Meter, RunLogger, prediction_pictur
 from mmsf.training.schedule import build_scheduler, detach_disparity_at
 from mmsf.training.streams import DataStream
 from mmsf.utils.io import atomic_write_json
+from mmsf.utils.precision import resolve_precision
 from mmsf.wild.camera import with_convention_camera
 
 log = logging.getLogger(__name__)
@@ -60,11 +61,13 @@ def as_float32(output):
 
 
 def resolve_flags(run: RunConfig, device: torch.device) -> tuple[bool, bool]:
-    """(amp, channels_last): the config value, or on with CUDA / off on CPU when unset."""
-    on_cuda = device.type == "cuda"
+    """(amp, channels_last). amp (bf16 autocast): the config value, or when unset the training ``auto`` of
+    ``mmsf.utils.precision`` (bf16 on CUDA, fp32 on CPUs); channels_last: the config value, or on with
+    CUDA / off on CPU when unset."""
+    choice = "auto" if run.amp is None else ("bf16" if run.amp else "fp32")
     return (
-        on_cuda if run.amp is None else run.amp,
-        on_cuda if run.channels_last is None else run.channels_last,
+        resolve_precision(choice, device, task="training") == "bf16",
+        device.type == "cuda" if run.channels_last is None else run.channels_last,
     )
 
 
@@ -408,6 +411,7 @@ def fit(run: Run) -> Path:
         code_version=run_checkpoints.code_version(),
         stop_step=run.stop_step,
         threads=torch.get_num_threads(),
+        precision="bf16" if resolve_flags(cfg, info.device)[0] else "fp32",  # what the steps compute in
     )
     skips = applied_updates = 0
     first_step = run.state.step

@@ -20,8 +20,10 @@ rule evaluate:
     conda:
         MMSF_ENV
     threads: config["evaluate"]["threads"]
+    # fp32: the pipeline's scores must not depend on whether the CPU has native bf16 (mmsf evaluate's
+    # default picks bf16 there; docs/benchmarks.md)
     shell:
-        "python -m mmsf evaluate --checkpoint {input.checkpoint:q} --data {params.data:q}"
+        "python -m mmsf evaluate --checkpoint {input.checkpoint:q} --data {params.data:q} --precision fp32"
         " --out {output.metrics:q} --table {output.table:q} {params.pictures} > {log:q} 2>&1"
 
 
@@ -62,4 +64,4 @@ rule export:
     threads: config["evaluate"]["threads"]
     shell:
         "python -m mmsf export-kitti --checkpoint {input.checkpoint:q} --data {params.data:q}"
-        " --out {params.out:q} > {log:q} 2>&1"
+        " --precision fp32 --out {params.out:q} > {log:q} 2>&1"
