@@ -103,20 +103,20 @@ def test_bfloat16_input_keeps_dtype():
 
 
 def test_splat_without_autograd_is_the_scatter_as_a_matrix_product():
-    # Inference on the CPU splats with a sparse matrix product; training (autograd) with scatter_add_.
+    # bf16 inference on the CPU splats with a sparse matrix product; fp32 and training with scatter_add_.
     torch.manual_seed(0)
     flow = torch.randn(2, 2, 7, 9) * 4  # many targets outside the image
     values = torch.randn(2, 5, 7, 9)
     targets = splat_targets(flow)
     scattered = targets.splat(values.clone().requires_grad_()).detach()
     with torch.no_grad():
-        product = targets.splat(values)
+        plain = targets.splat(values)
         with torch.autocast("cpu", dtype=torch.bfloat16):
-            under_autocast = targets.splat(values)
+            product = targets.splat(values)
+    assert torch.equal(plain, scattered)  # fp32 without autograd: the very same scatter
+    assert product.dtype == torch.float32
     torch.testing.assert_close(product, scattered, atol=1e-6, rtol=1e-6)
-    assert under_autocast.dtype == torch.float32
-    torch.testing.assert_close(under_autocast, scattered, atol=1e-6, rtol=1e-6)
     # the batch is block-diagonal: sample 1 alone gives its own rows
-    with torch.no_grad():
+    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
         alone = splat_targets(flow[1:]).splat(values[1:])
     torch.testing.assert_close(alone, product[1:], atol=1e-6, rtol=1e-6)

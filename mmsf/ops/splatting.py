@@ -47,10 +47,11 @@ class SplatTargets:
         """Summation splatting of ``values (B, C, H, W)`` (in the weights' dtype) -> ``(B, C, H, W)``."""
         b, c = values.shape[:2]
         hw = self.height * self.width
-        if values.device.type == "cpu" and not (torch.is_grad_enabled()
-                                                and (values.requires_grad or self.weight.requires_grad)):
-            # Without autograd on the CPU: the splat as one sparse (target x source) matrix product, 2-3x
+        if (values.device.type == "cpu" and torch.is_autocast_enabled("cpu")
+                and not (torch.is_grad_enabled() and (values.requires_grad or self.weight.requires_grad))):
+            # bf16 inference on the CPU: the splat as one sparse (target x source) matrix product, 2-3x
             # faster than the scatter for many channels; the same sums in another order (float noise).
+            # fp32 keeps the scatter, so fp32 results stay bit-identical to the released order of sums.
             with torch.autocast("cpu", enabled=False):  # autocast would cast the product to bf16
                 out = self._matrix @ values.reshape(b, c, hw).transpose(1, 2).reshape(b * hw, c)
             return out.reshape(b, hw, c).transpose(1, 2).reshape(b, c, self.height, self.width)
