@@ -199,12 +199,15 @@ def test_an_in_the_wild_model_gets_its_convention_camera_and_says_up_to_scale(wo
     assert UP_TO_SCALE_NOTE in caplog.text
     with h5py.File(tmp_path / "o" / "predictions.h5", "r") as f:
         assert bool(f.attrs["up_to_scale"]) and f.attrs["scale_note"] == UP_TO_SCALE_NOTE
+        # the camera translations and object speeds are in the model's unit too, and the file says so
+        assert "not metres (up to scale)" in f.attrs["motion_units"]
         np.testing.assert_allclose(f.attrs["intrinsics"], convention_intrinsics(height=IMAGE_HW[0],
                                                                                 width=IMAGE_HW[1]))
     # A metric model keeps the usual camera and says nothing of scale.
     assert run_command(infer, _argv(world, world["seq"], tmp_path / "m", "--no-flip-pp")) == 0
     with h5py.File(tmp_path / "m" / "predictions.h5", "r") as f:
         assert not bool(f.attrs["up_to_scale"]) and "scale_note" not in f.attrs
+        assert f.attrs["motion_units"].startswith("m, m/s")
 
 
 def test_ascii_ply_holds_the_same_points_as_binary(world, tmp_path):

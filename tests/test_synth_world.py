@@ -46,12 +46,15 @@ def test_drive_zips_unzip_into_the_kitti_raw_tree(world, tmp_path):
                 for cam in ("image_02", "image_03")
                 for leaf in [f"data/{f:010d}.png" for f in range(frames)] + ["timestamps.txt"]
             ]
+            expected += [f"{DATE}/{name}/oxts/data/{f:010d}.txt" for f in range(frames)]
+            expected += [f"{DATE}/{name}/oxts/dataformat.txt", f"{DATE}/{name}/oxts/timestamps.txt"]
             assert names == expected  # exactly the tree, members sorted
             assert all(info.date_time == (1980, 1, 1, 0, 0, 0) for info in zf.infolist())
             assert zf.testzip() is None
             zf.extractall(tmp_path)
     with zipfile.ZipFile(world / "raw" / f"{DATE}_calib.zip") as zf:
-        assert zf.namelist() == [f"{DATE}/calib_cam_to_cam.txt"]
+        calibs = ("cam_to_cam", "imu_to_velo", "velo_to_cam")
+        assert zf.namelist() == [f"{DATE}/calib_{n}.txt" for n in calibs]
         zf.extractall(tmp_path)
     for name, frames in zip(plan.drives, plan.frames):
         drive = read_drive(tmp_path, name)  # the raw reader accepts the extracted tree

@@ -6,6 +6,9 @@ fx * 0.54 / d, no cap, no median scaling), the temporal consistency of the suppl
 ``mmsf.evaluation.temporal``) and the runtime per time step (median of synchronised runs).
 ``diagnostics``: the same GT scored from the middle and first time steps of clips 08..12 and 09..13
 when the shards hold frames 12 and 13 (see ``mmsf.evaluation.evaluator``).
+``motion``: the camera/object motion split of the prediction scored against the camera motion fitted
+to the GT scene flow of background pixels and the moving ``obj_map`` objects, next to "everything
+static" (see ``mmsf.evaluation.motion``; ``--no-motion`` leaves it out).
 """
 
 from __future__ import annotations
@@ -49,6 +52,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "`mmsf kitti-eval --pred F.h5` scores it")
     parser.add_argument("--no-diagnostics", action="store_true",
                         help="skip the middle / first time step diagnostics (shards with frames 07..13)")
+    parser.add_argument("--no-motion", action="store_true",
+                        help="skip the camera/object motion section of the metrics (camera-motion errors, "
+                             "moving-mask IoU/F1, object speed errors, each next to 'everything static')")
 
 
 def run(args: argparse.Namespace) -> int:
@@ -60,7 +66,7 @@ def run(args: argparse.Namespace) -> int:
         max_samples=args.max_samples, flip_pp=not args.no_flip_pp, height=args.height, width=args.width,
         workers=args.workers, progress=not args.quiet, pictures=args.pictures, num_pictures=args.num_pictures,
         table=args.table, runtime_repeats=args.runtime_repeats, save_predictions=args.save_predictions,
-        diagnostics=not args.no_diagnostics, precision=args.precision,
+        diagnostics=not args.no_diagnostics, precision=args.precision, motion=not args.no_motion,
     )
     device = resolve_device(args.device)
     with sigterm_raises():  # a terminated run removes its temporary files like an interrupted one

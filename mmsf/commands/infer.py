@@ -10,6 +10,12 @@ cap are left out). ``NNNNNN`` is the frame's index in the input. Outputs of an e
 are refused unless ``--overwrite``; a checkpoint with NaN/inf weights, intrinsics out of any sane range
 and images too large to decode (``--max-pixels``) are refused before anything is written.
 
+Unless ``--no-motion``: the camera / object motion split of every frame (``mmsf.inference.motion``):
+the camera's rotation, translation and pose change, the moving mask, the object motion (residual
+scene flow), the reliability verdict and the moving regions with pixels, mean position and speed
+(``--fps``, default the video's rate or 10 Hz); the pictures and the video outline the moving regions
+with their speed.
+
 Modes (``mmsf.inference.predictors``): ``stream`` runs the network online, one encoder pass and one time
 step per frame with the recurrent states carried over the whole sequence; ``window`` runs the 5-frame
 clips of the evaluation protocol (what ``evaluate`` sees), 5 encoder passes and 3 time steps per frame.
@@ -67,6 +73,12 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--overwrite", action="store_true",
                         help="replace the outputs of an earlier run in --out (predictions.h5, the overlay "
                              "video, pictures/, pointclouds/); without it they are refused")
+    parser.add_argument("--fps", type=float, default=None,
+                        help="frame rate in Hz, for object and camera speeds and the overlay video (default: "
+                             "the video's own rate, else 10, KITTI's)")
+    parser.add_argument("--no-motion", action="store_true",
+                        help="skip the camera / object motion split (camera R, t and pose change, moving "
+                             "mask, object motion, moving regions with their speed)")
     parser.add_argument("--quiet", action="store_true", help="no progress bar")
 
 
@@ -91,6 +103,7 @@ def run(args: argparse.Namespace) -> int:
     import mmsf
     from mmsf.evaluation import loading
     from mmsf.inference import engine, sources
+    from mmsf.inference.motion import check_fps
     from mmsf.utils.device import resolve_device
     from mmsf.utils.signals import sigterm_raises
     from mmsf.wild.camera import UP_TO_SCALE_NOTE, is_up_to_scale
@@ -104,6 +117,11 @@ def run(args: argparse.Namespace) -> int:
         more = f", and {len(replaced) - 1} more" if len(replaced) > 1 else ""
         raise ValueError(f"{replaced[0]}: already there (from an earlier run{more}); pass --overwrite to "
                          f"replace it or choose another --out")
+    if args.fps is not None:
+        try:
+            check_fps(args.fps)
+        except ValueError:
+            raise ValueError(f"--fps must be a positive frame rate in Hz, got {args.fps}") from None
     if args.intrinsics:  # a bad value is an error before anything is loaded (the ranges: at the first frame)
         sources.resolve_intrinsics(intrinsics=args.intrinsics, calib=None, image_hw=None)
     device = resolve_device(args.device)
@@ -132,6 +150,7 @@ def run(args: argparse.Namespace) -> int:
         video=out / video_name if video_name else None, ply=args.ply,
         ascii_ply=args.ascii_ply, progress=not args.quiet,
         compression=None if args.h5_compression == "none" else args.h5_compression,
+        motion=not args.no_motion, fps=args.fps,
         attrs={"checkpoint": str(record.path.resolve()), "checkpoint_sha256": record.sha256, "preset": preset,
                "precision": model.precision, "mmsf_version": mmsf.__version__},
     )
@@ -143,4 +162,7 @@ def run(args: argparse.Namespace) -> int:
                  and result.frames_in < source.total else "")
         print(f"infer ({mode}): {result.frames_out} of {result.frames_in} frame(s){short} -> {result.path} "
               f"({result.frames_in / max(result.seconds, 1e-9):.1f} frames/s)")
+        if options.motion and result.frames_out:
+            print(f"motion split: {1e3 * result.motion_seconds / result.frames_out:.0f} ms per frame "
+                  "(in the post thread, beside the network; --no-motion skips it)")
     return 0

@@ -72,6 +72,21 @@ def metrics_html(summary: dict, *, title: str) -> str:
                 + f"<td>{_fmt(f['mean_pred_flow_px'])}</td><td>{_fmt(f['mean_gt_flow_px'])}</td>"
                 f"<td>{_fmt(f['mean_cosine'], 3)}</td></tr>")
         parts.append("</table>")
+    motion = summary.get("motion")
+    if motion:
+        parts.append(f"<table><caption>camera and object motion ({motion['num_images']} images, "
+                     f"{motion['unreliable']} unreliable; reference: the rigid fit to the GT scene flow of "
+                     f"background pixels; {html.escape(motion['units'])})</caption><tr><th class='l'></th>"
+                     "<th>t err (m)</th><th>t err rel</th><th>rot err (deg)</th><th>mask IoU</th>"
+                     "<th>mask F1</th><th>speed err (m/s)</th><th>objects matched</th></tr>")
+        for name in ("prediction", "static_baseline"):
+            m = motion[name]
+            parts.append(f"<tr><td class='l'>{name.replace('_', ' ')}</td>"
+                         + "".join(f"<td>{_fmt(m[key], 3)}</td>" for key in (
+                             "translation_m", "translation_relative", "rotation_deg", "mask_iou", "mask_f1",
+                             "speed_error_mps"))
+                         + f"<td>{m['objects_matched']} / {m['objects']}</td></tr>")
+        parts.append("</table>")
     parts.append(f"<p>checkpoint {html.escape(str(summary.get('checkpoint')))} (sha256 "
                  f"{html.escape(str(summary.get('checkpoint_sha256', ''))[:12])}...)</p></body></html>")
     return "\n".join(parts)

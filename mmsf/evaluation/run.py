@@ -18,9 +18,12 @@ from tqdm import tqdm
 import mmsf
 from mmsf.evaluation import evaluator, loading
 from mmsf.evaluation.metrics import format_table
+from mmsf.evaluation.motion import MotionAccumulator
 from mmsf.evaluation.report_tables import metrics_html
+from mmsf.inference.motion import KITTI_FPS
 from mmsf.inference.predictions_h5 import PredictionWriter
 from mmsf.utils.io import atomic_write_json, atomic_write_text
+from mmsf.wild.camera import is_up_to_scale
 
 log = logging.getLogger(__name__)
 
@@ -30,7 +33,8 @@ class EvaluateOptions:
     """The settings of one evaluation (``mmsf evaluate``'s flags): ``height``/``width`` None = the
     checkpoint's; ``pictures`` a folder for the first ``num_pictures`` (None: all) images; ``table`` an
     HTML file; ``runtime_repeats`` 0 skips the timing; ``save_predictions`` an HDF5 file;
-    ``diagnostics`` False skips the middle / first time step scores."""
+    ``diagnostics`` False skips the middle / first time step scores; ``motion`` False skips the
+    camera/object motion section (``mmsf.evaluation.motion.MotionAccumulator``)."""
 
     max_samples: int | None = None
     flip_pp: bool = True
@@ -45,6 +49,7 @@ class EvaluateOptions:
     save_predictions: str | None = None
     diagnostics: bool = True
     precision: str = "auto"  # the network's arithmetic: auto | fp32 | bf16 (mmsf.utils.precision)
+    motion: bool = True
 
     def __post_init__(self) -> None:
         if self.num_pictures is not None and self.num_pictures < 0:
@@ -85,6 +90,8 @@ def evaluate_checkpoint(checkpoint: str, data: str, out: str, *, device: torch.d
         data, hw=hw, extra=record.extra, workers=options.workers, frames=len(held) if diagnostics else 5
     )
     state = {"runtime": None, "pictures": 0, "intrinsics": []}
+    motion = (MotionAccumulator(fps=KITTI_FPS, baseline=evaluator.DEPTH_BASELINE_M,
+                                up_to_scale=is_up_to_scale(model)) if options.motion else None)
     writer = None
 
     def on_batch(batch) -> None:
@@ -94,6 +101,9 @@ def evaluate_checkpoint(checkpoint: str, data: str, out: str, *, device: torch.d
             )
 
     def on_prediction(batch, b, gt, pred) -> None:
+        if motion is not None:  # reads the scored arrays, changes nothing the other metrics see
+            motion.add(pred.key, gt=gt, k=batch.gt.k[b].double().cpu().numpy(), depth=pred.depth,
+                       sceneflow=pred.sceneflow)
         if writer is not None:
             writer.append(evaluator.prediction_row(pred))
             state["intrinsics"].append(batch.gt.k[b].double().cpu().numpy())
@@ -140,6 +150,8 @@ def evaluate_checkpoint(checkpoint: str, data: str, out: str, *, device: torch.d
                             else None),
         }
     )
+    if motion is not None:
+        summary["motion"] = motion.summary()
     atomic_write_json(out, summary)
     if options.table:
         title = f"{Path(checkpoint).parent.name} on {Path(data).name}"
@@ -153,4 +165,25 @@ def report_text(summary: dict) -> str:
     d, tc = summary["depth"], summary["temporal_consistency"]["aepe_m"]
     line = (f"EPE occ {summary['EPE']['occ']:.3f} px | abs rel {d['abs_rel']:.4f} sq rel {d['sq_rel']:.4f} "
             f"rmse {d['rmse']:.3f} m | temporal AEPE {tc if tc is None else round(tc, 4)} m")
-    return "\n".join([format_table(summary), line, evaluator.format_diagnostics(summary["diagnostics"])])
+    lines = [format_table(summary), line, evaluator.format_diagnostics(summary["diagnostics"])]
+    if summary.get("motion"):
+        lines.append(format_motion(summary["motion"]))
+    return "\n".join(lines)
+
+
+def format_motion(section: dict) -> str:
+    """Two lines of the motion section: the prediction and the "everything static" baseline."""
+    def fmt(value, spec: str) -> str:
+        return "-" if value is None else format(value, spec)
+
+    out = [f"camera / object motion ({section['num_images']} images, {section['unreliable']} unreliable; "
+           f"reference: GT scene flow of background pixels)"]
+    for name in ("prediction", "static_baseline"):
+        s = section[name]
+        out.append(f"  {name:16s} t {fmt(s['translation_m'], '.3f')} m "
+                   f"({fmt(s['translation_relative'], '.2f')} rel) | rot {fmt(s['rotation_deg'], '.3f')} "
+                   f"deg | "
+                   f"mask IoU {fmt(s['mask_iou'], '.3f')} "
+                   f"F1 {fmt(s['mask_f1'], '.3f')} | speed err {fmt(s['speed_error_mps'], '.2f')} m/s "
+                   f"({s['objects_matched']}/{s['objects']} matched)")
+    return "\n".join(out)

@@ -1,1 +1,4 @@
-"""Inference on monocular image sequences and videos (``mmsf infer``)."""
+"""Inference on monocular image sequences and videos (``mmsf infer``): ``sources`` (frames, intrinsics,
+network resolution), ``predictors`` (stream / window mode), ``engine`` (the overlapped pipeline),
+``predictions_h5`` (the HDF5 writer and reader), ``motion`` (camera motion and object motion of each
+time step)."""

@@ -3,7 +3,9 @@ network, and writer threads store the results (HDF5) and draw the pictures, so d
 drawing run while the network works on the next frame. Memory stays flat: queues are bounded and every
 result is written as soon as it exists.
 
-Outputs in ``out``: ``predictions.h5`` (``mmsf.inference.predictions_h5``), with ``pictures`` the per-frame
+Outputs in ``out``: ``predictions.h5`` (``mmsf.inference.predictions_h5``; with ``motion`` also the camera /
+object motion split of every frame, ``mmsf.inference.motion``, in the maps ``moving``, ``motion_residual``,
+``motion_labels`` and the tables ``motion`` and ``regions``), with ``pictures`` the per-frame
 panel ``pictures/NNNNNN.png``, with ``ply`` the point cloud ``pointclouds/NNNNNN.ply``, with ``video`` the
 overlay video (``mmsf.viz.sequence``); ``NNNNNN`` is the frame's index in the input.
 """
@@ -11,6 +13,8 @@ overlay video (``mmsf.viz.sequence``); ``NNNNNN`` is the frame's index in the in
 from __future__ import annotations
 
 import contextlib
+import dataclasses
+import json
 import logging
 import queue
 import threading
@@ -25,6 +29,7 @@ import torch.nn.functional as F
 from tqdm import tqdm
 
 from mmsf import geometry
+from mmsf.inference import motion as motion_split
 from mmsf.inference import predictions_h5, sources
 from mmsf.inference.predictors import make_predictor
 from mmsf.viz import figures, ply, sequence
@@ -32,6 +37,10 @@ from mmsf.viz.sequence import VideoWriter
 from mmsf.wild.camera import UP_TO_SCALE_NOTE, inference_camera, is_up_to_scale
 
 log = logging.getLogger(__name__)
+MOTION_CONVENTION = ("motion/rotation R and motion/translation t map frame-t camera coordinates into frame "
+                     "t+1's (static points: X + F = R X + t); motion/pose_change = [R^T | -R^T t] is camera "
+                     "t+1's pose in camera t's coordinates; motion_residual = R^T (X + F - t) - X, the "
+                     "object motion per frame in frame-t axes")
 QUEUE_DEPTH = 4
 _END = object()
 
@@ -113,6 +122,13 @@ class InferOptions:
     progress: bool = True
     attrs: dict = field(default_factory=dict)  # extra HDF5 attributes (checkpoint, preset, ...)
     compression: str | None = "gzip"  # predictions.h5: gzip | lzf | None
+    motion: bool = True  # the camera / object motion split of every frame
+    fps: float | None = None  # frame rate (Hz) for speeds and the video; None: the video's own, else 10
+
+
+MOTION_UNITS_METRIC = "m, m/s (translations m per frame, speeds m/s at motion_fps)"
+MOTION_UNITS_UP_TO_SCALE = ("the model's unit, not metres (up to scale): translations in units per frame, "
+                            "speeds in units per second at motion_fps; rotations and masks are unit-free")
 
 
 @dataclass
@@ -121,6 +137,51 @@ class InferResult:
     frames_in: int
     frames_out: int
     seconds: float
+    motion_seconds: float = 0.0  # summed time of the motion analysis (in the post thread)
+
+
+def motion_maps(step: motion_split.FrameMotion) -> dict[str, np.ndarray]:
+    """The per-pixel motion maps of one frame for the HDF5 writer (names as in ``predictions.h5``)."""
+    return {"moving": step.camera.moving, "motion_labels": step.labels,
+            "motion_residual": np.ascontiguousarray(np.moveaxis(step.camera.residual, 0, -1))}
+
+
+def motion_tables(step: motion_split.FrameMotion, row: int, region_start: int) -> dict[str, dict]:
+    """The rows of one frame in the ``motion`` table (one row) and the ``regions`` table (one per
+    region); ``row`` is the frame's row in the file, ``region_start`` the regions table's length."""
+    cam, n, a = step.camera, len(step.regions), step.as_arrays()
+    frame = {
+        "rotation": cam.rotation[None], "translation": cam.translation[None],
+        "pose_change": cam.pose_change[None], "camera_speed": np.array([cam.camera_speed(step.fps)]),
+        "reliable": np.array([cam.reliable]), "reason": [cam.reason],
+        "valid_pixels": np.array([cam.num_valid]), "static_pixels": np.array([cam.num_static]),
+        "moving_pixels": np.array([int(cam.moving.sum())]),
+        "region_start": np.array([region_start]), "region_count": np.array([n]),
+    }
+    regions = {
+        "frame": np.full(n, row, np.int64), "label": np.arange(1, n + 1, dtype=np.int64),
+        "pixels": a["region_pixels"], "bbox": a["region_bbox"],
+        "centroid": np.array([r.centroid for r in step.regions], np.float64).reshape(n, 2),
+        "mean_position": a["region_mean_position"], "mean_residual": a["region_mean_residual"],
+        "speed": a["region_speed"],
+    }
+    return {"motion": frame, "regions": regions}
+
+
+class _Store:
+    """The HDF5 sink: a frame's maps, then its rows of the motion tables (one thread, in frame order)."""
+
+    def __init__(self, writer: predictions_h5.PredictionWriter) -> None:
+        self.writer, self.regions = writer, 0
+
+    def __call__(self, item: dict) -> None:
+        step = item.pop("_motion", None)
+        row = self.writer.append(item)
+        if step is not None:
+            tables = motion_tables(step, row, self.regions)
+            self.writer.append_rows("motion", tables["motion"])
+            self.writer.append_rows("regions", tables["regions"])
+            self.regions += len(step.regions)
 
 
 def _result_maps(disp: torch.Tensor, sf: torch.Tensor, k: torch.Tensor, image_hw,
@@ -151,10 +212,12 @@ class _Post:
     own: on a CPU the upsampling and geometry run beside the network's next time step)."""
 
     def __init__(self, h5_sink: _Sink, pic_sink: _Sink | None, *, k: torch.Tensor, k_orig: np.ndarray,
-                 image_hw, baseline: float) -> None:
+                 image_hw, baseline: float, motion_fps: float | None) -> None:
         self.h5_sink, self.pic_sink, self.k, self.k_orig = h5_sink, pic_sink, k, k_orig
         self.image_hw, self.baseline = image_hw, baseline
         self.non_finite = 0  # pixels whose disparity is NaN/inf (recorded in the file, warned about)
+        self.motion_fps = motion_fps
+        self.motion_seconds = 0.0
 
     def __call__(self, item) -> None:
         index, name, image, result = item
@@ -167,27 +230,39 @@ class _Post:
                 stack = _result_maps(*result, self.k, self.image_hw, self.baseline).numpy()
         arrays = _split_maps(stack)
         self.non_finite += int(arrays["disparity"].size - np.count_nonzero(np.isfinite(arrays["disparity"])))
-        self.h5_sink.put({**arrays, "frame_names": name, "frame_index": index})
+        step = None
+        row = {**arrays, "frame_names": name, "frame_index": index}
+        if self.motion_fps is not None:
+            start = time.perf_counter()
+            # a frame where almost nothing is static comes back flagged (reliable False + reason), not raised
+            step = motion_split.analyse_step(arrays["depth"], np.moveaxis(arrays["sceneflow"], -1, 0),
+                                             self.k_orig, fps=self.motion_fps, valid=arrays["valid"])
+            self.motion_seconds += time.perf_counter() - start
+            row.update(motion_maps(step), _motion=step)
+        self.h5_sink.put(row)
         if self.pic_sink is not None:
-            self.pic_sink.put((index, name, image, arrays, self.k_orig))
+            self.pic_sink.put((index, name, image, arrays, self.k_orig, step))
 
 
 class _Pictures:
     """Panel PNGs, point clouds and video frames of each result (runs in a writer thread)."""
 
-    def __init__(self, out: Path, options: InferOptions, *, fps: float) -> None:
-        self.out, self.options, self.scales = out, options, None
+    def __init__(self, out: Path, options: InferOptions, *, fps: float, up_to_scale: bool = False) -> None:
+        self.out, self.options, self.scales, self.up_to_scale = out, options, None, up_to_scale
         self.video = VideoWriter(options.video, fps=fps) if options.video else None
 
     def __call__(self, item) -> None:
-        index, name, image, maps, k = item
+        index, name, image, maps, k, step = item
         if self.scales is None:
             self.scales = sequence.ColourScales.from_frame(maps)
+        first = None
+        if step is not None:
+            first = sequence.motion_tile(image, step, up_to_scale=self.up_to_scale)
         if self.options.pictures:
-            panel = sequence.frame_panel(image, maps, self.scales, name=name)
+            panel = sequence.frame_panel(image, maps, self.scales, name=name, first_tile=first)
             figures.write_png(self.out / "pictures" / f"{index:06d}.png", panel)
         if self.video is not None:
-            self.video.write(sequence.overlay_frame(image, maps, self.scales, name=name))
+            self.video.write(sequence.overlay_frame(image, maps, self.scales, name=name, first_tile=first))
         if self.options.ply:
             points, cols = ply.depth_to_point_cloud(depth=maps["depth"], k=k, image=image,
                                                     max_depth=geometry.DEPTH_MAX * 0.999)
@@ -213,8 +288,9 @@ def run_inference(model: torch.nn.Module, source: sources.FrameSource, out: Path
     up_to_scale = is_up_to_scale(model)
     pin = device.type == "cuda"
     reader = _Prefetch(source.frames, transform=lambda item: (*item, _to_tensor(item[1], pin)))
-    writer = h5_sink = pic_sink = post = None
-    pictures = _Pictures(out, options, fps=source.fps or 10.0)
+    writer = h5_sink = pic_sink = post = post_fn = None
+    fps = motion_split.check_fps(options.fps or source.fps or motion_split.KITTI_FPS)
+    pictures = _Pictures(out, options, fps=fps, up_to_scale=up_to_scale)
     progress = tqdm(desc=f"infer ({options.mode})", unit="frame", total=source.total,
                     disable=not options.progress)
     previous = None  # (index, name, image) of the last frame: the next result belongs to it
@@ -228,9 +304,15 @@ def run_inference(model: torch.nn.Module, source: sources.FrameSource, out: Path
                 if up_to_scale and not (intrinsics or calib):
                     # A model trained in the wild knows only its convention camera (mmsf.wild.camera).
                     k_orig = inference_camera(model, image_hw=image_hw)
+                    k_source = "convention camera of the up-to-scale model"
                 else:
                     k_orig = sources.resolve_intrinsics(intrinsics=intrinsics, calib=calib,
                                                         image_hw=image_hw)
+                    k_source = ("--intrinsics" if intrinsics else "--calib" if calib
+                                else "assumed: KITTI-like defaults (no --intrinsics / --calib)")
+                    if options.motion and not (intrinsics or calib):
+                        log.warning("the camera motion and object speeds use the assumed intrinsics too: "
+                                    "give --intrinsics or --calib for metric camera motion")
                 k_net = sources.network_intrinsics(k_orig, image_hw, hw)
                 k_dev = torch.as_tensor(k_orig, dtype=torch.float32, device=device)[None]
                 k_net_dev = torch.as_tensor(k_net, dtype=torch.float32, device=device)[None]
@@ -240,16 +322,25 @@ def run_inference(model: torch.nn.Module, source: sources.FrameSource, out: Path
                          "baseline": baseline, "network_hw": list(hw), "image_hw": list(image_hw),
                          "mode": options.mode, "reset_every": options.reset_every,
                          "flip_postprocessing": options.flip_pp, "source": str(source.source),
-                         "up_to_scale": up_to_scale}
+                         "up_to_scale": up_to_scale, "intrinsics_source": k_source}
                 if up_to_scale:
                     attrs["scale_note"] = UP_TO_SCALE_NOTE
+                attrs["motion"] = options.motion
+                if options.motion:
+                    attrs.update({
+                        "motion_fps": fps,
+                        "motion_units": MOTION_UNITS_UP_TO_SCALE if up_to_scale else MOTION_UNITS_METRIC,
+                        "motion_settings": json.dumps(dataclasses.asdict(motion_split.MotionSettings()),
+                                                      sort_keys=True),
+                        "motion_convention": MOTION_CONVENTION})
                 writer = predictions_h5.PredictionWriter(out / "predictions.h5", attrs=attrs,
                                                          compression=options.compression)
-                h5_sink = _Sink(writer.append, name="infer-h5")
+                h5_sink = _Sink(_Store(writer), name="infer-h5")
                 pic_sink = _Sink(pictures, name="infer-pictures")
                 draw = options.pictures or options.video or options.ply
                 post_fn = _Post(h5_sink, pic_sink if draw else None, k=k_dev, k_orig=k_orig,
-                                image_hw=image_hw, baseline=baseline)
+                                image_hw=image_hw, baseline=baseline,
+                                motion_fps=fps if options.motion else None)
                 post = _Sink(post_fn, name="infer-post")
             frame = tensor.to(device, non_blocking=True).permute(2, 0, 1)[None].float().div_(255.0)
             frame = sources.resize_frame(frame, hw)
@@ -287,7 +378,8 @@ def run_inference(model: torch.nn.Module, source: sources.FrameSource, out: Path
         pictures.close(ok)
     path = writer.close()
     return InferResult(path=path, frames_in=frames_in, frames_out=frames_out,
-                       seconds=time.perf_counter() - start)
+                       seconds=time.perf_counter() - start,
+                       motion_seconds=post_fn.motion_seconds if post_fn is not None else 0.0)
 
 
 def _record_counts(writer, source: sources.FrameSource, *, frames_in: int, non_finite: int) -> None:

@@ -9,11 +9,15 @@ Layout (N frames; every per-frame dataset is chunked one frame per chunk, shuffl
     /valid          (N, H, W)     bool     pixels where the estimates are defined (when written)
     /frame_names    (N,)          str      source frame of each row
     /image_size     (N, 2)        int32    (H, W) of each row (rows of smaller frames are NaN-padded)
+    /GROUP/NAME     (M, ...)      any      row tables (``append_rows``): e.g. ``mmsf infer``'s ``motion``
+                                           (one row per frame) and ``regions`` (one row per moving region)
     attributes: format, format_version, units (JSON), plus whatever the writer was given
                 (intrinsics, baseline, network_hw, checkpoint, checkpoint_sha256, preset, mmsf_version, ...)
 
-Which datasets exist is decided by the first appended frame: every array-valued key becomes a dataset,
-a str becomes a string dataset, an int an int64 dataset. Reading needs nothing but h5py::
+Which datasets exist is decided by the first appended frame: every array-valued key becomes a dataset
+(float32; bool and int32 maps keep their type), a str becomes a string dataset, an int an int64 dataset.
+Tables: each ``append_rows`` call adds rows (possibly none) to every column. Reading needs nothing but
+h5py::
 
     import h5py
     with h5py.File("predictions.h5", "r") as f:
@@ -140,6 +144,7 @@ class PredictionWriter:
         self._datasets: dict[str, h5py.Dataset] = {}  # open handles (a lookup by name costs ~30 us)
         self._hw: tuple[int, int] | None = None  # frame size of the chunks
         self._dtypes: dict[str, np.dtype] = {}  # stored dtype of each map
+        self._tables: dict[str, dict[str, h5py.Dataset]] = {}  # append_rows: group -> column datasets
         self.frames = 0
         fd, tmp = tempfile.mkstemp(prefix=f".{self.path.name}.{holder_token()}.", suffix=".tmp",
                                    dir=self.path.parent)
@@ -189,10 +194,49 @@ class PredictionWriter:
         self._file.flush()
         return row
 
+    def append_rows(self, group: str, columns: dict[str, Any]) -> int:
+        """Add rows to the table ``group`` (HDF5 datasets ``group/NAME``): every column an array of the
+        same length M along axis 0 (M may be 0), the same columns and trailing shapes every call; str
+        columns are lists of str. Returns the table's row count before the call. Flushed."""
+        self._check_open()
+        arrays = {}
+        for name, value in columns.items():
+            if isinstance(value, (list, tuple)) and all(isinstance(v, str) for v in value):
+                arrays[name] = np.asarray(value, dtype=object).reshape(len(value))
+            else:
+                arrays[name] = np.asarray(value)
+        lengths = {name: (a.shape[0] if a.ndim else -1) for name, a in arrays.items()}
+        if len(set(lengths.values())) != 1 or -1 in lengths.values():
+            raise ValueError(f"{self.path}: table {group!r} columns need one common length, got {lengths}")
+        m = next(iter(lengths.values()))
+        table = self._tables.get(group)
+        if table is None:
+            grp = self._file.require_group(group)
+            table = {}
+            for name, a in arrays.items():
+                dtype = h5py.string_dtype() if a.dtype == object else a.dtype
+                table[name] = grp.create_dataset(name, shape=(0, *a.shape[1:]), maxshape=(None, *a.shape[1:]),
+                                                 dtype=dtype, chunks=(_SCALAR_CHUNK, *a.shape[1:]))
+            self._tables[group] = table
+        if set(arrays) != set(table):
+            raise ValueError(f"{self.path}: table {group!r} got columns {sorted(arrays)}, it was started "
+                             f"with {sorted(table)}")
+        start = next(iter(table.values())).shape[0]
+        for name, a in arrays.items():
+            ds = table[name]
+            if a.shape[1:] != ds.shape[1:]:
+                raise ValueError(f"{self.path}: table {group!r} column {name!r} has rows of shape "
+                                 f"{a.shape[1:]}, expected {ds.shape[1:]}")
+            ds.resize(start + m, axis=0)
+            if m:
+                ds[start:] = a
+        self._file.flush()
+        return start
+
     def close(self) -> Path:
         """Finish the file, fsync it and rename it to the final name. Returns the final path."""
         self._check_open()
-        self._datasets = {}
+        self._datasets, self._tables = {}, {}
         self._file.close()
         self._file = None
         self._pool.shutdown()
@@ -207,7 +251,7 @@ class PredictionWriter:
     def abort(self) -> None:
         """Drop the temporary file (nothing appears under the final name)."""
         if self._file is not None:
-            self._datasets = {}
+            self._datasets, self._tables = {}, {}
             with contextlib.suppress(Exception):
                 self._file.close()
             self._file = None
@@ -258,7 +302,8 @@ class PredictionWriter:
                 if array.ndim < 2:
                     raise ValueError(f"{self.path}: {name!r} must be a map (H, W, ...), "
                                      f"got shape {array.shape}")
-                dtype = np.bool_ if array.dtype == np.bool_ else np.float32
+                # bool masks and int32 label maps keep their type; everything else is stored as float32
+                dtype = array.dtype.type if array.dtype in (np.bool_, np.int32) else np.float32
                 if array.dtype.kind not in "bfiu":
                     raise ValueError(f"{self.path}: {name!r} has dtype {array.dtype}, expected numbers")
                 keys[name] = "array"
@@ -269,7 +314,7 @@ class PredictionWriter:
                     dtype=dtype, chunks=(1, *array.shape), shuffle=self._compression == "gzip",
                     compression=self._compression,
                     compression_opts=self._level if self._compression == "gzip" else None,
-                    fillvalue=False if dtype == np.bool_ else np.nan)
+                    fillvalue=False if dtype == np.bool_ else 0 if dtype == np.int32 else np.nan)
                 if name in UNITS:
                     self._file[name].attrs["units"] = UNITS[name]
                     units[name] = UNITS[name]
@@ -309,7 +354,8 @@ class PredictionReader:
             self._file.close()
             raise ValueError(f"{self.path}: not an mmsf predictions file (attribute format != {FORMAT!r})")
         self.attrs = {k: _decode_attr(v) for k, v in self._file.attrs.items()}
-        self.keys = [k for k in self._file if k != SIZE_KEY]
+        self.keys = [k for k in self._file if k != SIZE_KEY and isinstance(self._file[k], h5py.Dataset)]
+        self.tables = [k for k in self._file if isinstance(self._file[k], h5py.Group)]
 
     def __len__(self) -> int:
         return int(self._file[SIZE_KEY].shape[0]) if SIZE_KEY in self._file else 0
@@ -333,6 +379,17 @@ class PredictionReader:
     def __iter__(self):
         for i in range(len(self)):
             yield self[i]
+
+    def table(self, group: str, rows: slice | np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The columns of the table ``group`` (``PredictionWriter.append_rows``), all rows or ``rows``;
+        str columns decoded."""
+        if group not in self.tables:
+            raise KeyError(f"{self.path}: no table {group!r} (tables: {self.tables})")
+        out = {}
+        for name, ds in self._file[group].items():
+            data = ds.asstr() if ds.dtype.kind == "O" else ds
+            out[name] = np.asarray(data[:] if rows is None else data[rows])
+        return out
 
     def close(self) -> None:
         self._file.close()

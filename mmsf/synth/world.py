@@ -4,8 +4,10 @@
 
     out_dir/
       raw/2000_01_01_drive_NNNN_sync.zip   -> 2000_01_01/2000_01_01_drive_NNNN_sync/image_0{2,3}/
-                                               data/%010d.png + timestamps.txt
-      raw/2000_01_01_calib.zip             -> 2000_01_01/calib_cam_to_cam.txt
+                                               data/%010d.png + timestamps.txt, and oxts/data/%010d.txt
+                                               + dataformat.txt + timestamps.txt (GPS/IMU packets)
+      raw/2000_01_01_calib.zip             -> 2000_01_01/calib_cam_to_cam.txt, calib_imu_to_velo.txt,
+                                               calib_velo_to_cam.txt
       raw_manifest.tsv                     name, url (relative to out_dir), size, sha256
       scenes/train_scenes.txt, val_scenes.txt, excluded_scenes.txt
       kitti2015/data_scene_flow/training/{image_2,image_3 (_10, _11), disp_occ_0, disp_occ_1,
@@ -18,7 +20,9 @@
 
 The date 2000_01_01 is fake on purpose. Drives are split ~70 % train / >= 1 val, and the KITTI
 2015-style scenes are drawn from "excluded" drives only (the real 25/7/29 logic). Multiview frames
-are the raw drive's PNG bytes (frame 10 of scene i = raw frame ``train_mapping[i]``). Bytes are a
+are the raw drive's PNG bytes (frame 10 of scene i = raw frame ``train_mapping[i]``). The OXTS packets
+and the two rigid calibrations (``mmsf.synth.gps_imu``) carry the camera path in KITTI's own format,
+so the camera motion ground truth is read from the files as from real KITTI raw. Bytes are a
 function of the config only: zip members sorted with fixed timestamps, fixed PNG level, seeded RNG.
 """
 
@@ -42,11 +46,12 @@ from tqdm import tqdm
 
 from mmsf.data.formats.kitti2015 import encode_disp_png, encode_flow_png, encode_obj_map
 from mmsf.data.formats.kitti_raw import write_calib_cam_to_cam
+from mmsf.synth.gps_imu import calib_files, drive_oxts_files
 from mmsf.synth.render import render_image, scene_flow_ground_truth
 from mmsf.synth.scene import MIN_KITTI_FRAMES, SYNTH_DATE, DriveScene, SynthConfig, make_drive_scene
 from mmsf.utils.io import atomic_path, atomic_write_bytes, atomic_write_text, file_sha256
 
-__all__ = ["SynthConfig", "WorldPlan", "plan_world", "render_world", "synthetic_drive_name"]
+__all__ = ["SynthConfig", "WorldPlan", "drive_scene", "plan_world", "render_world", "synthetic_drive_name"]
 
 ZIP_TIME = (1980, 1, 1, 0, 0, 0)
 KITTI_TREES = ("data_scene_flow", "data_scene_flow_multiview", "data_scene_flow_calib")
@@ -95,6 +100,15 @@ def plan_world(cfg: SynthConfig) -> WorldPlan:
     # KITTI's ids are not ordered by drive: shuffle so every id range mixes drives and frames.
     scenes = [scenes[i] for i in rng.permutation(len(scenes))]
     return WorldPlan(tuple(names), frames, tuple(train), tuple(val), tuple(excluded), tuple(scenes))
+
+
+def drive_scene(cfg: SynthConfig, plan: WorldPlan, name: str) -> DriveScene:
+    """The scene of drive ``name`` exactly as ``render_world`` renders it (its KITTI 2015 centres
+    anchor its moving boxes)."""
+    number = plan.drives.index(name) + 1
+    anchors = tuple(c for n, c in plan.kitti_scenes if n == name)
+    return make_drive_scene(seed=cfg.seed, drive_index=number, num_frames=plan.frames[number - 1],
+                            anchor_frames=anchors, height=cfg.height, width=cfg.width)
 
 
 def _zip_add(zf: zipfile.ZipFile, name: str, data: bytes) -> None:
@@ -146,6 +160,9 @@ def _write_drive_zip(
                 _zip_add(zf, f"{prefix}/data/{f:010d}.png", png)
                 bar.update(1)
             _zip_add(zf, f"{prefix}/timestamps.txt", _timestamps(number, scene.num_frames).encode())
+        oxts = drive_oxts_files(scene, number, _timestamps(number, scene.num_frames))
+        for member in sorted(oxts):  # "oxts/" sorts after "image_03/": members stay sorted
+            _zip_add(zf, f"{SYNTH_DATE}/{name}/{member}", oxts[member].encode())
 
 
 def _write_zip_from_tree(path: Path, root: Path, members: Iterable[str]) -> None:
@@ -240,16 +257,8 @@ def render_world(
         tqdm(total=total, unit="img", desc="mmsf synth", disable=not progress) as bar,
         ThreadPoolExecutor(max_workers=threads) as pool,
     ):
-        for number, (name, num_frames) in enumerate(zip(plan.drives, plan.frames), start=1):
-            anchors = tuple(c for _, c in scenes_by_drive.get(name, []))
-            scene = make_drive_scene(
-                seed=cfg.seed,
-                drive_index=number,
-                num_frames=num_frames,
-                anchor_frames=anchors,
-                height=cfg.height,
-                width=cfg.width,
-            )
+        for number, name in enumerate(plan.drives, start=1):
+            scene = drive_scene(cfg, plan, name)
             calib = calib or _calib_bytes(scene)  # one date, one rig: every drive has the same calib
             bar.set_postfix_str(name)
             archives.append(raw / f"{name}.zip")
@@ -277,6 +286,9 @@ def render_world(
     archives.append(raw / f"{SYNTH_DATE}_calib.zip")
     with atomic_path(archives[-1]) as tmp, zipfile.ZipFile(tmp, "w") as zf:
         _zip_add(zf, f"{SYNTH_DATE}/calib_cam_to_cam.txt", calib)
+        rigid_calibs = calib_files()
+        for member in sorted(rigid_calibs):
+            _zip_add(zf, f"{SYNTH_DATE}/{member}", rigid_calibs[member].encode())
     _write_manifest(out_dir / "raw_manifest.tsv", out_dir, archives)
     for split, names in (("train", plan.train), ("val", plan.val), ("excluded", plan.excluded)):
         _write_list(out_dir / "scenes" / f"{split}_scenes.txt", names)

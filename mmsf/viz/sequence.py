@@ -6,7 +6,9 @@ every frame and the video does not flicker:
 * panel (``frame_panel``): input | disparity (KITTI colour map) over optical flow (Middlebury wheel) |
   scene flow (CIE-LAB coding of ``mmsf.viz.colors``), each labelled;
 * video frame (``overlay_frame``): the same 2x2 layout with optical flow and scene flow colours blended
-  over the grey input, so moving objects can be found in the picture.
+  over the grey input, so moving objects can be found in the picture;
+* with the motion split (``motion_tile``) the input tile shows the moving pixels tinted, each moving
+  region outlined with its speed, and the camera's speed in its caption.
 """
 
 from __future__ import annotations
@@ -21,6 +23,7 @@ import cv2
 import numpy as np
 
 from mmsf.viz import colors, figures
+from mmsf.viz.motion import draw_motion
 
 OVERLAY_ALPHA = 0.65  # weight of the colour code over the grey input in the video
 
@@ -56,26 +59,48 @@ def colour_maps(maps: dict[str, np.ndarray], scales: ColourScales) -> list[np.nd
     ]
 
 
+def motion_tile(image: np.ndarray, step, *, up_to_scale: bool = False) -> tuple[np.ndarray, str]:
+    """The input with the moving pixels tinted and each moving region outlined with its speed
+    (``mmsf.viz.motion.draw_motion``), and its caption: the camera's speed, or why the step is
+    unreliable. ``step`` a ``mmsf.inference.motion.FrameMotion``; speeds of an up-to-scale model are in
+    its unit per second ("u/s"), not m/s."""
+    unit = "u/s" if up_to_scale else "m/s"
+    captions = {r.label: f"{r.speed:.1f} {unit}" for r in step.regions}
+    tile = draw_motion(image, step.labels, captions, moving=step.camera.moving)
+    cam = step.camera
+    caption = (f"camera {cam.camera_speed(step.fps):.1f} {unit}, {len(step.regions)} moving"
+               if cam.reliable else "camera motion unreliable: too little is static")
+    if up_to_scale:
+        caption += " (u: the model's unit, up to scale)"
+    return tile, caption
+
+
 def frame_panel(image: np.ndarray, maps: dict[str, np.ndarray], scales: ColourScales, *,
-                name: str) -> np.ndarray:
-    """Input | disparity / optical flow | scene flow (LAB), ``(2H, 2W, 3)`` RGB uint8."""
+                name: str, first_tile: tuple[np.ndarray, str] | None = None) -> np.ndarray:
+    """Input | disparity / optical flow | scene flow (LAB), ``(2H, 2W, 3)`` RGB uint8; ``first_tile``
+    (picture, caption), e.g. ``motion_tile``, replaces the input."""
     disp, flow, sf = colour_maps(maps, scales)
-    labels = [name, f"disparity (0-{scales.max_disp:.0f} px)", f"optical flow (max {scales.max_flow:.0f} px)",
+    first, caption = first_tile if first_tile is not None else (image, "")
+    labels = [f"{name} {caption}".strip(), f"disparity (0-{scales.max_disp:.0f} px)",
+              f"optical flow (max {scales.max_flow:.0f} px)",
               f"scene flow, LAB (max {scales.max_sceneflow:.2f} m)"]
-    return figures.grid([image, disp, flow, sf], labels=labels, columns=2)
+    return figures.grid([first, disp, flow, sf], labels=labels, columns=2)
 
 
 def overlay_frame(image: np.ndarray, maps: dict[str, np.ndarray], scales: ColourScales, *,
-                  name: str) -> np.ndarray:
-    """The video frame: input | disparity / flow and scene flow blended over the grey input."""
+                  name: str, first_tile: tuple[np.ndarray, str] | None = None) -> np.ndarray:
+    """The video frame: input | disparity / flow and scene flow blended over the grey input;
+    ``first_tile`` (picture, caption) replaces the input."""
     disp, flow, sf = colour_maps(maps, scales)
     grey = np.repeat(cv2.cvtColor(image, cv2.COLOR_RGB2GRAY)[..., None], 3, axis=-1).astype(np.float32)
 
     def blend(colour: np.ndarray) -> np.ndarray:
         return np.clip(OVERLAY_ALPHA * colour + (1 - OVERLAY_ALPHA) * grey, 0, 255).astype(np.uint8)
 
-    labels = [name, "disparity", "optical flow over input", "scene flow (LAB) over input"]
-    return figures.grid([image, disp, blend(flow), blend(sf)], labels=labels, columns=2)
+    first, caption = first_tile if first_tile is not None else (image, "")
+    labels = [f"{name} {caption}".strip(), "disparity", "optical flow over input",
+              "scene flow (LAB) over input"]
+    return figures.grid([first, disp, blend(flow), blend(sf)], labels=labels, columns=2)
 
 
 class VideoWriter:

@@ -10,7 +10,8 @@ Expected tree (the layout ``unzip`` of the official archives produces)::
         image_03/timestamps.txt
 
 Frame names are 10-digit, 0-based and contiguous; image_02 and image_03 hold the same frames.
-Other streams (image_00/01, oxts, velodyne) are not needed and not checked.
+Other streams (image_00/01, velodyne) are not needed and not checked; the OXTS packets and the
+rigid calibrations (camera poses) are read by :mod:`mmsf.data.formats.oxts`.
 """
 
 from __future__ import annotations
@@ -58,6 +59,11 @@ def _parse_kv(path: Path) -> dict[str, np.ndarray]:
         except ValueError:
             continue  # non-numeric entries such as calib_time
     return values
+
+
+def parse_calib_file(path: str | Path) -> dict[str, np.ndarray]:
+    """Every numeric ``KEY: values`` line of a KITTI calibration file (non-numeric ones skipped)."""
+    return _parse_kv(Path(path))
 
 
 def _get(values: dict[str, np.ndarray], key: str, size: int, path: Path) -> np.ndarray:
