@@ -290,7 +290,10 @@ def test_sigterm_during_evaluate_leaves_no_temporary_file(tmp_path):
     env = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONPATH": str(Path(__file__).resolve().parents[1])}
     proc = subprocess.Popen([sys.executable, "-m", "mmsf", "evaluate", "--checkpoint", str(ckpt), "--data",
                              str(data), "--out", str(out / "metrics.json"), "--device", "cpu", "--quiet",
-                             "--runtime-repeats", "0", "--save-predictions", str(out / "pred.h5")], env=env,
+                             # the timing of the first batch keeps the run busy once its temporary file
+                             # exists, so the signal cannot come after a run that already finished
+                             "--runtime-repeats", "100000", "--save-predictions", str(out / "pred.h5")],
+                            env=env,
                             stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 120
     while time.monotonic() < deadline and proc.poll() is None:

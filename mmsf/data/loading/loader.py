@@ -240,7 +240,15 @@ class ClipDataset(torch.utils.data.IterableDataset):
                 drawn.add(url)
                 yield url
 
-        samples = reader.iter_samples(shards(), on_error=on_tar_error, mark_errors=True)
+        def counted(raw):
+            # A sample read from a tar clears the record here, before any shuffle buffer holds it back; so
+            # does an unreadable tar's mark (None): those count towards ``max_bad_fraction``, which ends
+            # the draw with its own error.
+            for sample in raw:
+                drawn.clear()
+                yield sample
+
+        samples = counted(reader.iter_samples(shards(), on_error=on_tar_error, mark_errors=True))
         if cfg.shuffle_buffer > 1:
             samples = shuffle_buffer(samples, bufsize=cfg.shuffle_buffer,
                                      initial=max(1, cfg.shuffle_buffer // 2), rng=rng)
@@ -253,7 +261,6 @@ class ClipDataset(torch.utils.data.IterableDataset):
         for sample in samples:
             decoded = []
             if sample is not None:  # None: iter_samples' mark after an unreadable tar
-                drawn.clear()
                 key, url = sample.get("__key__", "?"), sample.get("__url__", "?")
                 try:
                     decoded = decode_sample(sample, cfg, rng)
