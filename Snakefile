@@ -41,6 +41,7 @@ include: "workflow/rules/wsvd_common.smk"
 include: "workflow/rules/wsvd.smk"
 include: "workflow/rules/wild_common.smk"
 include: "workflow/rules/wild.smk"
+include: "workflow/rules/train_common.smk"
 include: "workflow/rules/train.smk"
 include: "workflow/rules/evaluate.smk"
 

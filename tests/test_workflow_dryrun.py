@@ -136,8 +136,11 @@ def test_slurm_profile_gives_training_a_gpu(tmp_path, monkeypatch):
     monkeypatch.setenv("MMSF_SLURM_PARTITION", "cpu1")
     monkeypatch.setenv("MMSF_SLURM_GPU_PARTITION", "gpu2")
     monkeypatch.setenv("MMSF_SLURM_ACCOUNT", "proj3")
+    # no cluster to ask (the profile checks the partitions with sinfo when a controller answers)
+    monkeypatch.setenv("SLURM_CONF", str(tmp_path / "no-cluster.conf"))
+    config = write_config(tmp_path / "gpu.yaml", PIPELINE_TEST, train={"gpus": 1})
     result = snakemake("-n", "--profile", str(REPO / "workflow" / "profiles" / "slurm"),
-                       workdir=tmp_path, configfile=PIPELINE_TEST)
+                       workdir=tmp_path, configfile=config)
     assert result.returncode == 0, result.stdout + result.stderr
     train = _resources(result.stdout, "train").split(", ")
     assert {"gpu=1", "slurm_partition=gpu2", "slurm_account=proj3", "runtime=4320"} <= set(train), train

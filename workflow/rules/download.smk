@@ -24,6 +24,10 @@ rule download:
     # Retries live in the command (per archive, with backoff and HTTP Range resume): a rerun job
     # skips archives already verified, so Snakemake-level retries would add nothing.
     threads: 1
+    resources:
+        runtime=1440,
+    group:
+        "fetch"
     shell:
         "python -m mmsf download --manifest {input.manifest:q} --out {params.out:q} {params.base_url}"
         " {params.only} --jobs {params.jobs} --retries {params.retries} --no-progress > {log:q} 2>&1"

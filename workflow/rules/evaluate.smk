@@ -20,6 +20,12 @@ rule evaluate:
     conda:
         MMSF_ENV
     threads: config["evaluate"]["threads"]
+    resources:
+        gpu=min(config["train"]["gpus"], 1),
+        mem_mb=lambda wildcards, threads, attempt: 4000 * threads * attempt,
+        runtime=240,
+    group:
+        "evaluate"
     # fp32: the pipeline's scores must not depend on whether the CPU has native bf16 (mmsf evaluate's
     # default picks bf16 there; docs/benchmarks.md)
     shell:
@@ -41,6 +47,8 @@ rule make_baseline:
     conda:
         MMSF_ENV
     threads: 1
+    group:
+        "evaluate"
     shell:
         "python -m mmsf make-baseline --kind {wildcards.baseline} --out {output.checkpoint:q}"
         " --height {params.model[height]} --width {params.model[width]} --preset {params.model[preset]}"
@@ -62,6 +70,12 @@ rule export:
     conda:
         MMSF_ENV
     threads: config["evaluate"]["threads"]
+    resources:
+        gpu=min(config["train"]["gpus"], 1),
+        mem_mb=lambda wildcards, threads, attempt: 4000 * threads * attempt,
+        runtime=240,
+    group:
+        "evaluate"
     shell:
         "python -m mmsf export-kitti --checkpoint {input.checkpoint:q} --data {params.data:q}"
         " --precision fp32 --out {params.out:q} > {log:q} 2>&1"

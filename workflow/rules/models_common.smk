@@ -2,9 +2,11 @@
 
 
 def launcher(wildcards, resources):
-    """Several GPUs: torchrun inside the allocation (the SLURM plugin already wraps the job in srun)."""
-    if resources.gpu > 1:
-        return f"torchrun --standalone --nproc-per-node {resources.gpu} -m mmsf"
+    """Several ranks (one per GPU, or the `ranks` resource on CPU): torchrun inside the allocation (the
+    SLURM plugin already wraps the job in srun)."""
+    ranks = getattr(resources, "ranks", resources.gpu)
+    if ranks > 1:
+        return f"torchrun --standalone --nproc-per-node {ranks} -m mmsf"
     return "python -m mmsf"
 
 

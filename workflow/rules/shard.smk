@@ -21,6 +21,11 @@ rule shard:
     conda:
         MMSF_ENV
     threads: config["shard"]["threads"]
+    resources:
+        mem_mb=lambda wildcards, threads, attempt: 4000 * threads * attempt,
+        runtime=720,
+    group:
+        "shards"
     shell:
         "python -m mmsf shard --split {input.split:q} --subset {wildcards.subset} --root {params.root:q}"
         " --out {params.out:q} --shards {params.shards} --image-format {params.image_format}"
@@ -44,6 +49,10 @@ rule shard_kitti2015:
     conda:
         MMSF_ENV
     threads: 1
+    resources:
+        runtime=240,
+    group:
+        "shards"
     shell:
         "python -m mmsf shard-kitti2015 --root {params.root:q} --ids {wildcards.ids}"
         " --num-scenes {params.scenes} --out {params.out:q} --shards {params.shards}"

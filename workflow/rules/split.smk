@@ -16,6 +16,8 @@ rule split:
     conda:
         MMSF_ENV
     threads: 1
+    group:
+        "shards"
     shell:
         "python -m mmsf split --train {input.train:q} --val {input.val:q} --exclude {input.exclude:q}"
         " --root {params.root:q} --out {output.split:q} > {log:q} 2>&1"

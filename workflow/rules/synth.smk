@@ -16,6 +16,8 @@ rule synth:
     conda:
         MMSF_ENV
     threads: 1
+    group:
+        "fetch"
     shell:
         "python -m mmsf synth --out {params.out:q} --seed {params.world[seed]}"
         " --drives {params.world[drives]} --frames {params.world[frames]}"

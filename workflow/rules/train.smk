@@ -6,6 +6,8 @@
 # edited (Snakemake reruns the stage), the run made under the old config is moved to
 # DIR/stale/<UTC time>-step<N>/ and training starts again at step 0; to restart an unchanged config
 # from scratch, delete DIR first.
+#
+# What a job requests and how many ranks it runs: TRAIN_RESOURCES, rank_threads (train_common.smk).
 
 
 rule train:
@@ -20,6 +22,7 @@ rule train:
         **learning_curve_outputs(),
     params:
         launch=launcher,
+        rank_threads=rank_threads,
         max_steps=max_steps_flag,
         out=dir_of("checkpoint"),
         train=dir_of("train"),
@@ -31,9 +34,9 @@ rule train:
         MMSF_ENV
     threads: config["train"]["threads"]
     resources:
-        gpu=config["train"]["gpus"],
+        **TRAIN_RESOURCES,
     shell:
-        "{params.launch} train --config {input.experiment:q} --out {params.out:q} --threads {threads}"
+        "{params.launch} train --config {input.experiment:q} --out {params.out:q} --threads {params.rank_threads}"
         " --train-shards {params.train:q} --val-shards {params.val:q} {params.eval}"
         " --resume --on-config-change restart {params.max_steps} > {log:q} 2>&1"
 
@@ -45,6 +48,7 @@ rule finetune:
         checkpoint=model_checkpoint("finetune_{stage}"),
     params:
         launch=launcher,
+        rank_threads=rank_threads,
         max_steps=max_steps_flag,
         out=dir_of("checkpoint"),
         kitti=dir_of("kitti"),
@@ -56,8 +60,8 @@ rule finetune:
         MMSF_ENV
     threads: config["train"]["threads"]
     resources:
-        gpu=config["train"]["gpus"],
+        **TRAIN_RESOURCES,
     shell:
         "{params.launch} finetune --config {input.experiment:q} --init {input.init:q} --out {params.out:q}"
-        " --threads {threads} --kitti-shards {params.kitti:q} --raw-shards {params.raw:q} {params.val}"
+        " --threads {params.rank_threads} --kitti-shards {params.kitti:q} --raw-shards {params.raw:q} {params.val}"
         " --resume --on-config-change restart {params.max_steps} > {log:q} 2>&1"

@@ -16,6 +16,10 @@ rule extract:
     conda:
         MMSF_ENV
     threads: 1
+    resources:
+        runtime=720,
+    group:
+        "fetch"
     shell:
         "python -m mmsf extract --archives {params.archives:q} --out {params.root:q} {params.manifest}"
         " --no-progress > {log:q} 2>&1"
@@ -34,6 +38,10 @@ rule validate:
     conda:
         MMSF_ENV
     threads: config["shard"]["threads"]
+    resources:
+        runtime=240,
+    group:
+        "shards"
     shell:
         "python -m mmsf validate --root {params.root:q} --split {input.split:q}"
         " --report {output.report:q} --jobs {threads} --no-progress > {log:q} 2>&1"

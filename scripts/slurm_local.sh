@@ -1,0 +1,267 @@
+#!/usr/bin/env bash
+# A private one-node SLURM cluster on this machine, for trying the SLURM profile
+# (workflow/profiles/slurm) and for tests/test_slurm_cluster.py:
+#
+#   bash scripts/slurm_local.sh start     # install what is missing (apt), start munge, slurmctld, slurmd
+#   eval "$(bash scripts/slurm_local.sh env)"   # SLURM_CONF (and PATH) for sbatch, squeue, snakemake
+#   bash scripts/slurm_local.sh status
+#   bash scripts/slurm_local.sh stop      # kill exactly the daemons this script started
+#
+# Everything lives in one state folder, $MMSF_SLURM_LOCAL_DIR (default: .slurm-local/ in the repository,
+# ignored by git): slurm.conf, the munge key and socket, spool folders, logs, PID files. Clients find the
+# cluster through SLURM_CONF=<state>/slurm.conf, and while the cluster runs a marked copy of it is also
+# /etc/slurm/slurm.conf (removed by stop): the executor plugin's job step drops SLURM_CONF from the
+# environment of the `srun` it starts inside each job, which then finds no configuration otherwise.
+# The script refuses to start when another cluster is there: a slurmctld / slurmd / munged it did not
+# start (it would share the default ports or be confused with ours), or an /etc/slurm/slurm.conf that
+# is not one it wrote.
+#
+# Needs root (slurmd starts job processes as their user) and, for the install, apt-get. The node
+# declares this machine's real CPUs and memory (slurmd -C). There is no accounting database: job states
+# come from squeue, which keeps finished jobs for MinJobAge (see `env`: the SLURM profile then needs
+# --slurm-status-command squeue, the plugin's documented alternative to sacct).
+set -euo pipefail
+
+REPO=$(cd "$(dirname "$0")/.." && pwd)
+STATE=${MMSF_SLURM_LOCAL_DIR:-$REPO/.slurm-local}
+CONF=$STATE/slurm.conf
+MARK="# written by mmsf scripts/slurm_local.sh"
+CTLD_PORT=${MMSF_SLURM_LOCAL_CTLD_PORT:-6817}
+SLURMD_PORT=${MMSF_SLURM_LOCAL_SLURMD_PORT:-6818}
+START_TIMEOUT=${MMSF_SLURM_LOCAL_TIMEOUT:-60}
+# A finished job stays visible to squeue this long: the executor plugin reads job states from it.
+MIN_JOB_AGE=3600
+
+die() { echo "slurm_local.sh: $*" >&2; exit 1; }
+log() { echo "[slurm_local] $*" >&2; }
+
+pid_alive() { [ -n "${1:-}" ] && kill -0 "$1" 2>/dev/null; }
+own_pid() { cat "$STATE/$1.pid" 2>/dev/null || true; }
+
+# PIDs of running processes with this exact command name that are not the ones in our PID file.
+foreign_pids() {
+    local name=$1 ours
+    ours=$(own_pid "$name")
+    { pgrep -x "$name" || true; } | while read -r pid; do
+        [ "$pid" = "$ours" ] || echo "$pid"
+    done
+}
+
+install_missing() {
+    local missing=()
+    for tool in munged slurmctld slurmd sbatch squeue sinfo scontrol; do
+        command -v "$tool" >/dev/null 2>&1 || missing+=("$tool")
+    done
+    [ ${#missing[@]} -eq 0 ] && return 0
+    if [ "$(id -u)" != 0 ] || ! command -v apt-get >/dev/null 2>&1; then
+        die "not installed: ${missing[*]}; install SLURM and munge (Debian/Ubuntu: apt-get install" \
+            "slurm-wlm munge) or run this script as root on a machine with apt-get"
+    fi
+    log "installing slurm-wlm and munge (missing: ${missing[*]}) ..."
+    export DEBIAN_FRONTEND=noninteractive
+    apt-get update -qq >"$STATE/apt.log" 2>&1 || { tail -20 "$STATE/apt.log" >&2; die "apt-get update failed"; }
+    apt-get install -y -qq --no-install-recommends slurm-wlm munge >>"$STATE/apt.log" 2>&1 \
+        || { tail -20 "$STATE/apt.log" >&2; die "apt-get install slurm-wlm munge failed (log: $STATE/apt.log)"; }
+    for tool in "${missing[@]}"; do
+        command -v "$tool" >/dev/null 2>&1 || die "$tool still missing after apt-get install slurm-wlm munge"
+    done
+}
+
+refuse_foreign_cluster() {
+    if [ -e /etc/slurm/slurm.conf ] && ! grep -qxF "$MARK" /etc/slurm/slurm.conf; then
+        die "/etc/slurm/slurm.conf exists and was not written by this script: a SLURM cluster is set up" \
+            "on this machine; use it (workflow/profiles/slurm) instead of a private one"
+    fi
+    for daemon in slurmctld slurmd slurmdbd munged; do
+        local others
+        others=$(foreign_pids "$daemon" | tr '\n' ' ')
+        if [ -n "$others" ]; then
+            die "a $daemon not started by this script for $STATE is running (PID $others); refusing" \
+                "to start a second cluster beside it (stop it, or use that cluster)"
+        fi
+    done
+}
+
+write_config() {
+    local host node
+    host=$(hostname -s)
+    # slurmd -C prints this machine's real node line (CPUs, sockets, cores, threads, RealMemory).
+    node=$(slurmd -C | head -n 1)
+    case $node in
+        NodeName=*) ;;
+        *) die "slurmd -C printed no node line: $node" ;;
+    esac
+    node=${node/NodeName=* CPUs=/NodeName=$host NodeAddr=127.0.0.1 NodeHostname=$host CPUs=}
+    mkdir -p "$STATE/ctld" "$STATE/spool" "$STATE/log"
+    local tmp=$CONF.tmp.$$
+    cat >"$tmp" <<EOF
+$MARK
+# A private one-node cluster (state: $STATE). Regenerated by every start.
+ClusterName=mmsflocal
+SlurmctldHost=$host(127.0.0.1)
+SlurmctldPort=$CTLD_PORT
+SlurmdPort=$SLURMD_PORT
+SlurmUser=root
+SlurmdUser=root
+AuthType=auth/munge
+CredType=cred/munge
+AuthInfo=socket=$STATE/munge/munge.socket
+StateSaveLocation=$STATE/ctld
+SlurmdSpoolDir=$STATE/spool
+SlurmctldPidFile=$STATE/slurmctld.pid
+SlurmdPidFile=$STATE/slurmd.pid
+SlurmctldLogFile=$STATE/log/slurmctld.log
+SlurmdLogFile=$STATE/log/slurmd.log
+SlurmctldDebug=info
+SlurmdDebug=info
+# No cgroup plugins: they need a cgroup layout that containers and CI machines do not all have.
+ProctrackType=proctrack/linuxproc
+TaskPlugin=task/none
+# Memory is a consumable resource and a limit: the accounting poller (every second) kills a step that
+# goes over its --mem (the job then ends OUT_OF_MEMORY).
+SelectType=select/cons_tres
+SelectTypeParameters=CR_Core_Memory
+JobAcctGatherType=jobacct_gather/linux
+JobAcctGatherFrequency=task=1
+JobAcctGatherParams=OverMemoryKill
+AccountingStorageType=accounting_storage/none
+JobCompType=jobcomp/none
+SchedulerType=sched/backfill
+MpiDefault=none
+ReturnToService=2
+MinJobAge=$MIN_JOB_AGE
+KillWait=5
+SlurmdTimeout=60
+InactiveLimit=0
+$node State=UNKNOWN
+PartitionName=main Nodes=$host Default=YES MaxTime=INFINITE State=UP
+EOF
+    mv "$tmp" "$CONF"
+    # The system-wide copy (see the top): only ever replacing one of ours (refuse_foreign_cluster).
+    mkdir -p /etc/slurm
+    cp "$CONF" "/etc/slurm/slurm.conf.mmsf.$$"
+    mv "/etc/slurm/slurm.conf.mmsf.$$" /etc/slurm/slurm.conf
+}
+
+# /etc/slurm/slurm.conf is our copy for this state folder.
+system_conf_is_ours() {
+    [ -f /etc/slurm/slurm.conf ] && grep -qxF "$MARK" /etc/slurm/slurm.conf \
+        && grep -qF "(state: $STATE)" /etc/slurm/slurm.conf
+}
+
+start_munge() {
+    mkdir -p "$STATE/munge"
+    chmod 700 "$STATE/munge"
+    if [ ! -s "$STATE/munge/munge.key" ]; then
+        (umask 077 && head -c 1024 /dev/urandom >"$STATE/munge/munge.key.tmp")
+        mv "$STATE/munge/munge.key.tmp" "$STATE/munge/munge.key"
+    fi
+    # --force: the state folder may sit under a path munged considers insecure (e.g. group-writable);
+    # the key and socket folders themselves are 0700.
+    munged --force --socket="$STATE/munge/munge.socket" --key-file="$STATE/munge/munge.key" \
+        --pid-file="$STATE/munged.pid" --log-file="$STATE/log/munged.log" \
+        --seed-file="$STATE/munge/munged.seed" \
+        || die "munged failed to start (log: $STATE/log/munged.log)"
+}
+
+wait_for_file() {
+    local file=$1 what=$2 deadline=$((SECONDS + START_TIMEOUT))
+    until [ -s "$file" ] && pid_alive "$(cat "$file")"; do
+        [ $SECONDS -lt $deadline ] || die "$what did not start within ${START_TIMEOUT}s (log: $STATE/log/)"
+        sleep 0.5
+    done
+}
+
+node_state() {
+    SLURM_CONF=$CONF sinfo --noheader --nodes="$(hostname -s)" --format=%T 2>/dev/null | head -n 1
+}
+
+cmd_start() {
+    mkdir -p "$STATE"
+    if pid_alive "$(own_pid slurmctld)" && pid_alive "$(own_pid slurmd)" && pid_alive "$(own_pid munged)"; then
+        log "already running (state: $STATE)"
+        cmd_status
+        return 0
+    fi
+    [ "$(id -u)" = 0 ] || die "must run as root: slurmd starts each job's processes as the job's user"
+    install_missing
+    refuse_foreign_cluster
+    # Leftovers of a half-started or killed run of ours (their PIDs are gone or ours).
+    cmd_stop >/dev/null 2>&1 || true
+    write_config
+    export SLURM_CONF=$CONF
+    start_munge
+    wait_for_file "$STATE/munged.pid" munged
+    # -c: a fresh controller state each start (no jobs left over from a previous cluster).
+    slurmctld -c || die "slurmctld failed to start (log: $STATE/log/slurmctld.log)"
+    wait_for_file "$STATE/slurmctld.pid" slurmctld
+    slurmd || die "slurmd failed to start (log: $STATE/log/slurmd.log)"
+    wait_for_file "$STATE/slurmd.pid" slurmd
+    local deadline=$((SECONDS + START_TIMEOUT)) state=""
+    while :; do
+        state=$(node_state)
+        case $state in
+            idle | mixed | allocated) break ;;
+        esac
+        if [ $SECONDS -ge $deadline ]; then
+            tail -n 5 "$STATE/log/slurmctld.log" "$STATE/log/slurmd.log" >&2 || true
+            die "node $(hostname -s) is not idle after ${START_TIMEOUT}s (sinfo state: '${state:-none}');" \
+                "logs in $STATE/log/"
+        fi
+        sleep 1
+    done
+    log "cluster up: node $(hostname -s) $state; export SLURM_CONF=$CONF"
+}
+
+cmd_stop() {
+    local stopped=0
+    # Reverse start order; only the PIDs in our PID files, and only while they still run our daemons.
+    for daemon in slurmd slurmctld munged; do
+        local pid
+        pid=$(own_pid "$daemon")
+        if pid_alive "$pid" && [ "$(cat "/proc/$pid/comm" 2>/dev/null)" = "$daemon" ]; then
+            kill "$pid"
+            for _ in $(seq 1 50); do
+                pid_alive "$pid" || break
+                sleep 0.2
+            done
+            pid_alive "$pid" && kill -9 "$pid"
+            stopped=$((stopped + 1))
+        fi
+        rm -f "$STATE/$daemon.pid"
+    done
+    if system_conf_is_ours; then
+        rm -f /etc/slurm/slurm.conf
+    fi
+    log "stopped $stopped daemon(s) (state: $STATE)"
+}
+
+cmd_status() {
+    local rc=0
+    for daemon in munged slurmctld slurmd; do
+        local pid
+        pid=$(own_pid "$daemon")
+        if pid_alive "$pid"; then
+            echo "$daemon: running (PID $pid)"
+        else
+            echo "$daemon: not running"
+            rc=3
+        fi
+    done
+    if [ $rc = 0 ]; then
+        SLURM_CONF=$CONF sinfo --noheader --format="node %N: %T, %c CPUs, %m MB, partition %P"
+    fi
+    return $rc
+}
+
+cmd_env() {
+    echo "export SLURM_CONF=$(printf %q "$CONF")"
+}
+
+case ${1:-} in
+    start) cmd_start ;;
+    stop) cmd_stop ;;
+    status) cmd_status ;;
+    env) cmd_env ;;
+    *) die "usage: scripts/slurm_local.sh start|stop|status|env (state folder: $STATE)" ;;
+esac
