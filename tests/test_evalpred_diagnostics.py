@@ -72,7 +72,7 @@ def _direct_counts(model, world, first):
 
 def test_evaluate_reports_the_middle_and_first_steps(world, tmp_path):
     common = ["--checkpoint", str(world["ckpt"]), "--device", "cpu", "--quiet", "--runtime-repeats", "0",
-              "--no-flip-pp"]
+              "--no-flip-pp", "--precision", "fp32"]  # compared with an fp32 forward below
     out5, out7 = tmp_path / "m5.json", tmp_path / "m7.json"
     assert run_command(evaluate, [*common, "--data", str(world["shards5"]), "--out", str(out5)]) == 0
     assert run_command(evaluate, [*common, "--data", str(world["shards7"]), "--out", str(out7)]) == 0
