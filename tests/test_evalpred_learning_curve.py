@@ -48,7 +48,8 @@ def test_train_logs_a_learning_curve_that_matches_evaluate(world, tmp_path):
     m = tmp_path / "m.json"
     run_module(evaluate, ["--checkpoint", str(out / "final.ckpt"), "--data", str(world["shards7"]),
                           "--device", "cpu", "--quiet", "--no-flip-pp", "--max-samples", "2",
-                          "--runtime-repeats", "0", "--out", str(m)])
+                          "--runtime-repeats", "0", "--precision", "fp32",  # as training computes
+                          "--out", str(m)])
     summary = json.loads(m.read_text())
     for name in ("D1", "D2", "Fl", "SF"):
         assert evals[-1][name] == summary["occ"][name]["all"], name

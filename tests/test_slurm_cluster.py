@@ -33,7 +33,8 @@ RUN = "results/test"
 CLUSTER_FLAGS = ("--slurm-status-command", "squeue", "--slurm-init-seconds-before-status-checks", "2")
 # What a self-supervised run folder holds (a single-process run also draws learning_curve.png when its
 # experiment asks for a learning curve).
-RUN_FOLDER = {"checkpoints", "config.yaml", "final.ckpt", "ranks", "tensorboard", "train_log.jsonl"}
+RUN_FOLDER = {"checkpoints", "config.yaml", "final.ckpt", "ranks", "run.json", "tensorboard",
+              "train_log.jsonl"}
 
 
 def _unavailable() -> str | None:
@@ -108,6 +109,7 @@ def _metrics(root: Path) -> dict[str, dict]:
         metrics = json.loads(path.read_text())
         for key in ("checkpoint", "checkpoint_sha256", "data", "runtime"):
             metrics.pop(key)
+        (metrics.get("motion") or {}).pop("seconds_per_image", None)  # a time, like runtime
         found[str(path.relative_to(root))] = metrics
     return found
 
