@@ -36,7 +36,7 @@ AMBIGUOUS = frozenset({"config.yaml", "learning_curve.png"})
 
 
 def _is_our_temporary(name: str) -> bool:
-    """The temporary file of an atomic write or of the lock (``.NAME.XXXX.tmp[.png]``) that a crash left."""
+    """The temporary file of an atomic write or of the lock (``.NAME.<random>.tmp[.png]``) a crash left."""
     return name.startswith(".") and ".tmp" in name and any(
         name.startswith(f".{ours}.") or name.startswith(f"{ours}.") for ours in OURS)
 

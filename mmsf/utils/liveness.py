@@ -57,7 +57,8 @@ def holder_token(pid: int | None = None) -> str:
     return f"{os.getpid() if pid is None else pid}.{origin()}"
 
 
-def _pid_exists(pid: int) -> bool:
+def pid_exists(pid: int) -> bool:
+    """Whether a process ``pid`` exists in this PID namespace (another user's counts)."""
     try:
         os.kill(pid, 0)
     except ProcessLookupError:
@@ -74,7 +75,7 @@ def holder_is_gone(pid: int, holder_origin: str) -> bool:
     """
     if holder_origin != origin() or pid <= 0 or pid == os.getpid():
         return False
-    return not _pid_exists(pid)
+    return not pid_exists(pid)
 
 
 def describe_holder() -> str:

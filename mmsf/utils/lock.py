@@ -29,7 +29,7 @@ import time
 from collections.abc import Iterator
 from pathlib import Path
 
-from mmsf.utils.liveness import origin_fields
+from mmsf.utils.liveness import origin_fields, pid_exists
 
 log = logging.getLogger(__name__)
 
@@ -69,12 +69,8 @@ def identity() -> dict:
 
 def _process_gone(pid: int, start_ticks: int | None) -> bool:
     """Whether ``pid`` (in this PID namespace) no longer runs the process that started at ``start_ticks``."""
-    try:
-        os.kill(pid, 0)
-    except ProcessLookupError:
+    if not pid_exists(pid):
         return True
-    except PermissionError:
-        pass  # it exists and belongs to someone else
     stat = _read(f"/proc/{pid}/stat")
     if stat is not None and stat.rsplit(")", 1)[-1].split()[:1] == ["Z"]:
         return True  # exited, not yet reaped by its parent
