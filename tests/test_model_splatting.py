@@ -102,21 +102,27 @@ def test_bfloat16_input_keeps_dtype():
     assert out.dtype == torch.bfloat16
 
 
-def test_splat_without_autograd_is_the_scatter_as_a_matrix_product():
-    # bf16 inference on the CPU splats with a sparse matrix product; fp32 and training with scatter_add_.
-    torch.manual_seed(0)
-    flow = torch.randn(2, 2, 7, 9) * 4  # many targets outside the image
-    values = torch.randn(2, 5, 7, 9)
-    targets = splat_targets(flow)
-    scattered = targets.splat(values.clone().requires_grad_()).detach()
-    with torch.no_grad():
-        plain = targets.splat(values)
-        with torch.autocast("cpu", dtype=torch.bfloat16):
+@pytest.mark.parametrize("threads", [1, 2])
+def test_splat_without_autograd_is_the_scatter_bit_for_bit(threads):
+    # Inference on the CPU splats with a sparse matrix product whose rows keep the scatter's order of
+    # sums; training (autograd) keeps scatter_add_. Both must agree exactly, in fp32 and under autocast.
+    previous = torch.get_num_threads()
+    torch.set_num_threads(threads)
+    try:
+        torch.manual_seed(0)
+        flow = torch.randn(2, 2, 24, 40) * 3  # many collisions, many targets outside the image
+        values = torch.randn(2, 33, 24, 40)
+        targets = splat_targets(flow)
+        scattered = targets.splat(values.clone().requires_grad_()).detach()
+        with torch.no_grad():
             product = targets.splat(values)
-    assert torch.equal(plain, scattered)  # fp32 without autograd: the very same scatter
-    assert product.dtype == torch.float32
-    torch.testing.assert_close(product, scattered, atol=1e-6, rtol=1e-6)
-    # the batch is block-diagonal: sample 1 alone gives its own rows
-    with torch.no_grad(), torch.autocast("cpu", dtype=torch.bfloat16):
-        alone = splat_targets(flow[1:]).splat(values[1:])
-    torch.testing.assert_close(alone, product[1:], atol=1e-6, rtol=1e-6)
+            with torch.autocast("cpu", dtype=torch.bfloat16):
+                under_autocast = targets.splat(values)
+            # the batch is block-diagonal: sample 1 alone gives its own rows
+            alone = splat_targets(flow[1:]).splat(values[1:])
+    finally:
+        torch.set_num_threads(previous)
+    assert not torch.equal(targets.weight, targets.weight.round())  # real bilinear weights
+    assert torch.equal(product, scattered)
+    assert under_autocast.dtype == torch.float32 and torch.equal(under_autocast, scattered)
+    assert torch.equal(alone, scattered[1:])
