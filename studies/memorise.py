@@ -297,7 +297,7 @@ def merge(base: dict, overrides: dict) -> dict:
     return out
 
 
-OBJECTIVES = ("selfsup", "supervised")
+OBJECTIVES = ("selfsup", "supervised", "supervised_epe")
 
 
 def train_on_clip(experiment: ExperimentConfig, sc: SceneClip, *, hw: tuple[int, int], first: int, steps: int,
@@ -307,7 +307,8 @@ def train_on_clip(experiment: ExperimentConfig, sc: SceneClip, *, hw: tuple[int,
     ``scores`` of the benchmark step ("bench_*") and of the middle step of 08..12 ("mid_*"), and the
     mean training loss of the steps since the last point ("loss"). ``objective`` "supervised": the
     fine-tuning loss's supervised terms alone (``finetune_loss`` with a zero self-supervised part) on
-    the last step of the benchmark clip, the network's control (can it hold the object's motion at all?)."""
+    the last step of the benchmark clip, the network's control (can it hold the object's motion at all?);
+    "supervised_epe": the same with the plain end-point error as the flow penalty (``flow_penalty: epe``)."""
     if objective not in OBJECTIVES:
         raise ValueError(f"objective must be one of {OBJECTIVES}, got {objective!r}")
     torch.manual_seed(experiment.run.seed)
@@ -320,7 +321,7 @@ def train_on_clip(experiment: ExperimentConfig, sc: SceneClip, *, hw: tuple[int,
     scheduler = build_scheduler(optimizer, milestones=schedule.milestones, gamma=schedule.gamma,
                                 warmup_steps=schedule.warmup_steps)
     frames = experiment.train_data.frames
-    supervised = objective == "supervised"
+    supervised = objective.startswith("supervised")
     train = clip_batch(sc, first=BENCHMARK_FIRST if supervised else first, frames=frames, hw=hw,
                        with_gt=supervised)
     evaluation = clip_batch(sc, first=BENCHMARK_FIRST, frames=7, hw=hw, with_gt=True)
@@ -345,8 +346,9 @@ def train_on_clip(experiment: ExperimentConfig, sc: SceneClip, *, hw: tuple[int,
         detach = detach_disparity_at(step=step, detach_steps=experiment.detach_steps)
         if supervised:
             output = model(train.left, train.k_left)
+            penalty = "epe" if objective == "supervised_epe" else "robust"
             total, _ = finetune_loss(selfsup_total=train.left.new_zeros(()), output_pp=output, gt=train.gt,
-                                     config=FinetuneLossConfig())
+                                     config=FinetuneLossConfig(flow_penalty=penalty))
         else:
             total, _, _ = step_module(train, detach)
         total.backward()

@@ -3,8 +3,10 @@
 import math
 from types import SimpleNamespace
 
+import pytest
 import torch
 
+from mmsf.config import from_dict
 from mmsf.losses.supervised import FinetuneLossConfig, finetune_loss
 from mmsf.models.outputs import SceneFlowOutput
 
@@ -84,3 +86,31 @@ def test_gradients_are_finite_and_only_the_last_step_is_supervised():
     grads = torch.autograd.grad(total, out.disparity + out.sceneflow_forward)
     assert all(torch.isfinite(g).all() for g in grads)
     assert all(g[:, :-1].abs().sum() == 0 and g[:, -1].abs().sum() > 0 for g in grads[4:])
+
+
+def test_epe_flow_penalty_is_the_mean_end_point_error_and_weighs_large_errors_alike():
+    gt = _gt()
+    # a uniform flow error of 0.3 px and 12 px: the robust penalty's ratio is far below the EPE's 40
+    _, perfect = finetune_loss(selfsup_total=torch.tensor(1.0), output_pp=_output(), gt=gt,
+                               config=FinetuneLossConfig(flow_penalty="epe"))
+    assert perfect["flow"].item() < 1e-3  # no floor: a perfect flow costs nothing
+    z = FX * BASE / (DISP_FRAC * WG + 1e-4)
+    values = {}
+    for penalty in ("robust", "epe"):
+        for err_px in (0.3, 12.0):
+            # a lateral sf error dx moves every pixel's flow by FX dx / (z + sf_z) exactly
+            dx = err_px * (z + SF[2]) / FX
+            _, parts = finetune_loss(selfsup_total=torch.tensor(1.0),
+                                     output_pp=_output(sf=(SF[0] + dx, SF[1], SF[2])), gt=gt,
+                                     config=FinetuneLossConfig(flow_penalty=penalty))
+            values[penalty, err_px] = parts["flow"].item()
+    weights = sum(FinetuneLossConfig().scale_weights)
+    assert math.isclose(values["epe", 12.0], weights * 12.0, rel_tol=1e-3)
+    assert math.isclose(values["epe", 0.3], weights * 0.3, rel_tol=1e-2)
+    assert values["robust", 12.0] / values["robust", 0.3] < 6  # (12.01 / 0.31)^0.4 = 4.3
+    assert values["epe", 12.0] / values["epe", 0.3] > 39
+
+
+def test_unknown_flow_penalty_is_refused():
+    with pytest.raises(ValueError, match="flow_penalty"):
+        from_dict(FinetuneLossConfig, {"flow_penalty": "huber"}, "finetune.yaml")

@@ -71,6 +71,10 @@ loss:
 finetune_loss:
   scale_weights: [4.0, 2.0, 1.0, 1.0]
   baseline: 0.54
+  # Not in the paper (docs/deviations.md): the plain end-point error as the flow penalty. The released
+  # (e + 0.01)^0.4 pulls a 12 px error a tenth as hard as a 0.3 px one, so in 200 steps the moving
+  # objects (5 % of the pixels, the largest errors) are never fitted.
+  flow_penalty: epe
 
 optimizer:
   lr: 4.0e-5

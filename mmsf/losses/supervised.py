@@ -8,7 +8,14 @@ total = U * (m / U) + D * (m / D) + F * (m / F), m = max(U, D, F), factors detac
   - D1: mean |disp_occ_0 - d| over valid pixels, d = disparity * GT width (pixels);
   - D2: mean |disp_occ_1 - d_next| over valid pixels, d_next = f b / (clamp(f b / (d + 1e-4)) + sf_z);
   - F: mean (|flow_pred - flow_occ|_2 + 0.01)^0.4 over valid pixels, flow_pred projected from the
-    scene flow with the GT-resolution intrinsics ``gt.k`` (the cropped original K, not the augmented one).
+    scene flow with the GT-resolution intrinsics ``gt.k`` (the cropped original K, not the augmented one);
+    with ``flow_penalty="epe"`` the plain end-point error |flow_pred - flow_occ|_2 instead.
+
+The released penalty's slope 0.4 (e + 0.01)^-0.6 falls as the error e grows: a model whose flow is
+already close weighs the last small errors most, but a young model's large errors on a small region (a
+moving object: 5 % of the pixels, 12 px off) get a tenth of the background's pull, and a short
+fine-tuning leaves them where they are. The end-point error pulls every pixel alike (not in the paper;
+the synthetic recipe uses it, docs/deviations.md).
 
 Released bug (losses.py, Loss_SceneFlow_SemiSupFinetune_Multi.__init__): its constructor builds the census
 loss in place of the self-supervised loss and crashes on the first call. Here the caller passes the
@@ -18,7 +25,7 @@ self-supervised total in, which is what the released code intended and what Self
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import torch
 import torch.nn.functional as F
@@ -30,10 +37,12 @@ from mmsf.losses.selfsup import max_balance
 
 @dataclass(frozen=True)
 class FinetuneLossConfig:
-    """scale_weights: one per output scale, finest first; baseline: stereo baseline (m) of the GT."""
+    """scale_weights: one per output scale, finest first; baseline: stereo baseline (m) of the GT;
+    flow_penalty: "robust" (released, (e + 0.01)^0.4) or "epe" (the end-point error e) of the flow term."""
 
     scale_weights: tuple[float, ...] = (4.0, 2.0, 1.0, 1.0)
     baseline: float = KITTI_BASELINE
+    flow_penalty: Literal["robust", "epe"] = "robust"
 
 
 def _valid_mean(values: torch.Tensor, valid: torch.Tensor) -> torch.Tensor:
@@ -50,7 +59,8 @@ def _upsample(x: torch.Tensor, hw: tuple[int, int]) -> torch.Tensor:
 
 
 def supervised_terms(
-    *, disparity: torch.Tensor, sceneflow: torch.Tensor, gt: Any, baseline: float
+    *, disparity: torch.Tensor, sceneflow: torch.Tensor, gt: Any, baseline: float,
+    flow_penalty: str = "robust",
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """(D1, D2, F) of one scale: disparity ``(B, 1, h, w)`` fraction of width, sceneflow ``(B, 3, h, w)`` m.
 
@@ -65,7 +75,9 @@ def supervised_terms(
     d2 = _valid_mean((gt.disp_occ_1 - d_next).abs(), gt.disp_occ_1_valid)
     flow = sceneflow_to_flow(sf, disp_to_depth(disp_px, fx, baseline), gt.k.to(disp_px.dtype))
     epe = (flow - gt.flow_occ).norm(dim=1, keepdim=True)
-    f = _valid_mean(robust_abs(epe), gt.flow_occ_valid)
+    if flow_penalty not in ("robust", "epe"):
+        raise ValueError(f"flow_penalty must be robust or epe, got {flow_penalty!r}")
+    f = _valid_mean(robust_abs(epe) if flow_penalty == "robust" else epe, gt.flow_occ_valid)
     return d1, d2, f
 
 
@@ -93,7 +105,7 @@ def finetune_loss(
     for weight, disparity, sceneflow in zip(config.scale_weights, output_pp.disparity,
                                             output_pp.sceneflow_forward):
         d1, d2, f = supervised_terms(disparity=disparity[:, -1], sceneflow=sceneflow[:, -1], gt=gt,
-                                     baseline=config.baseline)
+                                     baseline=config.baseline, flow_penalty=config.flow_penalty)
         disp1, disp2, flow = disp1 + weight * d1, disp2 + weight * d2, flow + weight * f
     disp = disp1 + disp2
     total = max_balance([selfsup_total, disp, flow])
