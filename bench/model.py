@@ -7,6 +7,9 @@ alone on the same shapes (in the same precision).
     .venv/bin/python bench/model.py --preset official --profile
     .venv/bin/python bench/model.py --precisions fp32    # one precision only
 
+``fp32-scatter`` (default on the CPU) is fp32 with the splat's ``scatter_add_`` that inference used before
+the sparse product (``mmsf.ops.splatting.CPU_INFERENCE_PRODUCT``; the same numbers bit for bit), so the
+speed-ups are printed against it too.
 bf16 is ``torch.autocast(dtype=torch.bfloat16)`` as ``--precision bf16`` runs it (``mmsf.utils.precision``);
 it is left out by default on a CPU without native bf16 (``avx512_bf16`` / ``amx_bf16``). On CUDA the bf16
 model also runs in channels_last (the trainer's CUDA setting); ``--compile`` wraps it in torch.compile.
@@ -26,6 +29,7 @@ from common import parse_size, sync  # bench/common.py
 from torch import nn
 
 from mmsf.models import build_model
+from mmsf.ops import splatting
 from mmsf.utils.memory import keep_freed_memory
 from mmsf.utils.precision import autocast, device_supports_bf16
 
@@ -93,7 +97,8 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
     parser.add_argument("--precisions", default=None,
-                        help="comma-separated fp32,bf16 (default: both where the device has native bf16)")
+                        help="comma-separated fp32-scatter,fp32,bf16 (default: all three on a CPU with "
+                             "native bf16, without bf16 elsewhere, without fp32-scatter on CUDA)")
     parser.add_argument("--compile", action="store_true", help="wrap the model in torch.compile")
     parser.add_argument("--profile", action="store_true", help="print the top operators by self time")
     args = parser.parse_args()
@@ -104,7 +109,11 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     h, w = args.size or ((256, 832) if device.type == "cuda" else (128, 416))
     native = device_supports_bf16(device)
-    precisions = args.precisions.split(",") if args.precisions else ["fp32", "bf16"] if native else ["fp32"]
+    default = (["fp32-scatter"] if device.type == "cpu" else []) + ["fp32"] + (["bf16"] if native else [])
+    precisions = args.precisions.split(",") if args.precisions else default
+    unknown = set(precisions) - {"fp32-scatter", "fp32", "bf16"}
+    if unknown:
+        parser.error(f"--precisions: unknown {sorted(unknown)}; use fp32-scatter, fp32, bf16")
     frames_per_clip = 2 if args.preset == "baseline_2frame" else args.frames
     torch.manual_seed(0)
     base = build_model(args.preset).eval().to(device)
@@ -119,12 +128,18 @@ def main() -> None:
             model = copy.deepcopy(base).to(memory_format=torch.channels_last)
         net = torch.compile(model) if args.compile else model
 
-        def cast(precision=precision):
-            return autocast(device, precision)
+        dtype_name, product = precision.removesuffix("-scatter"), not precision.endswith("-scatter")
 
-        def forward(net=net, cast=cast):
-            with torch.no_grad(), cast():
-                net(frames, k)
+        def cast(dtype_name=dtype_name):
+            return autocast(device, dtype_name)
+
+        def forward(net=net, cast=cast, product=product):
+            splatting.CPU_INFERENCE_PRODUCT = product
+            try:
+                with torch.no_grad(), cast():
+                    net(frames, k)
+            finally:
+                splatting.CPU_INFERENCE_PRODUCT = True
 
         fns[f"{precision} forward"] = forwards[precision] = forward
         fns[f"{precision} convs"], conv_calls[precision] = conv_replay(model, forward, device, cast)
@@ -153,11 +168,12 @@ def main() -> None:
     row("conv calls", [conv_calls[p] for p in precisions], "d")
     row("overhead ratio", [median(r[f"{p} forward"] / r[f"{p} convs"] for r in rounds) for p in precisions],
         ".2f")
-    if "fp32" in precisions and len(precisions) > 1:
-        for p in precisions:
-            if p != "fp32":
-                ratio = median(r["fp32 forward"] / r[f"{p} forward"] for r in rounds)
-                print(f"speed-up {p} / fp32  {ratio:.2f}x   (forward, median of per-round ratios)")
+    for reference in ("fp32-scatter", "fp32"):
+        if reference not in precisions:
+            continue
+        for p in precisions[precisions.index(reference) + 1:]:
+            ratio = median(r[f"{reference} forward"] / r[f"{p} forward"] for r in rounds)
+            print(f"speed-up {p} over {reference}  {ratio:.2f}x   (forward, median of per-round ratios)")
     print(f"peak memory         {peak}")
     print("overhead ratio: model forward / its convolutions alone, per round, median")
     if args.profile:

@@ -25,6 +25,10 @@ from mmsf.ops.precision import at_least_float32
 
 SplatMode = Literal["summation", "average", "softmax"]
 
+# Without autograd on the CPU, splat by the sparse product (equal to the scatter bit for bit, faster);
+# False forces the scatter everywhere (bench/model.py's "fp32-scatter" column times the two side by side).
+CPU_INFERENCE_PRODUCT = True
+
 
 @dataclass(frozen=True)
 class SplatTargets:
@@ -49,7 +53,7 @@ class SplatTargets:
         """Summation splatting of ``values (B, C, H, W)`` (in the weights' dtype) -> ``(B, C, H, W)``."""
         b, c = values.shape[:2]
         hw = self.height * self.width
-        if (values.device.type == "cpu"
+        if (CPU_INFERENCE_PRODUCT and values.device.type == "cpu"
                 and not (torch.is_grad_enabled() and (values.requires_grad or self.weight.requires_grad))):
             # Inference on the CPU: the splat as one sparse (target x source) matrix product, 4-8x faster
             # than the scatter for many channels. Its rows hold their entries in the scatter's order, and
