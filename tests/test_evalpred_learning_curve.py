@@ -53,6 +53,9 @@ def test_train_logs_a_learning_curve_that_matches_evaluate(world, tmp_path):
     summary = json.loads(m.read_text())
     for name in ("D1", "D2", "Fl", "SF"):
         assert evals[-1][name] == summary["occ"][name]["all"], name
+    for name in ("D1", "Fl"):  # the moving objects' own curves
+        assert evals[-1][f"{name}_fg"] == summary["occ"][name]["fg"], name
+    assert 0 < evals[-1]["Fl_fg_zero_motion"] <= 100
     assert evals[-1]["Fl_middle"] == summary["diagnostics"]["window_08_12"]["occ"]["Fl"]["all"]
     # TensorBoard has the curves too
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
@@ -61,7 +64,7 @@ def test_train_logs_a_learning_curve_that_matches_evaluate(world, tmp_path):
     acc.Reload()
     assert [e.step for e in acc.Scalars("eval/Fl")] == [0, 2, 4]
     picture = cv2.imread(str(out / learning_curve.CURVE_PNG))
-    assert picture is not None and picture.shape[0] > 400  # loss panel + metrics panel
+    assert picture is not None and picture.shape[0] == 3 * 340  # loss, all pixels, the moving objects
     red = np.array(learning_curve.EVAL_CURVES[1][2][::-1])  # BGR on disk
     assert (np.abs(picture.astype(int) - red).sum(-1) == 0).sum() > 50  # the Fl curve is drawn
 
@@ -74,8 +77,9 @@ def test_zero_motion_reference_is_the_devkit_rule(world):
         est = metrics.FrameEstimate(disp_0=gt.disp_occ_0, disp_0_valid=gt.disp_occ_0_valid,
                                     disp_1=gt.disp_occ_1, disp_1_valid=gt.disp_occ_1_valid, flow=zero,
                                     flow_valid=np.ones(gt.shape, bool))
-        counts = metrics.frame_counts(gt=gt, estimate=est)["occ"]["Fl"][2, :2]
-        assert learning_curve.zero_motion_counts(gt) == (int(counts[0]), int(counts[1]))
+        counts = metrics.frame_counts(gt=gt, estimate=est)["occ"]["Fl"]  # rows bg, fg, all
+        assert learning_curve.zero_motion_counts(gt) == (int(counts[2, 0]), int(counts[2, 1]),
+                                                         int(counts[1, 0]), int(counts[1, 1]))
 
 
 def test_plot_log_draws_a_log_and_names_a_bad_one(tmp_path):

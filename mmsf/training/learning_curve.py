@@ -5,8 +5,9 @@ the current weights in the training process itself, with the evaluation's own co
 (``mmsf.evaluation.evaluator``: clip 07..11, last time step, GT resolution; no flip post-processing,
 for speed) on the first ``run.eval_images`` images, at step 0 and every ``eval_every`` steps. Logged
 as group ``eval`` to TensorBoard and ``train_log.jsonl``: ``D1``, ``D2``, ``Fl``, ``SF`` (occ GT, all
-regions, %), ``EPE`` (px), ``abs_rel``, ``Fl_zero_motion`` (the same images scored with zero flow, the
-reference a learnt flow must beat) and, when the shards hold frames 07..13 and
+regions, %), ``D1_fg``, ``Fl_fg`` (the moving objects' pixels, KITTI's fg), ``EPE`` (px), ``abs_rel``,
+``Fl_zero_motion`` and ``Fl_fg_zero_motion`` (the same images scored with zero flow, the references a
+learnt flow must beat) and, when the shards hold frames 07..13 and
 ``run.eval_diagnostics`` is on, ``Fl_middle``, ``SF_middle``, ``Fl_first`` (the same GT from the
 middle step of clip 08..12 and the first step of 09..13), ``flow_len_ratio`` (mean predicted / GT
 flow length, benchmark step) and ``flow_cosine``.
@@ -39,14 +40,22 @@ EVAL_CURVES = (
     ("Fl_middle", "Fl-all (middle step)", (255, 127, 14), True),
     ("Fl_zero_motion", "Fl-all, zero motion", (110, 110, 110), True),
 )
+# the moving objects (KITTI's fg pixels), drawn in a panel of their own
+FG_CURVES = (
+    ("D1_fg", "D1-fg", (31, 119, 180), False),
+    ("Fl_fg", "Fl-fg (last step)", (214, 39, 40), False),
+    ("Fl_fg_zero_motion", "Fl-fg, zero motion", (110, 110, 110), True),
+)
 
 
-def zero_motion_counts(gt) -> tuple[int, int]:
-    """(outliers, pixels) of Fl-all (occ GT) for a zero optical flow. The devkit's outlier rule
-    (|e| > 3 px and |e| > 5 % of |gt|) with e = gt reduces to |gt| > 3 px."""
+def zero_motion_counts(gt) -> tuple[int, int, int, int]:
+    """(outliers, pixels) of Fl-all, then of Fl-fg (occ GT), for a zero optical flow. The devkit's
+    outlier rule (|e| > 3 px and |e| > 5 % of |gt|) with e = gt reduces to |gt| > 3 px."""
     mag = np.linalg.norm(gt.flow_occ.astype(np.float64), axis=-1)
     valid = gt.flow_occ_valid
-    return int(((mag > 3.0) & valid).sum()), int(valid.sum())
+    fg = valid & (gt.obj_map != 0)
+    outlier = mag > 3.0
+    return int((outlier & valid).sum()), int(valid.sum()), int((outlier & fg).sum()), int(fg.sum())
 
 
 class LearningCurve:
@@ -60,7 +69,7 @@ class LearningCurve:
         self.out_dir, self.device, self.config = Path(out_dir), device, config
         self.frames = len(loading.shard_frames(self.data_dir))
         self.diagnostics = diagnostics and self.frames > 5
-        self._zero: tuple[int, int] | None = None
+        self._zero: tuple[int, int, int, int] | None = None
 
     def due(self, step: int, *, last: bool) -> bool:
         return step == 0 or last or step % self.every == 0
@@ -69,13 +78,12 @@ class LearningCurve:
         """Score ``model`` (eval mode is the caller's business) on the evaluation images."""
         batches, _ = loading.kitti_batches(self.data_dir, hw=self.hw, extra={"config": self.config},
                                            frames=self.frames if self.diagnostics else 5)
-        zero = [0, 0]
+        zero = [0, 0, 0, 0]
 
         def on_prediction(batch, b, gt, pred) -> None:
             if self._zero is None:
-                errors, pixels = zero_motion_counts(gt)
-                zero[0] += errors
-                zero[1] += pixels
+                for i, count in enumerate(zero_motion_counts(gt)):
+                    zero[i] += count
 
         acc = evaluator.evaluate_model(model, batches, device=self.device, flip_pp=False,
                                        max_samples=self.max_images, diagnostics=self.diagnostics,
@@ -83,12 +91,15 @@ class LearningCurve:
         if acc.devkit.num_images == 0:
             raise RuntimeError(f"{self.data_dir}: the learning-curve set yielded no image")
         if self._zero is None:
-            self._zero = (zero[0], zero[1])
+            self._zero = (zero[0], zero[1], zero[2], zero[3])
         s = acc.summary()
         out = {name: s["occ"][name]["all"] for name in ("D1", "D2", "Fl", "SF")}
         out.update({"EPE": s["EPE"]["occ"], "abs_rel": s["depth"]["abs_rel"],
                     "Fl_zero_motion": 100.0 * self._zero[0] / max(self._zero[1], 1),
                     "images": float(s["num_images"])})
+        if self._zero[3] > 0:  # images with moving objects: their own curves
+            out.update({"D1_fg": s["occ"]["D1"]["fg"], "Fl_fg": s["occ"]["Fl"]["fg"],
+                        "Fl_fg_zero_motion": 100.0 * self._zero[2] / self._zero[3]})
         diag = s["diagnostics"] or {}
         if "window_08_12" in diag:
             out["Fl_middle"] = diag["window_08_12"]["occ"]["Fl"]["all"]
@@ -243,6 +254,11 @@ def render_log(records: dict[str, list[dict]]) -> np.ndarray:
                   if any(key in r for r in evals)]
         panels.append(chart(curves, title="KITTI devkit outliers (occ GT, %), held-out images",
                              x_range=x_range, y_range=(0.0, 100.0)))
+        fg = [(*_series(evals, key), label, rgb, dashed) for key, label, rgb, dashed in FG_CURVES
+              if any(key in r for r in evals)]
+        if fg:
+            panels.append(chart(fg, title="the moving objects: fg outliers (occ GT, %), held-out images",
+                                x_range=x_range, y_range=(0.0, 100.0)))
     return np.concatenate(panels, axis=0)
 
 

@@ -13,6 +13,7 @@ eval_every: 25
 settings:
   recipe: {}
   supervised: {objective: supervised}                    # control: GT flow + disparity of the last step
+  supervised_epe: {objective: supervised_epe}            # the same, end-point error as the flow penalty
   supervised_lr_1e-3: {objective: supervised, optimizer: {lr: 1.0e-3}}
   supervised_no_lstm: {objective: supervised, model: {preset: three_frame_no_lstm}}
   sf_smooth_100: {loss: {sf_smooth_weight: 100.0}}
