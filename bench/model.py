@@ -10,9 +10,10 @@ alone on the same shapes (in the same precision).
 ``fp32-scatter`` (default on the CPU) is fp32 with the splat's ``scatter_add_`` that inference used before
 the sparse product (``mmsf.ops.splatting.CPU_INFERENCE_PRODUCT``; the same numbers bit for bit), so the
 speed-ups are printed against it too.
-bf16 is ``torch.autocast(dtype=torch.bfloat16)`` as ``--precision bf16`` runs it (``mmsf.utils.precision``);
-it is left out by default on a CPU without native bf16 (``avx512_bf16`` / ``amx_bf16``). On CUDA the bf16
-model also runs in channels_last (the trainer's CUDA setting); ``--compile`` wraps it in torch.compile.
+bf16 is ``torch.autocast(dtype=torch.bfloat16)`` with the weights in channels-last, as ``--precision bf16``
+runs it (``mmsf.utils.precision.with_precision``); ``bf16-contiguous`` (on request) keeps the layout;
+it is left out by default on a CPU without native bf16 (``avx512_bf16`` / ``amx_bf16``).
+``--compile`` wraps the model in torch.compile.
 All timings come from the same rounds: per round every (precision, forward / convolutions) is run once in
 turn, so that a shared machine's load drifts affect all alike; ratios are taken per round, then the median.
 """
@@ -97,8 +98,9 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
     parser.add_argument("--precisions", default=None,
-                        help="comma-separated fp32-scatter,fp32,bf16 (default: all three on a CPU with "
-                             "native bf16, without bf16 elsewhere, without fp32-scatter on CUDA)")
+                        help="comma-separated fp32-scatter,fp32,bf16-contiguous,bf16 (default: "
+                             "fp32-scatter, fp32, bf16 on a CPU with native bf16; no bf16 elsewhere, "
+                             "no fp32-scatter on CUDA)")
     parser.add_argument("--compile", action="store_true", help="wrap the model in torch.compile")
     parser.add_argument("--profile", action="store_true", help="print the top operators by self time")
     args = parser.parse_args()
@@ -111,9 +113,10 @@ def main() -> None:
     native = device_supports_bf16(device)
     default = (["fp32-scatter"] if device.type == "cpu" else []) + ["fp32"] + (["bf16"] if native else [])
     precisions = args.precisions.split(",") if args.precisions else default
-    unknown = set(precisions) - {"fp32-scatter", "fp32", "bf16"}
+    unknown = set(precisions) - {"fp32-scatter", "fp32", "bf16-contiguous", "bf16"}
     if unknown:
-        parser.error(f"--precisions: unknown {sorted(unknown)}; use fp32-scatter, fp32, bf16")
+        parser.error(f"--precisions: unknown {sorted(unknown)}; "
+                     "use fp32-scatter, fp32, bf16-contiguous, bf16")
     frames_per_clip = 2 if args.preset == "baseline_2frame" else args.frames
     torch.manual_seed(0)
     base = build_model(args.preset).eval().to(device)
@@ -124,11 +127,12 @@ def main() -> None:
     fns, conv_calls, forwards = {}, {}, {}
     for precision in precisions:
         model = base
-        if precision == "bf16" and device.type == "cuda":
+        if precision == "bf16":
             model = copy.deepcopy(base).to(memory_format=torch.channels_last)
         net = torch.compile(model) if args.compile else model
 
-        dtype_name, product = precision.removesuffix("-scatter"), not precision.endswith("-scatter")
+        dtype_name = precision.removesuffix("-scatter").removesuffix("-contiguous")
+        product = not precision.endswith("-scatter")
 
         def cast(dtype_name=dtype_name):
             return autocast(device, dtype_name)

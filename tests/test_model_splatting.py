@@ -126,3 +126,17 @@ def test_splat_without_autograd_is_the_scatter_bit_for_bit(threads):
     assert torch.equal(product, scattered)
     assert under_autocast.dtype == torch.float32 and torch.equal(under_autocast, scattered)
     assert torch.equal(alone, scattered[1:])
+
+
+def test_splat_of_a_channels_last_map_is_the_same_and_stays_channels_last():
+    # bf16 inference runs the network in channels-last: the product reads and writes such maps as views.
+    torch.manual_seed(1)
+    flow = torch.randn(1, 2, 16, 24) * 3
+    values = torch.randn(1, 8, 16, 24)
+    targets = splat_targets(flow)
+    with torch.no_grad():
+        plain = targets.splat(values)
+        last = targets.splat(values.contiguous(memory_format=torch.channels_last))
+    assert plain.is_contiguous()
+    assert last.is_contiguous(memory_format=torch.channels_last) and not last.is_contiguous()
+    assert torch.equal(last, plain)

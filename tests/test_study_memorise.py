@@ -78,3 +78,28 @@ def test_memorise_loss_check_scores_the_truth_below_the_object_moving_with_the_b
     assert total[path.index(1.0)] < total[path.index(0.0)]  # the loss is lower at the truth
     assert set(rows["scales"]) == {"all", "0", "1", "2", "3"}
     assert "| all | sf |" in text
+
+
+@pytest.mark.slow
+def test_the_end_point_error_teaches_the_objects_motion_that_the_robust_penalty_leaves(tmp_path):
+    # The supervised control on one clip at the main command's 64x208, 100 steps each: under the released
+    # flow penalty (|e| + 0.01)^0.4 the objects keep the background's motion (share of their own motion
+    # 0.15 -> 0.18, flat from step 25); under the end-point error they follow it (0.15 -> 0.32 at step 100,
+    # 0.60 and Fl-fg 65.4 at step 200; studies/configs/memorise.yaml, 1 thread).
+    study = {
+        "base": "configs/experiments/synthetic_selfsup.yaml",
+        "world": {"seed": 0, "drives": 10, "frames": 40, "kitti2015": 40, "height": 128, "width": 416},
+        "scene": 4, "first_frame": 7, "sizes": [[64, 208]], "steps": 100, "eval_every": 50,
+        "settings": {"supervised": {"objective": "supervised"},
+                     "supervised_epe": {"objective": "supervised_epe"}},
+    }
+    path = tmp_path / "memorise.yaml"
+    path.write_text(yaml.safe_dump(study), encoding="utf-8")
+    out = tmp_path / "out"
+    _run(["--study", str(path), "--out", str(out)])
+    runs = json.loads((out / "study.json").read_text())["runs"]
+    robust, epe = (runs[f"64x208/{name}"]["curve"][-1] for name in ("supervised", "supervised_epe"))
+    assert robust["step"] == epe["step"] == 100
+    assert robust["bench_obj_motion"] < 0.25
+    assert epe["bench_obj_motion"] > robust["bench_obj_motion"] + 0.07
+    assert epe["bench_EPE_fg"] < robust["bench_EPE_fg"] - 0.5

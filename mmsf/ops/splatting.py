@@ -58,9 +58,14 @@ class SplatTargets:
             # Inference on the CPU: the splat as one sparse (target x source) matrix product, 4-8x faster
             # than the scatter for many channels. Its rows hold their entries in the scatter's order, and
             # the product sums each row's entries in turn, so the result equals the scatter's bit for bit.
+            # (pixels x channels) in and out: free views of a channels-last map, one copy of a contiguous one.
+            channels_last = (not values.is_contiguous()
+                             and values.is_contiguous(memory_format=torch.channels_last))
+            layout = torch.channels_last if channels_last else torch.contiguous_format
             with torch.autocast("cpu", enabled=False):  # autocast would cast the product to bf16
-                out = self._matrix @ values.reshape(b, c, hw).transpose(1, 2).reshape(b * hw, c)
-            return out.reshape(b, hw, c).transpose(1, 2).reshape(b, c, self.height, self.width)
+                out = self._matrix @ values.permute(0, 2, 3, 1).reshape(b * hw, c)
+            out = out.reshape(b, self.height, self.width, c).permute(0, 3, 1, 2)
+            return out.contiguous(memory_format=layout)
         src = values.reshape(b, c, 1, hw) * self.weight.reshape(b, 1, 4, hw)
         # One scatter for the 4 corners, in place on fresh zeros (the out-of-place variant copies ``out``).
         out = values.new_zeros(b, c, hw)

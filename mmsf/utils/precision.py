@@ -102,11 +102,17 @@ def with_precision(model: nn.Module, device: torch.device, precision: str) -> nn
     """``model`` with its network methods (``forward``, ``stream_step``, ``encode_frames``) run under
     ``autocast(device, precision)``; records ``model.precision``. Only the network's own calls are
     covered: what the caller computes from its float32 outputs (resizing, depth, metrics) stays float32,
-    which a caller-wide autocast would not guarantee (it also casts the callers' matrix products)."""
+    which a caller-wide autocast would not guarantee (it also casts the callers' matrix products).
+
+    Under bf16 the weights are also put in the channels-last memory format, so that the feature maps
+    follow (oneDNN's bf16 convolutions run on channels-last data without reordering it; 1.1x on the
+    AVX-512 EPYC, ``bench/model.py``'s bf16 / bf16-contiguous columns). fp32 keeps the layout its
+    results were pinned in."""
     model.precision = precision
     if precision == "fp32":
         return model
     autocast(device, precision)  # rejects anything but fp32 / bf16 before wrapping
+    model.to(memory_format=torch.channels_last)
     for name in _NETWORK_METHODS:
         method = getattr(model, name, None)
         if method is not None:
