@@ -72,10 +72,11 @@ def bare_steps(model, folder: Path, k_image: np.ndarray, *, hw, device) -> float
     return time.perf_counter() - start
 
 
-def engine_run(model, folder: Path, out: Path, k_image, *, hw, device, mode, pictures, compression) -> float:
+def engine_run(model, folder: Path, out: Path, k_image, *, hw, device, mode, pictures, compression,
+               motion) -> float:
     source = inference.open_source(str(folder), min_frames=inference.MIN_FRAMES[mode])
     options = infer_engine.InferOptions(mode=mode, flip_pp=False, pictures=pictures, progress=False,
-                                        compression=compression)
+                                        compression=compression, motion=motion)
     intrinsics = f"{k_image[0, 0]},{k_image[1, 1]},{k_image[0, 2]},{k_image[1, 2]}"
     sync(device)
     start = time.perf_counter()
@@ -99,6 +100,8 @@ def main() -> None:
     parser.add_argument("--threads", type=int, default=1, help="torch threads on CPU")
     parser.add_argument("--pictures", action="store_true", help="also draw the panel PNG of every frame")
     parser.add_argument("--h5-compression", choices=("gzip", "lzf", "none"), default="gzip")
+    parser.add_argument("--no-motion", action="store_true",
+                        help="leave out the camera / object motion split of every frame (on in `mmsf infer`)")
     parser.add_argument("--precisions", default=None,
                         help="comma-separated fp32,bf16 (default: both where the device has native bf16)")
     args = parser.parse_args()
@@ -125,7 +128,7 @@ def main() -> None:
                 for mode in ("stream", "window"):
                     fns[f"{p} {mode}"] = lambda m=model, mode=mode, p=p: engine_run(
                         m, folder, Path(tmp) / f"{p}-{mode}", k, mode=mode, pictures=args.pictures,
-                        compression=compression, **common)
+                        compression=compression, motion=not args.no_motion, **common)
             return fns
 
         for fn in runs().values():  # warm-up
@@ -144,7 +147,8 @@ def main() -> None:
     where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu, {args.threads} thread(s)"
     setting = (f"{args.preset} at {args.size[0]}x{args.size[1]}, frames {args.image_size[0]}x"
                f"{args.image_size[1]}, {n} frames, {args.rounds} rounds, {where}, "
-               f"pictures {'on' if args.pictures else 'off'}, predictions.h5 {args.h5_compression}")
+               f"pictures {'on' if args.pictures else 'off'}, motion {'off' if args.no_motion else 'on'}, "
+               f"predictions.h5 {args.h5_compression}")
     print(setting)
     print(f"{'frames/s':24s}" + "".join(f"{p:>10s}" for p in precisions))
     for name in ("bare", "stream", "window"):
