@@ -16,6 +16,7 @@ bf16 is left out by default on a CPU without native bf16 (``mmsf.utils.precision
 from __future__ import annotations
 
 import argparse
+import copy
 import time
 from pathlib import Path
 
@@ -144,7 +145,8 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3, help="timed rounds (one step of each kind each)")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--precisions", default=None,
-                        help="comma-separated fp32,bf16 (default: both where the CPU has native bf16)")
+                        help="comma-separated fp32,bf16 and their channels-last fp32-cl,bf16-cl "
+                             "(default: fp32,bf16 where the CPU has native bf16)")
     parser.add_argument("--no-split", action="store_true", help="skip the split of the step into its parts")
     args = parser.parse_args()
     keep_freed_memory()  # as every mmsf command does (mmsf.utils.memory; bench/memory.py)
@@ -157,13 +159,16 @@ def main() -> None:
     torch.manual_seed(0)
     model = build_model(cfg.model.preset, **cfg.model.overrides)
     selfsup_clip, finetune_clip = clip(h, w, with_gt=False), clip(h, w, with_gt=True)
-    fns = {}
+    fns, nets = {}, {}
     for p in precisions:
-        amp = p == "bf16"
-        fns[f"{p} self-supervised"] = optimizer_step(SelfSupStep(model, loss_config=cfg.loss, amp=amp),
+        amp = p.removesuffix("-cl") == "bf16"
+        # "-cl": the weights (and so the feature maps) in channels-last, as `run.channels_last: true` trains
+        net = nets[p] = (copy.deepcopy(model).to(memory_format=torch.channels_last) if p.endswith("-cl")
+                         else model)
+        fns[f"{p} self-supervised"] = optimizer_step(SelfSupStep(net, loss_config=cfg.loss, amp=amp),
                                                      selfsup_clip)
         fns[f"{p} fine-tuning"] = optimizer_step(
-            FinetuneStep(model, loss_config=cfg.loss, finetune_config=FinetuneLossConfig(), amp=amp),
+            FinetuneStep(net, loss_config=cfg.loss, finetune_config=FinetuneLossConfig(), amp=amp),
             finetune_clip)
     rounds = interleaved_steps(fns, args.steps)
     print(f"{h}x{w}, preset {cfg.model.preset}, {torch.get_num_threads()} threads, {args.steps} interleaved "
@@ -184,7 +189,7 @@ def main() -> None:
     if args.no_split:
         return
     for p in precisions:
-        split = selfsup_split(model, cfg.loss, selfsup_clip, args.steps, p)
+        split = selfsup_split(nets[p], cfg.loss, selfsup_clip, args.steps, p.removesuffix("-cl"))
         whole = sum(split.values())
         print(f"{p}: self-supervised step, split ({whole:.3f} s in all):")
         for name, t in split.items():
