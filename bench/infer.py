@@ -32,7 +32,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
-from common import parse_size, sync  # bench/common.py
+from common import median, parse_size, print_speedups, sync  # bench/common.py
 
 from mmsf.inference import engine as infer_engine
 from mmsf.inference import sources as inference
@@ -140,10 +140,6 @@ def main() -> None:
             rounds.append({name: fn() for name, fn in order})
     n = args.frames
 
-    def median(values):
-        values = sorted(values)
-        return values[len(values) // 2]
-
     where = torch.cuda.get_device_name(device) if device.type == "cuda" else f"cpu, {args.threads} thread(s)"
     setting = (f"{args.preset} at {args.size[0]}x{args.size[1]}, frames {args.image_size[0]}x"
                f"{args.image_size[1]}, {n} frames, {args.rounds} rounds, {where}, "
@@ -163,11 +159,8 @@ def main() -> None:
         per_result = vs_window * (n - 2) / (n - 4)
         print(f"{p}: stream / window, per result frame: {per_result:.2f}x ({n - 2} vs {n - 4} results)")
     if "fp32" in precisions:
-        for p in precisions:
-            if p != "fp32":
-                for name in ("bare", "stream"):
-                    ratio = median(rd[f"fp32 {name}"] / rd[f"{p} {name}"] for rd in rounds)
-                    print(f"speed-up {p} / fp32, {name}: {ratio:.2f}x (median of per-round ratios)")
+        print_speedups(rounds, reference="fp32", others=[p for p in precisions if p != "fp32"],
+                       kinds=("bare", "stream"))
 
 
 if __name__ == "__main__":

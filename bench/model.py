@@ -26,7 +26,7 @@ import resource
 import time
 
 import torch
-from common import parse_size, sync  # bench/common.py
+from common import median, parse_size, print_speedups, sync  # bench/common.py
 from torch import nn
 
 from mmsf.models import build_model
@@ -48,11 +48,6 @@ def interleaved(fns: dict[str, object], device: torch.device, repeats: int) -> l
     for fn in fns.values():
         once(fn)
     return [{name: once(fn) for name, fn in fns.items()} for _ in range(repeats)]
-
-
-def median(values) -> float:
-    values = sorted(values)
-    return values[len(values) // 2]
 
 
 def record_convs(model: nn.Module, run) -> list[tuple[nn.Conv2d, torch.Size, torch.dtype, bool]]:
@@ -173,11 +168,9 @@ def main() -> None:
     row("overhead ratio", [median(r[f"{p} forward"] / r[f"{p} convs"] for r in rounds) for p in precisions],
         ".2f")
     for reference in ("fp32-scatter", "fp32"):
-        if reference not in precisions:
-            continue
-        for p in precisions[precisions.index(reference) + 1:]:
-            ratio = median(r[f"{reference} forward"] / r[f"{p} forward"] for r in rounds)
-            print(f"speed-up {p} over {reference}  {ratio:.2f}x   (forward, median of per-round ratios)")
+        if reference in precisions:
+            print_speedups(rounds, reference=reference, others=precisions[precisions.index(reference) + 1:],
+                           kinds=("forward",))
     print(f"peak memory         {peak}")
     print("overhead ratio: model forward / its convolutions alone, per round, median")
     if args.profile:

@@ -21,7 +21,7 @@ import time
 from pathlib import Path
 
 import torch
-from common import parse_size  # bench/common.py
+from common import median, parse_size, print_speedups  # bench/common.py
 
 from mmsf.config import load_config
 from mmsf.data.loading.batch import ClipBatch, KittiGT
@@ -83,11 +83,6 @@ def optimizer_step(step_module, batch):
         optimizer.step()
 
     return one
-
-
-def median(values) -> float:
-    values = sorted(values)
-    return values[len(values) // 2]
 
 
 def interleaved_steps(fns: dict, steps: int) -> list[dict[str, float]]:
@@ -181,11 +176,8 @@ def main() -> None:
         ratio = median(r[f"{p} fine-tuning"] / r[f"{p} self-supervised"] for r in rounds)
         print(f"{p}: ratio fine-tuning / self-supervised: {ratio:.2f}")
     if "fp32" in precisions:
-        for p in precisions:
-            if p != "fp32":
-                for kind in ("self-supervised", "fine-tuning"):
-                    ratio = median(r[f"fp32 {kind}"] / r[f"{p} {kind}"] for r in rounds)
-                    print(f"speed-up {p} / fp32, {kind} step: {ratio:.2f}x (median of per-round ratios)")
+        print_speedups(rounds, reference="fp32", others=[p for p in precisions if p != "fp32"],
+                       kinds=("self-supervised", "fine-tuning"))
     if args.no_split:
         return
     for p in precisions:

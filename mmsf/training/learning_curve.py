@@ -91,7 +91,7 @@ class LearningCurve:
         if acc.devkit.num_images == 0:
             raise RuntimeError(f"{self.data_dir}: the learning-curve set yielded no image")
         if self._zero is None:
-            self._zero = (zero[0], zero[1], zero[2], zero[3])
+            self._zero = tuple(zero)
         s = acc.summary()
         out = {name: s["occ"][name]["all"] for name in ("D1", "D2", "Fl", "SF")}
         out.update({"EPE": s["EPE"]["occ"], "abs_rel": s["depth"]["abs_rel"],
