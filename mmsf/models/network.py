@@ -25,6 +25,7 @@ from mmsf.models.encoder import FeaturePyramidEncoder
 from mmsf.models.layers import LEAKY_SLOPE, resize_as
 from mmsf.models.outputs import SceneFlowOutput
 from mmsf.models.warping import sceneflow_to_optical_flow, warp_by_sceneflow
+from mmsf.ops.layout import memory_format_of
 from mmsf.ops.precision import at_least_float32
 
 MIN_SIZE = 32  # the 1/32 level must keep at least one pixel
@@ -67,12 +68,6 @@ def _cat(*xs: torch.Tensor) -> torch.Tensor:
     return torch.cat(xs, dim=0)
 
 
-def _like_features(x: torch.Tensor) -> torch.memory_format:
-    channels_last = (x.ndim == 4 and not x.is_contiguous()
-                     and x.is_contiguous(memory_format=torch.channels_last))
-    return torch.channels_last if channels_last else torch.contiguous_format
-
-
 def _pair_channels(pieces: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Tensor:
     """Decoder input ``(2B, sum C, h, w)``: rows ``:B`` hold the channel-concatenated first elements
     (forward direction), rows ``B:`` the second ones (backward).
@@ -85,7 +80,7 @@ def _pair_channels(pieces: list[tuple[torch.Tensor, torch.Tensor]]) -> torch.Ten
     b, (h, w) = first.shape[0], first.shape[-2:]
     total = sum(f.shape[1] for f, _ in pieces)
     out = torch.empty(2 * b, total, h, w, dtype=first.dtype, device=first.device,
-                      memory_format=_like_features(first))
+                      memory_format=memory_format_of(first))
     start = 0
     for forward, backward in pieces:
         stop = start + forward.shape[1]

@@ -21,6 +21,7 @@ from typing import Literal
 import torch
 
 from mmsf.geometry import pixel_grid
+from mmsf.ops.layout import memory_format_of
 from mmsf.ops.precision import at_least_float32
 
 SplatMode = Literal["summation", "average", "softmax"]
@@ -59,9 +60,7 @@ class SplatTargets:
             # than the scatter for many channels. Its rows hold their entries in the scatter's order, and
             # the product sums each row's entries in turn, so the result equals the scatter's bit for bit.
             # (pixels x channels) in and out: free views of a channels-last map, one copy of a contiguous one.
-            channels_last = (not values.is_contiguous()
-                             and values.is_contiguous(memory_format=torch.channels_last))
-            layout = torch.channels_last if channels_last else torch.contiguous_format
+            layout = memory_format_of(values)
             with torch.autocast("cpu", enabled=False):  # autocast would cast the product to bf16
                 out = self._matrix @ values.permute(0, 2, 3, 1).reshape(b * hw, c)
             out = out.reshape(b, self.height, self.width, c).permute(0, 3, 1, 2)

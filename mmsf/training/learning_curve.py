@@ -249,14 +249,14 @@ def render_log(records: dict[str, list[dict]]) -> np.ndarray:
     elif any("SF" in r for r in val):  # fine-tuning validates SF-all (%)
         loss.append((*_series(val, "SF"), "val SF-all (%)", (214, 39, 40), True))
     panels = [chart(loss, title="loss (log scale)", x_range=x_range, log_y=True)]
+    def curves(spec):  # the curves of ``spec`` that the log holds
+        return [(*_series(evals, key), label, rgb, dashed) for key, label, rgb, dashed in spec
+                if any(key in r for r in evals)]
+
     if evals:
-        curves = [(*_series(evals, key), label, rgb, dashed) for key, label, rgb, dashed in EVAL_CURVES
-                  if any(key in r for r in evals)]
-        panels.append(chart(curves, title="KITTI devkit outliers (occ GT, %), held-out images",
-                             x_range=x_range, y_range=(0.0, 100.0)))
-        fg = [(*_series(evals, key), label, rgb, dashed) for key, label, rgb, dashed in FG_CURVES
-              if any(key in r for r in evals)]
-        if fg:
+        panels.append(chart(curves(EVAL_CURVES), title="KITTI devkit outliers (occ GT, %), held-out images",
+                            x_range=x_range, y_range=(0.0, 100.0)))
+        if fg := curves(FG_CURVES):
             panels.append(chart(fg, title="the moving objects: fg outliers (occ GT, %), held-out images",
                                 x_range=x_range, y_range=(0.0, 100.0)))
     return np.concatenate(panels, axis=0)
