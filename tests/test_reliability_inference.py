@@ -305,3 +305,22 @@ def test_sigterm_during_evaluate_leaves_no_temporary_file(tmp_path):
     _, stderr = proc.communicate(timeout=60)
     assert proc.returncode == 143, stderr[-2000:]
     assert list(out.iterdir()) == []  # neither the predictions, their temporary file, nor the metrics
+
+
+def test_a_sigterm_inside_a_deferred_block_is_raised_when_the_block_ends():
+    # h5py turns an exception raised inside its attribute write into a TypeError: the writer holds
+    # SIGTERM back over those calls, and the run still ends with Terminated (exit status 143).
+    import os
+    import signal
+
+    import pytest
+
+    from mmsf.utils.signals import Terminated, sigterm_deferred, sigterm_raises
+
+    reached = []
+    with sigterm_raises(), pytest.raises(Terminated) as caught, sigterm_deferred():
+        os.kill(os.getpid(), signal.SIGTERM)
+        for _ in range(1000):  # the handler has run by now (bytecode boundaries) and only recorded it
+            pass
+        reached.append("end of block")
+    assert reached == ["end of block"] and caught.value.code == 143

@@ -53,6 +53,7 @@ import h5py
 import numpy as np
 
 from mmsf.utils.liveness import holder_is_gone, holder_token
+from mmsf.utils.signals import sigterm_deferred
 from mmsf.utils.threads import usable_cores
 
 log = logging.getLogger(__name__)
@@ -151,10 +152,11 @@ class PredictionWriter:
         self.tmp_path = Path(tmp)
         try:  # an error or signal before the caller holds the writer must not leave the file behind
             os.close(fd)
-            self._file = h5py.File(self.tmp_path, "w")
-            self._file.attrs["format"] = FORMAT
-            self._file.attrs["format_version"] = FORMAT_VERSION
-            self.update_attrs(attrs or {})
+            with sigterm_deferred():
+                self._file = h5py.File(self.tmp_path, "w")
+                self._file.attrs["format"] = FORMAT
+                self._file.attrs["format_version"] = FORMAT_VERSION
+                self.update_attrs(attrs or {})
         except BaseException:
             self.abort()
             raise
@@ -162,8 +164,9 @@ class PredictionWriter:
     # -- public API -------------------------------------------------------------------------------------
     def update_attrs(self, attrs: dict) -> None:
         self._check_open()
-        for name, value in attrs.items():
-            self._file.attrs[name] = _attr_value(name, value)
+        with sigterm_deferred():  # a SIGTERM inside h5py's attribute write would come out as a TypeError
+            for name, value in attrs.items():
+                self._file.attrs[name] = _attr_value(name, value)
 
     def append(self, frame: dict[str, Any]) -> int:
         """Write one frame: arrays ``(H, W, ...)`` (same keys and trailing shape every frame), plus
