@@ -231,37 +231,47 @@ def _residual_norm(r: np.ndarray, t: np.ndarray, p: np.ndarray, q: np.ndarray) -
 
 
 def _squared_residuals(r: np.ndarray, t: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
-    """|R_b p + t_b - q|^2 (B, N) of B motions (r (B, 3, 3), t (B, 3)) on points p, q (N, 3): one
-    (N, 3) x (3, 3B) matrix product instead of B broadcast ones (5x faster on 20000 points)."""
-    stacked = np.swapaxes(r, -1, -2).transpose(1, 0, 2).reshape(3, -1)  # column block b = R_b^T
-    d = (p @ stacked).reshape(len(p), -1, 3) + (t[None] - q[:, None, :])
-    np.square(d, out=d)
-    return d.sum(-1).T
+    """|R_b p + t_b - q|^2 (B, N) of B rigid motions (r (B, 3, 3) proper rotations, t (B, 3)) on points
+    p, q (N, 3), as one (N, 17) x (17, B) matrix product. Since |R p| = |p|, the square expands to
+    |p|^2 + |q|^2 + |t|^2 - 2 t.q + 2 p.(R^T t) - 2 sum_ij R_ij q_i p_j: the terms of the points form
+    17 columns, those of the motions 17 rows (4x faster than the (N, B, 3) residuals for 256 motions on
+    2000 points; in float64 the cancellation costs 1e-12 m^2 at 75 m, far below any threshold^2)."""
+    n, b = len(p), len(r)
+    points = np.empty((n, 17))
+    points[:, 0] = np.einsum("ni,ni->n", p, p) + np.einsum("ni,ni->n", q, q)
+    points[:, 1] = 1.0
+    points[:, 2:5] = p
+    points[:, 5:8] = q
+    points[:, 8:] = (q[:, :, None] * p[:, None, :]).reshape(n, 9)
+    motions = np.empty((17, b))
+    motions[0] = 1.0
+    motions[1] = np.einsum("bi,bi->b", t, t)
+    motions[2:5] = 2.0 * np.einsum("bji,bj->ib", r, t)
+    motions[5:8] = -2.0 * t.T
+    motions[8:] = -2.0 * r.reshape(b, 9).T
+    return np.maximum(points @ motions, 0.0).T
 
 
 # ------------------------------------------------------------------------------------- the fit
 def _ransac(p, q, tau, settings: MotionSettings, rng) -> tuple[np.ndarray, np.ndarray]:
     """Best MSAC hypothesis of ``settings.ransac_iterations`` minimal 3-point fits, scored on a seeded
     subset of ``settings.ransac_score_points`` points: scoring dominates the cost, a few thousand points
-    rank hypotheses as well as all of them, and the IRLS that follows uses every fit point."""
+    rank hypotheses as well as all of them, and the IRLS that follows uses every fit point. All
+    hypotheses are fitted and scored at once; ties go to the first drawn."""
     n = len(p)
     samples = rng.integers(0, n, size=(settings.ransac_iterations, 3))
     score = np.arange(n) if n <= settings.ransac_score_points else np.sort(
         rng.choice(n, settings.ransac_score_points, replace=False))
     p_score, q_score, tau2 = p[score], q[score], tau[score] ** 2
-    best, best_cost = (np.eye(3), np.zeros(3)), np.inf
-    for chunk in np.array_split(samples, max(1, len(samples) // 32)):
-        ps, qs = p[chunk], q[chunk]
-        area = np.linalg.norm(np.cross(ps[:, 1] - ps[:, 0], ps[:, 2] - ps[:, 0]), axis=-1)
-        keep = area > 1e-2  # m^2 (twice the triangle area): nearly collinear samples fix no rotation
-        if not keep.any():
-            continue
-        r, t = rigid_fit(ps[keep], qs[keep])
-        cost = np.minimum(_squared_residuals(r, t, p_score, q_score) / tau2, 1.0).sum(-1)
-        i = int(np.argmin(cost))
-        if cost[i] < best_cost:
-            best, best_cost = (r[i], t[i]), float(cost[i])
-    return best
+    ps, qs = p[samples], q[samples]
+    area = np.linalg.norm(np.cross(ps[:, 1] - ps[:, 0], ps[:, 2] - ps[:, 0]), axis=-1)
+    keep = area > 1e-2  # m^2 (twice the triangle area): nearly collinear samples fix no rotation
+    if not keep.any():
+        return np.eye(3), np.zeros(3)
+    r, t = rigid_fit(ps[keep], qs[keep])
+    cost = np.minimum(_squared_residuals(r, t, p_score, q_score) / tau2, 1.0).sum(-1)
+    i = int(np.argmin(cost))
+    return r[i], t[i]
 
 
 def _refine(p, q, tau, r, t, iterations: int) -> tuple[np.ndarray, np.ndarray]:
