@@ -225,9 +225,9 @@ def object_motion(points, sceneflow, rotation, translation) -> np.ndarray:
 
 def _residual_norm(r: np.ndarray, t: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
     """|R p + t - q| (N,) of one motion (r (3, 3), t (3,)) on points p, q (N, 3)."""
-    d = p @ r.T + (t - q)
-    np.square(d, out=d)
-    return np.sqrt(d.sum(-1))
+    d = p @ r.T
+    d += t - q
+    return np.sqrt(np.einsum("ni,ni->n", d, d))
 
 
 def _squared_residuals(r: np.ndarray, t: np.ndarray, p: np.ndarray, q: np.ndarray) -> np.ndarray:
