@@ -84,7 +84,8 @@ def run_one(*, setting: str, seed: list[int], config: dict, args, max_steps: int
     metrics = run_dir / "metrics.json"
     if args.final_set and not metrics.is_file():
         cmd = [sys.executable, "-m", "mmsf", "evaluate", "--checkpoint", str(model_dir / "final.ckpt"),
-               "--data", str(shards / args.final_set), "--out", str(metrics), "--quiet", "--workers", "0"]
+               "--data", str(shards / args.final_set), "--out", str(metrics), "--quiet", "--workers", "0",
+               "--precision", args.eval_precision]
         with open(run_dir / "evaluate.log", "w", encoding="utf-8") as log:
             threads = {"OMP_NUM_THREADS": str(args.threads)}
             subprocess.run(cmd, check=True, stdout=log, stderr=subprocess.STDOUT, env={**env, **threads})
@@ -203,16 +204,18 @@ def main(argv: list[str] | None = None) -> int:
                    help="metrics JSON of the zero-motion baseline on the final set (for the Fl margin)")
     p.add_argument("--parallel", type=int, default=1, help="trainings at once")
     p.add_argument("--threads", type=int, default=1, help="torch threads per training")
+    p.add_argument("--eval-precision", default="fp32", choices=("auto", "fp32", "bf16"),
+                   help="arithmetic of the final evaluation (fp32: only the training differs)")
     p.add_argument("--only", nargs="*", default=None, help="run only these settings")
     p.add_argument("--collect-only", action="store_true", help="only (re)write study.json/.md/.png")
     args = p.parse_args(argv)
     study = load_study(args.study)
     base = read_config(args.study.parent / study["base"])
-    jobs = []
-    for setting, overrides in study["settings"].items():
-        if args.only is not None and setting not in args.only:
-            continue
-        for seed in study["seeds"]:
+    jobs = []  # seed-major, so that runs side by side (--parallel) are of different settings
+    for seed in study["seeds"]:
+        for setting, overrides in study["settings"].items():
+            if args.only is not None and setting not in args.only:
+                continue
             config = setting_config(base, [study.get("common") or {}, overrides or {},
                                            {"run": {"seed": seed[0]}, "train_data": {"seed": seed[1]}}],
                                     f"{args.study}: settings.{setting}")

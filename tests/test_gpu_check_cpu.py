@@ -12,6 +12,8 @@ from pathlib import Path
 import pytest
 import torch
 
+from mmsf.utils import precision
+
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "gpu_check" / "gpu_check.py"
 
@@ -49,7 +51,8 @@ def test_cpu_path_writes_every_number(tmp_path):
         assert forward[dtype]["ms_per_clip"] == pytest.approx(3 * forward[dtype]["ms_per_step"])
     train = sections_out["train"]
     assert train["recipe"] == "configs/experiments/kitti_selfsup.yaml" and train["timed_steps"] == 2
-    assert train["amp_bf16"] is False and train["channels_last"] is False  # the trainer's CPU choice
+    assert train["amp_bf16"] is precision.cpu_supports_bf16()  # the trainer's CPU choice
+    assert train["channels_last"] is False
     for phase in ("detach", "after_detach"):
         assert positive(train[phase]["steps_per_s"]) and positive(train[phase]["peak_gb"])
     loader = sections_out["loader"]

@@ -45,8 +45,8 @@ def test_resolve_precision_choices():
         assert resolve_precision("bf16", CPU, task=task) == "bf16"
     for task, bf16 in precision.AUTO_BF16_CPU.items():
         assert resolve_precision("auto", CPU, task=task) == ("bf16" if NATIVE and bf16 else "fp32")
-    # training on a CPU stays float32 unless the experiment asks (run.amp: true)
-    assert not precision.AUTO_BF16_CPU["training"]
+    # a CPU with native bf16 trains in bf16 unless the experiment asks for float32 (run.amp: false)
+    assert precision.AUTO_BF16_CPU["training"]
     with pytest.raises(ValueError, match="precision"):
         resolve_precision("fp16", CPU, task="inference")
     with pytest.raises(ValueError, match="task"):
@@ -54,7 +54,7 @@ def test_resolve_precision_choices():
 
 
 def test_run_amp_keeps_its_meaning():
-    assert resolve_flags(RunConfig(), CPU) == (False, False)  # unset: fp32 on CPU, as before
+    assert resolve_flags(RunConfig(), CPU) == (NATIVE, False)  # unset: bf16 where the CPU has it natively
     assert resolve_flags(RunConfig(amp=True), CPU)[0] is True
     assert resolve_flags(RunConfig(amp=False), CPU)[0] is False
 

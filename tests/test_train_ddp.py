@@ -48,12 +48,14 @@ def _single_process_validation(config: Path, checkpoint: Path, val: Path) -> dic
     from mmsf.models import load_checkpoint
     from mmsf.training.config import ExperimentConfig
     from mmsf.training.distributed import DistInfo
+    from mmsf.training.fit import resolve_flags
     from mmsf.training.self_supervised import SelfSupStep, mean_over_clips
 
     cfg = load_config(config, ExperimentConfig)
     model = load_checkpoint(checkpoint).eval()
-    step = SelfSupStep(model, loss_config=cfg.loss, amp=False)
     info = DistInfo(rank=0, local_rank=0, world_size=1, device=torch.device("cpu"))
+    amp, _ = resolve_flags(cfg.run, info.device)  # the arithmetic the run validated in
+    step = SelfSupStep(model, loss_config=cfg.loss, amp=amp)
     loader = dataclasses.replace(cfg.val_data, rank=0, world_size=1)
 
     def clip_sums(batch):

@@ -76,5 +76,5 @@ run:
   val_interval: 6330      # once per data epoch, as the released code
   val_clips: null         # all 1,165 validation clips
   image_every: 2000
-  amp: null               # bf16 autocast on CUDA, off on CPU
+  amp: null               # bf16 autocast on CUDA and on CPUs with native bf16
   channels_last: null

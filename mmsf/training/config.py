@@ -85,7 +85,8 @@ class RunConfig:
     val_interval: int = 5000  # validation, best.ckpt (0 = validate only at the end)
     val_clips: int | None = None  # validate on at most this many clips per rank (None = all)
     image_every: int = 1000  # disparity / flow pictures to TensorBoard (0 = never)
-    # bf16 autocast (true) or fp32 (false); None = auto (mmsf.utils.precision): bf16 on CUDA, fp32 on CPUs
+    # bf16 autocast (true) or fp32 (false); None = auto (mmsf.utils.precision): bf16 on CUDA and on CPUs
+    # with native bf16 (avx512_bf16 / amx_bf16), fp32 elsewhere
     amp: bool | None = None
     channels_last: bool | None = None  # None = on with CUDA, off on CPU
     # learning curve (mmsf.training.learning_curve; needs `mmsf train --eval-shards`): the devkit

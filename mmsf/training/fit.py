@@ -62,8 +62,8 @@ def as_float32(output):
 
 def resolve_flags(run: RunConfig, device: torch.device) -> tuple[bool, bool]:
     """(amp, channels_last). amp (bf16 autocast): the config value, or when unset the training ``auto`` of
-    ``mmsf.utils.precision`` (bf16 on CUDA, fp32 on CPUs); channels_last: the config value, or on with
-    CUDA / off on CPU when unset."""
+    ``mmsf.utils.precision`` (bf16 on CUDA and on CPUs with native bf16); channels_last: the config value,
+    or on with CUDA / off on CPU when unset."""
     choice = "auto" if run.amp is None else ("bf16" if run.amp else "fp32")
     return (
         resolve_precision(choice, device, task="training") == "bf16",

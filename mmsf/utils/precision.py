@@ -10,11 +10,14 @@ autocast); the network keeps its estimates, geometry, normalisation statistics a
 
 * CUDA: bf16 where ``torch.cuda.is_bf16_supported()`` (training and inference), as before.
 * CPU: bf16 only where the CPU has native bf16 dot products (``/proc/cpuinfo`` flag ``avx512_bf16`` or
-  ``amx_bf16``) and torch has oneDNN, and then for inference only (``AUTO_BF16_CPU``). Without those
+  ``amx_bf16``) and torch has oneDNN (``AUTO_BF16_CPU``: inference and training). Without those
   instructions oneDNN emulates bf16 through float32 conversions, slower than float32 itself. With
-  them the forward at 256x832 measured 1.7-2.0x faster than float32 on a 2-core AMD EPYC
-  (``bench/model.py``). Training stays float32 there: oneDNN's bf16 weight-gradient convolutions
-  measured slower than float32's with 2 threads on a busy machine (``bench/train_step.py``).
+  them, on a 2-core AMD EPYC, the forward at 256x832 measured 1.9x faster than float32
+  (``bench/model.py``) and the 64x208 training step 1.18x (2 threads) to 1.31x (1 thread)
+  (``bench/train_step.py``); the synthetic recipe trained under bf16 ended within the seed spread of
+  float32 with three seeds each (``studies/configs/precision_bf16.yaml``). Where other jobs
+  oversubscribe the cores, the bf16 training step can be slower than float32's (oneDNN's bf16
+  weight-gradient convolutions wait on their threads): ``run.amp: false`` trains in float32.
 
 A start-up probe (time one convolution both ways) was considered and not taken: on a shared machine a
 probe of a few hundred milliseconds is as noisy as the difference it would measure, it would make the
@@ -37,9 +40,8 @@ log = logging.getLogger(__name__)
 PRECISIONS = ("auto", "fp32", "bf16")
 CPU_BF16_FLAGS = ("avx512_bf16", "amx_bf16")
 CPUINFO = Path("/proc/cpuinfo")
-# What ``auto`` picks on a CPU with native bf16, per task. Training stays float32 on CPUs until a
-# run's accuracy under bf16 is established (an experiment asks for bf16 with ``run.amp: true``).
-AUTO_BF16_CPU = {"inference": True, "training": False}
+# What ``auto`` picks on a CPU with native bf16, per task (a CPU without it always gets float32).
+AUTO_BF16_CPU = {"inference": True, "training": True}
 # The model methods that run the network (``MultiFrameSceneFlow``); ``with_precision`` wraps those present.
 _NETWORK_METHODS = ("forward", "stream_step", "encode_frames")
 
