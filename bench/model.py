@@ -7,9 +7,10 @@ alone on the same shapes (in the same precision).
     .venv/bin/python bench/model.py --preset official --profile
     .venv/bin/python bench/model.py --precisions fp32    # one precision only
 
-``fp32-scatter`` (default on the CPU) is fp32 with the splat's ``scatter_add_`` that inference used before
-the sparse product (``mmsf.ops.splatting.CPU_INFERENCE_PRODUCT``; the same numbers bit for bit), so the
-speed-ups are printed against it too.
+``fp32-torch`` (default on the CPU) is the network in pure torch as it ran before the native CPU kernels
+(``mmsf.ops.cpu_kernels``) and the sparse splat product: ``scatter_add_`` splats and the GEMM cost volume;
+the speed-ups are printed against it too. ``fp32-channels-last`` (on request) is fp32 with the weights in
+channels-last.
 bf16 is ``torch.autocast(dtype=torch.bfloat16)`` with the weights in channels-last, as ``--precision bf16``
 runs it (``mmsf.utils.precision.with_precision``); ``bf16-contiguous`` (on request) keeps the layout;
 it is left out by default on a CPU without native bf16 (``avx512_bf16`` / ``amx_bf16``).
@@ -30,7 +31,7 @@ from common import median, parse_size, print_speedups, sync  # bench/common.py
 from torch import nn
 
 from mmsf.models import build_model
-from mmsf.ops import splatting
+from mmsf.ops import cpu_kernels, splatting
 from mmsf.utils.memory import keep_freed_memory
 from mmsf.utils.precision import autocast, device_supports_bf16
 
@@ -93,9 +94,9 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
     parser.add_argument("--precisions", default=None,
-                        help="comma-separated fp32-scatter,fp32,bf16-contiguous,bf16 (default: "
-                             "fp32-scatter, fp32, bf16 on a CPU with native bf16; no bf16 elsewhere, "
-                             "no fp32-scatter on CUDA)")
+                        help="comma-separated fp32-torch,fp32,fp32-channels-last,bf16-contiguous,bf16 "
+                             "(default: fp32-torch, fp32, bf16 on a CPU with native bf16; no bf16 elsewhere, "
+                             "no fp32-torch on CUDA)")
     parser.add_argument("--compile", action="store_true", help="wrap the model in torch.compile")
     parser.add_argument("--profile", action="store_true", help="print the top operators by self time")
     args = parser.parse_args()
@@ -106,12 +107,12 @@ def main() -> None:
         torch.set_num_threads(args.threads)
     h, w = args.size or ((256, 832) if device.type == "cuda" else (128, 416))
     native = device_supports_bf16(device)
-    default = (["fp32-scatter"] if device.type == "cpu" else []) + ["fp32"] + (["bf16"] if native else [])
+    default = (["fp32-torch"] if device.type == "cpu" else []) + ["fp32"] + (["bf16"] if native else [])
     precisions = args.precisions.split(",") if args.precisions else default
-    unknown = set(precisions) - {"fp32-scatter", "fp32", "bf16-contiguous", "bf16"}
+    known = ("fp32-torch", "fp32", "fp32-channels-last", "bf16-contiguous", "bf16")
+    unknown = set(precisions) - set(known)
     if unknown:
-        parser.error(f"--precisions: unknown {sorted(unknown)}; "
-                     "use fp32-scatter, fp32, bf16-contiguous, bf16")
+        parser.error(f"--precisions: unknown {sorted(unknown)}; use {', '.join(known)}")
     frames_per_clip = 2 if args.preset == "baseline_2frame" else args.frames
     torch.manual_seed(0)
     base = build_model(args.preset).eval().to(device)
@@ -122,23 +123,23 @@ def main() -> None:
     fns, conv_calls, forwards = {}, {}, {}
     for precision in precisions:
         model = base
-        if precision == "bf16":
+        if precision in ("bf16", "fp32-channels-last"):
             model = copy.deepcopy(base).to(memory_format=torch.channels_last)
         net = torch.compile(model) if args.compile else model
 
-        dtype_name = precision.removesuffix("-scatter").removesuffix("-contiguous")
-        product = not precision.endswith("-scatter")
+        dtype_name = precision.split("-")[0]
+        fast = precision != "fp32-torch"
 
         def cast(dtype_name=dtype_name):
             return autocast(device, dtype_name)
 
-        def forward(net=net, cast=cast, product=product):
-            splatting.CPU_INFERENCE_PRODUCT = product
+        def forward(net=net, cast=cast, fast=fast):
+            splatting.CPU_INFERENCE_PRODUCT = cpu_kernels.ENABLED = fast
             try:
                 with torch.no_grad(), cast():
                     net(frames, k)
             finally:
-                splatting.CPU_INFERENCE_PRODUCT = True
+                splatting.CPU_INFERENCE_PRODUCT = cpu_kernels.ENABLED = True
 
         fns[f"{precision} forward"] = forwards[precision] = forward
         fns[f"{precision} convs"], conv_calls[precision] = conv_replay(model, forward, device, cast)
@@ -167,7 +168,7 @@ def main() -> None:
     row("conv calls", [conv_calls[p] for p in precisions], "d")
     row("overhead ratio", [median(r[f"{p} forward"] / r[f"{p} convs"] for r in rounds) for p in precisions],
         ".2f")
-    for reference in ("fp32-scatter", "fp32"):
+    for reference in ("fp32-torch", "fp32"):
         if reference in precisions:
             print_speedups(rounds, reference=reference, others=precisions[precisions.index(reference) + 1:],
                            kinds=("forward",))

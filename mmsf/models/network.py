@@ -25,6 +25,7 @@ from mmsf.models.encoder import FeaturePyramidEncoder
 from mmsf.models.layers import LEAKY_SLOPE, resize_as
 from mmsf.models.outputs import SceneFlowOutput
 from mmsf.models.warping import sceneflow_to_optical_flow, warp_by_sceneflow
+from mmsf.ops import cpu_kernels
 from mmsf.ops.layout import memory_format_of
 from mmsf.ops.precision import at_least_float32
 
@@ -183,6 +184,8 @@ class _SceneFlowBase(nn.Module):
         return [resize_as(x, size) for x, size in zip(per_level[::-1], out_sizes)]
 
     def _correlate(self, feat1: torch.Tensor, feat2: torch.Tensor) -> torch.Tensor:
+        if self.max_displacement == cpu_kernels.RADIUS and cpu_kernels.usable(feat1, feat2, dtypes=cpu_kernels.FEATURE_DTYPES):
+            return cpu_kernels.cost_volume_leaky(feat1, feat2, LEAKY_SLOPE)  # CPU inference, float32
         # In place on the fresh volume (LeakyReLU's backward works from its result).
         volume = cost_volume(feat1, feat2, max_displacement=self.max_displacement)
         return F.leaky_relu(volume, LEAKY_SLOPE, inplace=True)
@@ -381,8 +384,8 @@ class MultiFrameSceneFlow(_SceneFlowBase):
         """Run the level's decoder on ``x (2B, ...)`` = (forward; backward) inputs; outputs batched alike."""
         if align is None:
             return decoder(x, None)
-        b = x.shape[0] // 2
         if self.shared_cell_state:
+            b = x.shape[0] // 2
             # Released order: forward first (with the backward cell of t-1), then backward (with the new
             # forward cell). Sequential by construction.
             h, c = align(torch.cat([prev.hidden[:b], prev.cell[b:]], 1)).chunk(2, dim=1)
@@ -390,10 +393,8 @@ class MultiFrameSceneFlow(_SceneFlowBase):
             h, c = align(torch.cat([prev.hidden[b:], out_f[3]], 1)).chunk(2, dim=1)
             out_b = decoder(x[b:], (h, c))
             return tuple(_cat(f, bk) for f, bk in zip(out_f, out_b))
-        # One splat for all four states: alignments are (B, ...), states stacked along channels.
-        stacked = [prev.hidden[:b], prev.cell[:b], prev.hidden[b:], prev.cell[b:]]
-        h_f, c_f, h_b, c_b = align(torch.cat(stacked, 1)).chunk(4, dim=1)
-        return decoder(x, (_cat(h_f, h_b), _cat(c_f, c_b)))
+        # Both directions' states go along the forward flow of their sample (alignments are (B, ...)).
+        return decoder(x, (align(prev.hidden), align(prev.cell)))
 
 
 class TwoFrameSceneFlow(_SceneFlowBase):

@@ -22,6 +22,7 @@ from torch import nn
 
 from mmsf import geometry
 from mmsf.models.layers import ConvAct, resize_as
+from mmsf.ops import cpu_kernels
 from mmsf.ops.precision import at_least_float32
 from mmsf.ops.splatting import SplatTargets, softmax_weights, splat_targets
 
@@ -103,14 +104,25 @@ class Alignment:
     baseline: float = geometry.KITTI_BASELINE
 
     def __call__(self, state: torch.Tensor) -> torch.Tensor:
-        """Align ``state (B, C, h, w)`` of the previous frame to the current frame."""
+        """Align ``state (N, C, h, w)`` of the previous frame to the current frame; N a multiple of the
+        alignment's batch B (sample n goes along the flow of sample n % B: both directions' states at once)."""
         if self.mode == "none":
             return state
+        x = at_least_float32(state)
+        if self.mode == "forward" and cpu_kernels.usable(x, self.targets.weight):
+            # CPU inference: softmax splat (sum / normaliser) and mask in one pass, all samples at once.
+            return cpu_kernels.splat(x, self.targets.index, self.targets.weight,
+                                     self.scale.to(x.dtype)).to(state.dtype)
+        b = (self.scale if self.mode == "forward" else self.sceneflow).shape[0]
+        groups = x.shape[0] // b
+        if groups > 1:  # the samples of every group side by side along channels: one warp for all
+            x = torch.cat(x.chunk(groups), 1)
         if self.mode == "backward":
-            return warp_by_sceneflow(state, self.sceneflow, self.disparity, self.intrinsics,
-                                     baseline=self.baseline)
-        # Softmax splat (sum / normaliser) and mask in one multiply; the splat runs in at least float32.
-        warped = self.targets.splat(at_least_float32(state)) * self.scale.to(self.targets.weight.dtype)
+            warped = warp_by_sceneflow(x, self.sceneflow, self.disparity, self.intrinsics, baseline=self.baseline)
+        else:  # softmax splat (sum / normaliser) and mask in one multiply, in at least float32
+            warped = self.targets.splat(x) * self.scale.to(self.targets.weight.dtype)
+        if groups > 1:
+            warped = torch.cat(warped.chunk(groups, 1), 0)
         return warped.to(state.dtype)
 
 

@@ -21,6 +21,7 @@ from typing import Literal
 import torch
 
 from mmsf.geometry import pixel_grid
+from mmsf.ops import cpu_kernels
 from mmsf.ops.layout import memory_format_of
 from mmsf.ops.precision import at_least_float32
 
@@ -54,6 +55,8 @@ class SplatTargets:
         """Summation splatting of ``values (B, C, H, W)`` (in the weights' dtype) -> ``(B, C, H, W)``."""
         b, c = values.shape[:2]
         hw = self.height * self.width
+        if CPU_INFERENCE_PRODUCT and cpu_kernels.usable(values, self.weight):
+            return cpu_kernels.splat(values, self.index, self.weight)  # bit-identical to the scatter
         if (CPU_INFERENCE_PRODUCT and values.device.type == "cpu"
                 and not (torch.is_grad_enabled() and (values.requires_grad or self.weight.requires_grad))):
             # Inference on the CPU: the splat as one sparse (target x source) matrix product, 4-8x faster

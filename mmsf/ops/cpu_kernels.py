@@ -1,0 +1,109 @@
+"""Native CPU kernels for inference: the cost volume with its LeakyReLU, and the summation splat.
+
+The pure-torch forms of both (``mmsf.models.correlation.cost_volume``, ``SplatTargets.splat``) spend their
+time in thousands of tiny matrix products, copies and index arithmetic; ``cpu_kernels.cpp`` computes the
+same sums in one pass each (``bench/model.py`` times the network both ways). They serve only where no
+gradient is needed, on the CPU; training and CUDA keep the torch forms.
+
+* The cost volume sums over channels in float32 in a fixed order: equal to the torch form up to float32
+  rounding (it also reads bf16 features as float32, where the torch form multiplies in bf16 under
+  autocast).
+* The splat adds every output element's contributions in the scatter's order, each product rounded
+  first: bit-identical to ``scatter_add_``.
+
+The extension is compiled on first use (``torch.utils.cpp_extension``, g++ with ``-O3 -march=native``,
+about a minute on 2 cores) into torch's extension cache (``TORCH_EXTENSIONS_DIR``, default
+``~/.cache/torch_extensions``), under a name that holds a hash of the source, the flags, torch's
+version and the CPU's instruction flags, so that a cache shared between different machines (a cluster's
+home directory) never hands one CPU another's binary. Where it cannot be built (no compiler, no ninja)
+a warning says why once and the torch forms run. ``MMSF_CPU_KERNELS=0`` (or ``ENABLED = False``) turns
+the kernels off.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import functools
+import hashlib
+import logging
+import os
+import platform
+import time
+from pathlib import Path
+
+import torch
+
+from mmsf.utils.precision import cpu_flags
+
+log = logging.getLogger(__name__)
+
+SOURCE = Path(__file__).with_name("cpu_kernels.cpp")
+CFLAGS = ("-O3", "-march=native", "-ffp-contract=off")
+FEATURE_DTYPES = (torch.float32, torch.bfloat16, torch.float16)  # what the cost volume reads
+RADIUS = 4  # the cost volume's max displacement the kernel is written for (9x9 = 81 channels)
+ENABLED = os.environ.get("MMSF_CPU_KERNELS", "1") != "0"
+
+
+def _build_name() -> str:
+    key = "\n".join([SOURCE.read_text(encoding="utf-8"), " ".join(CFLAGS), torch.__version__,
+                     platform.machine(), " ".join(sorted(cpu_flags()))])
+    return "mmsf_cpu_" + hashlib.sha256(key.encode()).hexdigest()[:16]
+
+
+@functools.cache
+def _load() -> bool:
+    """Build (once per machine) and load the extension; False, with a warning, where it cannot be."""
+    from torch.utils import cpp_extension  # noqa: PLC0415 (heavy; only when a CPU forward first needs it)
+
+    name = _build_name()
+    start = time.perf_counter()
+    try:
+        cpp_extension.load(name=name, sources=[str(SOURCE)], extra_cflags=list(CFLAGS),
+                           is_python_module=False, verbose=False)
+    except Exception as err:  # noqa: BLE001 (any build failure means: run the torch forms)
+        reason = str(err).strip().splitlines()[-1] if str(err).strip() else type(err).__name__
+        log.warning("mmsf: the native CPU kernels (%s) could not be built (%s); running the slower "
+                    "pure-torch forms. Install a C++ compiler and ninja to use them, or set "
+                    "MMSF_CPU_KERNELS=0 to silence this.", SOURCE.name, reason)
+        return False
+    seconds = time.perf_counter() - start
+    if seconds > 2:
+        log.info("mmsf: built the native CPU kernels in %.0f s (cached for later runs)", seconds)
+    return True
+
+
+@contextlib.contextmanager
+def switched(enabled: bool):
+    """Run a block with the kernels on or off (``ENABLED``), restoring the setting after it."""
+    global ENABLED
+    before, ENABLED = ENABLED, enabled
+    try:
+        yield
+    finally:
+        ENABLED = before
+
+
+def usable(*tensors: torch.Tensor, dtypes: tuple[torch.dtype, ...] = (torch.float32,)) -> bool:
+    """True where the kernels serve ``tensors``: all on the CPU in one of ``dtypes``, no gradient wanted,
+    kernels enabled and built."""
+    if not ENABLED or any(t.device.type != "cpu" or t.dtype not in dtypes for t in tensors):
+        return False
+    if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
+        return False
+    return _load()
+
+
+def cost_volume_leaky(feat1: torch.Tensor, feat2: torch.Tensor, negative_slope: float) -> torch.Tensor:
+    """``leaky_relu(cost_volume(feat1, feat2, max_displacement=4))`` as float32 ``(B, 81, H, W)`` for
+    ``feat1, feat2 (B, C, H, W)`` of any float dtype and layout."""
+    with torch.autocast("cpu", enabled=False):
+        return torch.ops.mmsf_cpu.cost_volume_leaky(feat1, feat2, float(negative_slope))
+
+
+def splat(values: torch.Tensor, index: torch.Tensor, weight: torch.Tensor,
+          scale: torch.Tensor | None = None) -> torch.Tensor:
+    """Summation splat of float32 ``values (N, C, H, W)`` along ``index, weight (B, 4 H W)``
+    (``SplatTargets``'), sample n along the targets of n % B, then times ``scale (B, 1, H, W)`` if given;
+    in the values' layout. Bit-identical to ``scatter_add_`` followed by the multiply."""
+    with torch.autocast("cpu", enabled=False):
+        return torch.ops.mmsf_cpu.splat(values, index, weight, scale)
