@@ -184,7 +184,8 @@ class _SceneFlowBase(nn.Module):
         return [resize_as(x, size) for x, size in zip(per_level[::-1], out_sizes)]
 
     def _correlate(self, feat1: torch.Tensor, feat2: torch.Tensor) -> torch.Tensor:
-        if self.max_displacement == cpu_kernels.RADIUS and cpu_kernels.usable(feat1, feat2, dtypes=cpu_kernels.FEATURE_DTYPES):
+        kernel = self.max_displacement == cpu_kernels.RADIUS
+        if kernel and cpu_kernels.usable(feat1, feat2, dtypes=cpu_kernels.FEATURE_DTYPES):
             return cpu_kernels.cost_volume_leaky(feat1, feat2, LEAKY_SLOPE)  # CPU inference, float32
         # In place on the fresh volume (LeakyReLU's backward works from its result).
         volume = cost_volume(feat1, feat2, max_displacement=self.max_displacement)

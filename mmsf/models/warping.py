@@ -105,7 +105,8 @@ class Alignment:
 
     def __call__(self, state: torch.Tensor) -> torch.Tensor:
         """Align ``state (N, C, h, w)`` of the previous frame to the current frame; N a multiple of the
-        alignment's batch B (sample n goes along the flow of sample n % B: both directions' states at once)."""
+        alignment's batch B: sample n goes along the flow of sample n % B (both directions' states at
+        once)."""
         if self.mode == "none":
             return state
         x = at_least_float32(state)
@@ -118,7 +119,8 @@ class Alignment:
         if groups > 1:  # the samples of every group side by side along channels: one warp for all
             x = torch.cat(x.chunk(groups), 1)
         if self.mode == "backward":
-            warped = warp_by_sceneflow(x, self.sceneflow, self.disparity, self.intrinsics, baseline=self.baseline)
+            warped = warp_by_sceneflow(x, self.sceneflow, self.disparity, self.intrinsics,
+                                       baseline=self.baseline)
         else:  # softmax splat (sum / normaliser) and mask in one multiply, in at least float32
             warped = self.targets.splat(x) * self.scale.to(self.targets.weight.dtype)
         if groups > 1:
