@@ -168,6 +168,9 @@ def main() -> None:
     row("conv calls", [conv_calls[p] for p in precisions], "d")
     row("overhead ratio", [median(r[f"{p} forward"] / r[f"{p} convs"] for r in rounds) for p in precisions],
         ".2f")
+    # On a shared machine the fastest round is the least disturbed one: the ratio of the minima as well.
+    row("overhead (min/min)", [min(r[f"{p} forward"] for r in rounds) / min(r[f"{p} convs"] for r in rounds)
+                               for p in precisions], ".2f")
     for reference in ("fp32-torch", "fp32"):
         if reference in precisions:
             print_speedups(rounds, reference=reference, others=precisions[precisions.index(reference) + 1:],

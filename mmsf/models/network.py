@@ -217,7 +217,7 @@ class _SceneFlowBase(nn.Module):
         return self._correlate(_cat(*reference_n), warped_n), (sf, disp, feat)
 
     def _disparity(self, logit: torch.Tensor, lvl: int) -> torch.Tensor:
-        logit = at_least_float32(logit)
+        logit = at_least_float32(logit).contiguous()
         if self.disparity_normalization:
             # released run_multi: nn.LayerNorm(dp_1.size()[1:], elementwise_affine=False) (eps 1e-5)
             std, mean = self.disparity_logit_affine[lvl]
@@ -372,8 +372,9 @@ class MultiFrameSceneFlow(_SceneFlowBase):
                     baseline=self.baseline)
             prev = state.levels[lvl] if state is not None else None
             feat, res, logit, cell = self._decode_pair(decoder, _pair_channels(pieces), align, prev)
-            # Estimates stay float32 under autocast: they feed geometry and the losses.
-            res = at_least_float32(res)
+            # Estimates stay float32 under autocast: they feed geometry and the losses. In planes: the
+            # resizing and geometry of 3- and 1-channel maps are several times slower channels-last.
+            res = at_least_float32(res).contiguous()
             sf = res if lvl == 0 else sf + res
             disp = self._disparity((logit[:b] + logit[b:]) / 2, lvl)
             out_sf.append(sf)
@@ -438,8 +439,9 @@ class TwoFrameSceneFlow(_SceneFlowBase):
             # Normalized reference features, as in the multi-frame decoder (released run_multi).
             halves = [(xan, xbn), *((x[:b], x[b:]) for x in inputs)]
             feat, res, logit, _ = self.decoders[lvl](_pair_channels(halves))
-            # Estimates stay float32 under autocast: they feed geometry and the losses.
-            res = at_least_float32(res)
+            # Estimates stay float32 under autocast: they feed geometry and the losses. In planes: the
+            # resizing and geometry of 3- and 1-channel maps are several times slower channels-last.
+            res = at_least_float32(res).contiguous()
             sf = res if lvl == 0 else sf + res
             disp = self._disparity(logit, lvl)
             for acc, x in zip(out, (sf[:b], sf[b:], disp[:b], disp[b:])):

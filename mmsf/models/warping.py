@@ -73,10 +73,13 @@ def warp_by_sceneflow(
     """
     h, w = x.shape[-2:]
     with torch.autocast(device_type=x.device.type, enabled=False):
-        xf = at_least_float32(x)
-        k = intrinsics.to(xf.dtype)
-        points = _points(disparity.to(xf.dtype), k, baseline) + sceneflow.to(xf.dtype)
+        dtype = x.dtype if x.dtype in (torch.float32, torch.float64) else torch.float32
+        k = intrinsics.to(dtype)
+        points = _points(disparity.to(dtype), k, baseline) + sceneflow.to(dtype)
         coords = _project_clamped(points, k)
+        if cpu_kernels.usable(x, coords, dtypes=cpu_kernels.FEATURE_DTYPES):  # CPU inference: one pass
+            return cpu_kernels.warp_bilinear(x, coords, INSIDE_THRESHOLD).to(x.dtype)
+        xf = at_least_float32(x)
         # max(., 1) guards 1-pixel-wide levels of tiny inputs (the released code divides by zero there).
         scale = torch.tensor([2.0 / max(w - 1, 1), 2.0 / max(h - 1, 1)], dtype=xf.dtype, device=x.device)
         grid = (coords * scale.reshape(1, 2, 1, 1) - 1.0).permute(0, 2, 3, 1)
@@ -228,6 +231,8 @@ class StatePropagation(nn.Module):
         warped = (weighted.splat(at_least_float32(feature_prev)) / normaliser).to(feature_prev.dtype)
         warped = at_least_float32(warped)
         curr = feature_curr.to(warped.dtype)
+        if self.validity_mode == "cosine" and cpu_kernels.usable(warped, curr):  # CPU inference: one pass
+            return cpu_kernels.cosine_above(warped, curr, self.validity_threshold)
         score = (warped * curr).sum(dim=1, keepdim=True)
         if self.validity_mode == "learned":
             return (self.validity(score.to(feature_curr.dtype)) > self.validity_threshold).float()

@@ -13,7 +13,9 @@
 #include <torch/library.h>
 
 #include <algorithm>
+#include <cmath>
 #include <cstring>
+#include <type_traits>
 #include <vector>
 
 namespace {
@@ -29,39 +31,103 @@ inline Lanes load(const float* p) {
   return v;
 }
 
-// feat1 (B, C, H, Wq) with Wq a multiple of kLanes; feat2 zero-padded (B, C, H + 8, Wq + 8), its
-// pixel (y, x) at (y + 4, x + 4). out (B, 81, H, W): channel dy * 9 + dx pairs (y, x) with (y + dy - 4,
-// x + dx - 4). Per output row and block of kLanes columns, the 9 column shifts of one row shift are
-// accumulated in registers over all channels.
+// feat1 (B, H, C, Wq) with Wq a multiple of kLanes; feat2 zero-padded (B, H + 8, C, Wq + 8), its
+// pixel (y, x) at (y + 4, x + 4); rows outer, so the channels of one row are one run of memory. out (B, 81, H, W): channel dy * 9 + dx pairs (y, x) with (y + dy - 4,
+// x + dx - 4). Output rows go in pairs (y, y + 1): a padded feat2 row y + j serves row y at dy = j and
+// row y + 1 at dy = j - 1, so per block of kLanes columns its 9 column shifts are loaded once for both
+// and the 2 x 9 sums stay in registers over all channels.
 #pragma GCC push_options
 #pragma GCC optimize("fp-contract=fast")
-void cost_volume_rows(const float* feat1, const float* feat2, float* out, int64_t b0, int64_t b1,
-                      int64_t channels, int64_t height, int64_t width, int64_t wq, float slope) {
+void cost_volume_rows(const float* feat1, const float* feat2, float* out, bool channels_last, int64_t p0,
+                      int64_t p1, int64_t channels, int64_t height, int64_t width, int64_t wq, float slope) {
   const float channels_f = static_cast<float>(channels);  // the mean divides, as torch.mean
-  const int64_t wp = wq + 2 * kRadius, hp = height + 2 * kRadius;
-  for (int64_t row = b0; row < b1; ++row) {
-    const int64_t b = row / height, y = row % height;
+  const int64_t wp = wq + 2 * kRadius, hp = height + 2 * kRadius, pairs = (height + 1) / 2;
+  auto store = [&](const Lanes* acc, int64_t b, int64_t y, int64_t dy, int64_t x0) {
+    const int64_t lanes = std::min(kLanes, width - x0);
+    constexpr int64_t depth = kSide * kSide;
+    for (int64_t dx = 0; dx < kSide; ++dx) {
+      const int64_t d = dy * kSide + dx;
+      // (B, 81, H, W) planes, or pixels of 81 channels (a channels-last map)
+      float* o = channels_last ? out + ((b * height + y) * width + x0) * depth + d
+                               : out + ((b * depth + d) * height + y) * width + x0;
+      const int64_t step = channels_last ? depth : 1;
+      for (int64_t i = 0; i < lanes; ++i) {
+        const float v = acc[dx][i] / channels_f;
+        o[i * step] = v >= 0.0f ? v : v * slope;
+      }
+    }
+  };
+  for (int64_t pair = p0; pair < p1; ++pair) {
+    const int64_t b = pair / pairs, y = (pair % pairs) * 2;
+    const bool second = y + 1 < height;
     for (int64_t x0 = 0; x0 < wq; x0 += kLanes) {
-      const int64_t lanes = std::min(kLanes, width - x0);
-      for (int64_t dy = 0; dy < kSide; ++dy) {
-        Lanes acc[kSide] = {};
-        for (int64_t c = 0; c < channels; ++c) {
-          const Lanes a = load(feat1 + ((b * channels + c) * height + y) * wq + x0);
-          const float* r = feat2 + ((b * channels + c) * hp + y + dy) * wp + x0;
-          for (int64_t dx = 0; dx < kSide; ++dx) acc[dx] += a * load(r + dx);
-        }
-        for (int64_t dx = 0; dx < kSide; ++dx) {
-          float* o = out + ((b * kSide * kSide + dy * kSide + dx) * height + y) * width + x0;
-          for (int64_t i = 0; i < lanes; ++i) {
-            const float v = acc[dx][i] / channels_f;
-            o[i] = v >= 0.0f ? v : v * slope;
+      for (int64_t j = 0; j <= kSide; ++j) {
+        const bool first_row = j < kSide, second_row = second && j > 0;
+        Lanes acc0[kSide] = {}, acc1[kSide] = {};
+        const float* a0 = feat1 + (b * height + y) * channels * wq + x0;
+        const float* r = feat2 + (b * hp + y + j) * channels * wp + x0;
+        const int64_t next_row = channels * wq;
+        if (first_row && second_row) {
+          for (int64_t c = 0; c < channels; ++c, a0 += wq, r += wp) {
+            const Lanes u = load(a0), v = load(a0 + next_row);
+            for (int64_t dx = 0; dx < kSide; ++dx) {
+              const Lanes f = load(r + dx);
+              acc0[dx] += u * f;
+              acc1[dx] += v * f;
+            }
           }
+        } else {
+          const int64_t row = first_row ? 0 : 1;
+          for (int64_t c = 0; c < channels; ++c, a0 += wq, r += wp) {
+            const Lanes u = load(a0 + row * next_row);
+            for (int64_t dx = 0; dx < kSide; ++dx) acc0[dx] += u * load(r + dx);
+          }
+          if (!first_row) std::copy(acc0, acc0 + kSide, acc1);
         }
+        if (first_row) store(acc0, b, y, j, x0);
+        if (second_row) store(acc1, b, y + 1, j - 1, x0);
       }
     }
   }
 }
 #pragma GCC pop_options
+
+// Writes map (B, C, H, W) of any float dtype and strides, as float32, into dst (B, H + 2 pad, C, wd) at
+// (y + pad, x + pad); the rest of dst is zero already. Reads along whichever of channels or columns is
+// contiguous (a channels-last map is transposed per row here, several times faster than a strided copy_).
+template <typename T>
+void pack_rows(const at::Tensor& map, float* dst, int64_t pad, int64_t wd) {
+  const int64_t b = map.size(0), c = map.size(1), h = map.size(2), w = map.size(3);
+  const int64_t sb = map.stride(0), sc = map.stride(1), sh = map.stride(2), sw = map.stride(3);
+  const T* src = map.data_ptr<T>();
+  const bool channels_inner = sc == 1 && sw != 1;
+  at::parallel_for(0, b * h, 1, [&](int64_t r0, int64_t r1) {
+    for (int64_t row = r0; row < r1; ++row) {
+      const int64_t s = row / h, y = row % h;
+      const T* in = src + s * sb + y * sh;
+      float* out = dst + ((s * (h + 2 * pad) + y + pad) * c) * wd + pad;
+      if (channels_inner) {
+        for (int64_t x = 0; x < w; ++x) {
+          for (int64_t ch = 0; ch < c; ++ch) out[ch * wd + x] = static_cast<float>(in[x * sw + ch]);
+        }
+      } else {
+        for (int64_t ch = 0; ch < c; ++ch) {
+          for (int64_t x = 0; x < w; ++x) out[ch * wd + x] = static_cast<float>(in[ch * sc + x * sw]);
+        }
+      }
+    }
+  });
+}
+
+void pack(const at::Tensor& map, float* dst, int64_t pad, int64_t wd) {
+  switch (map.scalar_type()) {
+    case at::kFloat: return pack_rows<float>(map, dst, pad, wd);
+    case at::kBFloat16: return pack_rows<at::BFloat16>(map, dst, pad, wd);
+    case at::kHalf: return pack_rows<at::Half>(map, dst, pad, wd);
+    default: TORCH_CHECK(false, "mmsf_cpu::cost_volume_leaky: features must be float32, bfloat16 or float16, got ",
+                         map.scalar_type());
+  }
+}
 
 at::Tensor cost_volume_leaky(const at::Tensor& feat1, const at::Tensor& feat2, double slope) {
   TORCH_CHECK(feat1.dim() == 4 && feat1.sizes() == feat2.sizes(),
@@ -71,17 +137,21 @@ at::Tensor cost_volume_leaky(const at::Tensor& feat1, const at::Tensor& feat2, d
   const int64_t b = feat1.size(0), c = feat1.size(1), h = feat1.size(2), w = feat1.size(3);
   const int64_t wq = (w + kLanes - 1) / kLanes * kLanes;
   auto opts = feat1.options().dtype(at::kFloat).memory_format(at::MemoryFormat::Contiguous);
-  // Planar float32 copies (any input dtype or layout), zero-padded so the inner loops need no bounds.
-  at::Tensor f1 = at::zeros({b, c, h, wq}, opts);
-  f1.narrow(3, 0, w).copy_(feat1);
-  at::Tensor f2 = at::zeros({b, c, h + 2 * kRadius, wq + 2 * kRadius}, opts);
-  f2.narrow(2, kRadius, h).narrow(3, kRadius, w).copy_(feat2);
-  at::Tensor out = at::empty({b, kSide * kSide, h, w}, opts);
+  // Row-major float32 copies (any input dtype or layout), zero-padded so the inner loops need no bounds.
+  at::Tensor f1 = at::zeros({b, h, c, wq}, opts);
+  pack(feat1, f1.data_ptr<float>(), 0, wq);
+  at::Tensor f2 = at::zeros({b, h + 2 * kRadius, c, wq + 2 * kRadius}, opts);
+  pack(feat2, f2.data_ptr<float>(), kRadius, wq + 2 * kRadius);
+  // The volume in feat1's layout (channels-last for a channels-last network).
+  const bool channels_last = !feat1.is_contiguous() && feat1.is_contiguous(at::MemoryFormat::ChannelsLast);
+  at::Tensor out = at::empty({b, kSide * kSide, h, w},
+                             feat1.options().dtype(at::kFloat).memory_format(
+                                 channels_last ? at::MemoryFormat::ChannelsLast : at::MemoryFormat::Contiguous));
   const float* p1 = f1.data_ptr<float>();
   const float* p2 = f2.data_ptr<float>();
   float* po = out.data_ptr<float>();
-  at::parallel_for(0, b * h, 1, [&](int64_t r0, int64_t r1) {
-    cost_volume_rows(p1, p2, po, r0, r1, c, h, w, wq, static_cast<float>(slope));
+  at::parallel_for(0, b * ((h + 1) / 2), 1, [&](int64_t r0, int64_t r1) {
+    cost_volume_rows(p1, p2, po, channels_last, r0, r1, c, h, w, wq, static_cast<float>(slope));
   });
   return out;
 }
@@ -120,8 +190,12 @@ at::Tensor splat(const at::Tensor& values, const at::Tensor& index, const at::Te
   const float* pv = v.data_ptr<float>();
   float* po = out.data_ptr<float>();
   // Pixel rows of `width` channels: rows [src, src + hw * width) in, [dst, ...) out (zeroed here).
-  auto add_rows = [&](const float* __restrict__ src, float* __restrict__ dst, int64_t width, int64_t stride,
-                      int64_t s) {
+  // Pixel rows of `width` channels (a compile-time kWidth when it is not 0): rows [src, src + hw stride)
+  // in, [dst, ...) out (zeroed here).
+  auto add_rows = [&](auto width_tag, const float* __restrict__ src, float* __restrict__ dst, int64_t width,
+                      int64_t stride, int64_t s) {
+    constexpr int64_t kWidth = decltype(width_tag)::value;
+    if constexpr (kWidth != 0) width = kWidth;
     const int64_t* ix = pi + s * 4 * hw;
     const float* ws = pw + s * 4 * hw;
     for (int64_t t = 0; t < hw; ++t) std::memset(dst + t * stride, 0, width * sizeof(float));
@@ -151,25 +225,28 @@ at::Tensor splat(const at::Tensor& values, const at::Tensor& index, const at::Te
     at::parallel_for(0, n * blocks, 1, [&](int64_t q0, int64_t q1) {
       for (int64_t q = q0; q < q1; ++q) {
         const int64_t m = q / blocks, c0 = (q % blocks) * kBlock;
-        add_rows(pv + m * hw * c + c0, po + m * hw * c + c0, std::min(kBlock, c - c0), c, m % b);
+        add_rows(std::integral_constant<int64_t, 0>{}, pv + m * hw * c + c0, po + m * hw * c + c0, std::min(kBlock, c - c0), c, m % b);
       }
     });
     return out;
   }
-  // Planes, in blocks of kPlanes: transposed into pixel rows (in the cache), added as above, transposed
-  // back; a scatter straight into the planes is scalar and 2-3x slower.
+  // Planes, in blocks of kPlanes: transposed into pixel rows of exactly kPlanes (in the cache; one vector
+  // per contribution), added as above, transposed back; a scatter straight into the planes is scalar and
+  // 2-3x slower.
   constexpr int64_t kPlanes = 8;
   const int64_t blocks = (c + kPlanes - 1) / kPlanes;
   at::parallel_for(0, n * blocks, 1, [&](int64_t q0, int64_t q1) {
-    std::vector<float> rows_in(hw * kPlanes), rows_out(hw * kPlanes);
+    std::vector<float> rows_in(hw * kPlanes, 0.0f), rows_out(hw * kPlanes);
     for (int64_t q = q0; q < q1; ++q) {
       const int64_t m = q / blocks, c0 = (q % blocks) * kPlanes, width = std::min(kPlanes, c - c0);
       const float* src = pv + (m * c + c0) * hw;
       float* dst = po + (m * c + c0) * hw;
-      for (int64_t p = 0; p < hw; ++p) {
-        for (int64_t j = 0; j < width; ++j) rows_in[p * kPlanes + j] = src[j * hw + p];
+      if (width < kPlanes) std::fill(rows_in.begin(), rows_in.end(), 0.0f);
+      for (int64_t j = 0; j < width; ++j) {
+        for (int64_t p = 0; p < hw; ++p) rows_in[p * kPlanes + j] = src[j * hw + p];
       }
-      add_rows(rows_in.data(), rows_out.data(), width, kPlanes, m % b);
+      add_rows(std::integral_constant<int64_t, kPlanes>{}, rows_in.data(), rows_out.data(), kPlanes, kPlanes,
+               m % b);
       for (int64_t j = 0; j < width; ++j) {
         for (int64_t p = 0; p < hw; ++p) dst[j * hw + p] = rows_out[p * kPlanes + j];
       }
@@ -178,14 +255,148 @@ at::Tensor splat(const at::Tensor& values, const at::Tensor& index, const at::Te
   return out;
 }
 
+// (B, 1, H, W) float32: 1 where the cosine similarity over channels of float32 a and b (B, C, H, W),
+// any layout, dot / (|a| |b| + 1e-8), exceeds threshold, else 0 (the state validity of
+// mmsf/models/warping.py). Per image row, the channel sums run over the row's pixels at once.
+at::Tensor cosine_above(const at::Tensor& a, const at::Tensor& b, double threshold) {
+  TORCH_CHECK(a.dim() == 4 && a.sizes() == b.sizes() && a.scalar_type() == at::kFloat &&
+                  b.scalar_type() == at::kFloat && a.device().is_cpu() && b.device().is_cpu(),
+              "mmsf_cpu::cosine_above needs two equal float32 CPU maps (B, C, H, W), got ", a.sizes(), " ",
+              a.scalar_type(), " and ", b.sizes(), " ", b.scalar_type());
+  const int64_t n = a.size(0), c = a.size(1), h = a.size(2), w = a.size(3);
+  at::Tensor out = at::empty({n, 1, h, w}, a.options().memory_format(at::MemoryFormat::Contiguous));
+  const float* pa = a.data_ptr<float>();
+  const float* pb = b.data_ptr<float>();
+  float* po = out.data_ptr<float>();
+  const auto sa = a.strides(), sb = b.strides();
+  const float limit = static_cast<float>(threshold);
+  at::parallel_for(0, n * h, 1, [&](int64_t r0, int64_t r1) {
+    std::vector<float> dot(w), na(w), nb(w);
+    for (int64_t row = r0; row < r1; ++row) {
+      const int64_t s = row / h, y = row % h;
+      std::fill(dot.begin(), dot.end(), 0.0f);
+      std::fill(na.begin(), na.end(), 0.0f);
+      std::fill(nb.begin(), nb.end(), 0.0f);
+      for (int64_t ch = 0; ch < c; ++ch) {
+        const float* ra = pa + s * sa[0] + ch * sa[1] + y * sa[2];
+        const float* rb = pb + s * sb[0] + ch * sb[1] + y * sb[2];
+        for (int64_t x = 0; x < w; ++x) {
+          const float u = ra[x * sa[3]], v = rb[x * sb[3]];
+          dot[x] += u * v;
+          na[x] += u * u;
+          nb[x] += v * v;
+        }
+      }
+      float* o = po + row * w;
+      for (int64_t x = 0; x < w; ++x) {
+        o[x] = dot[x] / (std::sqrt(na[x]) * std::sqrt(nb[x]) + 1e-8f) > limit ? 1.0f : 0.0f;
+      }
+    }
+  });
+  return out;
+}
+
+// Bilinear backward warping, as F.grid_sample(x, grid, "bilinear", "zeros", align_corners=True) of
+// x (N, C, H, W) (float32, bfloat16 or float16, contiguous or channels-last) at pixel coordinates
+// coords (N, 2, H, W) float32, the grid normalised as mmsf/models/warping.py does (g = u * 2 / (W - 1) - 1)
+// and unnormalised as grid_sample does; times 1 where the bilinear weight of the corners inside the image
+// (grid_sample of a ones-map) exceeds inside_threshold, else 0. float32 out, in x's layout.
+template <typename T>
+void warp_rows(const at::Tensor& x, const float* coords, float* out, bool channels_last, float sx, float sy,
+               float inside_threshold) {
+  const int64_t n = x.size(0), c = x.size(1), h = x.size(2), w = x.size(3), hw = h * w;
+  const T* src = x.data_ptr<T>();
+  at::parallel_for(0, n * h, 1, [&](int64_t r0, int64_t r1) {
+    std::vector<int64_t> offset(4 * w);
+    std::vector<float> weight(4 * w), mask(w);
+    for (int64_t row = r0; row < r1; ++row) {
+      const int64_t s = row / h, y = row % h;
+      const float* cx = coords + (s * 2 * h + y) * w;
+      const float* cy = cx + hw;
+      for (int64_t i = 0; i < w; ++i) {
+        const float gx = cx[i] * sx - 1.0f, gy = cy[i] * sy - 1.0f;  // the network's grid
+        const float ix = ((gx + 1.0f) / 2.0f) * static_cast<float>(w - 1);  // grid_sample's pixel
+        const float iy = ((gy + 1.0f) / 2.0f) * static_cast<float>(h - 1);
+        const float x0 = std::floor(ix), y0 = std::floor(iy), x1 = x0 + 1.0f, y1 = y0 + 1.0f;
+        const float corner_x[4] = {x0, x1, x0, x1}, corner_y[4] = {y0, y0, y1, y1};
+        const float wt[4] = {(x1 - ix) * (y1 - iy), (ix - x0) * (y1 - iy), (x1 - ix) * (iy - y0),
+                             (ix - x0) * (iy - y0)};
+        float total = 0.0f;
+        for (int k = 0; k < 4; ++k) {
+          const bool in = corner_x[k] >= 0.0f && corner_x[k] <= static_cast<float>(w - 1) &&
+                          corner_y[k] >= 0.0f && corner_y[k] <= static_cast<float>(h - 1);
+          weight[k * w + i] = in ? wt[k] : 0.0f;
+          offset[k * w + i] = in ? static_cast<int64_t>(corner_y[k]) * w + static_cast<int64_t>(corner_x[k]) : 0;
+          total += in ? wt[k] : 0.0f;
+        }
+        mask[i] = total > inside_threshold ? 1.0f : 0.0f;
+      }
+      if (channels_last) {
+        const T* img = src + s * hw * c;
+        for (int64_t i = 0; i < w; ++i) {
+          float* o = out + ((s * h + y) * w + i) * c;
+          const T* p[4];
+          for (int k = 0; k < 4; ++k) p[k] = img + offset[k * w + i] * c;
+          const float w0 = weight[i], w1 = weight[w + i], w2 = weight[2 * w + i], w3 = weight[3 * w + i];
+          for (int64_t ch = 0; ch < c; ++ch) {
+            const float v = static_cast<float>(p[0][ch]) * w0 + static_cast<float>(p[1][ch]) * w1 +
+                            static_cast<float>(p[2][ch]) * w2 + static_cast<float>(p[3][ch]) * w3;
+            o[ch] = v * mask[i];
+          }
+        }
+      } else {
+        for (int64_t ch = 0; ch < c; ++ch) {
+          const T* img = src + (s * c + ch) * hw;
+          float* o = out + ((s * c + ch) * h + y) * w;
+          for (int64_t i = 0; i < w; ++i) {
+            const float v = static_cast<float>(img[offset[i]]) * weight[i] +
+                            static_cast<float>(img[offset[w + i]]) * weight[w + i] +
+                            static_cast<float>(img[offset[2 * w + i]]) * weight[2 * w + i] +
+                            static_cast<float>(img[offset[3 * w + i]]) * weight[3 * w + i];
+            o[i] = v * mask[i];
+          }
+        }
+      }
+    }
+  });
+}
+
+at::Tensor warp_bilinear(const at::Tensor& x, const at::Tensor& coords, double inside_threshold) {
+  TORCH_CHECK(x.dim() == 4 && coords.dim() == 4 && coords.size(0) == x.size(0) && coords.size(1) == 2 &&
+                  coords.size(2) == x.size(2) && coords.size(3) == x.size(3) &&
+                  coords.scalar_type() == at::kFloat && x.device().is_cpu() && coords.device().is_cpu(),
+              "mmsf_cpu::warp_bilinear needs x (N, C, H, W) and float32 coords (N, 2, H, W) on the CPU, got ",
+              x.sizes(), " and ", coords.sizes(), " ", coords.scalar_type());
+  const int64_t h = x.size(2), w = x.size(3);
+  const bool channels_last = !x.is_contiguous() && x.is_contiguous(at::MemoryFormat::ChannelsLast);
+  const auto format = channels_last ? at::MemoryFormat::ChannelsLast : at::MemoryFormat::Contiguous;
+  const at::Tensor xs = x.contiguous(format), cs = coords.contiguous();
+  at::Tensor out = at::empty(x.sizes(), x.options().dtype(at::kFloat).memory_format(format));
+  // The grid scale as the network computes it: 2 / (size - 1) in double, stored as float32.
+  const float sx = static_cast<float>(2.0 / static_cast<double>(std::max<int64_t>(w - 1, 1)));
+  const float sy = static_cast<float>(2.0 / static_cast<double>(std::max<int64_t>(h - 1, 1)));
+  const float limit = static_cast<float>(inside_threshold);
+  switch (x.scalar_type()) {
+    case at::kFloat: warp_rows<float>(xs, cs.data_ptr<float>(), out.data_ptr<float>(), channels_last, sx, sy, limit); break;
+    case at::kBFloat16: warp_rows<at::BFloat16>(xs, cs.data_ptr<float>(), out.data_ptr<float>(), channels_last, sx, sy, limit); break;
+    case at::kHalf: warp_rows<at::Half>(xs, cs.data_ptr<float>(), out.data_ptr<float>(), channels_last, sx, sy, limit); break;
+    default: TORCH_CHECK(false, "mmsf_cpu::warp_bilinear: x must be float32, bfloat16 or float16, got ", x.scalar_type());
+  }
+  return out;
+}
+
 }  // namespace
 
 TORCH_LIBRARY(mmsf_cpu, m) {
   m.def("cost_volume_leaky(Tensor feat1, Tensor feat2, float slope) -> Tensor");
   m.def("splat(Tensor values, Tensor index, Tensor weight, Tensor? scale) -> Tensor");
+  m.def("cosine_above(Tensor a, Tensor b, float threshold) -> Tensor");
+  m.def("warp_bilinear(Tensor x, Tensor coords, float inside_threshold) -> Tensor");
 }
 
 TORCH_LIBRARY_IMPL(mmsf_cpu, CPU, m) {
   m.impl("cost_volume_leaky", &cost_volume_leaky);
   m.impl("splat", &splat);
+  m.impl("cosine_above", &cosine_above);
+  m.impl("warp_bilinear", &warp_bilinear);
 }

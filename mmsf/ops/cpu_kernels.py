@@ -1,18 +1,21 @@
-"""Native CPU kernels for inference: the cost volume with its LeakyReLU, and the summation splat.
+"""Native CPU kernels for inference: the network's work outside its convolutions, in one pass each.
 
-The pure-torch forms of both (``mmsf.models.correlation.cost_volume``, ``SplatTargets.splat``) spend their
-time in thousands of tiny matrix products, copies and index arithmetic; ``cpu_kernels.cpp`` computes the
-same sums in one pass each (``bench/model.py`` times the network both ways). They serve only where no
-gradient is needed, on the CPU; training and CUDA keep the torch forms.
+The pure-torch forms spend their time in thousands of tiny matrix products, copies, index arithmetic
+and passes over the maps; ``cpu_kernels.cpp`` computes the same numbers directly (``bench/model.py``
+times the network both ways). They serve only where no gradient is needed, on the CPU; training and CUDA
+keep the torch forms.
 
-* The cost volume sums over channels in float32 in a fixed order: equal to the torch form up to float32
-  rounding (it also reads bf16 features as float32, where the torch form multiplies in bf16 under
-  autocast).
-* The splat adds every output element's contributions in the scatter's order, each product rounded
-  first: bit-identical to ``scatter_add_``.
+* ``cost_volume_leaky``: the cost volume (``mmsf.models.correlation``) with its LeakyReLU, summed over
+  channels in float32 in a fixed order: equal to the torch form up to float32 rounding (it also reads
+  bf16 features as float32, where the torch form multiplies in bf16 under autocast).
+* ``splat``: the summation splat (``SplatTargets.splat``), every output element's contributions added
+  in the scatter's order, each product rounded first: bit-identical to ``scatter_add_``; both
+  directions' states and the validity x normaliser factor in one call.
+* ``cosine_above``: the cosine validity mask of the state propagation (``mmsf.models.warping``).
+* ``warp_bilinear``: ``warp_by_sceneflow``'s two ``grid_sample`` calls (features and ones-map) in one.
 
 The extension is compiled on first use (``torch.utils.cpp_extension``, g++ with ``-O3 -march=native``,
-about a minute on 2 cores) into torch's extension cache (``TORCH_EXTENSIONS_DIR``, default
+about 15 s on 2 cores) into torch's extension cache (``TORCH_EXTENSIONS_DIR``, default
 ``~/.cache/torch_extensions``), under a name that holds a hash of the source, the flags, torch's
 version and the CPU's instruction flags, so that a cache shared between different machines (a cluster's
 home directory) never hands one CPU another's binary. Where it cannot be built (no compiler, no ninja)
@@ -23,11 +26,13 @@ the kernels off.
 from __future__ import annotations
 
 import contextlib
+import fcntl
 import functools
 import hashlib
 import logging
 import os
 import platform
+import shutil
 import time
 from pathlib import Path
 
@@ -56,10 +61,22 @@ def _load() -> bool:
     from torch.utils import cpp_extension  # noqa: PLC0415 (heavy; only when a CPU forward first needs it)
 
     name = _build_name()
+    if shutil.which("ninja") is None:  # torch runs `ninja` from PATH; pip's ninja may sit beside python
+        with contextlib.suppress(ImportError):
+            import ninja  # noqa: PLC0415
+
+            os.environ["PATH"] = ninja.BIN_DIR + os.pathsep + os.environ.get("PATH", "")
     start = time.perf_counter()
     try:
-        cpp_extension.load(name=name, sources=[str(SOURCE)], extra_cflags=list(CFLAGS),
-                           is_python_module=False, verbose=False)
+        build_dir = Path(cpp_extension._get_build_directory(name, verbose=False))
+        with open(build_dir.parent / f"{name}.build-lock", "a") as guard:
+            # torch's own build lock (a file in build_dir) outlives a build killed mid-way, and the next
+            # build would wait for it forever; under this flock (gone with its holder) no other mmsf
+            # process builds, so such a file is stale.
+            fcntl.flock(guard, fcntl.LOCK_EX)
+            (build_dir / "lock").unlink(missing_ok=True)
+            cpp_extension.load(name=name, sources=[str(SOURCE)], extra_cflags=list(CFLAGS),
+                               build_directory=str(build_dir), is_python_module=False, verbose=False)
     except Exception as err:  # noqa: BLE001 (any build failure means: run the torch forms)
         reason = str(err).strip().splitlines()[-1] if str(err).strip() else type(err).__name__
         log.warning("mmsf: the native CPU kernels (%s) could not be built (%s); running the slower "
@@ -107,3 +124,16 @@ def splat(values: torch.Tensor, index: torch.Tensor, weight: torch.Tensor,
     in the values' layout. Bit-identical to ``scatter_add_`` followed by the multiply."""
     with torch.autocast("cpu", enabled=False):
         return torch.ops.mmsf_cpu.splat(values, index, weight, scale)
+
+
+def cosine_above(a: torch.Tensor, b: torch.Tensor, threshold: float) -> torch.Tensor:
+    """``(cos(a, b) over channels > threshold).float()`` ``(B, 1, H, W)`` for float32 ``a, b (B, C, H, W)``,
+    cos = dot / (|a| |b| + 1e-8)."""
+    return torch.ops.mmsf_cpu.cosine_above(a, b, float(threshold))
+
+
+def warp_bilinear(x: torch.Tensor, coords: torch.Tensor, inside_threshold: float) -> torch.Tensor:
+    """Backward warping of ``x (N, C, H, W)`` (any float dtype and layout) to float32 pixel ``coords
+    (N, 2, H, W)``: ``grid_sample`` (bilinear, zeros, align_corners) times the mask where the in-image
+    bilinear weight exceeds ``inside_threshold``; float32 in x's layout."""
+    return torch.ops.mmsf_cpu.warp_bilinear(x, coords, float(inside_threshold))
