@@ -78,7 +78,9 @@ def _load() -> bool:
             cpp_extension.load(name=name, sources=[str(SOURCE)], extra_cflags=list(CFLAGS),
                                build_directory=str(build_dir), is_python_module=False, verbose=False)
     except Exception as err:  # noqa: BLE001 (any build failure means: run the torch forms)
-        reason = str(err).strip().splitlines()[-1] if str(err).strip() else type(err).__name__
+        lines = str(err).strip().splitlines()
+        errors = [line.strip() for line in lines if "error" in line.lower() and "Error building" not in line]
+        reason = (errors or lines or [type(err).__name__])[0][:300]
         log.warning("mmsf: the native CPU kernels (%s) could not be built (%s); running the slower "
                     "pure-torch forms. Install a C++ compiler and ninja to use them, or set "
                     "MMSF_CPU_KERNELS=0 to silence this.", SOURCE.name, reason)
@@ -137,3 +139,4 @@ def warp_bilinear(x: torch.Tensor, coords: torch.Tensor, inside_threshold: float
     (N, 2, H, W)``: ``grid_sample`` (bilinear, zeros, align_corners) times the mask where the in-image
     bilinear weight exceeds ``inside_threshold``; float32 in x's layout."""
     return torch.ops.mmsf_cpu.warp_bilinear(x, coords, float(inside_threshold))
+

@@ -28,7 +28,7 @@ from mmsf.ops.precision import at_least_float32
 SplatMode = Literal["summation", "average", "softmax"]
 
 # Without autograd on the CPU, splat by the sparse product (equal to the scatter bit for bit, faster);
-# False forces the scatter everywhere (bench/model.py's "fp32-scatter" column times the two side by side).
+# False forces the scatter everywhere (with mmsf.ops.cpu_kernels off: bench/model.py's "fp32-torch" column).
 CPU_INFERENCE_PRODUCT = True
 
 
