@@ -14,6 +14,7 @@
 
 #include <algorithm>
 #include <cmath>
+#include <cstdint>
 #include <cstring>
 #include <type_traits>
 #include <vector>
@@ -92,6 +93,102 @@ void cost_volume_rows(const float* feat1, const float* feat2, float* out, bool c
 }
 #pragma GCC pop_options
 
+#ifdef __AVX512BF16__
+// The same rows from bfloat16 features with the CPU's bf16 dot product (vdpbf16ps: two channels per
+// instruction, products exact, sums in float32). feat1 (B, H, ceil(C / 2), Wq, 2) and feat2 (B, H + 8,
+// ceil(C / 2), Wq + 8, 2) hold channel pairs side by side per column (a zero channel pads an odd C).
+#include <immintrin.h>
+void cost_volume_rows_bf16(const uint16_t* feat1, const uint16_t* feat2, float* out, bool channels_last,
+                           int64_t p0, int64_t p1, int64_t channels, int64_t height, int64_t width, int64_t wq,
+                           float slope) {
+  const float channels_f = static_cast<float>(channels);
+  const int64_t pairs_c = (channels + 1) / 2, wp = wq + 2 * kRadius, hp = height + 2 * kRadius;
+  const int64_t pairs = (height + 1) / 2;
+  constexpr int64_t depth = kSide * kSide;
+  auto store = [&](const __m512* acc, int64_t b, int64_t y, int64_t dy, int64_t x0) {
+    const int64_t lanes = std::min(kLanes, width - x0);
+    for (int64_t dx = 0; dx < kSide; ++dx) {
+      alignas(64) float v[kLanes];
+      _mm512_store_ps(v, acc[dx]);
+      const int64_t d = dy * kSide + dx;
+      float* o = channels_last ? out + ((b * height + y) * width + x0) * depth + d
+                               : out + ((b * depth + d) * height + y) * width + x0;
+      const int64_t step = channels_last ? depth : 1;
+      for (int64_t i = 0; i < lanes; ++i) {
+        const float m = v[i] / channels_f;
+        o[i * step] = m >= 0.0f ? m : m * slope;
+      }
+    }
+  };
+  for (int64_t pair = p0; pair < p1; ++pair) {
+    const int64_t b = pair / pairs, y = (pair % pairs) * 2;
+    const bool second = y + 1 < height;
+    for (int64_t x0 = 0; x0 < wq; x0 += kLanes) {
+      for (int64_t j = 0; j <= kSide; ++j) {
+        const bool first_row = j < kSide, second_row = second && j > 0;
+        __m512 acc0[kSide], acc1[kSide];
+        for (int64_t dx = 0; dx < kSide; ++dx) acc0[dx] = acc1[dx] = _mm512_setzero_ps();
+        const uint16_t* a0 = feat1 + ((b * height + y) * pairs_c * wq + x0) * 2;
+        const uint16_t* r = feat2 + ((b * hp + y + j) * pairs_c * wp + x0) * 2;
+        const int64_t next_row = pairs_c * wq * 2;
+        if (first_row && second_row) {
+          for (int64_t cp = 0; cp < pairs_c; ++cp, a0 += 2 * wq, r += 2 * wp) {
+            const __m512bh u = (__m512bh)_mm512_loadu_si512(a0), v = (__m512bh)_mm512_loadu_si512(a0 + next_row);
+            for (int64_t dx = 0; dx < kSide; ++dx) {
+              const __m512bh f = (__m512bh)_mm512_loadu_si512(r + 2 * dx);
+              acc0[dx] = _mm512_dpbf16_ps(acc0[dx], u, f);
+              acc1[dx] = _mm512_dpbf16_ps(acc1[dx], v, f);
+            }
+          }
+        } else {
+          const int64_t row = first_row ? 0 : 1;
+          for (int64_t cp = 0; cp < pairs_c; ++cp, a0 += 2 * wq, r += 2 * wp) {
+            const __m512bh u = (__m512bh)_mm512_loadu_si512(a0 + row * next_row);
+            for (int64_t dx = 0; dx < kSide; ++dx) {
+              acc0[dx] = _mm512_dpbf16_ps(acc0[dx], u, (__m512bh)_mm512_loadu_si512(r + 2 * dx));
+            }
+          }
+          if (!first_row) std::copy(acc0, acc0 + kSide, acc1);
+        }
+        if (first_row) store(acc0, b, y, j, x0);
+        if (second_row) store(acc1, b, y + 1, j - 1, x0);
+      }
+    }
+  }
+}
+
+// bfloat16 map (B, C, H, W), any strides, into dst (B, H + 2 pad, ceil(C / 2), wd, 2) at (y + pad, x + pad).
+void pack_pairs(const at::Tensor& map, uint16_t* dst, int64_t pad, int64_t wd) {
+  const int64_t b = map.size(0), c = map.size(1), h = map.size(2), w = map.size(3), pairs_c = (c + 1) / 2;
+  const int64_t sb = map.stride(0), sc = map.stride(1), sh = map.stride(2), sw = map.stride(3);
+  const uint16_t* src = reinterpret_cast<const uint16_t*>(map.data_ptr<at::BFloat16>());
+  at::parallel_for(0, b * h, 1, [&](int64_t r0, int64_t r1) {
+    for (int64_t row = r0; row < r1; ++row) {
+      const int64_t s = row / h, y = row % h;
+      const uint16_t* in = src + s * sb + y * sh;
+      uint16_t* out = dst + (s * (h + 2 * pad) + y + pad) * pairs_c * wd * 2 + pad * 2;
+      if (sc == 1 && c % 2 == 0 && sw % 2 == 0 && reinterpret_cast<uintptr_t>(in) % 4 == 0) {
+        // Channels-last: a pixel's channel pairs are 32-bit words; transpose (W x C/2) words in tiles.
+        const uint32_t* in32 = reinterpret_cast<const uint32_t*>(in);
+        uint32_t* out32 = reinterpret_cast<uint32_t*>(out);
+        const int64_t step = sw / 2;
+        constexpr int64_t kTile = 16;
+        for (int64_t x0 = 0; x0 < w; x0 += kTile) {
+          const int64_t x1 = std::min(w, x0 + kTile);
+          for (int64_t p = 0; p < pairs_c; ++p) {
+            for (int64_t x = x0; x < x1; ++x) out32[p * wd + x] = in32[x * step + p];
+          }
+        }
+      } else {
+        for (int64_t x = 0; x < w; ++x) {
+          for (int64_t ch = 0; ch < c; ++ch) out[((ch / 2) * wd + x) * 2 + ch % 2] = in[x * sw + ch * sc];
+        }
+      }
+    }
+  });
+}
+#endif
+
 // Writes map (B, C, H, W) of any float dtype and strides, as float32, into dst (B, H + 2 pad, C, wd) at
 // (y + pad, x + pad); the rest of dst is zero already. Reads along whichever of channels or columns is
 // contiguous (a channels-last map is transposed per row here, several times faster than a strided copy_).
@@ -136,17 +233,34 @@ at::Tensor cost_volume_leaky(const at::Tensor& feat1, const at::Tensor& feat2, d
   TORCH_CHECK(feat1.device().is_cpu() && feat2.device().is_cpu(), "mmsf_cpu::cost_volume_leaky: CPU only");
   const int64_t b = feat1.size(0), c = feat1.size(1), h = feat1.size(2), w = feat1.size(3);
   const int64_t wq = (w + kLanes - 1) / kLanes * kLanes;
+  // The volume in feat1's layout (channels-last for a channels-last network).
+  const bool channels_last = !feat1.is_contiguous() && feat1.is_contiguous(at::MemoryFormat::ChannelsLast);
+  at::Tensor out = at::empty({b, kSide * kSide, h, w},
+                             feat1.options().dtype(at::kFloat).memory_format(
+                                 channels_last ? at::MemoryFormat::ChannelsLast : at::MemoryFormat::Contiguous));
+#ifdef __AVX512BF16__
+  if (feat1.scalar_type() == at::kBFloat16 && feat2.scalar_type() == at::kBFloat16) {
+    auto opts16 = feat1.options().dtype(at::kShort).memory_format(at::MemoryFormat::Contiguous);
+    const int64_t pairs_c = (c + 1) / 2;
+    at::Tensor f1 = at::zeros({b, h, pairs_c, wq, 2}, opts16);
+    pack_pairs(feat1, reinterpret_cast<uint16_t*>(f1.data_ptr<int16_t>()), 0, wq);
+    at::Tensor f2 = at::zeros({b, h + 2 * kRadius, pairs_c, wq + 2 * kRadius, 2}, opts16);
+    pack_pairs(feat2, reinterpret_cast<uint16_t*>(f2.data_ptr<int16_t>()), kRadius, wq + 2 * kRadius);
+    const uint16_t* p1 = reinterpret_cast<const uint16_t*>(f1.data_ptr<int16_t>());
+    const uint16_t* p2 = reinterpret_cast<const uint16_t*>(f2.data_ptr<int16_t>());
+    float* po = out.data_ptr<float>();
+    at::parallel_for(0, b * ((h + 1) / 2), 1, [&](int64_t r0, int64_t r1) {
+      cost_volume_rows_bf16(p1, p2, po, channels_last, r0, r1, c, h, w, wq, static_cast<float>(slope));
+    });
+    return out;
+  }
+#endif
   auto opts = feat1.options().dtype(at::kFloat).memory_format(at::MemoryFormat::Contiguous);
   // Row-major float32 copies (any input dtype or layout), zero-padded so the inner loops need no bounds.
   at::Tensor f1 = at::zeros({b, h, c, wq}, opts);
   pack(feat1, f1.data_ptr<float>(), 0, wq);
   at::Tensor f2 = at::zeros({b, h + 2 * kRadius, c, wq + 2 * kRadius}, opts);
   pack(feat2, f2.data_ptr<float>(), kRadius, wq + 2 * kRadius);
-  // The volume in feat1's layout (channels-last for a channels-last network).
-  const bool channels_last = !feat1.is_contiguous() && feat1.is_contiguous(at::MemoryFormat::ChannelsLast);
-  at::Tensor out = at::empty({b, kSide * kSide, h, w},
-                             feat1.options().dtype(at::kFloat).memory_format(
-                                 channels_last ? at::MemoryFormat::ChannelsLast : at::MemoryFormat::Contiguous));
   const float* p1 = f1.data_ptr<float>();
   const float* p2 = f2.data_ptr<float>();
   float* po = out.data_ptr<float>();
