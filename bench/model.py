@@ -1,6 +1,7 @@
 """Benchmark the Multi-Mono-SF network in fp32 and bf16, side by side: forward time per clip and per time
 step, parameters, peak memory, and the overhead ratio = model forward time / time of its convolutions
-alone on the same shapes (in the same precision).
+alone on the same shapes (in the same precision; on the CPU fast path with the LeakyReLU that oneDNN
+fuses into them).
 
     .venv/bin/python bench/model.py                      # CPU default: 128x416, < 1 min
     .venv/bin/python bench/model.py --size 256x832       # the paper's resolution
@@ -28,9 +29,9 @@ import time
 
 import torch
 from common import median, parse_size, print_speedups, sync  # bench/common.py
-from torch import nn
 
 from mmsf.models import build_model
+from mmsf.models.layers import ConvAct, fused_conv_dtype
 from mmsf.ops import cpu_kernels, splatting
 from mmsf.utils.memory import keep_freed_memory
 from mmsf.utils.precision import autocast, device_supports_bf16
@@ -51,35 +52,43 @@ def interleaved(fns: dict[str, object], device: torch.device, repeats: int) -> l
     return [{name: once(fn) for name, fn in fns.items()} for _ in range(repeats)]
 
 
-def record_convs(model: nn.Module, run) -> list[tuple[nn.Conv2d, torch.Size, torch.dtype, bool]]:
-    """(conv, input shape, input dtype, channels_last) of every Conv2d call during ``run()``."""
+def record_convs(run) -> list[tuple[ConvAct, torch.Size, torch.dtype, bool]]:
+    """(layer, input shape, input dtype, channels_last) of every convolution layer's call during ``run()``
+    (``ConvAct.conv_act``: every convolution of the network, after ``UpConv``'s upsampling)."""
     calls = []
+    original = ConvAct.conv_act
 
-    def hook(module, inputs):
-        x = inputs[0]
+    def recording(module, x):
         calls.append((module, x.shape, x.dtype, x.is_contiguous(memory_format=torch.channels_last)))
+        return original(module, x)
 
-    handles = [m.register_forward_pre_hook(hook) for m in model.modules() if isinstance(m, nn.Conv2d)]
+    ConvAct.conv_act = recording
     try:
         run()
     finally:
-        for h in handles:
-            h.remove()
+        ConvAct.conv_act = original
     return calls
 
 
-def conv_replay(model: nn.Module, forward, device: torch.device, cast):
+def conv_replay(forward, device: torch.device, cast, fast: bool):
     """A function running the convolutions that ``forward()`` calls, on random inputs of the same shapes,
-    dtypes and memory formats, under ``cast`` (a fresh autocast context per call)."""
-    calls = record_convs(model, forward)
+    dtypes and memory formats, under ``cast`` (a fresh autocast context per call), as the network runs
+    them: the convolution alone, or on the CPU fast path (``fast``) oneDNN's convolution with the
+    activation fused into it (which leaves nothing to separate)."""
+    calls = record_convs(forward)
     formats = {True: torch.channels_last, False: torch.contiguous_format}
     inputs = [torch.randn(shape, device=device, dtype=dtype).contiguous(memory_format=formats[cl])
               for _, shape, dtype, cl in calls]
 
     def convs_only():
-        with torch.no_grad(), cast():
-            for (conv, *_), x in zip(calls, inputs):
-                conv(x)
+        cpu_kernels.ENABLED = fast
+        try:
+            with torch.no_grad(), cast():
+                for (layer, *_), x in zip(calls, inputs):
+                    fused = layer.negative_slope is not None and fused_conv_dtype(x, layer.conv) is not None
+                    layer.conv_act(x) if fused else layer.conv(x)
+        finally:
+            cpu_kernels.ENABLED = True
 
     return convs_only, len(calls)
 
@@ -142,7 +151,7 @@ def main() -> None:
                 splatting.CPU_INFERENCE_PRODUCT = cpu_kernels.ENABLED = True
 
         fns[f"{precision} forward"] = forwards[precision] = forward
-        fns[f"{precision} convs"], conv_calls[precision] = conv_replay(model, forward, device, cast)
+        fns[f"{precision} convs"], conv_calls[precision] = conv_replay(forward, device, cast, fast)
 
     if device.type == "cuda":
         torch.cuda.reset_peak_memory_stats()

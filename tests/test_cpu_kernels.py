@@ -175,3 +175,25 @@ def test_a_build_killed_midway_does_not_block_the_next(tmp_path):
     code = "from mmsf.ops import cpu_kernels; import sys; sys.exit(0 if cpu_kernels._load() else 3)"
     done = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, timeout=300)
     assert done.returncode == 0, done.stderr[-2000:]
+
+
+def test_bf16_network_with_the_kernels_stays_as_close_to_fp32_as_without():
+    """Under bf16 the kernels (and oneDNN's fused convolutions) round differently from the torch forms;
+    against the float32 network their error is of the torch forms' size. Random weights make single
+    seeds chaotic (thresholded validity and inside masks: 1.3-9.0 % per seed), so the bound is over seeds:
+    measured mean relative scene-flow error 3.5 % with the kernels against 4.4 % without, seeds 0-4."""
+    errors = {True: [], False: []}
+    for seed in range(5):
+        torch.manual_seed(seed)
+        model = build_model("mmsf").eval()
+        h, w = 64, 96
+        frames = torch.rand(1, 4, 3, h, w)
+        k = torch.tensor([[0.9 * w, 0.0, w / 2], [0.0, 2.7 * h, h / 2], [0.0, 0.0, 1.0]])[None]
+        for fast in (True, False):
+            with torch.no_grad(), cpu_kernels.switched(fast):
+                ref = model(frames, k).sceneflow_forward[0]
+                with torch.autocast("cpu", dtype=torch.bfloat16):
+                    low = model(frames, k).sceneflow_forward[0].float()
+            errors[fast].append(((low - ref).abs().mean() / ref.abs().mean()).item())
+    mean = {fast: sum(e) / len(e) for fast, e in errors.items()}
+    assert mean[True] < 0.06 and mean[True] < 2.0 * mean[False], errors

@@ -4,6 +4,7 @@ import pytest
 import torch
 
 from mmsf.models import PRESETS, SceneFlowOutput, build_model
+from mmsf.ops import cpu_kernels
 
 
 @pytest.fixture(autouse=True)
@@ -139,7 +140,8 @@ def test_bfloat16_autocast_and_channels_last():
     torch.manual_seed(0)
     model = build_model("mmsf").eval()
     frames, k = make_inputs(b=1, t=4)
-    with torch.no_grad():
+    # The torch forms (the CPU inference kernels' bf16 arithmetic is bounded in test_cpu_kernels.py).
+    with torch.no_grad(), cpu_kernels.switched(False):
         ref = model(frames, k)
         with torch.autocast("cpu", dtype=torch.bfloat16):
             low = model(frames, k)

@@ -13,6 +13,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from mmsf.ops import cpu_kernels
+
 LEAKY_SLOPE = 0.1
 
 
@@ -35,6 +37,19 @@ class ConvAct(nn.Module):
         self.negative_slope = negative_slope
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.conv_act(x)
+
+    def conv_act(self, x: torch.Tensor) -> torch.Tensor:
+        """The convolution and its activation (all of ``forward`` but ``UpConv``'s upsampling)."""
+        dtype = fused_conv_dtype(x, self.conv)
+        if dtype is not None and self.negative_slope is not None:
+            # CPU inference: oneDNN applies the LeakyReLU inside the convolution (no second pass over the
+            # map; float32 results are the same bits).
+            weight, bias = self._weights_in(dtype)
+            c = self.conv
+            return torch.ops.mkldnn._convolution_pointwise(
+                x.to(dtype), weight, bias, list(c.padding), list(c.stride), list(c.dilation), c.groups,
+                "leaky_relu", [self.negative_slope], "")
         x = self.conv(x)
         if self.negative_slope is not None:
             # In place: the conv output is not needed by autograd, and LeakyReLU's backward (positive
@@ -42,13 +57,34 @@ class ConvAct(nn.Module):
             x = F.leaky_relu(x, self.negative_slope, inplace=True)
         return x
 
+    def _weights_in(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
+        """The weights in ``dtype``, cast once and reused until they change (as autocast's cast cache)."""
+        w, b = self.conv.weight, self.conv.bias
+        key = (dtype, w.data_ptr(), w._version, b.data_ptr(), b._version)
+        cached = getattr(self, "_cast_weights", None)
+        if cached is None or cached[0] != key:
+            cached = (key, w.detach().to(dtype), b.detach().to(dtype))
+            self._cast_weights = cached
+        return cached[1], cached[2]
+
+
+def fused_conv_dtype(x: torch.Tensor, conv: nn.Conv2d) -> torch.dtype | None:
+    """The dtype a CPU inference convolution runs in (autocast's, else the input's) where oneDNN's fused
+    convolution serves it, else None (autograd, CUDA, no oneDNN, fast paths off: ``cpu_kernels.ENABLED``)."""
+    if not cpu_kernels.ENABLED or x.device.type != "cpu" or not torch.backends.mkldnn.is_available():
+        return None
+    if torch.is_grad_enabled() and (x.requires_grad or conv.weight.requires_grad):
+        return None
+    dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else x.dtype
+    return dtype if dtype in (torch.float32, torch.bfloat16) else None
+
 
 class UpConv(ConvAct):
     """Learned x2 upsampling of decoder features: nearest x2, then ``ConvAct`` (released
     models/modules_sceneflow.py, upconv)."""
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return super().forward(F.interpolate(x, scale_factor=2, mode="nearest"))
+        return self.conv_act(F.interpolate(x, scale_factor=2, mode="nearest"))
 
 
 def initialize_msra(module: nn.Module) -> None:
