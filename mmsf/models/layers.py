@@ -68,10 +68,15 @@ class ConvAct(nn.Module):
         return cached[1], cached[2]
 
 
+# oneDNN's convolution with a fused activation (the operator torch's inductor emits; private, so guarded).
+_ONEDNN_FUSED_CONV = (torch.backends.mkldnn.is_available()
+                      and hasattr(torch.ops.mkldnn, "_convolution_pointwise"))
+
+
 def fused_conv_dtype(x: torch.Tensor, conv: nn.Conv2d) -> torch.dtype | None:
     """The dtype a CPU inference convolution runs in (autocast's, else the input's) where oneDNN's fused
     convolution serves it, else None (autograd, CUDA, no oneDNN, fast paths off: ``cpu_kernels.ENABLED``)."""
-    if not cpu_kernels.ENABLED or x.device.type != "cpu" or not torch.backends.mkldnn.is_available():
+    if not (cpu_kernels.ENABLED and x.device.type == "cpu" and _ONEDNN_FUSED_CONV):
         return None
     if torch.is_grad_enabled() and (x.requires_grad or conv.weight.requires_grad):
         return None
