@@ -10,8 +10,8 @@ fuses into them).
 
 ``fp32-torch`` (default on the CPU) is the network in pure torch as it ran before the native CPU kernels
 (``mmsf.ops.cpu_kernels``) and the sparse splat product: ``scatter_add_`` splats and the GEMM cost volume;
-the speed-ups are printed against it too. ``fp32-channels-last`` (on request) is fp32 with the weights in
-channels-last.
+the speed-ups are printed against it too; ``bf16-torch`` (on request) is bf16 the same way.
+``fp32-channels-last`` (on request) is fp32 with the weights in channels-last.
 bf16 is ``torch.autocast(dtype=torch.bfloat16)`` with the weights in channels-last, as ``--precision bf16``
 runs it (``mmsf.utils.precision.with_precision``); ``bf16-contiguous`` (on request) keeps the layout;
 it is left out by default on a CPU without native bf16 (``avx512_bf16`` / ``amx_bf16``).
@@ -103,9 +103,9 @@ def main() -> None:
     parser.add_argument("--device", default="cuda" if torch.cuda.is_available() else "cpu")
     parser.add_argument("--threads", type=int, default=None, help="torch intra-op threads (CPU)")
     parser.add_argument("--precisions", default=None,
-                        help="comma-separated fp32-torch,fp32,fp32-channels-last,bf16-contiguous,bf16 "
-                             "(default: fp32-torch, fp32, bf16 on a CPU with native bf16; no bf16 elsewhere, "
-                             "no fp32-torch on CUDA)")
+                        help="comma-separated fp32-torch,fp32,fp32-channels-last,bf16-torch,bf16-contiguous,"
+                             "bf16 (default: fp32-torch, fp32, bf16 on a CPU with native bf16; no bf16 "
+                             "elsewhere, no fp32-torch on CUDA)")
     parser.add_argument("--compile", action="store_true", help="wrap the model in torch.compile")
     parser.add_argument("--profile", action="store_true", help="print the top operators by self time")
     args = parser.parse_args()
@@ -118,7 +118,7 @@ def main() -> None:
     native = device_supports_bf16(device)
     default = (["fp32-torch"] if device.type == "cpu" else []) + ["fp32"] + (["bf16"] if native else [])
     precisions = args.precisions.split(",") if args.precisions else default
-    known = ("fp32-torch", "fp32", "fp32-channels-last", "bf16-contiguous", "bf16")
+    known = ("fp32-torch", "fp32", "fp32-channels-last", "bf16-torch", "bf16-contiguous", "bf16")
     unknown = set(precisions) - set(known)
     if unknown:
         parser.error(f"--precisions: unknown {sorted(unknown)}; use {', '.join(known)}")
@@ -132,12 +132,12 @@ def main() -> None:
     fns, conv_calls, forwards = {}, {}, {}
     for precision in precisions:
         model = base
-        if precision in ("bf16", "fp32-channels-last"):
+        if precision in ("bf16", "bf16-torch", "fp32-channels-last"):
             model = copy.deepcopy(base).to(memory_format=torch.channels_last)
         net = torch.compile(model) if args.compile else model
 
         dtype_name = precision.split("-")[0]
-        fast = precision != "fp32-torch"
+        fast = not precision.endswith("-torch")
 
         def cast(dtype_name=dtype_name):
             return autocast(device, dtype_name)
@@ -180,7 +180,7 @@ def main() -> None:
     # On a shared machine the fastest round is the least disturbed one: the ratio of the minima as well.
     row("overhead (min/min)", [min(r[f"{p} forward"] for r in rounds) / min(r[f"{p} convs"] for r in rounds)
                                for p in precisions], ".2f")
-    for reference in ("fp32-torch", "fp32"):
+    for reference in ("fp32-torch", "fp32", "bf16-torch"):
         if reference in precisions:
             print_speedups(rounds, reference=reference, others=precisions[precisions.index(reference) + 1:],
                            kinds=("forward",))
