@@ -11,13 +11,13 @@ autocast); the network keeps its estimates, geometry, normalisation statistics a
 * CUDA: bf16 where ``torch.cuda.is_bf16_supported()`` (training and inference), as before.
 * CPU: bf16 only where the CPU has native bf16 dot products (``/proc/cpuinfo`` flag ``avx512_bf16`` or
   ``amx_bf16``) and torch has oneDNN (``AUTO_BF16_CPU``: inference and training). Without those
-  instructions oneDNN emulates bf16 through float32 conversions, slower than float32 itself. With
-  them, on a 2-core AMD EPYC, the forward at 256x832 measured 1.9x faster than float32
-  (``bench/model.py``) and the 64x208 training step 1.18x (2 threads) to 1.31x (1 thread)
-  (``bench/train_step.py``); the synthetic recipe trained under bf16 ended within the seed spread of
-  float32 with three seeds each (``studies/configs/precision_bf16.yaml``). Where other jobs
-  oversubscribe the cores, the bf16 training step can be slower than float32's (oneDNN's bf16
-  weight-gradient convolutions wait on their threads): ``run.amp: false`` trains in float32.
+  instructions oneDNN emulates bf16 through float32 conversions, slower than float32 itself. With them, on
+  a 2-core AMD EPYC, the forward at 256x832 measured 2.2x faster than the pure-torch float32 one (with
+  ``mmsf.ops.cpu_kernels``; ``bench/model.py``) and the 64x208 training step 1.18x (2 threads) to 1.31x (1
+  thread) (``bench/train_step.py``); the synthetic recipe trained under bf16 ended within the seed spread
+  of float32 with three seeds each (``studies/configs/precision_bf16.yaml``). Where other jobs
+  oversubscribe the cores, the bf16 training step can be slower than float32's (oneDNN's bf16 weight-
+  gradient convolutions wait on their threads): ``run.amp: false`` trains in float32.
 
 A start-up probe (time one convolution both ways) was considered and not taken: on a shared machine a
 probe of a few hundred milliseconds is as noisy as the difference it would measure, it would make the
