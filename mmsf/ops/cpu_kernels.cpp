@@ -32,28 +32,27 @@ inline Lanes load(const float* p) {
   return v;
 }
 
-// feat1 (B, H, C, Wq) with Wq a multiple of kLanes; feat2 zero-padded (B, H + 8, C, Wq + 8), its
-// pixel (y, x) at (y + 4, x + 4); rows outer, so the channels of one row are one run of memory. out (B, 81, H, W): channel dy * 9 + dx pairs (y, x) with (y + dy - 4,
-// x + dx - 4). Output rows go in pairs (y, y + 1): a padded feat2 row y + j serves row y at dy = j and
-// row y + 1 at dy = j - 1, so per block of kLanes columns its 9 column shifts are loaded once for both
-// and the 2 x 9 sums stay in registers over all channels.
-#pragma GCC push_options
-#pragma GCC optimize("fp-contract=fast")
-void cost_volume_rows(const float* feat1, const float* feat2, float* out, bool channels_last, int64_t p0,
-                      int64_t p1, int64_t channels, int64_t height, int64_t width, int64_t wq, float slope) {
+// The cost volume's output rows, in pairs (y, y + 1): a padded feat2 row y + j serves row y at dy = j and
+// row y + 1 at dy = j - 1, so per block of kLanes columns its 9 column shifts are loaded once for both and
+// the 2 x 9 sums stay in registers over all channels. `Rows` knows the packed layout (float32 or bf16
+// channel pairs) and adds one row's products over all channels into 9 sums: rows.both(b, y, j, x0, s0, s1)
+// for both rows, rows.one(b, y + row, j, x0, s) for one. out (B, 81, H, W): channel dy * 9 + dx pairs
+// (y, x) with (y + dy - 4, x + dx - 4); planes, or pixels of 81 channels (a channels-last map).
+template <typename Rows>
+void cost_volume_pairs(const Rows& rows, float* out, bool channels_last, int64_t p0, int64_t p1,
+                       int64_t channels, int64_t height, int64_t width, int64_t wq, float slope) {
   const float channels_f = static_cast<float>(channels);  // the mean divides, as torch.mean
-  const int64_t wp = wq + 2 * kRadius, hp = height + 2 * kRadius, pairs = (height + 1) / 2;
-  auto store = [&](const Lanes* acc, int64_t b, int64_t y, int64_t dy, int64_t x0) {
+  const int64_t pairs = (height + 1) / 2;
+  constexpr int64_t depth = kSide * kSide;
+  auto store = [&](const Lanes* sums, int64_t b, int64_t y, int64_t dy, int64_t x0) {
     const int64_t lanes = std::min(kLanes, width - x0);
-    constexpr int64_t depth = kSide * kSide;
     for (int64_t dx = 0; dx < kSide; ++dx) {
       const int64_t d = dy * kSide + dx;
-      // (B, 81, H, W) planes, or pixels of 81 channels (a channels-last map)
       float* o = channels_last ? out + ((b * height + y) * width + x0) * depth + d
                                : out + ((b * depth + d) * height + y) * width + x0;
       const int64_t step = channels_last ? depth : 1;
       for (int64_t i = 0; i < lanes; ++i) {
-        const float v = acc[dx][i] / channels_f;
+        const float v = sums[dx][i] / channels_f;
         o[i * step] = v >= 0.0f ? v : v * slope;
       }
     }
@@ -64,98 +63,101 @@ void cost_volume_rows(const float* feat1, const float* feat2, float* out, bool c
     for (int64_t x0 = 0; x0 < wq; x0 += kLanes) {
       for (int64_t j = 0; j <= kSide; ++j) {
         const bool first_row = j < kSide, second_row = second && j > 0;
-        Lanes acc0[kSide] = {}, acc1[kSide] = {};
-        const float* a0 = feat1 + (b * height + y) * channels * wq + x0;
-        const float* r = feat2 + (b * hp + y + j) * channels * wp + x0;
-        const int64_t next_row = channels * wq;
+        Lanes s0[kSide] = {}, s1[kSide] = {};
         if (first_row && second_row) {
-          for (int64_t c = 0; c < channels; ++c, a0 += wq, r += wp) {
-            const Lanes u = load(a0), v = load(a0 + next_row);
-            for (int64_t dx = 0; dx < kSide; ++dx) {
-              const Lanes f = load(r + dx);
-              acc0[dx] += u * f;
-              acc1[dx] += v * f;
-            }
-          }
-        } else {
-          const int64_t row = first_row ? 0 : 1;
-          for (int64_t c = 0; c < channels; ++c, a0 += wq, r += wp) {
-            const Lanes u = load(a0 + row * next_row);
-            for (int64_t dx = 0; dx < kSide; ++dx) acc0[dx] += u * load(r + dx);
-          }
-          if (!first_row) std::copy(acc0, acc0 + kSide, acc1);
+          rows.both(b, y, j, x0, s0, s1);
+          store(s0, b, y, j, x0);
+          store(s1, b, y + 1, j - 1, x0);
+        } else if (first_row) {
+          rows.one(b, y, j, x0, s0);
+          store(s0, b, y, j, x0);
+        } else if (second_row) {
+          rows.one(b, y + 1, j, x0, s1);
+          store(s1, b, y + 1, j - 1, x0);
         }
-        if (first_row) store(acc0, b, y, j, x0);
-        if (second_row) store(acc1, b, y + 1, j - 1, x0);
       }
     }
   }
 }
+
+#pragma GCC push_options
+#pragma GCC optimize("fp-contract=fast")
+// float32 features: feat1 (B, H, C, Wq) with Wq a multiple of kLanes, feat2 zero-padded (B, H + 8, C,
+// Wq + 8) with pixel (y, x) at (y + 4, x + 4); rows outer, so the channels of one row are one run of memory.
+struct FloatRows {
+  const float* feat1;
+  const float* feat2;
+  int64_t channels, height, wq;
+  // Row y's products with padded feat2 row y0 + j, where y0 is the pair's first row.
+  void one(int64_t b, int64_t y, int64_t j, int64_t x0, Lanes* s) const {
+    const int64_t wp = wq + 2 * kRadius, hp = height + 2 * kRadius, y0 = y - (y % 2);
+    const float* a = feat1 + (b * height + y) * channels * wq + x0;
+    const float* r = feat2 + (b * hp + y0 + j) * channels * wp + x0;
+    for (int64_t c = 0; c < channels; ++c, a += wq, r += wp) {
+      const Lanes u = load(a);
+      for (int64_t dx = 0; dx < kSide; ++dx) s[dx] += u * load(r + dx);
+    }
+  }
+  void both(int64_t b, int64_t y, int64_t j, int64_t x0, Lanes* s0, Lanes* s1) const {
+    const int64_t wp = wq + 2 * kRadius, hp = height + 2 * kRadius, next_row = channels * wq;
+    const float* a = feat1 + (b * height + y) * channels * wq + x0;
+    const float* r = feat2 + (b * hp + y + j) * channels * wp + x0;
+    for (int64_t c = 0; c < channels; ++c, a += wq, r += wp) {
+      const Lanes u = load(a), v = load(a + next_row);
+      for (int64_t dx = 0; dx < kSide; ++dx) {
+        const Lanes f = load(r + dx);
+        s0[dx] += u * f;
+        s1[dx] += v * f;
+      }
+    }
+  }
+};
 #pragma GCC pop_options
 
 #ifdef __AVX512BF16__
-// The same rows from bfloat16 features with the CPU's bf16 dot product (vdpbf16ps: two channels per
-// instruction, products exact, sums in float32). feat1 (B, H, ceil(C / 2), Wq, 2) and feat2 (B, H + 8,
-// ceil(C / 2), Wq + 8, 2) hold channel pairs side by side per column (a zero channel pads an odd C).
 #include <immintrin.h>
-void cost_volume_rows_bf16(const uint16_t* feat1, const uint16_t* feat2, float* out, bool channels_last,
-                           int64_t p0, int64_t p1, int64_t channels, int64_t height, int64_t width, int64_t wq,
-                           float slope) {
-  const float channels_f = static_cast<float>(channels);
-  const int64_t pairs_c = (channels + 1) / 2, wp = wq + 2 * kRadius, hp = height + 2 * kRadius;
-  const int64_t pairs = (height + 1) / 2;
-  constexpr int64_t depth = kSide * kSide;
-  auto store = [&](const __m512* acc, int64_t b, int64_t y, int64_t dy, int64_t x0) {
-    const int64_t lanes = std::min(kLanes, width - x0);
-    for (int64_t dx = 0; dx < kSide; ++dx) {
-      alignas(64) float v[kLanes];
-      _mm512_store_ps(v, acc[dx]);
-      const int64_t d = dy * kSide + dx;
-      float* o = channels_last ? out + ((b * height + y) * width + x0) * depth + d
-                               : out + ((b * depth + d) * height + y) * width + x0;
-      const int64_t step = channels_last ? depth : 1;
-      for (int64_t i = 0; i < lanes; ++i) {
-        const float m = v[i] / channels_f;
-        o[i * step] = m >= 0.0f ? m : m * slope;
+// bfloat16 features with the CPU's bf16 dot product (vdpbf16ps: two channels per instruction, products
+// exact, sums in float32). feat1 (B, H, ceil(C / 2), Wq, 2) and feat2 (B, H + 8, ceil(C / 2), Wq + 8, 2)
+// hold channel pairs side by side per column (a zero channel pads an odd C).
+struct Bf16Rows {
+  const uint16_t* feat1;
+  const uint16_t* feat2;
+  int64_t channels, height, wq;
+  static __m512bh at(const uint16_t* p) { return (__m512bh)_mm512_loadu_si512(p); }
+  void one(int64_t b, int64_t y, int64_t j, int64_t x0, Lanes* s) const {
+    const int64_t pairs_c = (channels + 1) / 2, wp = wq + 2 * kRadius, hp = height + 2 * kRadius;
+    const int64_t y0 = y - (y % 2);
+    const uint16_t* a = feat1 + ((b * height + y) * pairs_c * wq + x0) * 2;
+    const uint16_t* r = feat2 + ((b * hp + y0 + j) * pairs_c * wp + x0) * 2;
+    __m512 acc[kSide];
+    for (int64_t dx = 0; dx < kSide; ++dx) acc[dx] = _mm512_setzero_ps();
+    for (int64_t cp = 0; cp < pairs_c; ++cp, a += 2 * wq, r += 2 * wp) {
+      const __m512bh u = at(a);
+      for (int64_t dx = 0; dx < kSide; ++dx) acc[dx] = _mm512_dpbf16_ps(acc[dx], u, at(r + 2 * dx));
+    }
+    for (int64_t dx = 0; dx < kSide; ++dx) s[dx] = (Lanes)acc[dx];
+  }
+  void both(int64_t b, int64_t y, int64_t j, int64_t x0, Lanes* s0, Lanes* s1) const {
+    const int64_t pairs_c = (channels + 1) / 2, wp = wq + 2 * kRadius, hp = height + 2 * kRadius;
+    const int64_t next_row = pairs_c * wq * 2;
+    const uint16_t* a = feat1 + ((b * height + y) * pairs_c * wq + x0) * 2;
+    const uint16_t* r = feat2 + ((b * hp + y + j) * pairs_c * wp + x0) * 2;
+    __m512 acc0[kSide], acc1[kSide];
+    for (int64_t dx = 0; dx < kSide; ++dx) acc0[dx] = acc1[dx] = _mm512_setzero_ps();
+    for (int64_t cp = 0; cp < pairs_c; ++cp, a += 2 * wq, r += 2 * wp) {
+      const __m512bh u = at(a), v = at(a + next_row);
+      for (int64_t dx = 0; dx < kSide; ++dx) {
+        const __m512bh f = at(r + 2 * dx);
+        acc0[dx] = _mm512_dpbf16_ps(acc0[dx], u, f);
+        acc1[dx] = _mm512_dpbf16_ps(acc1[dx], v, f);
       }
     }
-  };
-  for (int64_t pair = p0; pair < p1; ++pair) {
-    const int64_t b = pair / pairs, y = (pair % pairs) * 2;
-    const bool second = y + 1 < height;
-    for (int64_t x0 = 0; x0 < wq; x0 += kLanes) {
-      for (int64_t j = 0; j <= kSide; ++j) {
-        const bool first_row = j < kSide, second_row = second && j > 0;
-        __m512 acc0[kSide], acc1[kSide];
-        for (int64_t dx = 0; dx < kSide; ++dx) acc0[dx] = acc1[dx] = _mm512_setzero_ps();
-        const uint16_t* a0 = feat1 + ((b * height + y) * pairs_c * wq + x0) * 2;
-        const uint16_t* r = feat2 + ((b * hp + y + j) * pairs_c * wp + x0) * 2;
-        const int64_t next_row = pairs_c * wq * 2;
-        if (first_row && second_row) {
-          for (int64_t cp = 0; cp < pairs_c; ++cp, a0 += 2 * wq, r += 2 * wp) {
-            const __m512bh u = (__m512bh)_mm512_loadu_si512(a0), v = (__m512bh)_mm512_loadu_si512(a0 + next_row);
-            for (int64_t dx = 0; dx < kSide; ++dx) {
-              const __m512bh f = (__m512bh)_mm512_loadu_si512(r + 2 * dx);
-              acc0[dx] = _mm512_dpbf16_ps(acc0[dx], u, f);
-              acc1[dx] = _mm512_dpbf16_ps(acc1[dx], v, f);
-            }
-          }
-        } else {
-          const int64_t row = first_row ? 0 : 1;
-          for (int64_t cp = 0; cp < pairs_c; ++cp, a0 += 2 * wq, r += 2 * wp) {
-            const __m512bh u = (__m512bh)_mm512_loadu_si512(a0 + row * next_row);
-            for (int64_t dx = 0; dx < kSide; ++dx) {
-              acc0[dx] = _mm512_dpbf16_ps(acc0[dx], u, (__m512bh)_mm512_loadu_si512(r + 2 * dx));
-            }
-          }
-          if (!first_row) std::copy(acc0, acc0 + kSide, acc1);
-        }
-        if (first_row) store(acc0, b, y, j, x0);
-        if (second_row) store(acc1, b, y + 1, j - 1, x0);
-      }
+    for (int64_t dx = 0; dx < kSide; ++dx) {
+      s0[dx] = (Lanes)acc0[dx];
+      s1[dx] = (Lanes)acc1[dx];
     }
   }
-}
+};
 
 // bfloat16 map (B, C, H, W), any strides, into dst (B, H + 2 pad, ceil(C / 2), wd, 2) at (y + pad, x + pad).
 void pack_pairs(const at::Tensor& map, uint16_t* dst, int64_t pad, int64_t wd) {
@@ -250,7 +252,8 @@ at::Tensor cost_volume_leaky(const at::Tensor& feat1, const at::Tensor& feat2, d
     const uint16_t* p2 = reinterpret_cast<const uint16_t*>(f2.data_ptr<int16_t>());
     float* po = out.data_ptr<float>();
     at::parallel_for(0, b * ((h + 1) / 2), 1, [&](int64_t r0, int64_t r1) {
-      cost_volume_rows_bf16(p1, p2, po, channels_last, r0, r1, c, h, w, wq, static_cast<float>(slope));
+      cost_volume_pairs(Bf16Rows{p1, p2, c, h, wq}, po, channels_last, r0, r1, c, h, w, wq,
+                        static_cast<float>(slope));
     });
     return out;
   }
@@ -265,7 +268,8 @@ at::Tensor cost_volume_leaky(const at::Tensor& feat1, const at::Tensor& feat2, d
   const float* p2 = f2.data_ptr<float>();
   float* po = out.data_ptr<float>();
   at::parallel_for(0, b * ((h + 1) / 2), 1, [&](int64_t r0, int64_t r1) {
-    cost_volume_rows(p1, p2, po, channels_last, r0, r1, c, h, w, wq, static_cast<float>(slope));
+    cost_volume_pairs(FloatRows{p1, p2, c, h, wq}, po, channels_last, r0, r1, c, h, w, wq,
+                      static_cast<float>(slope));
   });
   return out;
 }
