@@ -60,6 +60,8 @@ class ConvAct(nn.Module):
     def _weights_in(self, dtype: torch.dtype) -> tuple[torch.Tensor, torch.Tensor]:
         """The weights in ``dtype``, cast once and reused until they change (as autocast's cast cache)."""
         w, b = self.conv.weight, self.conv.bias
+        if w.is_inference() or b.is_inference():  # no version counter to tell a change: cast every call
+            return w.to(dtype), b.to(dtype)
         key = (dtype, w.data_ptr(), w._version, b.data_ptr(), b._version)
         cached = getattr(self, "_cast_weights", None)
         if cached is None or cached[0] != key:
