@@ -25,7 +25,6 @@ from mmsf.losses.occlusion import stereo_disocclusion_mask
 from mmsf.models.checkpoint import load_checkpoint
 from mmsf.models.official import convert_state_dict
 from mmsf.models.postprocess import flipped_forward
-from mmsf.ops import cpu_kernels
 
 GOLDEN = Path(os.environ.get("MMSF_GOLDEN_DIR")
               or Path(__file__).resolve().parents[2] / "shared" / "golden" / "multi-mono-sf-128x416")
@@ -108,8 +107,7 @@ def train_outputs(imported, golden):
     cache = {}
     for weights in ("init", "splat_variant"):
         model = _model(imported, golden, weights).train()  # train mode, disparity detached: curr_epoch = 1
-        # Without autograd only for speed: the training arithmetic, so not the CPU inference kernels.
-        with torch.no_grad(), cpu_kernels.switched(False):
+        with torch.no_grad():
             # The released right-view pass: flipped clip, cx' = W - cx (the official preset's convention).
             cache[weights] = (model(left, k_left), flipped_forward(model, right, k_right))
     return cache

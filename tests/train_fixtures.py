@@ -172,14 +172,16 @@ def read_log(path: Path) -> list[dict]:
 
 
 def conv_dtype_spy(monkeypatch, module):
-    """Record (training?, output dtype) of the first convolution of every model ``module.build_model``
-    makes or ``module.load_checkpoint`` loads: bf16 outputs mean the forward ran under autocast."""
-    from torch import nn
+    """Record (training?, output dtype) of the first convolution layer (``ConvAct``: on the CPU inference
+    path oneDNN's fused convolution runs instead of its ``nn.Conv2d``) of every model
+    ``module.build_model`` makes or ``module.load_checkpoint`` loads: bf16 outputs mean the forward ran
+    under autocast."""
+    from mmsf.models.layers import ConvAct
 
     calls = []
 
     def spy(model):
-        conv = next(m for m in model.modules() if isinstance(m, nn.Conv2d))
+        conv = next(m for m in model.modules() if isinstance(m, ConvAct))
         conv.register_forward_hook(lambda m, args, out: calls.append((m.training, out.dtype)))
         return model
 

@@ -41,7 +41,7 @@ class ConvAct(nn.Module):
 
     def conv_act(self, x: torch.Tensor) -> torch.Tensor:
         """The convolution and its activation (all of ``forward`` but ``UpConv``'s upsampling)."""
-        dtype = fused_conv_dtype(x, self.conv)
+        dtype = None if self.training else fused_conv_dtype(x, self.conv)
         if dtype is not None and self.negative_slope is not None:
             # CPU inference: oneDNN applies the LeakyReLU inside the convolution (no second pass over the
             # map; float32 results are the same bits).
@@ -77,8 +77,8 @@ _ONEDNN_FUSED_CONV = (torch.backends.mkldnn.is_available()
 
 def fused_conv_dtype(x: torch.Tensor, conv: nn.Conv2d) -> torch.dtype | None:
     """The dtype a CPU inference convolution runs in (autocast's, else the input's) where oneDNN's fused
-    convolution serves it, else None (autograd, CUDA, no oneDNN, fast paths off: ``cpu_kernels.ENABLED``)."""
-    if not (cpu_kernels.ENABLED and x.device.type == "cpu" and _ONEDNN_FUSED_CONV):
+    convolution serves it, else None (autograd, CUDA, no oneDNN, not ``cpu_kernels.allowed()``)."""
+    if not (_ONEDNN_FUSED_CONV and x.device.type == "cpu" and cpu_kernels.allowed()):
         return None
     if torch.is_grad_enabled() and (x.requires_grad or conv.weight.requires_grad):
         return None

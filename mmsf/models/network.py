@@ -12,6 +12,7 @@ correlation, decoding): identical results, half the kernel launches.
 
 from __future__ import annotations
 
+import functools
 from dataclasses import dataclass
 
 import torch
@@ -63,6 +64,19 @@ class StreamState:
     frames: list[FrameFeatures]  # the last <= 3 frames
     recurrent: _StepState | None  # states after the last time step (None: fresh start)
     steps: int = 0  # time steps run so far
+
+
+def _network_call(method):
+    """Run a network method in ``cpu_kernels.network_mode`` of the module's training flag (not while
+    ``torch.compile`` traces it)."""
+    @functools.wraps(method)
+    def call(self, *args, **kwargs):
+        if cpu_kernels.compiling():
+            return method(self, *args, **kwargs)
+        with cpu_kernels.network_mode(training=self.training):
+            return method(self, *args, **kwargs)
+
+    return call
 
 
 def _cat(*xs: torch.Tensor) -> torch.Tensor:
@@ -257,6 +271,7 @@ class MultiFrameSceneFlow(_SceneFlowBase):
             raise ValueError("the coarsest level has no upsampled flow and is never recurrent "
                              "(released MonoSceneFlow.run_multi)")
 
+    @_network_call
     def forward(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> SceneFlowOutput:
         """``frames (B, T, 3, H, W)`` in [0, 1], ``intrinsics (B, 3, 3)`` at (H, W) -> T-2 steps."""
         self._check_inputs(frames, intrinsics)
@@ -271,6 +286,7 @@ class MultiFrameSceneFlow(_SceneFlowBase):
         return SceneFlowOutput(disparity=_stack(steps_d), sceneflow_forward=_stack(steps_f),
                                sceneflow_backward=_stack(steps_b))
 
+    @_network_call
     def encode_frames(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> list[FrameFeatures]:
         """One batched encoder pass over ``frames (B, T, 3, H, W)`` -> the T frames' features."""
         feats, normalized, ks, out_sizes = self._encode(frames, intrinsics)
@@ -278,6 +294,7 @@ class MultiFrameSceneFlow(_SceneFlowBase):
         return [FrameFeatures(features=[f[:, t] for f in feats], normalized=[n[:, t] for n in normalized],
                               intrinsics=k_full, ks=ks, out_sizes=out_sizes) for t in range(frames.shape[1])]
 
+    @_network_call
     def stream_step(self, frame: torch.Tensor | FrameFeatures, intrinsics: torch.Tensor | None = None,
                     state: StreamState | None = None, *,
                     reset: bool = False) -> tuple[SceneFlowOutput | None, StreamState]:
@@ -410,6 +427,7 @@ class TwoFrameSceneFlow(_SceneFlowBase):
 
     min_frames = 2
 
+    @_network_call
     def forward(self, frames: torch.Tensor, intrinsics: torch.Tensor) -> SceneFlowOutput:
         """``frames (B, T, 3, H, W)`` in [0, 1], ``intrinsics (B, 3, 3)`` -> T-1 pair steps."""
         self._check_inputs(frames, intrinsics)

@@ -2,8 +2,9 @@
 
 The pure-torch forms spend their time in thousands of tiny matrix products, copies, index arithmetic
 and passes over the maps; ``cpu_kernels.cpp`` computes the same numbers directly (``bench/model.py``
-times the network both ways). They serve only where no gradient is needed, on the CPU; training and CUDA
-keep the torch forms.
+times the network both ways). They serve only where no gradient is needed, on the CPU, in a network in
+evaluation mode (``network_mode``); training (also its passes without autograd), ``torch.compile`` and
+CUDA keep the torch forms.
 
 * ``cost_volume_leaky``: the cost volume (``mmsf.models.correlation``) with its LeakyReLU, summed over
   channels in float32 in a fixed order: equal to the torch form up to float32 rounding (it also reads
@@ -26,6 +27,7 @@ the kernels off.
 from __future__ import annotations
 
 import contextlib
+import contextvars
 import fcntl
 import functools
 import hashlib
@@ -47,6 +49,10 @@ CFLAGS = ("-O3", "-march=native", "-ffp-contract=off")
 FEATURE_DTYPES = (torch.float32, torch.bfloat16, torch.float16)  # what the cost volume reads
 RADIUS = 4  # the cost volume's max displacement the kernel is written for (9x9 = 81 channels)
 ENABLED = os.environ.get("MMSF_CPU_KERNELS", "1") != "0"
+# Set by the network for the duration of its calls (``network_mode``): a network in training mode keeps
+# the torch forms also in its passes without autograd, so a training run computes one arithmetic.
+_NETWORK_TRAINING = contextvars.ContextVar("mmsf_network_training", default=False)
+compiling = getattr(torch.compiler, "is_compiling", lambda: False)
 
 
 def _build_name() -> str:
@@ -102,10 +108,26 @@ def switched(enabled: bool):
         ENABLED = before
 
 
+@contextlib.contextmanager
+def network_mode(*, training: bool):
+    """Mark a block as a network call in training (True) or evaluation mode (``nn.Module.training``)."""
+    token = _NETWORK_TRAINING.set(training)
+    try:
+        yield
+    finally:
+        _NETWORK_TRAINING.reset(token)
+
+
+def allowed() -> bool:
+    """The kernels' global conditions: enabled, not inside a network in training mode, not being traced
+    by ``torch.compile`` (a compiled graph keeps the torch forms, which inductor fuses itself)."""
+    return ENABLED and not _NETWORK_TRAINING.get() and not compiling()
+
+
 def usable(*tensors: torch.Tensor, dtypes: tuple[torch.dtype, ...] = (torch.float32,)) -> bool:
     """True where the kernels serve ``tensors``: all on the CPU in one of ``dtypes``, no gradient wanted,
-    kernels enabled and built."""
-    if not ENABLED or any(t.device.type != "cpu" or t.dtype not in dtypes for t in tensors):
+    ``allowed()``, kernels built."""
+    if not allowed() or any(t.device.type != "cpu" or t.dtype not in dtypes for t in tensors):
         return False
     if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
         return False
