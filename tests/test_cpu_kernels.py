@@ -10,6 +10,7 @@ import pytest
 import torch
 import torch.nn.functional as F
 
+from mmsf.losses import census
 from mmsf.models import build_model
 from mmsf.models.correlation import cost_volume
 from mmsf.models.warping import warp_by_sceneflow
@@ -197,3 +198,91 @@ def test_bf16_network_with_the_kernels_stays_as_close_to_fp32_as_without():
             errors[fast].append(((low - ref).abs().mean() / ref.abs().mean()).item())
     mean = {fast: sum(e) / len(e) for fast, e in errors.items()}
     assert mean[True] < 0.06 and mean[True] < 2.0 * mean[False], errors
+
+
+def _census_pair(b: int, h: int, w: int, seed: int, dtype=torch.float32):
+    g = torch.Generator().manual_seed(seed)
+    image = torch.rand(b, 3, h, w, generator=g, dtype=dtype)
+    reconstructed = (image + 0.1 * torch.randn(b, 3, h, w, generator=g, dtype=dtype)).clamp(0, 1)
+    mask = torch.rand(b, 1, h, w, generator=g) > 0.3
+    return image, reconstructed, mask
+
+
+def _graph_nodes(tensor: torch.Tensor) -> set[str]:
+    """The type names of the autograd graph's nodes behind ``tensor``."""
+    names, seen, todo = set(), set(), [tensor.grad_fn]
+    while todo:
+        node = todo.pop()
+        if node is not None and id(node) not in seen:
+            seen.add(id(node))
+            names.add(type(node).__name__)
+            todo.extend(next_fn for next_fn, _ in node.next_functions)
+    return names
+
+
+@pytest.mark.parametrize("loss_fn", [census.occlusion_aware_census_loss, census.census_loss])
+@pytest.mark.parametrize(("shape", "patch", "border"),
+                         [((2, 23, 41), 7, 3), ((1, 2, 3), 7, 0), ((3, 9, 5), 3, 1), ((1, 12, 30), 5, 0)])
+def test_census_loss_and_its_gradients_match_the_torch_form_in_float64(loss_fn, shape, patch, border):
+    """The kernel's float32 loss and gradients (both images) against the torch form computed in float64,
+    no further off than the float32 torch form is: the backward's formulas, the replicate padding's
+    folding at the borders, the visibility weights."""
+    image, reconstructed, mask = _census_pair(*shape, seed=sum(shape) + patch)
+    results = {}
+    for name, dtype, kernel in (("kernel", torch.float32, True), ("torch", torch.float32, False),
+                                ("reference", torch.float64, False)):
+        a = image.to(dtype, copy=True).requires_grad_()
+        b = reconstructed.to(dtype, copy=True).requires_grad_()
+        with cpu_kernels.switched(kernel):
+            loss = loss_fn(image=a, reconstructed=b, mask=mask, patch_size=patch, border=border)
+        loss.backward()
+        results[name] = [loss.detach().double(), a.grad.double(), b.grad.double()]
+    reference = results["reference"]
+    assert float(reference[0]) > 0.05 and all(float(g.abs().max()) > 0 for g in reference[1:])
+    for got, want, torch_form in zip(results["kernel"], reference, results["torch"]):
+        scale = float(want.abs().max())
+        error, torch_error = (float((x - want).abs().max()) / scale for x in (got, torch_form))
+        # Both float32 forms are ~1e-5 off float64 (the robust power), 5e-4 on a 2x3 image, where the
+        # padding replicates every pixel many times; a wrong formula is off by 1e-1 and more.
+        assert error <= 3 * torch_error + 1e-5, (error, torch_error)
+
+
+def test_census_kernel_is_used_and_matches_the_float32_torch_form():
+    image, reconstructed, mask = _census_pair(2, 40, 64, seed=3)
+    out = {}
+    for enabled in (True, False):
+        b = reconstructed.clone().requires_grad_()
+        with cpu_kernels.switched(enabled):
+            loss = census.occlusion_aware_census_loss(image=image, reconstructed=b, mask=mask)
+        assert ("_CensusMeanBackward" in _graph_nodes(loss)) == enabled
+        loss.backward()
+        out[enabled] = (loss.detach(), b.grad)
+    torch.testing.assert_close(out[True][0], out[False][0], rtol=1e-6, atol=0)
+    torch.testing.assert_close(out[True][1], out[False][1], rtol=0, atol=1e-6 * float(out[False][1].abs().max()))
+
+
+def test_census_kernel_gradient_is_bit_identical_with_1_and_2_threads():
+    image, reconstructed, mask = _census_pair(2, 31, 57, seed=4)
+    before = torch.get_num_threads()
+    grads = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            b = reconstructed.clone().requires_grad_()
+            census.occlusion_aware_census_loss(image=image, reconstructed=b, mask=mask).backward()
+            grads.append(b.grad)
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(grads[0], grads[1])
+
+
+def test_census_kernel_rejects_bad_inputs():
+    gray = torch.rand(1, 1, 6, 7)
+    with pytest.raises(RuntimeError, match="patch size must be odd"):
+        torch.ops.mmsf_cpu.census_mean(gray, gray, None, 4)
+    with pytest.raises(RuntimeError, match=r"two equal float32 CPU images \(B, 1, H, W\)"):
+        torch.ops.mmsf_cpu.census_mean(gray, torch.rand(1, 1, 6, 8), None, 7)
+    with pytest.raises(RuntimeError, match="visibility must be float32"):
+        torch.ops.mmsf_cpu.census_mean(gray, gray, torch.ones(1, 1, 6, 7, dtype=torch.bool), 7)
+    with pytest.raises(ValueError, match="must not require a gradient"):
+        cpu_kernels.census_mean(gray, gray, torch.ones(1, 1, 6, 7, requires_grad=True), 7)

@@ -22,6 +22,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from mmsf.ops import cpu_kernels
+
 SIGMA_T = 0.9
 SIGMA_G = 0.1
 ROBUST_EPS = 0.01
@@ -91,14 +93,28 @@ def masked_mean(values: torch.Tensor, mask: torch.Tensor, *, eps: float = MASK_E
 
 
 def _census_distance(
-    image: torch.Tensor, reconstructed: torch.Tensor, weights: torch.Tensor, patch_size: int
+    image: torch.Tensor, reconstructed: torch.Tensor, visible: torch.Tensor | None, patch_size: int
 ) -> torch.Tensor:
-    """Per-pixel robust census distance ``(B, 1, H, W)``; weights ``(B, P^2, H, W)`` or ``(1, P^2, 1, 1)``."""
+    """Per-pixel robust census distance ``(B, 1, H, W)``: the mean score over the neighbours, weighted by
+    their ``visible (B, 1, H, W)`` (None: all 49 count), then ``robust_abs``.
+
+    On the CPU in float32 the mean runs in one native pass with its own backward
+    (``cpu_kernels.census_mean``: equal to this torch form up to float32 rounding, ~10x less time and no
+    (B, 49, H, W) intermediates); elsewhere, or with ``MMSF_CPU_KERNELS=0``, in the torch form.
+    """
+    kernel_visible = [] if visible is None else [visible]
+    if cpu_kernels.loss_usable(image, reconstructed, *kernel_visible) and not any(
+            v.requires_grad for v in kernel_visible):
+        gray = [x.mean(dim=1, keepdim=True) * 255.0 for x in (image, reconstructed)]
+        return robust_abs(cpu_kernels.census_mean(*gray, visible, patch_size))
     score = geman_mcclure(
         ternary_transform(image, patch_size=patch_size),
         ternary_transform(reconstructed, patch_size=patch_size),
     )
-    weights = weights.to(score.dtype)
+    if visible is None:
+        weights = torch.ones(1, patch_size * patch_size, 1, 1, dtype=score.dtype, device=score.device)
+    else:
+        weights = neighbourhood(visible, patch_size=patch_size).to(score.dtype)
     mean = (score * weights).sum(dim=1, keepdim=True) / (weights.sum(dim=1, keepdim=True) + MASK_EPS)
     return robust_abs(mean)
 
@@ -119,7 +135,7 @@ def occlusion_aware_census_loss(
     """
     check_image_pair(image, reconstructed, mask)
     visible = mask.to(image.dtype)
-    dist = _census_distance(image, reconstructed, neighbourhood(visible, patch_size=patch_size), patch_size)
+    dist = _census_distance(image, reconstructed, visible, patch_size)
     return masked_mean(dist, zero_border(visible, border))
 
 
@@ -137,6 +153,5 @@ def census_loss(
     which pixels enter the final mean.
     """
     check_image_pair(image, reconstructed, mask)
-    all_neighbours = torch.ones(1, patch_size * patch_size, 1, 1, dtype=image.dtype, device=image.device)
-    dist = _census_distance(image, reconstructed, all_neighbours, patch_size)
+    dist = _census_distance(image, reconstructed, None, patch_size)
     return masked_mean(dist, zero_border(mask.to(image.dtype), border))

@@ -37,6 +37,7 @@ from mmsf.losses.occlusion import OCCLUSION_MASKS, stereo_disocclusion_mask
 from mmsf.losses.photometric import brightness_ssim_loss
 from mmsf.losses.smoothness import edge_aware_smoothness
 from mmsf.losses.warp import VALID_SAMPLE_TOL, reconstruct, warp_right_to_left
+from mmsf.ops.reductions import channel_norm
 from mmsf.wild.scale_fit import DisparityFit, search_disparity_scale
 
 PHOTOMETRIC_LOSSES: dict[str, Callable[..., torch.Tensor]] = {
@@ -278,10 +279,10 @@ def sceneflow_terms(
 
     if propagate_border is not None:
         visible_f, visible_b = propagate_border(visible_f, border), propagate_border(visible_b, border)
-    norm_src = points_src.norm(dim=1, keepdim=True)
-    norm_tgt = points_tgt.norm(dim=1, keepdim=True)
-    dist_f = (moved_src - reconstruct(points_tgt, coord_f, tol)).norm(dim=1, keepdim=True)
-    dist_b = (moved_tgt - reconstruct(points_src, coord_b, tol)).norm(dim=1, keepdim=True)
+    norm_src = channel_norm(points_src)
+    norm_tgt = channel_norm(points_tgt)
+    dist_f = channel_norm(moved_src - reconstruct(points_tgt, coord_f, tol))
+    dist_b = channel_norm(moved_tgt - reconstruct(points_src, coord_b, tol))
     point = masked_mean(dist_f / (norm_src + POINT_NORM_EPS), visible_f) + masked_mean(
         dist_b / (norm_tgt + POINT_NORM_EPS), visible_b)
 
@@ -312,8 +313,8 @@ def sceneflow_smoothness(
     """The 3D smoothness term of ``sceneflow_terms`` alone (same arguments and shapes), both directions."""
     w = image_src.shape[-1]
     fx = k[:, 0, 0]
-    norm_src = backproject(disp_to_depth(disparity_src * w, fx, baseline), k).norm(dim=1, keepdim=True)
-    norm_tgt = backproject(disp_to_depth(disparity_tgt * w, fx, baseline), k).norm(dim=1, keepdim=True)
+    norm_src = channel_norm(backproject(disp_to_depth(disparity_src * w, fx, baseline), k))
+    norm_tgt = channel_norm(backproject(disp_to_depth(disparity_tgt * w, fx, baseline), k))
     return _both_smoothness(sf_forward, sf_backward, image_src, image_tgt, norm_src, norm_tgt, beta)
 
 
@@ -344,7 +345,7 @@ def outer_flow_terms(
     photo = photometric(image=image_src, reconstructed=reconstruct(image_tgt, coords),
                         mask=inside & visible_src.bool(), border=border)
     smooth = edge_aware_smoothness(field=sceneflow, image=image_src, beta=beta,
-                                   norm=points.norm(dim=1, keepdim=True))
+                                   norm=channel_norm(points))
     return photo, smooth
 
 
@@ -355,7 +356,7 @@ def outer_flow_smoothness(*, image_src, image_tgt, disparity_src, sceneflow, k, 
     w = image_src.shape[-1]
     points = backproject(disp_to_depth(disparity_src * w, k[:, 0, 0], baseline), k)
     return edge_aware_smoothness(field=sceneflow, image=image_src, beta=beta,
-                                 norm=points.norm(dim=1, keepdim=True))
+                                 norm=channel_norm(points))
 
 
 def _stack_views(

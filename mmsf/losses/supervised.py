@@ -33,6 +33,7 @@ import torch.nn.functional as F
 from mmsf.geometry import KITTI_BASELINE, disp_to_depth, disparity_next, sceneflow_to_flow
 from mmsf.losses.census import robust_abs
 from mmsf.losses.selfsup import max_balance
+from mmsf.ops.reductions import channel_norm
 
 
 @dataclass(frozen=True)
@@ -74,7 +75,7 @@ def supervised_terms(
     d_next = disparity_next(disp_px, sf[:, 2:3], fx, baseline)
     d2 = _valid_mean((gt.disp_occ_1 - d_next).abs(), gt.disp_occ_1_valid)
     flow = sceneflow_to_flow(sf, disp_to_depth(disp_px, fx, baseline), gt.k.to(disp_px.dtype))
-    epe = (flow - gt.flow_occ).norm(dim=1, keepdim=True)
+    epe = channel_norm(flow - gt.flow_occ)
     if flow_penalty not in ("robust", "epe"):
         raise ValueError(f"flow_penalty must be robust or epe, got {flow_penalty!r}")
     f = _valid_mean(robust_abs(epe) if flow_penalty == "robust" else epe, gt.flow_occ_valid)

@@ -37,9 +37,10 @@ class ConvLSTMCell(nn.Module):
     def forward(self, x: torch.Tensor, h: torch.Tensor, c: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         gates = self.gates(torch.cat([x, h], 1))
         n = self.hidden_channels
-        # i, f, o are adjacent: one sigmoid for the three gates.
-        i, f, o = torch.sigmoid(gates[:, : 3 * n]).split(n, dim=1)
-        g = gates[:, 3 * n:]
+        # i, f, o are adjacent: one sigmoid for the three gates. One split (its backward is one cat; two
+        # slices would each zero-fill a gates-sized gradient).
+        ifo, g = gates.split([3 * n, n], dim=1)
+        i, f, o = torch.sigmoid(ifo).split(n, dim=1)
         c_next = f * c + i * F.leaky_relu(g, LEAKY_SLOPE)
         h_next = o * F.leaky_relu(c_next, LEAKY_SLOPE)
         return h_next, c_next

@@ -1,6 +1,7 @@
-// CPU inference kernels of the network's two non-convolution hot spots, built on first use by
-// mmsf/ops/cpu_kernels.py (torch.utils.cpp_extension, -O3 -march=native) and registered as the torch
-// operators mmsf_cpu::cost_volume_leaky and mmsf_cpu::splat. Inference only: no autograd formulas.
+// CPU kernels of the network's non-convolution hot spots and of the census loss, built on first use by
+// mmsf/ops/cpu_kernels.py (torch.utils.cpp_extension, -O3 -march=native) and registered as torch operators
+// mmsf_cpu::*. The network's are for inference (no autograd formulas); census_mean has its backward
+// (census_mean_backward), wrapped in an autograd function by mmsf/ops/cpu_kernels.py.
 //
 // cost_volume_leaky: the released compute_cost_volume (models/modules_sceneflow.py) at max displacement 4
 //   with its LeakyReLU, mean over channels of feat1 * shifted feat2, zero outside; float32 accumulation.
@@ -16,6 +17,7 @@
 #include <cmath>
 #include <cstdint>
 #include <cstring>
+#include <tuple>
 #include <type_traits>
 #include <vector>
 
@@ -505,11 +507,242 @@ at::Tensor warp_bilinear(const at::Tensor& x, const at::Tensor& coords, double i
 
 }  // namespace
 
+// The continuous ternary census distance of mmsf/losses/census.py (released losses.py,
+// TernaryCensusLoss_OccAware) before its robust penalty, forward and backward, for training: per pixel p
+// of gray images g1, g2 (B, 1, H, W) float32 and each of the P x P neighbours q (replicate-padded),
+// t = d / sqrt(d^2 + st2) with d = g(q) - g(p), s = (t1 - t2)^2 / ((t1 - t2)^2 + sg), and
+// mean(p) = sum_q w(q) s / (sum_q w(q) + 1e-8), w the visibility (B, 1, H, W) of q (1 without one).
+// All three maps are taken replicate-padded by r = P / 2 (at::pad), so that no index is clamped; the
+// backward adds the padding's gradient to the border pixels it replicates (as the pad's own backward).
+struct CensusPadded {
+  at::Tensor g1, g2, w;  // (B, H + 2r, W + 2r) contiguous; w undefined = all ones
+  int64_t b, h, w_, r, hp, wp;
+};
+
+CensusPadded census_pad(const at::Tensor& gray1, const at::Tensor& gray2, const c10::optional<at::Tensor>& visible,
+                        int64_t patch) {
+  TORCH_CHECK(patch > 0 && patch % 2 == 1, "mmsf_cpu::census: the patch size must be odd, got ", patch);
+  TORCH_CHECK(gray1.dim() == 4 && gray1.size(1) == 1 && gray1.sizes() == gray2.sizes() &&
+                  gray1.scalar_type() == at::kFloat && gray2.scalar_type() == at::kFloat &&
+                  gray1.device().is_cpu() && gray2.device().is_cpu(),
+              "mmsf_cpu::census needs two equal float32 CPU images (B, 1, H, W), got ", gray1.sizes(), " ",
+              gray1.scalar_type(), " and ", gray2.sizes(), " ", gray2.scalar_type());
+  const int64_t r = patch / 2;
+  auto pad = [&](const at::Tensor& x) {
+    return at::pad(x, {r, r, r, r}, "replicate").reshape({x.size(0), x.size(2) + 2 * r, x.size(3) + 2 * r})
+        .contiguous();
+  };
+  CensusPadded out{pad(gray1), pad(gray2), at::Tensor(), gray1.size(0), gray1.size(2), gray1.size(3), r,
+                   gray1.size(2) + 2 * r, gray1.size(3) + 2 * r};
+  if (visible.has_value() && visible->defined()) {
+    TORCH_CHECK(visible->sizes() == gray1.sizes() && visible->scalar_type() == at::kFloat,
+                "mmsf_cpu::census: the visibility must be float32 ", gray1.sizes(), ", got ", visible->sizes(),
+                " ", visible->scalar_type());
+    out.w = pad(*visible);
+  }
+  return out;
+}
+
+constexpr float kCensusSigmaT2 = static_cast<float>(0.9 * 0.9);  // sigma_t^2 as the torch form rounds it
+constexpr float kCensusSigmaG = 0.1f;
+constexpr float kCensusEps = 1e-8f;
+
+// One output row's sums over the neighbours: num += w(q) s(p, q), den += w(q), for the row's centre cells c
+// (padded rows) and the row stride wp; without weights w = 1.
+template <bool kWeighted>
+void census_row(const float* __restrict__ c1, const float* __restrict__ c2, const float* __restrict__ cw,
+                int64_t w, int64_t wp, int64_t r, float* __restrict__ num, float* __restrict__ den) {
+  for (int64_t dy = -r; dy <= r; ++dy) {
+    for (int64_t dx = -r; dx <= r; ++dx) {
+      const int64_t off = dy * wp + dx;
+      const float* __restrict__ q1 = c1 + off;
+      const float* __restrict__ q2 = c2 + off;
+      for (int64_t x = 0; x < w; ++x) {
+        const float a = q1[x] - c1[x], b = q2[x] - c2[x];
+        const float d = a / std::sqrt(a * a + kCensusSigmaT2) - b / std::sqrt(b * b + kCensusSigmaT2);
+        const float d2 = d * d;
+        const float score = d2 / (d2 + kCensusSigmaG);
+        if constexpr (kWeighted) {
+          num[x] += score * cw[off + x];
+          den[x] += cw[off + x];
+        } else {
+          num[x] += score;
+          den[x] += 1.0f;
+        }
+      }
+    }
+  }
+}
+
+// Returns (mean (B, 1, H, W), norm = sum_q w(q) + 1e-8 (B, 1, H, W)).
+std::tuple<at::Tensor, at::Tensor> census_mean(const at::Tensor& gray1, const at::Tensor& gray2,
+                                               const c10::optional<at::Tensor>& visible, int64_t patch) {
+  const CensusPadded c = census_pad(gray1, gray2, visible, patch);
+  const int64_t h = c.h, w = c.w_, r = c.r, wp = c.wp;
+  at::Tensor mean = at::empty({c.b, 1, h, w}, gray1.options().memory_format(at::MemoryFormat::Contiguous));
+  at::Tensor norm = at::empty_like(mean);
+  const float* p1 = c.g1.data_ptr<float>();
+  const float* p2 = c.g2.data_ptr<float>();
+  const float* pw = c.w.defined() ? c.w.data_ptr<float>() : nullptr;
+  float* pm = mean.data_ptr<float>();
+  float* pn = norm.data_ptr<float>();
+  at::parallel_for(0, c.b * h, 1, [&](int64_t r0, int64_t r1) {
+    std::vector<float> num(w), den(w);
+    for (int64_t row = r0; row < r1; ++row) {
+      const int64_t s = row / h, y = row % h;
+      const int64_t centre = (s * c.hp + y + r) * wp + r;
+      std::fill(num.begin(), num.end(), 0.0f);
+      std::fill(den.begin(), den.end(), 0.0f);
+      if (pw) {
+        census_row<true>(p1 + centre, p2 + centre, pw + centre, w, wp, r, num.data(), den.data());
+      } else {
+        census_row<false>(p1 + centre, p2 + centre, nullptr, w, wp, r, num.data(), den.data());
+      }
+      float* m = pm + row * w;
+      float* n = pn + row * w;
+      for (int64_t x = 0; x < w; ++x) {
+        n[x] = den[x] + kCensusEps;
+        m[x] = num[x] / n[x];
+      }
+    }
+  });
+  return {mean, norm};
+}
+
+// The pair (p, q = p + offset)'s share of the gradient, dL/dg(q) of image 1 (e1) and 2 (e2); dL/dg(p) is
+// minus it. a, b: g(q) - g(p) of both images; gw: dL/dmean(p) / norm(p) times the weight of q.
+inline void census_pair_grad(float a, float b, float gw, float& e1, float& e2) {
+  const float ta = a * a + kCensusSigmaT2, tb = b * b + kCensusSigmaT2;
+  const float sa = std::sqrt(ta), sb = std::sqrt(tb);
+  const float d = a / sa - b / sb;
+  const float dd = d * d + kCensusSigmaG;
+  const float ds = gw * (2.0f * d * kCensusSigmaG / (dd * dd));  // dL/d(t1 - t2)
+  e1 = ds * (kCensusSigmaT2 / (ta * sa));
+  e2 = -ds * (kCensusSigmaT2 / (tb * sb));
+}
+
+// The pairs starting at one row's pixels (centre cells c, gradient per pixel g): o -= e.
+template <bool kWeighted>
+void census_starts(const float* __restrict__ c1, const float* __restrict__ c2, const float* __restrict__ cw,
+                   const float* __restrict__ g, int64_t w, int64_t wp, int64_t r, float* __restrict__ o1,
+                   float* __restrict__ o2) {
+  for (int64_t dy = -r; dy <= r; ++dy) {
+    for (int64_t dx = -r; dx <= r; ++dx) {
+      const int64_t off = dy * wp + dx;
+      for (int64_t x = 0; x < w; ++x) {
+        float e1, e2;
+        census_pair_grad(c1[off + x] - c1[x], c2[off + x] - c2[x], kWeighted ? g[x] * cw[off + x] : g[x], e1,
+                         e2);
+        o1[x] -= e1;
+        o2[x] -= e2;
+      }
+    }
+  }
+}
+
+// The pairs ending on the cells xq in [lo, hi) of one padded row q, started at the pixels xq - shift of
+// the row with centre cells c and gradient g: o += e.
+template <bool kWeighted>
+void census_ends(const float* __restrict__ q1, const float* __restrict__ q2, const float* __restrict__ qw,
+                 const float* __restrict__ c1, const float* __restrict__ c2, const float* __restrict__ g,
+                 int64_t lo, int64_t hi, int64_t shift, float* __restrict__ o1, float* __restrict__ o2) {
+  for (int64_t xq = lo; xq < hi; ++xq) {
+    const int64_t x = xq - shift;
+    float e1, e2;
+    census_pair_grad(q1[xq] - c1[x], q2[xq] - c2[x], kWeighted ? g[x] * qw[xq] : g[x], e1, e2);
+    o1[xq] += e1;
+    o2[xq] += e2;
+  }
+}
+
+// Gradients of census_mean's mean for grad (B, 1, H, W): (d gray1, d gray2), undefined where not wanted.
+// Race-free and in a fixed order: every padded cell gathers the pairs that end on it, every pixel the pairs
+// that start at it; then each image's padding is folded onto the border pixels it replicates.
+std::tuple<at::Tensor, at::Tensor> census_mean_backward(const at::Tensor& grad, const at::Tensor& gray1,
+                                                        const at::Tensor& gray2,
+                                                        const c10::optional<at::Tensor>& visible,
+                                                        const at::Tensor& norm, int64_t patch, bool want1,
+                                                        bool want2) {
+  const CensusPadded c = census_pad(gray1, gray2, visible, patch);
+  const int64_t h = c.h, w = c.w_, r = c.r, hp = c.hp, wp = c.wp;
+  TORCH_CHECK(grad.sizes() == gray1.sizes() && norm.sizes() == gray1.sizes(),
+              "mmsf_cpu::census_mean_backward: grad and norm must be ", gray1.sizes());
+  const at::Tensor gn = (grad.to(at::kFloat) / norm).contiguous();  // dL/dmean / norm per pixel
+  at::Tensor end1 = at::zeros({c.b, hp, wp}, gray1.options());  // sums of the pairs ending on each cell
+  at::Tensor end2 = at::zeros({c.b, hp, wp}, gray1.options());
+  at::Tensor start1 = at::zeros({c.b, 1, h, w}, gray1.options());  // sums of the pairs starting at p
+  at::Tensor start2 = at::zeros({c.b, 1, h, w}, gray1.options());
+  const float* p1 = c.g1.data_ptr<float>();
+  const float* p2 = c.g2.data_ptr<float>();
+  const float* pw = c.w.defined() ? c.w.data_ptr<float>() : nullptr;
+  const float* pg = gn.data_ptr<float>();
+  float* pe1 = end1.data_ptr<float>();
+  float* pe2 = end2.data_ptr<float>();
+  float* ps1 = start1.data_ptr<float>();
+  float* ps2 = start2.data_ptr<float>();
+  at::parallel_for(0, c.b * h, 1, [&](int64_t r0, int64_t r1) {
+    for (int64_t row = r0; row < r1; ++row) {
+      const int64_t s = row / h, y = row % h;
+      const int64_t centre = (s * hp + y + r) * wp + r;
+      if (pw) {
+        census_starts<true>(p1 + centre, p2 + centre, pw + centre, pg + row * w, w, wp, r, ps1 + row * w,
+                            ps2 + row * w);
+      } else {
+        census_starts<false>(p1 + centre, p2 + centre, nullptr, pg + row * w, w, wp, r, ps1 + row * w,
+                             ps2 + row * w);
+      }
+    }
+  });
+  at::parallel_for(0, c.b * hp, 1, [&](int64_t r0, int64_t r1) {
+    for (int64_t row = r0; row < r1; ++row) {
+      const int64_t s = row / hp, yq = row % hp;
+      for (int64_t dy = -r; dy <= r; ++dy) {
+        const int64_t y = yq - r - dy;  // the pairs' start row
+        if (y < 0 || y >= h) continue;
+        const int64_t centre = (s * hp + y + r) * wp + r;
+        for (int64_t dx = -r; dx <= r; ++dx) {
+          // cells xq whose start column xq - r - dx lies inside the image
+          const int64_t lo = r + dx, hi = w + r + dx, shift = r + dx;
+          if (pw) {
+            census_ends<true>(p1 + row * wp, p2 + row * wp, pw + row * wp, p1 + centre, p2 + centre,
+                              pg + (s * h + y) * w, lo, hi, shift, pe1 + row * wp, pe2 + row * wp);
+          } else {
+            census_ends<false>(p1 + row * wp, p2 + row * wp, nullptr, p1 + centre, p2 + centre,
+                               pg + (s * h + y) * w, lo, hi, shift, pe1 + row * wp, pe2 + row * wp);
+          }
+        }
+      }
+    }
+  });
+  // Fold: pixel (y, x) receives its own cell and the padding cells replicating it, after its start sums.
+  auto fold = [&](const float* ends, float* starts) {
+    at::parallel_for(0, c.b, 1, [&](int64_t b0, int64_t b1) {
+      for (int64_t s = b0; s < b1; ++s) {
+        const float* e = ends + s * hp * wp;
+        float* out = starts + s * h * w;
+        for (int64_t yq = 0; yq < hp; ++yq) {
+          const int64_t y = std::min(std::max(yq - r, int64_t{0}), h - 1);
+          for (int64_t xq = 0; xq < wp; ++xq) {
+            const int64_t x = std::min(std::max(xq - r, int64_t{0}), w - 1);
+            out[y * w + x] += e[yq * wp + xq];
+          }
+        }
+      }
+    });
+  };
+  if (want1) fold(pe1, ps1);
+  if (want2) fold(pe2, ps2);
+  return {want1 ? start1 : at::Tensor(), want2 ? start2 : at::Tensor()};
+}
+
 TORCH_LIBRARY(mmsf_cpu, m) {
   m.def("cost_volume_leaky(Tensor feat1, Tensor feat2, float slope) -> Tensor");
   m.def("splat(Tensor values, Tensor index, Tensor weight, Tensor? scale) -> Tensor");
   m.def("cosine_above(Tensor a, Tensor b, float threshold) -> Tensor");
   m.def("warp_bilinear(Tensor x, Tensor coords, float inside_threshold) -> Tensor");
+  m.def("census_mean(Tensor gray1, Tensor gray2, Tensor? visible, int patch) -> (Tensor, Tensor)");
+  m.def("census_mean_backward(Tensor grad, Tensor gray1, Tensor gray2, Tensor? visible, Tensor norm, int patch, "
+        "bool want1, bool want2) -> (Tensor, Tensor)");
 }
 
 TORCH_LIBRARY_IMPL(mmsf_cpu, CPU, m) {
@@ -517,4 +750,6 @@ TORCH_LIBRARY_IMPL(mmsf_cpu, CPU, m) {
   m.impl("splat", &splat);
   m.impl("cosine_above", &cosine_above);
   m.impl("warp_bilinear", &warp_bilinear);
+  m.impl("census_mean", &census_mean);
+  m.impl("census_mean_backward", &census_mean_backward);
 }

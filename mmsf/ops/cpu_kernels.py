@@ -1,10 +1,11 @@
-"""Native CPU kernels for inference: the network's work outside its convolutions, in one pass each.
+"""Native CPU kernels: the network's work outside its convolutions, and the census loss, in one pass each.
 
 The pure-torch forms spend their time in thousands of tiny matrix products, copies, index arithmetic
 and passes over the maps; ``cpu_kernels.cpp`` computes the same numbers directly (``bench/model.py``
-times the network both ways). They serve only where no gradient is needed, on the CPU, in a network in
-evaluation mode (``network_mode``); training (also its passes without autograd), ``torch.compile`` and
-CUDA keep the torch forms.
+times the network both ways, ``bench/train_step.py`` the training step). The network's kernels serve
+only where no gradient is needed, on the CPU, in a network in evaluation mode (``network_mode``);
+training (also its passes without autograd), ``torch.compile`` and CUDA keep the torch forms. The loss
+kernels have their own backward and serve training (``loss_usable``).
 
 * ``cost_volume_leaky``: the cost volume (``mmsf.models.correlation``) with its LeakyReLU, summed over
   channels in float32 in a fixed order: equal to the torch form up to float32 rounding (it also reads
@@ -14,6 +15,9 @@ CUDA keep the torch forms.
   directions' states and the validity x normaliser factor in one call.
 * ``cosine_above``: the cosine validity mask of the state propagation (``mmsf.models.warping``).
 * ``warp_bilinear``: ``warp_by_sceneflow``'s two ``grid_sample`` calls (features and ones-map) in one.
+* ``census_mean``: the census distance of ``mmsf.losses.census`` with its gradient, without the torch
+  form's (B, 49, H, W) intermediates: equal to it up to float32 rounding, ~40x faster forward and
+  backward at 2x256x832.
 
 The extension is compiled on first use (``torch.utils.cpp_extension``, g++ with ``-O3 -march=native``,
 about 15 s on 2 cores) into torch's extension cache (``TORCH_EXTENSIONS_DIR``, default
@@ -45,7 +49,7 @@ from mmsf.utils.precision import cpu_flags
 log = logging.getLogger(__name__)
 
 SOURCE = Path(__file__).with_name("cpu_kernels.cpp")
-CFLAGS = ("-O3", "-march=native", "-ffp-contract=off")
+CFLAGS = ("-O3", "-march=native", "-ffp-contract=off", "-fno-math-errno")
 FEATURE_DTYPES = (torch.float32, torch.bfloat16, torch.float16)  # what the cost volume reads
 RADIUS = 4  # the cost volume's max displacement the kernel is written for (9x9 = 81 channels)
 ENABLED = os.environ.get("MMSF_CPU_KERNELS", "1") != "0"
@@ -132,6 +136,47 @@ def usable(*tensors: torch.Tensor, dtypes: tuple[torch.dtype, ...] = (torch.floa
     if torch.is_grad_enabled() and any(t.requires_grad for t in tensors):
         return False
     return _load()
+
+
+def loss_usable(*tensors: torch.Tensor) -> bool:
+    """True where the loss kernels (they have their own backward) serve ``tensors``: all float32 on the
+    CPU, enabled, not traced by ``torch.compile``, kernels built. Unlike the network's kernels they also
+    serve training: a loss is computed once per step, with its gradient, so one arithmetic stays one."""
+    if not ENABLED or compiling() or any(t.device.type != "cpu" or t.dtype != torch.float32 for t in tensors):
+        return False
+    return _load()
+
+
+class _CensusMean(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, gray1, gray2, visible, patch):
+        mean, norm = torch.ops.mmsf_cpu.census_mean(gray1, gray2, visible, patch)
+        ctx.save_for_backward(gray1, gray2, visible, norm)
+        ctx.patch = patch
+        ctx.mark_non_differentiable(norm)
+        return mean, norm
+
+    @staticmethod
+    def backward(ctx, grad, _grad_norm):
+        gray1, gray2, visible, norm = ctx.saved_tensors
+        want1, want2 = ctx.needs_input_grad[:2]
+        d1, d2 = torch.ops.mmsf_cpu.census_mean_backward(grad.contiguous(), gray1, gray2, visible, norm,
+                                                         ctx.patch, want1, want2)
+        return d1, d2, None, None
+
+
+def census_mean(gray1: torch.Tensor, gray2: torch.Tensor, visible: torch.Tensor | None,
+                patch_size: int) -> torch.Tensor:
+    """The census distance of ``mmsf.losses.census`` before its robust penalty: per pixel of float32
+    gray images ``(B, 1, H, W)`` (mean(RGB) x 255) the mean Geman-McClure score of the two ternary
+    signatures over the ``patch_size``-square neighbours (replicate-padded), weighted by ``visible (B, 1,
+    H, W)`` of the neighbours (None: all count). Differentiable in both images, not in ``visible``."""
+    if visible is not None and visible.requires_grad:
+        raise ValueError("census_mean: the visibility must not require a gradient")
+    with torch.autocast("cpu", enabled=False):
+        mean, _ = _CensusMean.apply(gray1.contiguous(), gray2.contiguous(),
+                                    None if visible is None else visible.contiguous(), int(patch_size))
+    return mean
 
 
 def cost_volume_leaky(feat1: torch.Tensor, feat2: torch.Tensor, negative_slope: float) -> torch.Tensor:
