@@ -8,9 +8,10 @@ turn within every round (ratios per round, then the median); then the split of t
 into its parts (the same calls as ``SelfSupStep``, timed one by one) per precision.
 
     .venv/bin/python bench/train_step.py [--steps 3] [--threads N] [--config EXPERIMENT.yaml]
-    .venv/bin/python bench/train_step.py --size 256x832 --precisions fp32,bf16
+    .venv/bin/python bench/train_step.py --size 256x832 --precisions fp32-torch,fp32,bf16-torch,bf16
 
-bf16 is left out by default on a CPU without native bf16 (``mmsf.utils.precision``).
+bf16 is left out by default on a CPU without native bf16 (``mmsf.utils.precision``). A "-torch" variant
+runs with the native CPU kernels off (``MMSF_CPU_KERNELS=0``: the pure-torch census loss and splat).
 """
 
 from __future__ import annotations
@@ -28,6 +29,7 @@ from mmsf.data.loading.batch import ClipBatch, KittiGT
 from mmsf.losses import FinetuneLossConfig, selfsup_loss
 from mmsf.models import build_model
 from mmsf.models.postprocess import flipped_forward
+from mmsf.ops import cpu_kernels
 from mmsf.training.config import ExperimentConfig
 from mmsf.training.fit import as_float32
 from mmsf.training.self_supervised import SelfSupStep
@@ -72,15 +74,17 @@ def clip(height: int, width: int, *, with_gt: bool) -> ClipBatch:
     )
 
 
-def optimizer_step(step_module, batch):
-    """A function doing one training step (loss, backward, Adam) of ``step_module`` on ``batch``."""
+def optimizer_step(step_module, batch, *, kernels: bool = True):
+    """A function doing one training step (loss, backward, Adam) of ``step_module`` on ``batch``, with the
+    native CPU kernels on or off."""
     optimizer = torch.optim.Adam(step_module.parameters(), lr=1e-5)
 
     def one():
-        optimizer.zero_grad(set_to_none=True)
-        total, _, _ = step_module(batch, False)
-        total.backward()
-        optimizer.step()
+        with cpu_kernels.switched(kernels and cpu_kernels.ENABLED):
+            optimizer.zero_grad(set_to_none=True)
+            total, _, _ = step_module(batch, False)
+            total.backward()
+            optimizer.step()
 
     return one
 
@@ -101,7 +105,8 @@ def interleaved_steps(fns: dict, steps: int) -> list[dict[str, float]]:
     return rounds
 
 
-def selfsup_split(model, loss_config, batch: ClipBatch, steps: int, precision: str) -> dict[str, float]:
+def selfsup_split(model, loss_config, batch: ClipBatch, steps: int, precision: str, *,
+                  kernels: bool = True) -> dict[str, float]:
     """Mean seconds of each part of a self-supervised step: left forward (with gradients), right-view
     forward (no_grad), both under ``precision``'s autocast, loss, backward, Adam update."""
     device = batch.left.device
@@ -110,7 +115,8 @@ def selfsup_split(model, loss_config, batch: ClipBatch, steps: int, precision: s
 
     def timed(name, fn):
         start = time.perf_counter()
-        out = fn()
+        with cpu_kernels.switched(kernels and cpu_kernels.ENABLED):
+            out = fn()
         parts[name] = parts.get(name, 0.0) + time.perf_counter() - start
         return out
 
@@ -133,6 +139,11 @@ def selfsup_split(model, loss_config, batch: ClipBatch, steps: int, precision: s
     return {name: t / steps for name, t in parts.items()}
 
 
+def _base(precision: str) -> str:
+    """fp32 or bf16 of a --precisions entry."""
+    return precision.removesuffix("-torch").removesuffix("-cl")
+
+
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--config", type=Path, default=ROOT / "configs/experiments/synthetic_selfsup.yaml")
@@ -140,8 +151,9 @@ def main() -> None:
     parser.add_argument("--steps", type=int, default=3, help="timed rounds (one step of each kind each)")
     parser.add_argument("--threads", type=int, default=None)
     parser.add_argument("--precisions", default=None,
-                        help="comma-separated fp32,bf16 and their channels-last fp32-cl,bf16-cl "
-                             "(default: fp32,bf16 where the CPU has native bf16)")
+                        help="comma-separated fp32,bf16, their channels-last fp32-cl,bf16-cl and their "
+                             "pure-torch fp32-torch,bf16-torch (default: fp32,bf16 where the CPU has native "
+                             "bf16)")
     parser.add_argument("--no-split", action="store_true", help="skip the split of the step into its parts")
     args = parser.parse_args()
     keep_freed_memory()  # as every mmsf command does (mmsf.utils.memory; bench/memory.py)
@@ -156,15 +168,16 @@ def main() -> None:
     selfsup_clip, finetune_clip = clip(h, w, with_gt=False), clip(h, w, with_gt=True)
     fns, nets = {}, {}
     for p in precisions:
-        amp = p.removesuffix("-cl") == "bf16"
+        amp = _base(p) == "bf16"
         # "-cl": the weights (and so the feature maps) in channels-last, as `run.channels_last: true` trains
         net = nets[p] = (copy.deepcopy(model).to(memory_format=torch.channels_last) if p.endswith("-cl")
                          else model)
+        kernels = not p.endswith("-torch")
         fns[f"{p} self-supervised"] = optimizer_step(SelfSupStep(net, loss_config=cfg.loss, amp=amp),
-                                                     selfsup_clip)
+                                                     selfsup_clip, kernels=kernels)
         fns[f"{p} fine-tuning"] = optimizer_step(
             FinetuneStep(net, loss_config=cfg.loss, finetune_config=FinetuneLossConfig(), amp=amp),
-            finetune_clip)
+            finetune_clip, kernels=kernels)
     rounds = interleaved_steps(fns, args.steps)
     print(f"{h}x{w}, preset {cfg.model.preset}, {torch.get_num_threads()} threads, {args.steps} interleaved "
           f"rounds (median)")
@@ -175,13 +188,15 @@ def main() -> None:
     for p in precisions:
         ratio = median(r[f"{p} fine-tuning"] / r[f"{p} self-supervised"] for r in rounds)
         print(f"{p}: ratio fine-tuning / self-supervised: {ratio:.2f}")
-    if "fp32" in precisions:
-        print_speedups(rounds, reference="fp32", others=[p for p in precisions if p != "fp32"],
-                       kinds=("self-supervised", "fine-tuning"))
+    for reference in ("fp32", "fp32-torch"):
+        if reference in precisions:
+            print_speedups(rounds, reference=reference, others=[p for p in precisions if p != reference],
+                           kinds=("self-supervised", "fine-tuning"))
     if args.no_split:
         return
     for p in precisions:
-        split = selfsup_split(nets[p], cfg.loss, selfsup_clip, args.steps, p.removesuffix("-cl"))
+        split = selfsup_split(nets[p], cfg.loss, selfsup_clip, args.steps, _base(p),
+                              kernels=not p.endswith("-torch"))
         whole = sum(split.values())
         print(f"{p}: self-supervised step, split ({whole:.3f} s in all):")
         for name, t in split.items():

@@ -286,3 +286,37 @@ def test_census_kernel_rejects_bad_inputs():
         torch.ops.mmsf_cpu.census_mean(gray, gray, torch.ones(1, 1, 6, 7, dtype=torch.bool), 7)
     with pytest.raises(ValueError, match="must not require a gradient"):
         cpu_kernels.census_mean(gray, gray, torch.ones(1, 1, 6, 7, requires_grad=True), 7)
+
+
+@pytest.mark.parametrize("channels", [1, 7, 96])
+def test_trainable_splat_forward_is_the_scatter_and_its_gradients_match(channels):
+    torch.manual_seed(channels)
+    h, w = 11, 29
+    flow = (_smooth_flow(h, w, 5.0, channels) + torch.randn(1, 2, h, w)).repeat(2, 1, 1, 1)
+    flow[1] = flow[1].flip(-1)
+    metric = torch.randn(2, 1, h, w)
+    results = {}
+    for enabled in (True, False):
+        values = torch.randn(2, channels, h, w, generator=torch.Generator().manual_seed(1), requires_grad=True)
+        m = metric.clone().requires_grad_()
+        with cpu_kernels.switched(enabled):
+            weighted, _ = splatting.softmax_weights(splat_targets(flow), m)
+            out = weighted.splat(values)
+        assert ("_SplatBackward" in _graph_nodes(out)) == enabled
+        (out * torch.linspace(-1, 2, out.numel()).reshape(out.shape)).sum().backward()
+        results[enabled] = (out.detach(), values.grad, m.grad)
+    (out_k, dv_k, dm_k), (out_t, dv_t, dm_t) = results[True], results[False]
+    assert torch.equal(out_k, out_t)  # the scatter's sums, bit for bit
+    torch.testing.assert_close(dv_k, dv_t, rtol=1e-6, atol=1e-6)
+    torch.testing.assert_close(dm_k, dm_t, rtol=1e-5, atol=1e-5 * float(dm_t.abs().max()))
+    assert float(dm_t.abs().max()) > 0 and float(dv_t.abs().max()) > 0
+
+
+def test_trainable_splat_backward_rejects_bad_inputs():
+    targets = splat_targets(torch.zeros(1, 2, 4, 5))
+    with pytest.raises(RuntimeError, match="one shape"):
+        torch.ops.mmsf_cpu.splat_backward(torch.zeros(1, 2, 4, 5), torch.zeros(1, 3, 4, 5), targets.index,
+                                          targets.weight, True, True)
+    with pytest.raises(RuntimeError, match=r"\(B, 4 H W\)"):
+        torch.ops.mmsf_cpu.splat_backward(torch.zeros(1, 2, 4, 6), torch.zeros(1, 2, 4, 6), targets.index,
+                                          targets.weight, True, True)

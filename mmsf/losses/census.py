@@ -103,7 +103,7 @@ def _census_distance(
     (B, 49, H, W) intermediates); elsewhere, or with ``MMSF_CPU_KERNELS=0``, in the torch form.
     """
     kernel_visible = [] if visible is None else [visible]
-    if cpu_kernels.loss_usable(image, reconstructed, *kernel_visible) and not any(
+    if cpu_kernels.autograd_usable(image, reconstructed, *kernel_visible) and not any(
             v.requires_grad for v in kernel_visible):
         gray = [x.mean(dim=1, keepdim=True) * 255.0 for x in (image, reconstructed)]
         return robust_abs(cpu_kernels.census_mean(*gray, visible, patch_size))

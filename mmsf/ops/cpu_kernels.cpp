@@ -375,6 +375,75 @@ at::Tensor splat(const at::Tensor& values, const at::Tensor& index, const at::Te
   return out;
 }
 
+// The splat's gradients for its output's gradient grad (B, C, H, W) (splat without scale, N = B):
+//   d values[b, c, p] = sum_k weight[b, k HW + p] * grad[b, c, index[b, k HW + p]]  (corners k = 0..3 in turn)
+//   d weight[b, k HW + p] = sum_c values[b, c, p] * grad[b, c, index[b, k HW + p]]  (channels in turn)
+// the gathers that scatter_add_'s and the product's backward compute; undefined where not wanted. Per
+// block of pixels, race-free; grad, values contiguous planes.
+std::tuple<at::Tensor, at::Tensor> splat_backward(const at::Tensor& grad, const at::Tensor& values,
+                                                  const at::Tensor& index, const at::Tensor& weight,
+                                                  bool want_values, bool want_weight) {
+  TORCH_CHECK(values.dim() == 4 && values.scalar_type() == at::kFloat && grad.sizes() == values.sizes() &&
+                  grad.scalar_type() == at::kFloat && values.device().is_cpu() && grad.device().is_cpu(),
+              "mmsf_cpu::splat_backward needs float32 CPU grad and values of one shape (B, C, H, W), got ",
+              grad.sizes(), " and ", values.sizes());
+  const int64_t b = values.size(0), c = values.size(1), hw = values.size(2) * values.size(3);
+  TORCH_CHECK(index.scalar_type() == at::kLong && weight.scalar_type() == at::kFloat &&
+                  index.numel() == b * 4 * hw && weight.numel() == b * 4 * hw,
+              "mmsf_cpu::splat_backward needs index int64 and weight float32 of (B, 4 H W) = (", b, ", ",
+              4 * hw, "), got ", index.sizes(), " and ", weight.sizes());
+  const at::Tensor g = grad.contiguous(), v = values.contiguous(), idx = index.contiguous(),
+                   wt = weight.contiguous();
+  at::Tensor dv = want_values ? at::empty({b, c, values.size(2), values.size(3)}, g.options()) : at::Tensor();
+  at::Tensor dw = want_weight ? at::empty({b, 1, 4 * hw}, g.options()) : at::Tensor();
+  const float* pg = g.data_ptr<float>();
+  const float* pv = v.data_ptr<float>();
+  const int64_t* pi = idx.data_ptr<int64_t>();
+  const float* pw = wt.data_ptr<float>();
+  float* pdv = want_values ? dv.data_ptr<float>() : nullptr;
+  float* pdw = want_weight ? dw.data_ptr<float>() : nullptr;
+  constexpr int64_t kBlock = 256;
+  const int64_t blocks = (hw + kBlock - 1) / kBlock;
+  at::parallel_for(0, b * blocks, 1, [&](int64_t q0, int64_t q1) {
+    float acc_w[4][kBlock];
+    for (int64_t q = q0; q < q1; ++q) {
+      const int64_t s = q / blocks, p0 = (q % blocks) * kBlock, len = std::min(kBlock, hw - p0);
+      const int64_t* ix[4];
+      const float* wk[4];
+      for (int k = 0; k < 4; ++k) {
+        ix[k] = pi + s * 4 * hw + k * hw + p0;
+        wk[k] = pw + s * 4 * hw + k * hw + p0;
+        std::fill(acc_w[k], acc_w[k] + len, 0.0f);
+      }
+      for (int64_t ch = 0; ch < c; ++ch) {
+        const float* gc = pg + (s * c + ch) * hw;
+        const float* vc = pv + (s * c + ch) * hw + p0;
+        float* out = pdv ? pdv + (s * c + ch) * hw + p0 : nullptr;
+        for (int64_t i = 0; i < len; ++i) {
+          const float g0 = gc[ix[0][i]], g1 = gc[ix[1][i]], g2 = gc[ix[2][i]], g3 = gc[ix[3][i]];
+          if (out) {
+            float sum = wk[0][i] * g0;
+            sum += wk[1][i] * g1;
+            sum += wk[2][i] * g2;
+            sum += wk[3][i] * g3;
+            out[i] = sum;
+          }
+          if (pdw) {
+            acc_w[0][i] += vc[i] * g0;
+            acc_w[1][i] += vc[i] * g1;
+            acc_w[2][i] += vc[i] * g2;
+            acc_w[3][i] += vc[i] * g3;
+          }
+        }
+      }
+      if (pdw) {
+        for (int k = 0; k < 4; ++k) std::copy(acc_w[k], acc_w[k] + len, pdw + s * 4 * hw + k * hw + p0);
+      }
+    }
+  });
+  return {dv, dw};
+}
+
 // (B, 1, H, W) float32: 1 where the cosine similarity over channels of float32 a and b (B, C, H, W),
 // any layout, dot / (|a| |b| + 1e-8), exceeds threshold, else 0 (the state validity of
 // mmsf/models/warping.py). Per image row, the channel sums run over the row's pixels at once.
@@ -740,6 +809,8 @@ TORCH_LIBRARY(mmsf_cpu, m) {
   m.def("splat(Tensor values, Tensor index, Tensor weight, Tensor? scale) -> Tensor");
   m.def("cosine_above(Tensor a, Tensor b, float threshold) -> Tensor");
   m.def("warp_bilinear(Tensor x, Tensor coords, float inside_threshold) -> Tensor");
+  m.def("splat_backward(Tensor grad, Tensor values, Tensor index, Tensor weight, bool want_values, "
+        "bool want_weight) -> (Tensor, Tensor)");
   m.def("census_mean(Tensor gray1, Tensor gray2, Tensor? visible, int patch) -> (Tensor, Tensor)");
   m.def("census_mean_backward(Tensor grad, Tensor gray1, Tensor gray2, Tensor? visible, Tensor norm, int patch, "
         "bool want1, bool want2) -> (Tensor, Tensor)");
@@ -750,6 +821,7 @@ TORCH_LIBRARY_IMPL(mmsf_cpu, CPU, m) {
   m.impl("splat", &splat);
   m.impl("cosine_above", &cosine_above);
   m.impl("warp_bilinear", &warp_bilinear);
+  m.impl("splat_backward", &splat_backward);
   m.impl("census_mean", &census_mean);
   m.impl("census_mean_backward", &census_mean_backward);
 }

@@ -5,7 +5,7 @@ and passes over the maps; ``cpu_kernels.cpp`` computes the same numbers directly
 times the network both ways, ``bench/train_step.py`` the training step). The network's kernels serve
 only where no gradient is needed, on the CPU, in a network in evaluation mode (``network_mode``);
 training (also its passes without autograd), ``torch.compile`` and CUDA keep the torch forms. The loss
-kernels have their own backward and serve training (``loss_usable``).
+and splat kernels with their own backward serve training (``autograd_usable``).
 
 * ``cost_volume_leaky``: the cost volume (``mmsf.models.correlation``) with its LeakyReLU, summed over
   channels in float32 in a fixed order: equal to the torch form up to float32 rounding (it also reads
@@ -15,6 +15,8 @@ kernels have their own backward and serve training (``loss_usable``).
   directions' states and the validity x normaliser factor in one call.
 * ``cosine_above``: the cosine validity mask of the state propagation (``mmsf.models.warping``).
 * ``warp_bilinear``: ``warp_by_sceneflow``'s two ``grid_sample`` calls (features and ones-map) in one.
+* ``splat_trainable``: the splat with gradients for the values and the weights (training's state
+  propagation): the forward is ``splat``, the backward the scatter's gathers in one pass.
 * ``census_mean``: the census distance of ``mmsf.losses.census`` with its gradient, without the torch
   form's (B, 49, H, W) intermediates: equal to it up to float32 rounding, ~40x faster forward and
   backward at 2x256x832.
@@ -138,10 +140,11 @@ def usable(*tensors: torch.Tensor, dtypes: tuple[torch.dtype, ...] = (torch.floa
     return _load()
 
 
-def loss_usable(*tensors: torch.Tensor) -> bool:
-    """True where the loss kernels (they have their own backward) serve ``tensors``: all float32 on the
-    CPU, enabled, not traced by ``torch.compile``, kernels built. Unlike the network's kernels they also
-    serve training: a loss is computed once per step, with its gradient, so one arithmetic stays one."""
+def autograd_usable(*tensors: torch.Tensor) -> bool:
+    """True where the kernels with their own backward (``census_mean``, ``splat_trainable``) serve
+    ``tensors``: all float32 on the CPU, enabled, not traced by ``torch.compile``, kernels built. Unlike
+    the inference kernels they serve training: the census is computed only with its gradient, and the
+    splat's forward is the scatter's bit for bit, so a training run still computes one arithmetic."""
     if not ENABLED or compiling() or any(t.device.type != "cpu" or t.dtype != torch.float32 for t in tensors):
         return False
     return _load()
@@ -163,6 +166,28 @@ class _CensusMean(torch.autograd.Function):
         d1, d2 = torch.ops.mmsf_cpu.census_mean_backward(grad.contiguous(), gray1, gray2, visible, norm,
                                                          ctx.patch, want1, want2)
         return d1, d2, None, None
+
+
+class _Splat(torch.autograd.Function):
+    @staticmethod
+    def forward(ctx, values, index, weight):
+        ctx.save_for_backward(values, index, weight)
+        return torch.ops.mmsf_cpu.splat(values, index, weight, None)
+
+    @staticmethod
+    def backward(ctx, grad):
+        values, index, weight = ctx.saved_tensors
+        d_values, d_weight = torch.ops.mmsf_cpu.splat_backward(
+            grad, values, index, weight, ctx.needs_input_grad[0], ctx.needs_input_grad[2])
+        return d_values, None, None if d_weight is None else d_weight.reshape(weight.shape)
+
+
+def splat_trainable(values: torch.Tensor, index: torch.Tensor, weight: torch.Tensor) -> torch.Tensor:
+    """``splat(values, index, weight)`` (``values (B, C, H, W)``, one target set per sample) with gradients
+    for ``values`` and ``weight``: the forward bit-identical to ``scatter_add_``, the backward the same
+    gathers as its backward, in one pass per block of pixels."""
+    with torch.autocast("cpu", enabled=False):
+        return _Splat.apply(values, index, weight)
 
 
 def census_mean(gray1: torch.Tensor, gray2: torch.Tensor, visible: torch.Tensor | None,

@@ -68,6 +68,10 @@ class SplatTargets:
                 out = self._matrix @ values.permute(0, 2, 3, 1).reshape(b * hw, c)
             out = out.reshape(b, self.height, self.width, c).permute(0, 3, 1, 2)
             return out.contiguous(memory_format=layout)
+        if (CPU_INFERENCE_PRODUCT and values.shape[0] == self.weight.shape[0]
+                and cpu_kernels.autograd_usable(values, self.weight)):
+            # Training on the CPU: the scatter's sums bit for bit, the backward's gathers in one pass.
+            return cpu_kernels.splat_trainable(values, self.index, self.weight)
         src = values.reshape(b, c, 1, hw) * self.weight.reshape(b, 1, 4, hw)
         # One scatter for the 4 corners, in place on fresh zeros (the out-of-place variant copies ``out``).
         out = values.new_zeros(b, c, hw)
