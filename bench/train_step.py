@@ -181,9 +181,10 @@ def main() -> None:
     rounds = interleaved_steps(fns, args.steps)
     print(f"{h}x{w}, preset {cfg.model.preset}, {torch.get_num_threads()} threads, {args.steps} interleaved "
           f"rounds (median)")
-    print(f"{'seconds per step':28s}" + "".join(f"{p:>10s}" for p in precisions))
+    width = max(10, *(len(p) + 2 for p in precisions))
+    print(f"{'seconds per step':28s}" + "".join(f"{p:>{width}s}" for p in precisions))
     for kind in ("self-supervised", "fine-tuning"):
-        print(f"{kind + ' step':28s}" + "".join(f"{median(r[f'{p} {kind}'] for r in rounds):10.3f}"
+        print(f"{kind + ' step':28s}" + "".join(f"{median(r[f'{p} {kind}'] for r in rounds):{width}.3f}"
                                                 for p in precisions))
     for p in precisions:
         ratio = median(r[f"{p} fine-tuning"] / r[f"{p} self-supervised"] for r in rounds)
