@@ -320,3 +320,21 @@ def test_trainable_splat_backward_rejects_bad_inputs():
     with pytest.raises(RuntimeError, match=r"\(B, 4 H W\)"):
         torch.ops.mmsf_cpu.splat_backward(torch.zeros(1, 2, 4, 6), torch.zeros(1, 2, 4, 6), targets.index,
                                           targets.weight, True, True)
+
+
+def test_trainable_splat_gradients_are_bit_identical_with_1_and_2_threads():
+    h, w = 17, 45
+    flow = _smooth_flow(h, w, 6.0, 9).repeat(2, 1, 1, 1) + torch.randn(2, 2, h, w)
+    before = torch.get_num_threads()
+    grads = []
+    try:
+        for threads in (1, 2):
+            torch.set_num_threads(threads)
+            values = torch.randn(2, 40, h, w, generator=torch.Generator().manual_seed(2), requires_grad=True)
+            metric = torch.zeros(2, 1, h, w, requires_grad=True)
+            weighted, _ = splatting.softmax_weights(splat_targets(flow), metric)
+            (weighted.splat(values) ** 2).sum().backward()
+            grads.append((values.grad, metric.grad))
+    finally:
+        torch.set_num_threads(before)
+    assert torch.equal(grads[0][0], grads[1][0]) and torch.equal(grads[0][1], grads[1][1])
