@@ -258,7 +258,8 @@ def test_census_kernel_is_used_and_matches_the_float32_torch_form():
         loss.backward()
         out[enabled] = (loss.detach(), b.grad)
     torch.testing.assert_close(out[True][0], out[False][0], rtol=1e-6, atol=0)
-    torch.testing.assert_close(out[True][1], out[False][1], rtol=0, atol=1e-6 * float(out[False][1].abs().max()))
+    scale = float(out[False][1].abs().max())
+    torch.testing.assert_close(out[True][1], out[False][1], rtol=0, atol=1e-6 * scale)
 
 
 def test_census_kernel_gradient_is_bit_identical_with_1_and_2_threads():
@@ -297,7 +298,8 @@ def test_trainable_splat_forward_is_the_scatter_and_its_gradients_match(channels
     metric = torch.randn(2, 1, h, w)
     results = {}
     for enabled in (True, False):
-        values = torch.randn(2, channels, h, w, generator=torch.Generator().manual_seed(1), requires_grad=True)
+        values = torch.randn(2, channels, h, w, generator=torch.Generator().manual_seed(1))
+        values.requires_grad_()
         m = metric.clone().requires_grad_()
         with cpu_kernels.switched(enabled):
             weighted, _ = splatting.softmax_weights(splat_targets(flow), m)
