@@ -99,7 +99,7 @@ def _census_distance(
     their ``visible (B, 1, H, W)`` (None: all 49 count), then ``robust_abs``.
 
     On the CPU in float32 the mean runs in one native pass with its own backward
-    (``cpu_kernels.census_mean``: equal to this torch form up to float32 rounding, ~10x less time and no
+    (``cpu_kernels.census_mean``: equal to this torch form up to float32 rounding, ~40x less time and no
     (B, 49, H, W) intermediates); elsewhere, or with ``MMSF_CPU_KERNELS=0``, in the torch form.
     """
     kernel_visible = [] if visible is None else [visible]

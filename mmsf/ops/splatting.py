@@ -8,7 +8,9 @@ Without autograd on the CPU the same sums are one sparse matrix product, in the 
 bit-identical to it) and 4-8x faster for the state's channels.
 The targets (indices, weights) of a flow are computed once (``splat_targets``) and can serve every map
 splatted along it (the state propagation splats a ones-map, features and states along the same flow).
-Autograd gives gradients for the input, the metric and the flow (through the bilinear weights).
+Autograd gives gradients for the input, the metric and the flow (through the bilinear weights); in
+training on the CPU the splat is a native kernel with its own backward (``cpu_kernels.splat_trainable``:
+the scatter's sums bit for bit, the backward's gathers in one pass).
 """
 
 from __future__ import annotations
